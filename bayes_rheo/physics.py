@@ -58,7 +58,7 @@ BoundaryMode = Literal["dirichlet", "zero_flux"]
 #: Default resolution: grid intervals per grain diameter (the cooperative length scales
 #: with ``A d``, so a spacing tied to ``d`` gives the same accuracy in every cell), and
 #: the least number of intervals. Measured accuracy: BENCHMARKS.md.
-CELLS_PER_GRAIN = 16
+CELLS_PER_GRAIN = 24
 MIN_INTERVALS = 64
 
 # Largest h^2 Q used in the fitted coefficients: beyond it the fluidity falls by more
