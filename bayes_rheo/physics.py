@@ -24,24 +24,30 @@ once ``mu(r)`` is known, and finite at ``mu = mu_s``. The radius is mapped to a
 uniform coordinate ``s`` in [0, 1] by ``r(s) = R_i + L (exp(beta s) - 1) / (exp(beta) - 1)``,
 which can cluster nodes toward the inner wall (``beta > 0``). The default grid is
 uniform (``beta = 0``): the stress ratio falls outward, so the cooperative length is
-shortest far from the inner wall and clustering was measured to cost accuracy there. With ``P = r / r_s`` the
-equation reads ``(P g_s)_s = r_s^2 kappa P (g - g_loc)``, ``kappa = |mu - mu_s| / (A d)^2``.
+shortest far from the inner wall and clustering was measured to cost accuracy there.
+With ``P = r / r_s`` the equation reads ``(P g_s)_s = r_s^2 kappa P (g - g_loc)``,
+``kappa = |mu - mu_s| / (A d)^2``.
 The Liouville substitution ``u = sqrt(P) g`` removes the first derivative:
 
     u_ss = Q u - S,   Q = r_s^2 kappa + (sqrt P)_ss / sqrt P,   S = r_s^2 kappa sqrt(P) g_loc.
 
-This is solved with an exponentially fitted three-point scheme (exact for constant
-``Q`` and ``S``)::
+This is solved with a Numerov scheme whose weights are exponentially fitted
+(``z = h^2 Q``)::
 
-    u[i-1] - (2 + phi(h^2 Q[i])) u[i] + u[i+1] = -psi(h^2 Q[i]) h^2 S[i],
-    phi(z) = 2 (cosh(sqrt z) - 1),  psi(z) = phi(z) / z.
+    w_- u[i-1] - c_i u[i] + w_+ u[i+1] = -load_i,
+    w_+- = 12 / (12 + z[i+-1]),   c_i = 24 cosh(sqrt z_i) / (12 + z_i),
 
-Its error is set by how fast ``Q`` varies, not by how fast the flow decays, so it stays
-accurate in ``log v`` over many decades of decay at a few hundred nodes; the matrix is
-an M-matrix for every step size, so ``g >= 0`` whenever ``g_loc``, ``g_i``, ``g_o`` are.
-The angular velocity is integrated with a fourth-order cumulative Newton-Cotes rule,
-and speeds at arbitrary radii are interpolated with cubic Hermite polynomials in
-``log v`` using the exact slope ``(log v)' = 1/r - 2 gammadot / v``.
+which is exact for constant ``Q`` and ``S`` whatever the step, fourth order for smooth
+``Q``, and an M-matrix for every step (so ``g >= 0``). The load is the hat-function
+moment of ``S``, integrated over the yielded part of each cell with Gauss-Legendre on
+the exact ``mu(r)``: the kink of ``S`` at ``mu = mu_s`` and a yielded layer thinner
+than a cell are both handled. Zero-flux walls use a third-order closure
+``u_1 - u_0 = h u_0' + h^2 (2 f_0 + f_1) / 6``. The angular velocity is integrated
+with a fourth-order cumulative Newton-Cotes rule (clipped to the bracket of its end
+values so it stays positive), and speeds at arbitrary radii are interpolated with
+cubic Hermite polynomials in ``log(v / (R_o - r))`` using the exact slope
+``(log v)' = 1/r - 2 gammadot / v``, and in ``v`` in the cells next to the outer wall.
+Measured accuracy and convergence: ``BENCHMARKS.md``.
 """
 
 from __future__ import annotations
@@ -365,7 +371,7 @@ class Grid:
         return cls.make(R_i, R_o, n, 0.0)
 
     def r_of_s(self, s, xp: ModuleType = np):
-        """Radius and dr/ds at computational coordinates ``s`` [m, m]."""
+        """Return radius and dr/ds at computational coordinates ``s`` [m, m]."""
         L = self.R_o - self.R_i
         if self.beta < 1e-8:
             return self.R_i + L * s, L + 0.0 * s
@@ -374,7 +380,7 @@ class Grid:
         return self.R_i + L * (e - 1.0) / em1, L * self.beta * e / em1
 
     def s_of_r(self, r) -> np.ndarray:
-        """Computational coordinate of radii ``r`` [m]."""
+        """Return the computational coordinate of radii ``r`` [m]."""
         x = (np.asarray(r, dtype=float) - self.R_i) / (self.R_o - self.R_i)
         if self.beta < 1e-8:
             return x
@@ -746,7 +752,7 @@ class FlowSolution:
     grid: Grid
 
     def speed_at(self, r) -> np.ndarray:
-        """Speed at arbitrary radii in [R_i, R_o] [m/s]."""
+        """Return the speed at radii ``r`` in [R_i, R_o] [m/s]."""
         r = np.asarray(r, dtype=float)
         out = np.zeros(r.shape)
         inside = r < self.grid.R_o

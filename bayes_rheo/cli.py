@@ -1,0 +1,120 @@
+"""Command-line interface ``bayes-rheo``: a thin layer over the library."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from bayes_rheo import __version__
+
+BUNDLED_DATA = Path(__file__).resolve().parent.parent / "data"
+
+
+def _validate(args: argparse.Namespace) -> int:
+    from bayes_rheo.datasets import validate
+
+    paths = args.paths or [BUNDLED_DATA]
+    problems = validate(paths)
+    for problem in problems:
+        print(problem, file=sys.stderr)
+    if problems:
+        print(f"{len(problems)} problem(s) found", file=sys.stderr)
+        return 1
+    from bayes_rheo.datasets import load_datasets
+
+    datasets = load_datasets(paths)
+    for ds in datasets:
+        print(f"ok  {ds.name}  ({ds.particle}, {len(ds.r)} rings)  {ds.path}")
+    return 0
+
+
+def _simulate(args: argparse.Namespace) -> int:
+    from bayes_rheo import simulate
+    from bayes_rheo.datasets import load_datasets
+
+    spec = simulate.load_spec(args.spec)
+    sims = simulate.simulate_all(spec)
+    out = Path(args.out)
+    if args.check:
+        stale = []
+        for name, sim in sims.items():
+            folder = out / name
+            expected = {
+                "meta.toml": simulate.to_toml(sim.meta),
+                "profiles.csv": sim.profiles.to_csv(index=False, float_format="%.6e"),
+            }
+            for file, text in expected.items():
+                path = folder / file
+                if not path.exists() or path.read_text() != text:
+                    stale.append(str(path))
+        for path in stale:
+            print(f"{path}: differs from a fresh simulation of {args.spec}", file=sys.stderr)
+        if stale:
+            return 1
+        print(f"{len(sims)} datasets in {out} match a fresh simulation of {args.spec}")
+        return 0
+    for name, sim in sims.items():
+        simulate.write_dataset(out / name, sim)
+        print(f"wrote {out / name}")
+    datasets = load_datasets([out / name for name in sims])
+    if not args.no_figure:
+        from bayes_rheo.plots import speed_profiles
+
+        fig = speed_profiles(datasets)
+        target = out / "speed_profiles.png"
+        tmp = target.with_name(".speed_profiles.tmp.png")
+        fig.savefig(tmp, dpi=120)
+        tmp.replace(target)
+        print(f"wrote {target}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Build the argument parser."""
+    parser = argparse.ArgumentParser(
+        prog="bayes-rheo",
+        description="Bayesian inference of the nonlocal rheology of dense granular flows.",
+    )
+    parser.add_argument("--version", action="version", version=f"bayes-rheo {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("validate", help="check datasets and report every problem")
+    p.add_argument("paths", nargs="*", type=Path, help="dataset folders (default: bundled)")
+    p.set_defaults(func=_validate)
+
+    p = sub.add_parser("simulate", help="regenerate the bundled synthetic datasets")
+    p.add_argument("--spec", type=Path, default=None, help="simulation spec (TOML)")
+    p.add_argument("--out", type=Path, default=BUNDLED_DATA, help="output folder")
+    p.add_argument(
+        "--check", action="store_true", help="only check that --out matches a fresh run"
+    )
+    p.add_argument("--no-figure", action="store_true", help="do not draw speed_profiles.png")
+    p.set_defaults(func=_simulate)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI.
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        Arguments (default: ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        Exit code.
+    """
+    args = build_parser().parse_args(argv)
+    if getattr(args, "spec", "unset") is None:
+        from bayes_rheo.simulate import DEFAULT_SPEC
+
+        args.spec = DEFAULT_SPEC
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

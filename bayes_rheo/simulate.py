@@ -1,0 +1,306 @@
+"""Synthetic datasets from the cooperative model, in the bundled dataset format.
+
+The flows are rate controlled, as in the experiment: the motor sets the wall speed, and
+the shear-stress level ``S0`` is found by root finding so that the first ring of grains
+moves at ``slip * wall_speed``. Measurement noise follows what a camera and the stress
+sensors give: multiplicative noise on the time-averaged speed plus a tracking floor
+(speeds far below it come out as noise of the floor's size), noise on phi(r), on the
+velocity fluctuation, on the wall stresses and P, and photoelastic tau(r), P(r) profiles
+for photoelastic particles. Every generating value is written to ``[provenance.truth]``.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from scipy.optimize import brentq
+
+from bayes_rheo import physics as ph
+
+DEFAULT_SPEC = Path(__file__).resolve().parent.parent / "data" / "simulation.toml"
+
+
+@dataclass(frozen=True)
+class SimulatedDataset:
+    """A simulated dataset before it is written.
+
+    Attributes
+    ----------
+    meta : dict
+        Content of ``meta.toml``.
+    profiles : pandas.DataFrame
+        Content of ``profiles.csv``.
+    truth : dict
+        Generating values (also inside ``meta``).
+    """
+
+    meta: dict
+    profiles: pd.DataFrame
+    truth: dict
+
+
+def rate_controlled_S0(target_v, r_first, params, *, lo=0.5, hi=3.0):
+    """Find ``S0`` [Pa] such that the speed at ``r_first`` is ``target_v`` [m/s].
+
+    Parameters
+    ----------
+    target_v : float
+        Imposed speed of the first ring [m/s].
+    r_first : float
+        Radius of the first ring [m].
+    params : dict
+        Every argument of :func:`bayes_rheo.physics.speed_profile` except ``S0``.
+    lo, hi : float
+        Search bracket for ``S0 / (mu_s P)``.
+
+    Returns
+    -------
+    float
+        S0 [Pa].
+    """
+    scale = params["mu_s"] * params["P"]
+
+    def misfit(x):
+        v = ph.speed_profile(np.array([r_first]), S0=x * scale, **params)[0]
+        return np.log(max(v, 1e-300)) - np.log(target_v)
+
+    if misfit(lo) > 0 or misfit(hi) < 0:
+        raise ValueError(
+            f"no S0 in [{lo}, {hi}] mu_s P gives v = {target_v:g} m/s at r = {r_first:g} m"
+        )
+    return brentq(misfit, lo, hi, xtol=1e-12) * scale
+
+
+def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> SimulatedDataset:
+    """Simulate one dataset.
+
+    Parameters
+    ----------
+    name : str
+        Dataset name.
+    dataset_spec : dict
+        The ``[[dataset]]`` entry (P, P_se, particle, optional photoelastic).
+    particle : dict
+        The particle type's entry (material, shape, d, rho, mu_s, A, b, phi_i, phi_rcp).
+    cell : dict
+        ``R_i``, ``R_o`` [m], ``wall_speed`` [m/s].
+    common : dict
+        Shared assumptions (see ``data/simulation.toml``).
+    rng : numpy.random.Generator
+        Random numbers.
+
+    Returns
+    -------
+    SimulatedDataset
+    """
+    d, rho = particle["d"], particle["rho"]
+    R_i, R_o, U = cell["R_i"], cell["R_o"], cell["wall_speed"]
+    P = dataset_spec["P"]
+    r = np.arange(R_i + d / 4, R_o - d / 8, d / 2)  # rings of width d/2
+    g_i = common["g_i_per_wall_rate"] * U / d
+    params = dict(
+        R_i=R_i,
+        R_o=R_o,
+        d=d,
+        rho=rho,
+        P=P,
+        tau0=common["tau0_over_P"] * P,
+        r0=common["r0_over_d"] * d,
+        mu_s=particle["mu_s"],
+        A=particle["A"],
+        b=particle["b"],
+        g_i=g_i,
+        g_o=common["g_o_over_g_i"] * g_i,
+    )
+    S0 = rate_controlled_S0(common["slip"] * U, r[0], params)
+    sol = ph.solve_flow(S0=S0, **params)
+    v = sol.speed_at(r)
+
+    # speed: multiplicative noise, then the tracking floor (magnitude of a noisy mean)
+    floor, rel = common["v_floor"], common["v_rel_se"]
+    v_noisy = v * np.exp(rel * rng.standard_normal(r.size))
+    v_obs = np.hypot(v_noisy, floor * rng.standard_normal(r.size))
+    v_se = np.hypot(rel * v_obs, floor)
+
+    phi = ph.packing_fraction(
+        r, R_i=R_i, phi0=common["phi0"], r0=params["r0"], phi_i=particle["phi_i"]
+    )
+    phi_obs = phi + common["phi_se"] * rng.standard_normal(r.size)
+    g = np.interp(r, sol.r, sol.g)
+    F = common["F_slope"] * (particle["phi_rcp"] - phi)
+    dv = g * d / F
+    dv_obs = np.hypot(dv * np.exp(common["dv_rel_se"] * rng.standard_normal(r.size)), floor)
+    dv_se = np.hypot(common["dv_rel_se"] * dv_obs, floor)
+    profiles = {
+        "r": r,
+        "v": v_obs,
+        "v_se": v_se,
+        "phi": phi_obs,
+        "phi_se": np.full(r.size, common["phi_se"]),
+        "dv": dv_obs,
+        "dv_se": dv_se,
+    }
+
+    tau_wall_i = S0
+    tau_wall_o = float(ph.shear_stress(R_o, R_i=R_i, S0=S0, tau0=params["tau0"], r0=params["r0"]))
+    stress = {"P": P + dataset_spec["P_se"] * rng.standard_normal(), "P_se": dataset_spec["P_se"]}
+    if dataset_spec.get("photoelastic", False):
+        margin = common["photo_margin_d"] * d
+        inside = (r > R_i + margin) & (r < R_o - margin)
+        tau = ph.shear_stress(r, R_i=R_i, S0=S0, tau0=params["tau0"], r0=params["r0"])
+        rel_p = common["photo_rel_se"]
+        tau_obs = tau * (1 + rel_p * rng.standard_normal(r.size))
+        P_obs = P * (1 + rel_p * rng.standard_normal(r.size))
+        nan = np.full(r.size, np.nan)
+        profiles |= {
+            "tau": np.where(inside, tau_obs, nan),
+            "tau_se": np.where(inside, rel_p * tau, nan),
+            "P": np.where(inside, P_obs, nan),
+            "P_se": np.where(inside, rel_p * P, nan),
+        }
+    else:
+        se_i = common["tau_i_rel_se"] * tau_wall_i
+        se_o = common["tau_o_rel_se"] * tau_wall_o
+        stress |= {
+            "tau_i": tau_wall_i + se_i * rng.standard_normal(),
+            "tau_i_se": se_i,
+            "tau_o": tau_wall_o + se_o * rng.standard_normal(),
+            "tau_o_se": se_o,
+        }
+
+    truth = {k: float(v) for k, v in params.items()} | {
+        "S0": float(S0),
+        "phi_i": particle["phi_i"],
+        "phi0": common["phi0"],
+        "phi_rcp": particle["phi_rcp"],
+        "F_slope": common["F_slope"],
+        "slip": common["slip"],
+        "v_floor": floor,
+        "inner": "dirichlet",
+        "outer": "dirichlet",
+        "S0_paper_reference": dataset_spec["S0_paper"],
+    }
+    meta = {
+        "dataset": name,
+        "particle": dataset_spec["particle"],
+        "material": particle["material"],
+        "d": d,
+        "rho": rho,
+        "shape": dict(particle["shape"]),
+        "cell": {"R_i": R_i, "R_o": R_o, "wall_speed": U},
+        "stress": stress,
+        "slow_run": {
+            "mu_s": particle["mu_s"] + particle["mu_s_se"] * rng.standard_normal(),
+            "mu_s_se": particle["mu_s_se"],
+        },
+        "provenance": {
+            "synthetic": True,
+            "note": (
+                "Synthetic: simulated by bayes_rheo from the cooperative model with the "
+                "rheology of Fazelpour, Tang & Daniels Table 2; rate controlled (S0 solved "
+                "so the first ring moves at slip * wall_speed); see data/README.md."
+            ),
+            "truth": truth,
+        },
+    }
+    return SimulatedDataset(meta, pd.DataFrame(profiles), truth)
+
+
+def load_spec(path: Path | str = DEFAULT_SPEC) -> dict:
+    """Read a simulation spec (TOML).
+
+    Parameters
+    ----------
+    path : path
+        Spec file.
+
+    Returns
+    -------
+    dict
+    """
+    with open(path, "rb") as f:
+        return tomllib.load(f)
+
+
+def simulate_all(spec: dict) -> dict[str, SimulatedDataset]:
+    """Simulate every dataset of a spec, each with its own seeded stream.
+
+    Parameters
+    ----------
+    spec : dict
+        As read by :func:`load_spec`.
+
+    Returns
+    -------
+    dict
+        Dataset name to :class:`SimulatedDataset`.
+    """
+    out = {}
+    seeds = np.random.SeedSequence(spec["seed"]).spawn(len(spec["dataset"]))
+    for entry, seed in zip(spec["dataset"], seeds, strict=True):
+        particle = spec["particle"][entry["particle"]]
+        rng = np.random.default_rng(seed)
+        out[entry["name"]] = simulate_dataset(
+            entry["name"], entry, particle, spec["cell"], spec["common"], rng
+        )
+    return out
+
+
+def _toml_value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, int | float):
+        return repr(float(value))
+    raise TypeError(f"cannot write {value!r} to TOML")
+
+
+def to_toml(meta: dict) -> str:
+    """Write a ``meta.toml`` dictionary (scalars and nested tables) as TOML text."""
+    lines: list[str] = []
+
+    def table(prefix: str, content: dict) -> None:
+        scalars = {k: v for k, v in content.items() if not isinstance(v, dict)}
+        if prefix:
+            lines.append(f"\n[{prefix}]")
+        lines.extend(f"{k} = {_toml_value(v)}" for k, v in scalars.items())
+        for k, v in content.items():
+            if isinstance(v, dict):
+                table(f"{prefix}.{k}" if prefix else k, v)
+
+    table("", meta)
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(fd, "w", newline="") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_dataset(folder: Path, sim: SimulatedDataset) -> None:
+    """Write ``meta.toml`` and ``profiles.csv`` into ``folder``, each atomically.
+
+    Parameters
+    ----------
+    folder : path
+        Dataset folder (created if missing).
+    sim : SimulatedDataset
+        What to write.
+    """
+    folder = Path(folder)
+    _atomic_write(folder / "meta.toml", to_toml(sim.meta))
+    _atomic_write(folder / "profiles.csv", sim.profiles.to_csv(index=False, float_format="%.6e"))

@@ -1,0 +1,122 @@
+"""Simulator and CLI end to end."""
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bayes_rheo import physics as ph
+from bayes_rheo import simulate
+from bayes_rheo.cli import BUNDLED_DATA, main
+from bayes_rheo.datasets import load_datasets
+
+TRUTH_KEYS = ("R_i", "R_o", "d", "rho", "P", "S0", "tau0", "r0", "mu_s", "A", "b", "g_i", "g_o")
+
+
+@pytest.fixture(scope="module")
+def bundled():
+    return load_datasets([BUNDLED_DATA])
+
+
+def test_bundled_data_are_the_eight_of_table_1(bundled):
+    names = {ds.name for ds in bundled}
+    assert len(names) == 8
+    by_particle = {}
+    for ds in bundled:
+        by_particle.setdefault(ds.particle, []).append(ds)
+        assert ds.synthetic
+    assert {k: len(v) for k, v in by_particle.items()} == {
+        "acrylic-ellipse": 2,
+        "acrylic-circle": 2,
+        "acrylic-pentagon": 2,
+        "vi3": 1,
+        "vi4": 1,
+    }
+    vi3 = by_particle["vi3"][0]
+    assert vi3.shape == {"circle": 0.6, "ellipse": 0.4}
+    vi4 = by_particle["vi4"][0]
+    assert vi4.tau_i is None and vi4.has("tau") and vi4.has("P")
+
+
+def test_bundled_flows_are_rate_controlled_and_creeping(bundled):
+    for ds in bundled:
+        t = ds.truth
+        sol = ph.solve_flow(**{k: t[k] for k in TRUTH_KEYS})
+        v_first = sol.speed_at(ds.r[:1])[0]
+        assert v_first == pytest.approx(t["slip"] * ds.wall_speed, rel=1e-8)
+        mu_wall = t["S0"] / t["P"]
+        # locally flowing at the wall: a first ring at 0.6 of 1.1 cm/s needs
+        # mu(R_i) 8-19% above mu_s at Table 2's (A, b); see data/README.md
+        assert 1.0 < mu_wall / t["mu_s"] < 1.2
+        v = sol.speed_at(ds.r)
+        assert v.max() / v[v > 0].min() > 1e4  # four-plus decades across the gap
+        assert np.all(sol.I[:-1] < 1e-2)
+
+
+def test_simulation_is_deterministic_and_matches_the_committed_files(capsys):
+    assert main(["simulate", "--check"]) == 0
+    a = simulate.simulate_all(simulate.load_spec())
+    b = simulate.simulate_all(simulate.load_spec())
+    for name in a:
+        assert a[name].profiles.equals(b[name].profiles)
+
+
+def test_simulate_writes_valid_datasets_and_figure(tmp_path, capsys):
+    assert main(["simulate", "--out", str(tmp_path)]) == 0
+    assert (tmp_path / "speed_profiles.png").stat().st_size > 10_000
+    assert main(["validate", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert out.count("ok  ") == 8
+    assert not list(tmp_path.rglob(".*"))  # no temporary files left behind
+
+
+def test_validate_reports_problems_naming_file_and_row(tmp_path, capsys):
+    src = BUNDLED_DATA / "acrylic-ellipse-10kPa"
+    dst = tmp_path / "acrylic-ellipse-10kPa"
+    shutil.copytree(src, dst)
+    csv = dst / "profiles.csv"
+    lines = csv.read_text().splitlines()
+    fields = lines[3].split(",")
+    fields[1] = "-1.0"  # v <= 0 in the third data row (file row 4)
+    lines[3] = ",".join(fields)
+    csv.write_text("\n".join(lines) + "\n")
+    meta = dst / "meta.toml"
+    meta.write_text(meta.read_text().replace("R_o = 0.27", "R_o = 27.0"))
+    before = (csv.read_bytes(), meta.read_bytes())
+    assert main(["validate", str(dst)]) == 1
+    err = capsys.readouterr().err
+    assert "profiles.csv: row 4" in err and "v" in err
+    assert "meta.toml" in err and "R_o" in err
+    assert (csv.read_bytes(), meta.read_bytes()) == before
+
+
+def test_bad_flags_exit_with_usage_error(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["simulate", "--bogus"])
+    assert exc.value.code == 2
+    with pytest.raises(SystemExit):
+        main(["nonsense"])
+
+
+def test_rate_control_reports_impossible_targets():
+    params = dict(
+        R_i=0.1,
+        R_o=0.27,
+        d=0.0085,
+        rho=1140.0,
+        P=1e4,
+        tau0=0.0,
+        r0=0.02,
+        mu_s=0.24,
+        A=0.28,
+        b=1.1,
+        g_i=0.06,
+        g_o=0.0,
+    )
+    with pytest.raises(ValueError, match="no S0"):
+        simulate.rate_controlled_S0(100.0, 0.102, params)
+
+
+def test_spec_file_is_the_one_in_the_repo():
+    assert Path(simulate.DEFAULT_SPEC) == BUNDLED_DATA / "simulation.toml"
