@@ -63,8 +63,10 @@ BoundaryMode = Literal["dirichlet", "zero_flux"]
 
 #: Default resolution: grid intervals per grain diameter (the cooperative length scales
 #: with ``A d``, so a spacing tied to ``d`` gives the same accuracy in every cell), and
-#: the least number of intervals. Measured accuracy: BENCHMARKS.md.
-CELLS_PER_GRAIN = 24
+#: the least number of intervals. Measured accuracy (BENCHMARKS.md): max |d log v|
+#: <= 5e-4 with Dirichlet walls; zero-flux walls with a yielded layer thinner than a
+#: cell and a short cooperative length reach 4e-3 (use 24 or more per grain there).
+CELLS_PER_GRAIN = 16
 MIN_INTERVALS = 64
 
 # Largest h^2 Q used in the fitted coefficients: beyond it the fluidity falls by more
@@ -350,6 +352,11 @@ class Grid:
         P_ss = -beta * P_s
         G = P_ss / (2.0 * P) - P_s**2 / (4.0 * P**2)
         c = P_s / (2.0 * P)
+        if np.min(G) / n**2 <= -_Z_SERIES:
+            raise ValueError(
+                f"grid of {n} intervals is too coarse for a cell with R_i = {R_i} m: "
+                "the spacing must stay below a fifth of R_i"
+            )
         return cls(R_i, R_o, n, beta, s, r, r_s, np.sqrt(P), G, c)
 
     @classmethod
@@ -395,27 +402,22 @@ class Grid:
 def _fitted_coefficients(z, xp: ModuleType = np):
     """Return ``phi(z) = 2 (cosh sqrt z - 1)``, ``psi = phi / z``, ``sigma = sinh(sqrt z)/sqrt z``.
 
-    Safe for every real ``z`` (series near 0, trigonometric form for ``z < 0``) and with
-    finite gradients on every branch.
+    Series below ``_Z_SERIES`` (which covers the slightly negative ``z`` that the
+    cylindrical term gives; :meth:`Grid.make` guarantees ``z > -_Z_SERIES``), one
+    exponential above, finite gradients on both branches.
     """
     z = xp.minimum(z, _Z_MAX)
-    small = xp.abs(z) < _Z_SERIES
-    zp = xp.where(z >= _Z_SERIES, z, 1.0)
-    zn = xp.where(z <= -_Z_SERIES, -z, 1.0)
-    rp, rn = xp.sqrt(zp), xp.sqrt(zn)
-    psi_series = 1.0 + z * (1.0 / 12.0 + z * (1.0 / 360.0 + z / 20160.0))
-    sig_series = 1.0 + z * (1.0 / 6.0 + z * (1.0 / 120.0 + z / 5040.0))
-    psi_p = (2.0 * xp.sinh(0.5 * rp) / rp) ** 2
-    psi_n = (2.0 * xp.sin(0.5 * rn) / rn) ** 2
-    sig_p = xp.sinh(rp) / rp
-    sig_n = xp.sin(rn) / rn
-    psi = xp.where(small, psi_series, xp.where(z > 0, psi_p, psi_n))
-    sigma = xp.where(small, sig_series, xp.where(z > 0, sig_p, sig_n))
+    small = z < _Z_SERIES
+    x = 0.5 * xp.sqrt(xp.where(small, 1.0, z))
+    e = xp.exp(x)
+    sh, ch = 0.5 * (e - 1.0 / e), 0.5 * (e + 1.0 / e)
+    psi = xp.where(small, 1.0 + z * (1.0 / 12.0 + z * (1.0 / 360.0 + z / 20160.0)), (sh / x) ** 2)
+    sigma = xp.where(small, 1.0 + z * (1.0 / 6.0 + z * (1.0 / 120.0 + z / 5040.0)), sh * ch / x)
     return psi * z, psi, sigma
 
 
-_GAUSS_T = np.array([0.5 - 0.5 * np.sqrt(0.6), 0.5, 0.5 + 0.5 * np.sqrt(0.6)])
-_GAUSS_W = np.array([5.0, 8.0, 5.0]) / 18.0
+_GAUSS_T = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
+_GAUSS_W = np.array([0.5, 0.5])
 
 
 def _source_loads(stress_ratio, *, grid: Grid, mu_s, A, b, T, d, xp: ModuleType = np):
@@ -424,9 +426,9 @@ def _source_loads(stress_ratio, *, grid: Grid, mu_s, A, b, T, d, xp: ModuleType 
     The source ``S = r_s^2 kappa sqrt(P) g_loc`` is proportional to
     ``((mu - mu_s)^+)^2``: it has a kink where ``mu`` crosses ``mu_s``, and the yielded
     layer at the inner wall can be thinner than a cell. Each cell's yielded part is
-    located from the linear interpolant of ``mu - mu_s`` and integrated with three-point
+    located from the linear interpolant of ``mu - mu_s`` and integrated with two-point
     Gauss-Legendre on the exact ``mu(r)``, so the load is right however thin the layer,
-    sixth-order where the cell is fully yielded, and continuous as the crossing passes
+    fourth order where the cell is fully yielded, and continuous as the crossing passes
     a node.
 
     Parameters

@@ -80,12 +80,22 @@ def main():
         f" median {np.median(errors):.2e}"
     )
 
+    from bayes_rheo.graph import compile_speed_profile
+
+    f = compile_speed_profile(r, R_i=0.1, R_o=0.27, d=CASE["d"], rho=CASE["rho"])
+    f.trust_input = True
+    args = [np.float64(CASE[k]) for k in ("P", "S0", "tau0", "r0", "mu_s", "A", "b", "g_i", "g_o")]
+    t_compiled = median_time(lambda: f(*args), number=500)
     t_ours = median_time(lambda: ph.speed_profile(r, **CASE))
     t_bvp = median_time(lambda: independent_bvp(CASE, r), repeat=5, number=1)
     v_bvp = independent_bvp(CASE, r)
     v = ph.speed_profile(r, **CASE)
     print(
-        f"\nDefault forward solve (numpy, N = {default.n}): {t_ours * 1e6:.0f} us;"
+        f"\nDefault forward solve, compiled PyTensor/numba graph (N = {default.n}): "
+        f"{t_compiled * 1e6:.1f} us; scipy solve_bvp is {t_bvp / t_compiled:.0f}x slower"
+    )
+    print(
+        f"Default forward solve (numpy, N = {default.n}): {t_ours * 1e6:.0f} us;"
         f" scipy solve_bvp (tol 1e-6): {t_bvp * 1e3:.1f} ms; ratio {t_bvp / t_ours:.0f}x;"
         f" max |dlog v| between them {np.max(np.abs(np.log(v[keep] / v_bvp[keep]))):.1e}"
     )

@@ -1,0 +1,155 @@
+"""The forward model as a PyTensor graph (the layer between physics and the PyMC model).
+
+Nothing is re-derived here: the discretisation is :mod:`bayes_rheo.physics`, called with
+``xp=pytensor.tensor``; the only new piece is the tridiagonal solve, a PyTensor Op with
+an adjoint gradient and a numba implementation (:mod:`bayes_rheo.ops`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytensor
+import pytensor.tensor as pt
+
+from bayes_rheo import physics as ph
+from bayes_rheo.ops import tridiagonal_solve
+
+
+@dataclass
+class FlowGraph:
+    """Symbolic fields of one forward solve.
+
+    Attributes
+    ----------
+    mu, g, gammadot, v : TensorVariable
+        Stress ratio [-], fluidity [1/s], shear rate [1/s] and speed [m/s] at the nodes.
+    v_at : TensorVariable
+        Speed at the requested radii [m/s].
+    log_v_at : TensorVariable
+        Its logarithm, safe where the speed underflows (clipped at 1e-300 m/s).
+    """
+
+    mu: pt.TensorVariable
+    g: pt.TensorVariable
+    gammadot: pt.TensorVariable
+    v: pt.TensorVariable
+    v_at: pt.TensorVariable
+    log_v_at: pt.TensorVariable
+
+
+def flow_graph(
+    r_eval,
+    *,
+    grid: ph.Grid,
+    d,
+    rho,
+    P,
+    S0,
+    tau0,
+    r0,
+    mu_s,
+    A,
+    b,
+    g_i,
+    g_o,
+    inner: ph.BoundaryMode = "dirichlet",
+    outer: ph.BoundaryMode = "dirichlet",
+    rheology: str = "cooperative",
+) -> FlowGraph:
+    """Build the forward model for scalar symbolic parameters.
+
+    Parameters
+    ----------
+    r_eval : array
+        Radii at which the speed is wanted [m] (constants, inside [R_i, R_o)).
+    grid : Grid
+        The grid (constant).
+    d, rho : float
+        Grain diameter [m] and density [kg/m^3] (constants).
+    P, S0, tau0, r0, mu_s, A, b, g_i, g_o : scalar tensors or floats
+        As in :func:`bayes_rheo.physics.solve_flow`.
+    inner, outer : {"dirichlet", "zero_flux"}
+        Boundary modes.
+    rheology : {"cooperative", "local"}
+        ``"local"`` drops the nonlocal term (``g = g_loc``, the limit ``A -> 0``);
+        ``A``, ``g_i`` and ``g_o`` are then unused.
+
+    Returns
+    -------
+    FlowGraph
+    """
+    R_i = grid.R_i
+    T = ph.microscopic_time(d, rho, P)
+
+    def stress_ratio(r):
+        return ph.shear_stress(r, R_i=R_i, S0=S0, tau0=tau0, r0=r0, xp=pt) / P
+
+    mu = stress_ratio(grid.r)
+    if rheology == "local":
+        return _finish(r_eval, grid, mu, ph.local_fluidity(mu, mu_s=mu_s, b=b, T=T, xp=pt))
+    if rheology != "cooperative":
+        raise ValueError(f"unknown rheology {rheology!r}; expected 'cooperative' or 'local'")
+    system = ph.fluidity_system(
+        stress_ratio,
+        grid=grid,
+        mu_s=mu_s,
+        A=A,
+        b=b,
+        T=T,
+        d=d,
+        g_i=g_i,
+        g_o=g_o,
+        inner=inner,
+        outer=outer,
+        xp=pt,
+    )
+    return _finish(r_eval, grid, mu, tridiagonal_solve(*system) / grid.sqrtP)
+
+
+def _finish(r_eval, grid, mu, g) -> FlowGraph:
+    gammadot = mu * g
+    v = grid.r * ph.angular_velocity(gammadot, grid=grid, xp=pt)
+    interp = ph.HermiteInterpolator(grid, r_eval)
+    v_at = interp(v, gammadot, grid=grid, xp=pt)
+    return FlowGraph(mu, g, gammadot, v, v_at, pt.log(pt.maximum(v_at, 1e-300)))
+
+
+_PARAMS = ("P", "S0", "tau0", "r0", "mu_s", "A", "b", "g_i", "g_o")
+
+
+def compile_speed_profile(r_eval, *, R_i, R_o, d, rho, grid=None, mode=None, **modes):
+    """Compile ``v(r_eval)`` as a function of the nine flow parameters.
+
+    Parameters
+    ----------
+    r_eval : array
+        Radii [m].
+    R_i, R_o, d, rho : float
+        Cell radii [m], grain diameter [m], density [kg/m^3].
+    grid : Grid, optional
+        Default ``Grid.default(R_i, R_o, d)``.
+    mode : str, optional
+        PyTensor compilation mode (default: PyTensor's, i.e. numba).
+    **modes
+        ``inner`` / ``outer`` boundary modes.
+
+    Returns
+    -------
+    callable
+        ``f(P, S0, tau0, r0, mu_s, A, b, g_i, g_o) -> v`` [m/s].
+    """
+    grid = grid or ph.Grid.default(R_i, R_o, d)
+    if not (np.isclose(grid.R_i, R_i) and np.isclose(grid.R_o, R_o)):
+        raise ValueError("grid radii do not match R_i, R_o")
+    args = [pt.dscalar(name) for name in _PARAMS]
+    fg = flow_graph(
+        np.asarray(r_eval, dtype=float),
+        grid=grid,
+        d=d,
+        rho=rho,
+        **dict(zip(_PARAMS, args)),
+        **modes,
+    )
+    return pytensor.function(args, fg.v_at, mode=mode, on_unused_input="ignore")
