@@ -149,7 +149,7 @@ def compile_speed_profile(r_eval, *, R_i, R_o, d, rho, grid=None, mode=None, **m
         grid=grid,
         d=d,
         rho=rho,
-        **dict(zip(_PARAMS, args)),
+        **dict(zip(_PARAMS, args, strict=True)),
         **modes,
     )
     return pytensor.function(args, fg.v_at, mode=mode, on_unused_input="ignore")

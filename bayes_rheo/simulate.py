@@ -25,6 +25,10 @@ from bayes_rheo import physics as ph
 
 DEFAULT_SPEC = Path(__file__).resolve().parent.parent / "data" / "simulation.toml"
 
+#: The simulator solves on a grid four times finer than the inference default, so the
+#: synthetic data do not share the likelihood's discretisation error.
+SIMULATION_CELLS_PER_GRAIN = 64
+
 
 @dataclass(frozen=True)
 class SimulatedDataset:
@@ -104,7 +108,9 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
     P = dataset_spec["P"]
     r = np.arange(R_i + d / 4, R_o - d / 8, d / 2)  # rings of width d/2
     g_i = common["g_i_per_wall_rate"] * U / d
+    grid = ph.Grid.make(R_i, R_o, int(np.ceil(SIMULATION_CELLS_PER_GRAIN * (R_o - R_i) / d)))
     params = dict(
+        grid=grid,
         R_i=R_i,
         R_o=R_o,
         d=d,
@@ -174,7 +180,7 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
             "tau_o_se": se_o,
         }
 
-    truth = {k: float(v) for k, v in params.items()} | {
+    truth = {k: float(v) for k, v in params.items() if k != "grid"} | {
         "S0": float(S0),
         "phi_i": particle["phi_i"],
         "phi0": common["phi0"],

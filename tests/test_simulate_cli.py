@@ -42,7 +42,8 @@ def test_bundled_data_are_the_eight_of_table_1(bundled):
 def test_bundled_flows_are_rate_controlled_and_creeping(bundled):
     for ds in bundled:
         t = ds.truth
-        sol = ph.solve_flow(**{k: t[k] for k in TRUTH_KEYS})
+        grid = ph.Grid.make(t["R_i"], t["R_o"], int(np.ceil(64 * (t["R_o"] - t["R_i"]) / t["d"])))
+        sol = ph.solve_flow(grid=grid, **{k: t[k] for k in TRUTH_KEYS})
         v_first = sol.speed_at(ds.r[:1])[0]
         assert v_first == pytest.approx(t["slip"] * ds.wall_speed, rel=1e-8)
         mu_wall = t["S0"] / t["P"]
