@@ -71,6 +71,74 @@ def _simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {value}")
+    return value
+
+
+def _print_summary(dt, fmt: str) -> None:
+    import json
+
+    from bayes_rheo.spec import parse_spec
+    from bayes_rheo.summary import format_table, identifiability, summarize, warnings_for
+
+    summary = summarize(dt)
+    if fmt == "json":
+        print(json.dumps(summary, indent=2))
+    elif fmt == "csv":
+        import csv
+
+        writer = csv.DictWriter(sys.stdout, fieldnames=list(summary["parameters"][0]))
+        writer.writeheader()
+        writer.writerows(summary["parameters"])
+    else:
+        print(format_table(summary))
+    notes = warnings_for(summary)
+    spec_text = dt.attrs.get("model_spec")
+    if spec_text:
+        notes += identifiability(dt, parse_spec(spec_text, "result model_spec").priors)
+    for line in notes:
+        print(line, file=sys.stderr if fmt != "table" else sys.stdout)
+
+
+def _fit(args: argparse.Namespace) -> int:
+    from bayes_rheo.datasets import load_datasets
+    from bayes_rheo.fit import fit, save
+    from bayes_rheo.spec import DEFAULT_MODEL, load_spec
+
+    spec = load_spec(args.model or DEFAULT_MODEL)
+    datasets = load_datasets(args.datasets or [BUNDLED_DATA])
+    print(
+        f"fitting {spec.name} to {len(datasets)} dataset(s): "
+        + ", ".join(ds.name for ds in datasets)
+    )
+    dt = fit(
+        datasets,
+        spec,
+        draws=args.draws,
+        tune=args.tune,
+        chains=args.chains,
+        seed=args.seed,
+        progressbar=not args.no_progress,
+    )
+    out = save(dt, args.out)
+    print(f"wrote {out}")
+    _print_summary(dt, "table")
+    return 0
+
+
+def _summary(args: argparse.Namespace) -> int:
+    from bayes_rheo.fit import load
+
+    _print_summary(load(args.result), args.format)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser."""
     parser = argparse.ArgumentParser(
@@ -79,6 +147,22 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"bayes-rheo {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("fit", help="sample the posterior (default: all bundled datasets)")
+    p.add_argument("datasets", nargs="*", type=Path, help="dataset folders (default: bundled)")
+    p.add_argument("--model", type=Path, default=None, help="model spec (default: cooperative)")
+    p.add_argument("--out", type=Path, default=Path("results/fit.nc"), help="result file")
+    p.add_argument("--draws", type=_positive_int, default=1000)
+    p.add_argument("--tune", type=_positive_int, default=1000)
+    p.add_argument("--chains", type=_positive_int, default=4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.set_defaults(func=_fit)
+
+    p = sub.add_parser("summary", help="posterior summary of mu_s, A, b")
+    p.add_argument("result", type=Path)
+    p.add_argument("--format", choices=("table", "json", "csv"), default="table")
+    p.set_defaults(func=_summary)
 
     p = sub.add_parser("validate", help="check datasets and report every problem")
     p.add_argument("paths", nargs="*", type=Path, help="dataset folders (default: bundled)")
@@ -113,7 +197,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         from bayes_rheo.simulate import DEFAULT_SPEC
 
         args.spec = DEFAULT_SPEC
-    return args.func(args)
+    from bayes_rheo.datasets import DatasetError
+    from bayes_rheo.spec import SpecError
+
+    try:
+        return args.func(args)
+    except (DatasetError, SpecError, FileNotFoundError, ValueError) as exc:
+        print(f"bayes-rheo {args.command}: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

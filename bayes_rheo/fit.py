@@ -1,0 +1,187 @@
+"""Fitting, saving and loading results (xarray DataTree, NetCDF or Zarr)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pymc as pm
+import xarray as xr
+
+from bayes_rheo import __version__
+from bayes_rheo.datasets import Dataset
+from bayes_rheo.model import build_model
+from bayes_rheo.spec import ModelSpec
+
+
+def data_hash(datasets: Sequence[Dataset]) -> str:
+    """Return the combined content hash of the datasets, in the order given [hex]."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    for ds in datasets:
+        digest.update(ds.content_hash().encode())
+    return digest.hexdigest()
+
+
+def fit(
+    datasets: Sequence[Dataset],
+    spec: ModelSpec,
+    *,
+    draws: int = 1000,
+    tune: int = 1000,
+    chains: int = 4,
+    seed: int = 0,
+    progressbar: bool = True,
+    posterior_predictive: bool = True,
+    nuts: dict | None = None,
+) -> xr.DataTree:
+    """Sample the posterior of the model of ``datasets`` under ``spec``.
+
+    Parameters
+    ----------
+    datasets : sequence of Dataset
+        The data.
+    spec : ModelSpec
+        The model spec.
+    draws, tune, chains : int
+        NUTS settings (nutpie when installed).
+    seed : int
+        Random seed; runs with the same seed, data, spec and compiled-code cache state
+        give identical draws.
+    progressbar : bool
+        Show PyMC's progress bar.
+    posterior_predictive : bool
+        Also draw the posterior predictive of every observed variable.
+    nuts : dict, optional
+        Sampler options overriding the spec's ``[sampler]`` (nutpie keywords).
+
+    Returns
+    -------
+    xarray.DataTree
+        Groups posterior, sample_stats, log_likelihood, posterior_predictive,
+        observed_data, constant_data; attrs carry the spec, the data hash, the
+        package version and the datasets themselves (so the file is self-contained).
+    """
+    model = build_model(datasets, spec)
+    start = time.perf_counter()
+    with model:
+        dt = pm.sample(
+            draws=draws,
+            tune=tune,
+            chains=chains,
+            random_seed=seed,
+            progressbar=progressbar,
+            nuts={
+                "target_accept": spec.sampler.target_accept,
+                "adaptation": spec.sampler.adaptation,
+                **(nuts or {}),
+            },
+        )
+        wall = time.perf_counter() - start
+        pm.compute_log_likelihood(dt, progressbar=False)
+        if posterior_predictive:
+            pm.sample_posterior_predictive(
+                dt, extend_inferencedata=True, random_seed=seed, progressbar=False
+            )
+    dt.attrs.update(
+        {
+            "bayes_rheo_version": __version__,
+            "model_spec": spec.source,
+            "model_name": spec.name,
+            "data_hash": data_hash(datasets),
+            "datasets": json.dumps(
+                {
+                    ds.name: {
+                        "meta.toml": (ds.path / "meta.toml").read_text(),
+                        "profiles.csv": (ds.path / "profiles.csv").read_text(),
+                    }
+                    for ds in datasets
+                }
+            ),
+            "seed": int(seed),
+            "wall_time_s": float(wall),
+        }
+    )
+    return dt
+
+
+def save(dt: xr.DataTree, path: Path | str) -> Path:
+    """Write a result atomically: NetCDF (h5netcdf), or Zarr when ``path`` ends in .zarr.
+
+    The result is written to a temporary file beside ``path`` and renamed, so an
+    interrupted run never leaves a half-written result.
+
+    Parameters
+    ----------
+    dt : xarray.DataTree
+        Result of :func:`fit`.
+    path : path
+        Target.
+
+    Returns
+    -------
+    Path
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix == ".zarr":
+        tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}."))
+        try:
+            shutil.rmtree(tmp)
+            dt.to_zarr(tmp, consolidated=False)
+            if path.exists():
+                shutil.rmtree(path)
+            os.replace(tmp, path)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return path
+    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".nc")
+    os.close(fd)
+    try:
+        dt.to_netcdf(tmp_name, engine="h5netcdf")
+        os.replace(tmp_name, path)
+    except BaseException:
+        Path(tmp_name).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def load(path: Path | str) -> xr.DataTree:
+    """Read a result written by :func:`save`.
+
+    Parameters
+    ----------
+    path : path
+        NetCDF file or Zarr store.
+
+    Returns
+    -------
+    xarray.DataTree
+    """
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such result file")
+    if path.suffix == ".zarr":
+        return xr.open_datatree(path, engine="zarr", consolidated=False).load()
+    try:
+        with xr.open_datatree(path, engine="h5netcdf") as dt:
+            return dt.load()
+    except OSError as exc:
+        raise ValueError(f"{path}: not a bayes_rheo result (NetCDF): {exc}") from None
+
+
+def sampling_time(dt: xr.DataTree) -> float:
+    """Return the sampling time [s] the sampler recorded (no compilation), else wall time."""
+    attrs = dt["posterior"].attrs
+    for key in ("sampling_time", "sampling_time_s"):
+        if key in attrs:
+            return float(np.asarray(attrs[key]))
+    return float(dt.attrs.get("wall_time_s", float("nan")))

@@ -1,0 +1,307 @@
+"""The PyMC model: datasets and a model spec in, a ``pm.Model`` out.
+
+Levels: particle type (shares ``mu_s``, ``A``, ``b``) -> dataset (latent pressure,
+stress profile, packing profile, wall fluidities, noise scales) -> rings.
+
+Parameterisation. Sampling the raw parameters gives a posterior that is strongly
+degenerate: the speed near the wall depends on how far the wall stress ratio sits
+above ``mu_s`` and on the cooperative length there, so ``S0``, ``mu_s`` and ``A``
+trade off. The sampler therefore sees, per dataset, the wall stress ratio relative to
+yield, ``wall_ratio = S0 / (mu_s P)``, and everything else on a log scale with
+standardised (non-centred) coordinates; the physical parameters are deterministic
+functions of those.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pymc as pm
+import pytensor.tensor as pt
+
+from bayes_rheo import physics as ph
+from bayes_rheo.datasets import Dataset
+from bayes_rheo.graph import flow_graph
+from bayes_rheo.spec import ModelSpec
+
+RHEOLOGY = ("mu_s", "A", "b")
+
+
+def _lognormal(name, prior, dims=None):
+    """Lognormal variable through a standard-normal coordinate ``name_z``."""
+    z = pm.Normal(f"{name}_z", 0.0, 1.0, dims=dims)
+    return pm.Deterministic(name, prior.median * pt.exp(prior.sigma * z), dims=dims)
+
+
+def wall_fluidity_from_data(ds: Dataset, wall: str) -> float:
+    """Fluidity at a wall estimated from the two rings nearest to it [1/s].
+
+    ``g = gammadot / mu`` with ``gammadot = |dv/dr - v/r| / 2`` by a one-sided
+    difference and ``mu`` from the measured wall stresses (the paper's way).
+
+    Parameters
+    ----------
+    ds : Dataset
+        The dataset.
+    wall : {"inner", "outer"}
+        Which wall.
+
+    Returns
+    -------
+    float
+    """
+    r, v = ds.r, ds.v
+    idx = [0, 1] if wall == "inner" else [-2, -1]
+    (r1, r2), (v1, v2) = r[idx], v[idx]
+    rw = r1 if wall == "inner" else r2
+    vw = v1 if wall == "inner" else v2
+    gammadot = 0.5 * abs((v2 - v1) / (r2 - r1) - vw / rw)
+    tau = ds.tau_i if wall == "inner" else ds.tau_o
+    if tau is None:
+        raise ValueError(
+            f"{ds.path / 'meta.toml'}: boundary mode 'fixed' needs stress.tau_{wall[0]} "
+            f"(the wall stress ratio), which dataset {ds.name} does not have"
+        )
+    return float(gammadot / (tau / ds.P))
+
+
+def _ring_mask(ds: Dataset) -> np.ndarray:
+    return (ds.r > ds.R_i) & (ds.r < ds.R_o)
+
+
+def build_model(datasets: Sequence[Dataset], spec: ModelSpec) -> pm.Model:
+    """Build the PyMC model of one or more particle types (no pooling between types).
+
+    Parameters
+    ----------
+    datasets : sequence of Dataset
+        Datasets; those with the same ``particle`` share ``mu_s``, ``A``, ``b``.
+    spec : ModelSpec
+        Model spec (priors, boundary modes, resolution).
+
+    Returns
+    -------
+    pymc.Model
+        Observed variables ``log_v`` (dim ``ring``), ``P_obs``, ``tau_i_obs``,
+        ``tau_o_obs``, ``phi_obs``, ``tau_r_obs``, ``P_r_obs``, ``slow_mu_s_obs`` where
+        the data have them.
+    """
+    if not datasets:
+        raise ValueError("build_model needs at least one dataset")
+    names = [ds.name for ds in datasets]
+    if len(set(names)) != len(names):
+        raise ValueError(f"dataset names must be unique, got {names}")
+    particles = sorted({ds.particle for ds in datasets})
+    for p in particles:
+        members = [ds for ds in datasets if ds.particle == p]
+        for key in ("d", "rho", "material"):
+            values = {getattr(ds, key) for ds in members}
+            if len(values) > 1:
+                raise ValueError(
+                    f"datasets of particle {p!r} disagree on {key}: "
+                    + ", ".join(f"{ds.name}={getattr(ds, key)}" for ds in members)
+                )
+    pri = spec.priors
+    ring_labels = [f"{ds.name}/{i}" for ds in datasets for i in range(int(_ring_mask(ds).sum()))]
+    coords = {"particle": particles, "dataset": names, "ring": ring_labels}
+    with pm.Model(coords=coords) as model:
+        pm.Data("ring_r", np.concatenate([ds.r[_ring_mask(ds)] for ds in datasets]), dims="ring")
+        mu_s = _lognormal("mu_s", pri.mu_s, dims="particle")
+        if spec.rheology == "cooperative":
+            A = _lognormal("A", pri.A, dims="particle")
+        else:
+            A = None
+        b = _lognormal("b", pri.b, dims="particle")
+
+        # per dataset, standardised coordinates
+        P_obs = np.array([ds.P for ds in datasets])
+        P = pm.Deterministic(
+            "P",
+            P_obs * pt.exp(pri.P.sigma * pm.Normal("P_z", 0, 1, dims="dataset")),
+            dims="dataset",
+        )
+        wall_ratio = _lognormal("wall_ratio", pri.wall_ratio, dims="dataset")
+        k = np.array([particles.index(ds.particle) for ds in datasets])
+        S0 = pm.Deterministic("S0", wall_ratio * mu_s[k] * P, dims="dataset")
+        tau0 = pm.Deterministic(
+            "tau0",
+            P * pm.HalfNormal("tau0_over_P", pri.tau0_over_P.scale, dims="dataset"),
+            dims="dataset",
+        )
+        d = np.array([ds.d for ds in datasets])
+        r0 = pm.Deterministic(
+            "r0", d * _lognormal("r0_over_d", pri.r0_over_d, dims="dataset"), dims="dataset"
+        )
+        wall_rate = np.array([ds.wall_speed / ds.d for ds in datasets])
+        g_i = pm.Deterministic(
+            "g_i",
+            wall_rate * _lognormal("g_i_d_over_U", pri.g_i_d_over_U, dims="dataset"),
+            dims="dataset",
+        )
+        g_o = pm.Deterministic(
+            "g_o",
+            wall_rate * _lognormal("g_o_d_over_U", pri.g_o_d_over_U, dims="dataset"),
+            dims="dataset",
+        )
+        extra = pm.HalfNormal("log_v_extra_sd", spec.likelihood.extra_log_sd, dims="dataset")
+        floor_ref = np.array([np.min(ds.v_se) for ds in datasets])
+        floor = pm.Deterministic(
+            "v_floor",
+            floor_ref
+            * pt.exp(spec.likelihood.floor_log_sd * pm.Normal("v_floor_z", 0, 1, dims="dataset")),
+            dims="dataset",
+        )
+
+        log_mu, log_sd, log_obs, log_v_model = [], [], [], []
+        for j, ds in enumerate(datasets):
+            grid = ph.Grid.make(
+                ds.R_i,
+                ds.R_o,
+                max(
+                    ph.MIN_INTERVALS,
+                    int(np.ceil(spec.solver.cells_per_grain * (ds.R_o - ds.R_i) / ds.d)),
+                ),
+            )
+            mask = _ring_mask(ds)
+            inner = "zero_flux" if spec.boundary.inner == "zero_flux" else "dirichlet"
+            outer = "zero_flux" if spec.boundary.outer == "zero_flux" else "dirichlet"
+            gi = wall_fluidity_from_data(ds, "inner") if spec.boundary.inner == "fixed" else g_i[j]
+            go = wall_fluidity_from_data(ds, "outer") if spec.boundary.outer == "fixed" else g_o[j]
+            fg = flow_graph(
+                ds.r[mask],
+                grid=grid,
+                d=ds.d,
+                rho=ds.rho,
+                P=P[j],
+                S0=S0[j],
+                tau0=tau0[j],
+                r0=r0[j],
+                mu_s=mu_s[k[j]],
+                A=A[k[j]] if A is not None else 0.0,
+                b=b[k[j]],
+                g_i=gi,
+                g_o=go,
+                inner=inner,
+                outer=outer,
+                rheology=spec.rheology,
+            )
+            log_v_model.append(fg.log_v_at)
+            # observed speed = |true speed + tracking noise|: above a latent floor
+            log_mu.append(0.5 * pt.logaddexp(2.0 * fg.log_v_at, 2.0 * pt.log(floor[j])))
+            rel = ds.v_se[mask] / ds.v[mask]
+            log_sd.append(pt.sqrt(rel**2 + extra[j] ** 2))
+            log_obs.append(np.log(ds.v[mask]))
+        mu_log_v = pt.concatenate(log_mu)
+        pm.Deterministic("v_model", pt.exp(pt.concatenate(log_v_model)), dims="ring")
+        # A failed solve (NaN) is a rejected point: an infinite mean gives a log
+        # probability of -inf, never NaN.
+        solved = pt.all(pt.isfinite(mu_log_v))
+        pm.Normal(
+            "log_v",
+            mu=pt.switch(solved, mu_log_v, np.inf),
+            sigma=pt.concatenate(log_sd),
+            observed=np.concatenate(log_obs),
+            dims="ring",
+        )
+
+        # stresses and packing
+        pm.Normal(
+            "P_obs",
+            mu=P,
+            sigma=np.array([ds.P_se for ds in datasets]),
+            observed=P_obs,
+            dims="dataset",
+        )
+        has_i = [j for j, ds in enumerate(datasets) if ds.tau_i is not None]
+        if has_i:
+            model.add_coords({"dataset_tau_i": [names[j] for j in has_i]})
+            pm.Normal(
+                "tau_i_obs",
+                mu=S0[has_i],
+                sigma=np.array([datasets[j].tau_i_se for j in has_i]),
+                observed=np.array([datasets[j].tau_i for j in has_i]),
+                dims="dataset_tau_i",
+            )
+        has_o = [j for j, ds in enumerate(datasets) if ds.tau_o is not None]
+        if has_o:
+            model.add_coords({"dataset_tau_o": [names[j] for j in has_o]})
+            tau_o = pt.stack(
+                [
+                    ph.shear_stress(
+                        datasets[j].R_o,
+                        R_i=datasets[j].R_i,
+                        S0=S0[j],
+                        tau0=tau0[j],
+                        r0=r0[j],
+                        xp=pt,
+                    )
+                    for j in has_o
+                ]
+            )
+            pm.Normal(
+                "tau_o_obs",
+                mu=tau_o,
+                sigma=np.array([datasets[j].tau_o_se for j in has_o]),
+                observed=np.array([datasets[j].tau_o for j in has_o]),
+                dims="dataset_tau_o",
+            )
+        # phi(R_i) and phi0 are anticorrelated (their sum, the far-field packing, is what
+        # the profile fixes best): sample phi_i and the far-field value instead.
+        phi_i = pm.Uniform("phi_i", pri.phi_i.low, pri.phi_i.high, dims="dataset")
+        phi_far = pm.Normal("phi_far", phi_i, pri.phi0.sigma, dims="dataset")
+        phi0 = pm.Deterministic("phi0", phi_far - phi_i, dims="dataset")
+        _profile_likelihood(
+            "phi",
+            datasets,
+            lambda j, r: ph.packing_fraction(
+                r, R_i=datasets[j].R_i, phi0=phi0[j], r0=r0[j], phi_i=phi_i[j], xp=pt
+            ),
+            model,
+        )
+        _profile_likelihood(
+            "tau",
+            datasets,
+            lambda j, r: ph.shear_stress(
+                r, R_i=datasets[j].R_i, S0=S0[j], tau0=tau0[j], r0=r0[j], xp=pt
+            ),
+            model,
+        )
+        _profile_likelihood("P", datasets, lambda j, r: P[j] + 0.0 * r, model)
+        has_slow = [j for j, ds in enumerate(datasets) if ds.slow_mu_s is not None]
+        if has_slow:
+            model.add_coords({"dataset_slow": [names[j] for j in has_slow]})
+            pm.Normal(
+                "slow_mu_s_obs",
+                mu=mu_s[k[has_slow]],
+                sigma=np.array([datasets[j].slow_mu_s_se for j in has_slow]),
+                observed=np.array([datasets[j].slow_mu_s for j in has_slow]),
+                dims="dataset_slow",
+            )
+    return model
+
+
+def _profile_likelihood(column, datasets, predict, model) -> None:
+    """Gaussian likelihood of a profile column (rings where it was measured)."""
+    mus, obs, ses, labels = [], [], [], []
+    for j, ds in enumerate(datasets):
+        if not ds.has(column):
+            continue
+        values = ds.profiles[column].to_numpy(dtype=float)
+        keep = np.isfinite(values)
+        r = ds.r[keep]
+        mus.append(predict(j, r))
+        obs.append(values[keep])
+        ses.append(ds.profiles[f"{column}_se"].to_numpy(dtype=float)[keep])
+        labels.extend([ds.name] * int(keep.sum()))
+    if not mus:
+        return
+    dim = f"{column}_ring"
+    model.add_coords({dim: np.arange(len(labels))})
+    pm.Normal(
+        f"{column}_r_obs",
+        mu=pt.concatenate(mus),
+        sigma=np.concatenate(ses),
+        observed=np.concatenate(obs),
+        dims=dim,
+    )

@@ -1,0 +1,199 @@
+"""The PyMC model: prior predictive, gradients, failure handling, specs, CLI end to end."""
+
+import json
+
+import numpy as np
+import pymc as pm
+import pytest
+
+from bayes_rheo.cli import BUNDLED_DATA, main
+from bayes_rheo.datasets import load_datasets
+from bayes_rheo.model import build_model
+from bayes_rheo.spec import DEFAULT_MODEL, SpecError, load_spec, parse_spec
+
+
+@pytest.fixture(scope="module")
+def ellipses():
+    return load_datasets(
+        [BUNDLED_DATA / "acrylic-ellipse-10kPa", BUNDLED_DATA / "acrylic-ellipse-7.5kPa"]
+    )
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return load_spec()
+
+
+@pytest.fixture(scope="module")
+def model(ellipses, spec):
+    return build_model(ellipses, spec)
+
+
+def test_prior_predictive_is_finite_and_physical(model, ellipses):
+    with model:
+        prior = pm.sample_prior_predictive(draws=200, random_seed=3)
+    v = prior["prior"]["v_model"].values.reshape(200, -1)
+    assert np.all(np.isfinite(v)) and np.all(v > 0)
+    first = [i for i, label in enumerate(model.coords["ring"]) if label.endswith("/0")]
+    v_wall = v[:, first]
+    U = ellipses[0].wall_speed
+    # grains at the inner wall: typically near the wall speed, never absurdly fast or frozen
+    assert U / 100 < np.median(v_wall) < 10 * U
+    # (the prior does not encode rate control: ~10% of draws outrun the wall 100-fold)
+    assert np.mean(v_wall < 100 * U) > 0.8 and np.mean(v_wall > 1e-9) > 0.99
+    log_v = prior["prior_predictive"]["log_v"].values.reshape(200, -1)
+    assert np.all(np.isfinite(log_v))
+    # the prior is wide enough: its 90% interval covers almost every observation
+    lo, hi = np.quantile(log_v, [0.05, 0.95], axis=0)
+    observed = prior["observed_data"]["log_v"].values
+    assert np.mean((observed > lo) & (observed < hi)) > 0.9
+    mu = prior["prior"]["S0"].values / prior["prior"]["P"].values
+    assert np.all((mu > 0.05) & (mu < 1.5))
+    assert np.all(prior["prior_predictive"]["P_obs"].values > 0)
+
+
+def test_logp_gradient_matches_finite_differences(model):
+    # python mode: compiles in seconds; the numba kernel is checked in test_ops
+    logp = model.compile_logp(mode="FAST_COMPILE")
+    dlogp = model.compile_dlogp(mode="FAST_COMPILE")
+    rng = np.random.default_rng(0)
+    point = {
+        k: v + 0.3 * rng.standard_normal(np.shape(v)) for k, v in model.initial_point().items()
+    }
+    names = list(point)
+    flat = np.concatenate([np.ravel(point[k]) for k in names])
+    sizes = [np.size(point[k]) for k in names]
+
+    def unflat(x):
+        out, i = {}, 0
+        for k, n in zip(names, sizes, strict=True):
+            out[k] = x[i : i + n].reshape(np.shape(point[k]))
+            i += n
+        return out
+
+    grad = dlogp(point)
+    eps = 1e-6
+    for _ in range(6):
+        direction = rng.standard_normal(flat.size)
+        direction /= np.linalg.norm(direction)
+        fd = (logp(unflat(flat + eps * direction)) - logp(unflat(flat - eps * direction))) / (
+            2 * eps
+        )
+        assert grad @ direction == pytest.approx(fd, rel=1e-4, abs=1e-3)
+
+
+def test_failed_solve_is_a_rejected_point_not_nan(model):
+    logp = model.compile_logp()
+    point = model.initial_point()
+    point["g_i_d_over_U_z"] = np.full_like(
+        point["g_i_d_over_U_z"], 1e3
+    )  # g_i overflows: the solve fails
+    assert logp(point) == -np.inf
+
+
+@pytest.mark.parametrize("inner, rheology", [("zero_flux", "cooperative"), ("latent", "local")])
+def test_other_boundary_modes_and_local_rheology_build(ellipses, inner, rheology):
+    text = DEFAULT_MODEL.read_text()
+    text = text.replace('inner = "latent"', f'inner = "{inner}"').replace(
+        'rheology = "cooperative"', f'rheology = "{rheology}"'
+    )
+    m = build_model(ellipses, parse_spec(text))
+    assert np.isfinite(m.compile_logp()(m.initial_point()))
+    assert ("A" in m.named_vars) == (rheology == "cooperative")
+
+
+def test_fixed_boundary_takes_wall_fluidity_from_data(ellipses):
+    text = DEFAULT_MODEL.read_text().replace('inner = "latent"', 'inner = "fixed"')
+    m = build_model(ellipses, parse_spec(text))
+    assert np.isfinite(m.compile_logp()(m.initial_point()))
+    vi4 = load_datasets([BUNDLED_DATA / "vi4-0.58kPa"])
+    with pytest.raises(ValueError, match=r"meta.toml.*tau_i"):
+        build_model(vi4, parse_spec(text))
+
+
+def test_bad_spec_reports_every_problem():
+    text = DEFAULT_MODEL.read_text()
+    text = text.replace("median = 0.25", "medain = 0.25").replace(
+        'outer = "latent"', 'outer = "open"'
+    )
+    text = text.replace("cells_per_grain = 16", "cells_per_grain = 1")
+    with pytest.raises(SpecError) as exc:
+        parse_spec(text, "bad.toml")
+    msg = str(exc.value)
+    assert "bad.toml: priors.mu_s.medain: unknown key" in msg
+    assert "bad.toml: boundary.outer" in msg
+    assert "bad.toml: solver.cells_per_grain" in msg
+    with pytest.raises(SpecError, match="not valid TOML"):
+        parse_spec("name = ", "broken.toml")
+
+
+def test_cli_fit_and_summary_end_to_end(tmp_path, capsys):
+    out = tmp_path / "fit.nc"
+    code = main(
+        [
+            "fit",
+            str(BUNDLED_DATA / "acrylic-pentagon-10kPa"),
+            "--draws",
+            "30",
+            "--tune",
+            "30",
+            "--chains",
+            "1",
+            "--seed",
+            "5",
+            "--out",
+            str(out),
+            "--no-progress",
+        ]
+    )
+    assert code == 0 and out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+    capsys.readouterr()
+    assert main(["summary", str(out), "--format", "json"]) == 0
+    captured = capsys.readouterr()
+    summary = json.loads(captured.out)
+    assert set(summary) == {"parameters", "diagnostics"}
+    assert [(p["name"], p["particle"]) for p in summary["parameters"]] == [
+        ("mu_s", "acrylic-pentagon"),
+        ("A", "acrylic-pentagon"),
+        ("b", "acrylic-pentagon"),
+    ]
+    keys = {
+        "name",
+        "particle",
+        "mean",
+        "sd",
+        "hdi_low",
+        "hdi_high",
+        "hdi_prob",
+        "r_hat",
+        "ess_bulk",
+        "ess_tail",
+    }
+    assert all(set(p) == keys for p in summary["parameters"])
+    assert set(summary["diagnostics"]) == {"chains", "draws", "divergences", "sampling_time_s"}
+    assert summary["diagnostics"]["chains"] == 1 and summary["diagnostics"]["draws"] == 30
+    assert "warning:" in captured.err  # 30 draws cannot reach ESS 400
+    assert main(["summary", str(out), "--format", "csv"]) == 0
+    assert capsys.readouterr().out.startswith("name,particle,mean")
+
+    from bayes_rheo.fit import load
+
+    dt = load(out)
+    for group in ("posterior", "log_likelihood", "posterior_predictive", "observed_data"):
+        assert group in dt.children
+    assert dt.attrs["model_name"] == "cooperative" and "pentagon" in dt.attrs["datasets"]
+    assert len(dt.attrs["data_hash"]) == 64
+
+
+def test_cli_rejects_bad_flags_and_files(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["fit", "--draws", "0"])
+    assert exc.value.code == 2
+    assert "positive whole number" in capsys.readouterr().err
+    bad = tmp_path / "m.toml"
+    bad.write_text("name = 'x'\n")
+    assert main(["fit", "--model", str(bad)]) == 1
+    assert "m.toml: priors: Field required" in capsys.readouterr().err
+    assert main(["summary", str(tmp_path / "missing.nc")]) == 1
+    assert "no such result file" in capsys.readouterr().err
