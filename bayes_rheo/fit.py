@@ -16,7 +16,7 @@ import xarray as xr
 
 from bayes_rheo import __version__
 from bayes_rheo.datasets import Dataset
-from bayes_rheo.model import build_model
+from bayes_rheo.model import build_model, initial_values
 from bayes_rheo.spec import ModelSpec
 
 
@@ -78,6 +78,7 @@ def fit(
             chains=chains,
             random_seed=seed,
             progressbar=progressbar,
+            initvals=initial_values(datasets, spec),
             nuts={
                 "target_accept": spec.sampler.target_accept,
                 "adaptation": spec.sampler.adaptation,

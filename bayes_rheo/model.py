@@ -66,6 +66,44 @@ def wall_fluidity_from_data(ds: Dataset, wall: str) -> float:
     return float(gammadot / (tau / ds.P))
 
 
+def initial_values(datasets: Sequence[Dataset], spec: ModelSpec) -> dict[str, np.ndarray]:
+    """Return a starting point for the sampler taken from the measurements (not a prior).
+
+    ``mu_s`` from the slow runs where there are any, the wall stress ratio from the
+    torque and pressure, everything else at the prior median. Starting next to the
+    typical set shortens warm-up, which otherwise dominates the cost of a fit.
+
+    Parameters
+    ----------
+    datasets : sequence of Dataset
+        As passed to :func:`build_model`.
+    spec : ModelSpec
+        The spec.
+
+    Returns
+    -------
+    dict
+        Values of the standardised coordinates ``mu_s_z`` and ``wall_ratio_z``.
+    """
+    pri = spec.priors
+    particles = sorted({ds.particle for ds in datasets})
+    mu_s = {}
+    for p in particles:
+        slow = [ds.slow_mu_s for ds in datasets if ds.particle == p and ds.slow_mu_s is not None]
+        mu_s[p] = float(np.mean(slow)) if slow else pri.mu_s.median
+    ratio = []
+    for ds in datasets:
+        tau_i = (
+            ds.tau_i if ds.tau_i is not None else mu_s[ds.particle] * ds.P * pri.wall_ratio.median
+        )
+        ratio.append(np.clip(tau_i / (mu_s[ds.particle] * ds.P), 0.8, 1.6))
+    return {
+        "mu_s_z": np.log(np.array([mu_s[p] for p in particles]) / pri.mu_s.median)
+        / pri.mu_s.sigma,
+        "wall_ratio_z": np.log(np.array(ratio) / pri.wall_ratio.median) / pri.wall_ratio.sigma,
+    }
+
+
 def _ring_mask(ds: Dataset) -> np.ndarray:
     return (ds.r > ds.R_i) & (ds.r < ds.R_o)
 
@@ -155,14 +193,7 @@ def build_model(datasets: Sequence[Dataset], spec: ModelSpec) -> pm.Model:
 
         log_mu, log_sd, log_obs, log_v_model = [], [], [], []
         for j, ds in enumerate(datasets):
-            grid = ph.Grid.make(
-                ds.R_i,
-                ds.R_o,
-                max(
-                    ph.MIN_INTERVALS,
-                    int(np.ceil(spec.solver.cells_per_grain * (ds.R_o - ds.R_i) / ds.d)),
-                ),
-            )
+            grid = ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
             mask = _ring_mask(ds)
             inner = "zero_flux" if spec.boundary.inner == "zero_flux" else "dirichlet"
             outer = "zero_flux" if spec.boundary.outer == "zero_flux" else "dirichlet"

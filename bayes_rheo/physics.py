@@ -360,7 +360,7 @@ class Grid:
         return cls(R_i, R_o, n, beta, s, r, r_s, np.sqrt(P), G, c)
 
     @classmethod
-    def default(cls, R_i: float, R_o: float, d: float) -> Grid:
+    def default(cls, R_i: float, R_o: float, d: float, cells_per_grain: int | None = None) -> Grid:
         """Uniform grid at the default resolution for grains of diameter ``d`` [m].
 
         Parameters
@@ -369,12 +369,15 @@ class Grid:
             Wall radii [m].
         d : float
             Grain diameter [m].
+        cells_per_grain : int, optional
+            Intervals per grain diameter (default ``CELLS_PER_GRAIN``).
 
         Returns
         -------
         Grid
         """
-        n = max(MIN_INTERVALS, int(np.ceil(CELLS_PER_GRAIN * (R_o - R_i) / d)))
+        per_grain = CELLS_PER_GRAIN if cells_per_grain is None else cells_per_grain
+        n = max(MIN_INTERVALS, int(np.ceil(per_grain * (R_o - R_i) / d)))
         return cls.make(R_i, R_o, n, 0.0)
 
     def r_of_s(self, s, xp: ModuleType = np):

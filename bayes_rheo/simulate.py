@@ -108,7 +108,7 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
     P = dataset_spec["P"]
     r = np.arange(R_i + d / 4, R_o - d / 8, d / 2)  # rings of width d/2
     g_i = common["g_i_per_wall_rate"] * U / d
-    grid = ph.Grid.make(R_i, R_o, int(np.ceil(SIMULATION_CELLS_PER_GRAIN * (R_o - R_i) / d)))
+    grid = ph.Grid.default(R_i, R_o, d, SIMULATION_CELLS_PER_GRAIN)
     params = dict(
         grid=grid,
         R_i=R_i,

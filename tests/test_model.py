@@ -197,3 +197,39 @@ def test_cli_rejects_bad_flags_and_files(tmp_path, capsys):
     assert "m.toml: priors: Field required" in capsys.readouterr().err
     assert main(["summary", str(tmp_path / "missing.nc")]) == 1
     assert "no such result file" in capsys.readouterr().err
+
+
+def test_derived_fields_from_a_result(tmp_path):
+    from bayes_rheo.derived import datasets_from_result, posterior_fields
+    from bayes_rheo.fit import load
+
+    result = tmp_path / "fit.nc"
+    assert (
+        main(
+            [
+                "fit",
+                str(BUNDLED_DATA / "acrylic-pentagon-7.5kPa"),
+                "--draws",
+                "20",
+                "--tune",
+                "20",
+                "--chains",
+                "1",
+                "--out",
+                str(result),
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
+    dt = load(result)
+    datasets = datasets_from_result(dt, tmp_path / "data")
+    assert [ds.name for ds in datasets] == ["acrylic-pentagon-7.5kPa"]
+    fields = posterior_fields(dt, datasets, n_draws=10)["acrylic-pentagon-7.5kPa"]
+    assert fields.sizes["sample"] == 10
+    v, gd, mu, g = (fields[k].values for k in ("v", "gammadot", "mu", "g"))
+    np.testing.assert_allclose(gd, mu * g)
+    assert np.all(v[:, :-1] > 0) and np.all(v[:, -1] == 0)
+    # the same draws through the numpy physics give the model's own v at the rings
+    v_model = dt["posterior"]["v_model"].stack(sample=("chain", "draw")).values.T
+    np.testing.assert_allclose(fields["v_rings"].values, v_model[fields.sample.values], rtol=1e-8)

@@ -1,0 +1,128 @@
+"""Derived fields as posterior predictions: v, gammadot, I, mu, xi, g on the radial grid.
+
+These are functions of the posterior draws, computed with the numpy forward model; they
+are never fitted as extra data.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+
+import numpy as np
+import xarray as xr
+
+from bayes_rheo import physics as ph
+from bayes_rheo.datasets import Dataset
+
+FIELDS = ("v", "gammadot", "I", "mu", "xi", "g", "g_loc")
+
+
+def _draw_params(post: xr.Dataset, ds: Dataset, flat: int) -> dict:
+    def value(name, dim_value):
+        arr = post[name].stack(sample=("chain", "draw")).isel(sample=flat)
+        return float(arr.sel(**dim_value)) if dim_value else float(arr)
+
+    on_ds = {"dataset": ds.name}
+    on_p = {"particle": ds.particle}
+    return dict(
+        P=value("P", on_ds),
+        S0=value("S0", on_ds),
+        tau0=value("tau0", on_ds),
+        r0=value("r0", on_ds),
+        g_i=value("g_i", on_ds),
+        g_o=value("g_o", on_ds),
+        mu_s=value("mu_s", on_p),
+        A=value("A", on_p) if "A" in post else 1e-6,
+        b=value("b", on_p),
+    )
+
+
+def posterior_fields(
+    dt: xr.DataTree, datasets: Sequence[Dataset], *, n_draws: int = 200, seed: int = 0
+) -> dict[str, xr.Dataset]:
+    """Fields of the forward model for a random subset of posterior draws.
+
+    Parameters
+    ----------
+    dt : xarray.DataTree
+        Result of :func:`bayes_rheo.fit.fit`.
+    datasets : sequence of Dataset
+        The fitted datasets.
+    n_draws : int
+        Number of posterior draws used.
+    seed : int
+        Seed for choosing the draws.
+
+    Returns
+    -------
+    dict
+        Dataset name to an xarray Dataset with variables ``v`` [m/s], ``gammadot``
+        [1/s], ``I`` [-], ``mu`` [-], ``xi`` [m], ``g`` and ``g_loc`` [1/s] on dims
+        ``(sample, radius)``, and ``v_rings`` [m/s], the speed at the dataset's rings.
+        ``sample`` indexes the stacked ``(chain, draw)`` posterior.
+    """
+    from bayes_rheo.model import wall_fluidity_from_data
+    from bayes_rheo.spec import parse_spec
+
+    post = dt["posterior"].to_dataset()
+    spec = parse_spec(dt.attrs["model_spec"], "result model_spec")
+    boundary = spec.boundary
+    inner = "zero_flux" if boundary.inner == "zero_flux" else "dirichlet"
+    outer = "zero_flux" if boundary.outer == "zero_flux" else "dirichlet"
+    total = post.sizes["chain"] * post.sizes["draw"]
+    picks = np.random.default_rng(seed).choice(total, size=min(n_draws, total), replace=False)
+    out = {}
+    for ds in datasets:
+        grid = ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
+        rows = {f: [] for f in FIELDS}
+        v_rings = []
+        for flat in picks:
+            p = _draw_params(post, ds, int(flat))
+            if boundary.inner == "fixed":
+                p["g_i"] = wall_fluidity_from_data(ds, "inner")
+            if boundary.outer == "fixed":
+                p["g_o"] = wall_fluidity_from_data(ds, "outer")
+            sol = ph.solve_flow(
+                R_i=ds.R_i,
+                R_o=ds.R_o,
+                d=ds.d,
+                rho=ds.rho,
+                grid=grid,
+                inner=inner,
+                outer=outer,
+                **p,
+            )
+            rows["v"].append(sol.v)
+            v_rings.append(sol.speed_at(ds.r))
+            rows["gammadot"].append(sol.gammadot)
+            rows["I"].append(sol.I)
+            rows["mu"].append(sol.mu)
+            rows["xi"].append(ph.cooperative_length(sol.mu, mu_s=p["mu_s"], A=p["A"], d=ds.d))
+            rows["g"].append(sol.g)
+            rows["g_loc"].append(sol.g_loc)
+        out[ds.name] = xr.Dataset(
+            {f: (("sample", "radius"), np.array(rows[f])) for f in FIELDS}
+            | {"v_rings": (("sample", "ring_r"), np.array(v_rings))},
+            coords={"radius": grid.r, "sample": picks, "ring_r": ds.r},
+            attrs={"dataset": ds.name, "particle": ds.particle},
+        )
+    return out
+
+
+def datasets_from_result(dt: xr.DataTree, folder) -> list[Dataset]:
+    """Re-create the datasets stored in a result's attrs inside ``folder`` and load them."""
+    from pathlib import Path
+
+    from bayes_rheo.datasets import load_datasets
+
+    folder = Path(folder)
+    stored = json.loads(dt.attrs["datasets"])
+    paths = []
+    for name, files in stored.items():
+        target = folder / name
+        target.mkdir(parents=True, exist_ok=True)
+        for file, text in files.items():
+            (target / file).write_text(text)
+        paths.append(target)
+    return load_datasets(paths)
