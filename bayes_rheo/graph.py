@@ -80,32 +80,31 @@ def flow_graph(
     -------
     FlowGraph
     """
-    R_i = grid.R_i
-    T = ph.microscopic_time(d, rho, P)
-
-    def stress_ratio(r):
-        return ph.shear_stress(r, R_i=R_i, S0=S0, tau0=tau0, r0=r0, xp=pt) / P
-
-    mu = stress_ratio(grid.r)
     if rheology == "local":
+        T = ph.microscopic_time(d, rho, P)
+        mu = ph.shear_stress(grid.r, R_i=grid.R_i, S0=S0, tau0=tau0, r0=r0, xp=pt) / P
         return _finish(r_eval, grid, mu, ph.local_fluidity(mu, mu_s=mu_s, b=b, T=T, xp=pt))
     if rheology != "cooperative":
         raise ValueError(f"unknown rheology {rheology!r}; expected 'cooperative' or 'local'")
-    system = ph.fluidity_system(
-        stress_ratio,
+    mu, _, g = ph.fluidity_field(
         grid=grid,
+        d=d,
+        rho=rho,
+        P=P,
+        S0=S0,
+        tau0=tau0,
+        r0=r0,
         mu_s=mu_s,
         A=A,
         b=b,
-        T=T,
-        d=d,
         g_i=g_i,
         g_o=g_o,
         inner=inner,
         outer=outer,
+        solve=tridiagonal_solve,
         xp=pt,
     )
-    return _finish(r_eval, grid, mu, tridiagonal_solve(*system) / grid.sqrtP)
+    return _finish(r_eval, grid, mu, g)
 
 
 def _finish(r_eval, grid, mu, g) -> FlowGraph:

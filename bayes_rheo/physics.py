@@ -767,6 +767,73 @@ class FlowSolution:
         return out
 
 
+def fluidity_field(
+    *,
+    grid: Grid,
+    d,
+    rho,
+    P,
+    S0,
+    tau0,
+    r0,
+    mu_s,
+    A,
+    b,
+    g_i,
+    g_o,
+    inner: BoundaryMode = "dirichlet",
+    outer: BoundaryMode = "dirichlet",
+    solve=solve_tridiagonal,
+    xp: ModuleType = np,
+):
+    """Stress ratio, microscopic time and cooperative fluidity at the grid nodes.
+
+    The one place where the stress profile, the tridiagonal system and its solve are
+    put together; :func:`solve_flow` calls it with numpy, the PyTensor graph with
+    ``xp=pytensor.tensor`` and the tridiagonal Op as ``solve``.
+
+    Parameters
+    ----------
+    grid : Grid
+        The grid.
+    d, rho, P, S0, tau0, r0, mu_s, A, b, g_i, g_o, inner, outer
+        As in :func:`solve_flow`.
+    solve : callable
+        ``solve(lower, diag, upper, rhs) -> u``.
+    xp : module
+        Array namespace.
+
+    Returns
+    -------
+    mu : array
+        Stress ratio [-].
+    T : float
+        Microscopic time [s].
+    g : array
+        Fluidity [1/s].
+    """
+    T = microscopic_time(d, rho, P)
+
+    def stress_ratio(x):
+        return shear_stress(x, R_i=grid.R_i, S0=S0, tau0=tau0, r0=r0, xp=xp) / P
+
+    system = fluidity_system(
+        stress_ratio,
+        grid=grid,
+        mu_s=mu_s,
+        A=A,
+        b=b,
+        T=T,
+        d=d,
+        g_i=g_i,
+        g_o=g_o,
+        inner=inner,
+        outer=outer,
+        xp=xp,
+    )
+    return stress_ratio(grid.r), T, solve(*system) / grid.sqrtP
+
+
 def solve_flow(
     *,
     R_i,
@@ -826,29 +893,24 @@ def solve_flow(
     elif not (np.isclose(grid.R_i, R_i) and np.isclose(grid.R_o, R_o)):
         raise ValueError("grid radii do not match R_i, R_o")
     r = grid.r
-    tau = shear_stress(r, R_i=R_i, S0=S0, tau0=tau0, r0=r0)
-    mu = tau / P
-    T = microscopic_time(d, rho, P)
-    g_loc = local_fluidity(mu, mu_s=mu_s, b=b, T=T)
-
-    def stress_ratio(x):
-        return shear_stress(x, R_i=R_i, S0=S0, tau0=tau0, r0=r0) / P
-
-    system = fluidity_system(
-        stress_ratio,
+    mu, T, g = fluidity_field(
         grid=grid,
+        d=d,
+        rho=rho,
+        P=P,
+        S0=S0,
+        tau0=tau0,
+        r0=r0,
         mu_s=mu_s,
         A=A,
         b=b,
-        T=T,
-        d=d,
         g_i=g_i,
         g_o=g_o,
         inner=inner,
         outer=outer,
     )
-    u = solve_tridiagonal(*system)
-    g = u / grid.sqrtP
+    tau = mu * P
+    g_loc = local_fluidity(mu, mu_s=mu_s, b=b, T=T)
     gammadot = mu * g
     v = r * angular_velocity(gammadot, grid=grid)
     return FlowSolution(r, tau, mu, g, g_loc, gammadot, v, gammadot * T, grid)
