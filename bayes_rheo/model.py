@@ -232,7 +232,7 @@ def build_model(datasets: Sequence[Dataset], spec: ModelSpec) -> pm.Model:
             "log_v",
             mu=pt.switch(solved, mu_log_v, np.inf),
             sigma=pt.concatenate(log_sd),
-            observed=np.concatenate(log_obs),
+            observed=pm.Data("log_v_data", np.concatenate(log_obs), dims="ring"),
             dims="ring",
         )
 
@@ -241,7 +241,7 @@ def build_model(datasets: Sequence[Dataset], spec: ModelSpec) -> pm.Model:
             "P_obs",
             mu=P,
             sigma=np.array([ds.P_se for ds in datasets]),
-            observed=P_obs,
+            observed=pm.Data("P_data", P_obs, dims="dataset"),
             dims="dataset",
         )
         has_i = [j for j, ds in enumerate(datasets) if ds.tau_i is not None]
@@ -251,7 +251,11 @@ def build_model(datasets: Sequence[Dataset], spec: ModelSpec) -> pm.Model:
                 "tau_i_obs",
                 mu=S0[has_i],
                 sigma=np.array([datasets[j].tau_i_se for j in has_i]),
-                observed=np.array([datasets[j].tau_i for j in has_i]),
+                observed=pm.Data(
+                    "tau_i_data",
+                    np.array([datasets[j].tau_i for j in has_i]),
+                    dims="dataset_tau_i",
+                ),
                 dims="dataset_tau_i",
             )
         has_o = [j for j, ds in enumerate(datasets) if ds.tau_o is not None]
@@ -274,7 +278,11 @@ def build_model(datasets: Sequence[Dataset], spec: ModelSpec) -> pm.Model:
                 "tau_o_obs",
                 mu=tau_o,
                 sigma=np.array([datasets[j].tau_o_se for j in has_o]),
-                observed=np.array([datasets[j].tau_o for j in has_o]),
+                observed=pm.Data(
+                    "tau_o_data",
+                    np.array([datasets[j].tau_o for j in has_o]),
+                    dims="dataset_tau_o",
+                ),
                 dims="dataset_tau_o",
             )
         # phi(R_i) and phi0 are anticorrelated (their sum, the far-field packing, is what
@@ -306,7 +314,11 @@ def build_model(datasets: Sequence[Dataset], spec: ModelSpec) -> pm.Model:
                 "slow_mu_s_obs",
                 mu=mu_s[k[has_slow]],
                 sigma=np.array([datasets[j].slow_mu_s_se for j in has_slow]),
-                observed=np.array([datasets[j].slow_mu_s for j in has_slow]),
+                observed=pm.Data(
+                    "slow_mu_s_data",
+                    np.array([datasets[j].slow_mu_s for j in has_slow]),
+                    dims="dataset_slow",
+                ),
                 dims="dataset_slow",
             )
     return model
@@ -333,6 +345,6 @@ def _profile_likelihood(column, datasets, predict, model) -> None:
         f"{column}_r_obs",
         mu=pt.concatenate(mus),
         sigma=np.concatenate(ses),
-        observed=np.concatenate(obs),
+        observed=pm.Data(f"{column}_r_data", np.concatenate(obs), dims=dim),
         dims=dim,
     )

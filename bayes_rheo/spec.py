@@ -72,7 +72,7 @@ class Boundary(_Strict):
 class Solver(_Strict):
     """Resolution of the forward solve."""
 
-    cells_per_grain: int = Field(default=24, ge=4, le=200)
+    cells_per_grain: int = Field(default=8, ge=4, le=200)
 
 
 class Sampler(_Strict):

@@ -116,7 +116,7 @@ def test_bad_spec_reports_every_problem():
     text = text.replace("median = 0.25", "medain = 0.25").replace(
         'outer = "latent"', 'outer = "open"'
     )
-    text = text.replace("cells_per_grain = 16", "cells_per_grain = 1")
+    text = text.replace("cells_per_grain = 8 ", "cells_per_grain = 1 ")
     with pytest.raises(SpecError) as exc:
         parse_spec(text, "bad.toml")
     msg = str(exc.value)
