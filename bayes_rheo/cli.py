@@ -84,7 +84,7 @@ def _positive_int(text: str) -> int:
 def _print_summary(dt, fmt: str) -> None:
     import json
 
-    from bayes_rheo.spec import parse_spec
+    from bayes_rheo.spec import spec_of_result
     from bayes_rheo.summary import format_table, identifiability, summarize, warnings_for
 
     summary = summarize(dt)
@@ -99,9 +99,8 @@ def _print_summary(dt, fmt: str) -> None:
     else:
         print(format_table(summary))
     notes = warnings_for(summary)
-    spec_text = dt.attrs.get("model_spec")
-    if spec_text:
-        notes += identifiability(dt, parse_spec(spec_text, "result model_spec").priors)
+    if "model_spec" in dt.attrs:
+        notes += identifiability(dt, spec_of_result(dt.attrs))
     for line in notes:
         print(line, file=sys.stderr if fmt != "table" else sys.stdout)
 
@@ -129,6 +128,69 @@ def _fit(args: argparse.Namespace) -> int:
     out = save(dt, args.out)
     print(f"wrote {out}")
     _print_summary(dt, "table")
+    return 0
+
+
+#: Specs fitted by ``compare --refit``: the hierarchy structures and local rheology.
+COMPARISON_SPECS = ("pooled", "shape", "material", "paper", "local")
+
+
+def _compare(args: argparse.Namespace) -> int:
+    import json
+    import tempfile
+
+    from bayes_rheo.compare import format_report, report
+    from bayes_rheo.derived import datasets_from_result
+    from bayes_rheo.fit import fit, load, save
+    from bayes_rheo.spec import MODELS, load_spec
+
+    dt = load(args.result)
+    if "sigma_shape_mu_s" not in dt["posterior"] and "mu_s_population" not in dt["posterior"]:
+        print(
+            f"note: {args.result} was fitted without a hierarchy on mu_s; contrasts are "
+            "between independently fitted particle types",
+            file=sys.stderr,
+        )
+    others = {}
+    for path in args.against:
+        other = load(path)
+        key = other.attrs.get("model_name", path.stem)
+        if key in others or key == dt.attrs.get("model_name"):
+            key = f"{key} ({path})"
+        others[key] = other
+    if args.refit:
+        with tempfile.TemporaryDirectory() as tmp:
+            datasets = datasets_from_result(dt, tmp)
+            for name in COMPARISON_SPECS:
+                target = args.result.with_name(f"{args.result.stem}.{name}{args.result.suffix}")
+                spec = load_spec(MODELS / f"{name}.toml")
+                cached = load(target) if target.exists() else None
+                if (
+                    cached is not None
+                    and cached.attrs.get("data_hash") == dt.attrs.get("data_hash")
+                    and cached.attrs.get("model_spec") == spec.model_dump_json()
+                ):
+                    others[name] = cached
+                    print(f"reusing {target}", file=sys.stderr)
+                    continue
+                print(f"fitting {name} ...", file=sys.stderr)
+                others[name] = fit(
+                    datasets,
+                    spec,
+                    draws=args.draws,
+                    tune=args.tune,
+                    chains=args.chains,
+                    seed=args.seed,
+                    progressbar=False,
+                    posterior_predictive=False,
+                )
+                save(others[name], target)
+                print(f"wrote {target}", file=sys.stderr)
+    rep = report(dt, others or None)
+    if args.format == "json":
+        print(json.dumps(rep, indent=2))
+    else:
+        print(format_report(rep))
     return 0
 
 
@@ -163,6 +225,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("result", type=Path)
     p.add_argument("--format", choices=("table", "json", "csv"), default="table")
     p.set_defaults(func=_summary)
+
+    p = sub.add_parser("compare", help="shape versus material: verdict, contrasts, LOO")
+    p.add_argument("result", type=Path, help="a hierarchical fit (bayes-rheo fit)")
+    p.add_argument(
+        "--against", nargs="*", type=Path, default=[], help="fits of other specs, for LOO"
+    )
+    p.add_argument(
+        "--refit",
+        action="store_true",
+        help="fit " + ", ".join(COMPARISON_SPECS) + " to the result's data for LOO "
+        "(saved beside RESULT and reused)",
+    )
+    p.add_argument("--draws", type=_positive_int, default=1000)
+    p.add_argument("--tune", type=_positive_int, default=1000)
+    p.add_argument("--chains", type=_positive_int, default=4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--format", choices=("table", "json"), default="table")
+    p.set_defaults(func=_compare)
 
     p = sub.add_parser("validate", help="check datasets and report every problem")
     p.add_argument("paths", nargs="*", type=Path, help="dataset folders (default: bundled)")

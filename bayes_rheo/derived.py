@@ -63,10 +63,10 @@ def posterior_fields(
         ``sample`` indexes the stacked ``(chain, draw)`` posterior.
     """
     from bayes_rheo.model import wall_fluidity_from_data
-    from bayes_rheo.spec import parse_spec
+    from bayes_rheo.spec import spec_of_result
 
     post = dt["posterior"].to_dataset()
-    spec = parse_spec(dt.attrs["model_spec"], "result model_spec")
+    spec = spec_of_result(dt.attrs)
     boundary = spec.boundary
     inner = "zero_flux" if boundary.inner == "zero_flux" else "dirichlet"
     outer = "zero_flux" if boundary.outer == "zero_flux" else "dirichlet"

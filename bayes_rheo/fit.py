@@ -94,7 +94,7 @@ def fit(
     dt.attrs.update(
         {
             "bayes_rheo_version": __version__,
-            "model_spec": spec.source,
+            "model_spec": spec.model_dump_json(),
             "model_name": spec.name,
             "data_hash": data_hash(datasets),
             "datasets": json.dumps(

@@ -15,6 +15,7 @@ functions of those.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import pymc as pm
@@ -83,7 +84,8 @@ def initial_values(datasets: Sequence[Dataset], spec: ModelSpec) -> dict[str, np
     Returns
     -------
     dict
-        Values of the standardised coordinates ``mu_s_z`` and ``wall_ratio_z``.
+        Values of the standardised coordinates ``mu_s_z`` (or ``mu_s_alpha_z`` with a
+        hierarchy on ``mu_s``) and ``wall_ratio_z``.
     """
     pri = spec.priors
     particles = sorted({ds.particle for ds in datasets})
@@ -97,11 +99,77 @@ def initial_values(datasets: Sequence[Dataset], spec: ModelSpec) -> dict[str, np
             ds.tau_i if ds.tau_i is not None else mu_s[ds.particle] * ds.P * pri.wall_ratio.median
         )
         ratio.append(np.clip(tau_i / (mu_s[ds.particle] * ds.P), 0.8, 1.6))
-    return {
-        "mu_s_z": np.log(np.array([mu_s[p] for p in particles]) / pri.mu_s.median)
-        / pri.mu_s.sigma,
-        "wall_ratio_z": np.log(np.array(ratio) / pri.wall_ratio.median) / pri.wall_ratio.sigma,
+    mu_s_z = np.log(np.array([mu_s[p] for p in particles]) / pri.mu_s.median) / pri.mu_s.sigma
+    start = {
+        "wall_ratio_z": np.log(np.array(ratio) / pri.wall_ratio.median) / pri.wall_ratio.sigma
     }
+    if spec.hierarchy.mu_s == "none":
+        start["mu_s_z"] = mu_s_z
+    else:  # the population median from the mean over particle types
+        start["mu_s_alpha_z"] = np.array(np.mean(mu_s_z))
+    return start
+
+
+@dataclass(frozen=True)
+class GroupDesign:
+    """Shapes and materials of the particle types.
+
+    Attributes
+    ----------
+    shapes, materials : list of str
+        Levels present in the data (sorted).
+    weights : ndarray, shape (particle, shape)
+        Shape composition by number of each particle type.
+    material : ndarray of int, shape (particle,)
+        Material index of each particle type.
+    """
+
+    shapes: list[str]
+    materials: list[str]
+    weights: np.ndarray
+    material: np.ndarray
+
+
+def _group_design(datasets: Sequence[Dataset], particles: list[str]) -> GroupDesign:
+    first = {p: next(ds for ds in datasets if ds.particle == p) for p in particles}
+    shapes = sorted({s for ds in first.values() for s in ds.shape})
+    materials = sorted({ds.material for ds in first.values()})
+    weights = np.array([[first[p].shape.get(s, 0.0) for s in shapes] for p in particles])
+    material = np.array([materials.index(first[p].material) for p in particles])
+    return GroupDesign(shapes, materials, weights, material)
+
+
+def _particle_parameter(name: str, spec: ModelSpec, design: GroupDesign):
+    """Return a rheology parameter per particle type, with the spec's hierarchy (log scale).
+
+    ``log theta[k] = alpha + w[k] . sigma_shape z_shape + sigma_material z_material[m[k]]``
+    (non-centred); ``alpha`` has the spec's prior of the parameter.
+    """
+    prior = getattr(spec.priors, name)
+    structure = getattr(spec.hierarchy, name)
+    if structure == "none":
+        return _lognormal(name, prior, dims="particle")
+    alpha = np.log(prior.median) + prior.sigma * pm.Normal(f"{name}_alpha_z", 0.0, 1.0)
+    pm.Deterministic(f"{name}_population", pt.exp(alpha))  # the intercept, for new types
+    log_theta = alpha + pt.zeros(design.weights.shape[0])
+    scale = getattr(spec.priors.group_scale, name) if spec.priors.group_scale else None
+    if "shape" in structure:
+        sigma = pm.HalfNormal(f"sigma_shape_{name}", scale)
+        effect = pm.Deterministic(
+            f"{name}_shape_effect",
+            sigma * pm.Normal(f"{name}_shape_z", 0.0, 1.0, dims="shape"),
+            dims="shape",
+        )
+        log_theta = log_theta + pt.dot(design.weights, effect)
+    if "material" in structure:
+        sigma = pm.HalfNormal(f"sigma_material_{name}", scale)
+        effect = pm.Deterministic(
+            f"{name}_material_effect",
+            sigma * pm.Normal(f"{name}_material_z", 0.0, 1.0, dims="material"),
+            dims="material",
+        )
+        log_theta = log_theta + effect[design.material]
+    return pm.Deterministic(name, pt.exp(log_theta), dims="particle")
 
 
 def _ring_mask(ds: Dataset) -> np.ndarray:
@@ -133,8 +201,8 @@ def build_model(datasets: Sequence[Dataset], spec: ModelSpec) -> pm.Model:
     particles = sorted({ds.particle for ds in datasets})
     for p in particles:
         members = [ds for ds in datasets if ds.particle == p]
-        for key in ("d", "rho", "material"):
-            values = {getattr(ds, key) for ds in members}
+        for key in ("d", "rho", "material", "shape"):
+            values = {repr(getattr(ds, key)) for ds in members}
             if len(values) > 1:
                 raise ValueError(
                     f"datasets of particle {p!r} disagree on {key}: "
@@ -145,12 +213,12 @@ def build_model(datasets: Sequence[Dataset], spec: ModelSpec) -> pm.Model:
     coords = {"particle": particles, "dataset": names, "ring": ring_labels}
     with pm.Model(coords=coords) as model:
         pm.Data("ring_r", np.concatenate([ds.r[_ring_mask(ds)] for ds in datasets]), dims="ring")
-        mu_s = _lognormal("mu_s", pri.mu_s, dims="particle")
-        if spec.rheology == "cooperative":
-            A = _lognormal("A", pri.A, dims="particle")
-        else:
-            A = None
-        b = _lognormal("b", pri.b, dims="particle")
+        design = _group_design(datasets, particles)
+        if spec.hierarchy.grouped():
+            model.add_coords({"shape": design.shapes, "material": design.materials})
+        mu_s = _particle_parameter("mu_s", spec, design)
+        A = _particle_parameter("A", spec, design) if spec.rheology == "cooperative" else None
+        b = _particle_parameter("b", spec, design)
 
         # per dataset, standardised coordinates
         P_obs = np.array([ds.P for ds in datasets])
@@ -336,11 +404,11 @@ def _profile_likelihood(column, datasets, predict, model) -> None:
         mus.append(predict(j, r))
         obs.append(values[keep])
         ses.append(ds.profiles[f"{column}_se"].to_numpy(dtype=float)[keep])
-        labels.extend([ds.name] * int(keep.sum()))
+        labels.extend(f"{ds.name}/{i}" for i in range(int(keep.sum())))
     if not mus:
         return
     dim = f"{column}_ring"
-    model.add_coords({dim: np.arange(len(labels))})
+    model.add_coords({dim: labels})
     pm.Normal(
         f"{column}_r_obs",
         mu=pt.concatenate(mus),

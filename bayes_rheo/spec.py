@@ -6,7 +6,7 @@ import tomllib
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 MODELS = Path(__file__).resolve().parent.parent / "models"
 DEFAULT_MODEL = MODELS / "cooperative.toml"
@@ -46,12 +46,26 @@ class UniformPrior(_Strict):
     why: str = Field(min_length=1)
 
 
+class GroupScales(_Strict):
+    """Half-normal scales of the shape and material effects on log mu_s, log A, log b."""
+
+    mu_s: float = Field(gt=0)
+    A: float = Field(gt=0)
+    b: float = Field(gt=0)
+    why: str = Field(min_length=1)
+
+
 class Priors(_Strict):
-    """Priors of the model (see ``models/cooperative.toml`` for their reasons)."""
+    """Priors of the model (see ``models/cooperative.toml`` for their reasons).
+
+    With a hierarchy, the ``mu_s``, ``A``, ``b`` priors are those of the population
+    median (the intercept); ``group_scale`` sets the priors of the group scales.
+    """
 
     mu_s: LogNormalPrior
     A: LogNormalPrior
     b: LogNormalPrior
+    group_scale: GroupScales | None = None
     wall_ratio: LogNormalPrior
     P: RelativePrior
     tau0_over_P: ScalePrior
@@ -89,17 +103,49 @@ class Likelihood(_Strict):
     floor_log_sd: float = Field(default=1.0, gt=0)
 
 
+Structure = Literal["none", "pooled", "shape", "material", "shape+material"]
+
+
+class Hierarchy(_Strict):
+    """How each rheology parameter varies across particle types (log scale).
+
+    ``none``: each particle type on its own; ``pooled``: one value for all;
+    ``shape``: intercept + composition-weighted shape effects; ``material``:
+    intercept + material effect; ``shape+material``: both.
+    """
+
+    mu_s: Structure = "none"
+    A: Structure = "none"
+    b: Structure = "none"
+
+    def grouped(self) -> bool:
+        """Whether any parameter has group effects (and so needs group scales)."""
+        return any(getattr(self, k) in ("shape", "material", "shape+material") for k in RHEOLOGY)
+
+
+RHEOLOGY = ("mu_s", "A", "b")
+
+
 class ModelSpec(_Strict):
     """A validated model spec."""
 
     name: str
     rheology: Literal["cooperative", "local"] = "cooperative"
+    hierarchy: Hierarchy = Hierarchy()
     boundary: Boundary = Boundary()
     solver: Solver = Solver()
     sampler: Sampler = Sampler()
     likelihood: Likelihood = Likelihood()
     priors: Priors
     source: str = ""
+
+    @model_validator(mode="after")
+    def _group_scales_given(self):
+        if self.hierarchy.grouped() and self.priors.group_scale is None:
+            raise ValueError(
+                "a hierarchy with shape or material effects needs [priors.group_scale]"
+            )
+        return self
 
 
 class SpecError(ValueError):
@@ -110,8 +156,43 @@ def _location(loc: tuple) -> str:
     return ".".join(str(part) for part in loc) or "(top level)"
 
 
-def parse_spec(text: str, source: str = "<string>") -> ModelSpec:
+def _merge(base: dict, override: dict) -> dict:
+    out = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def _read_toml(text: str, source: str, base_dir: Path, seen: tuple = ()) -> tuple[dict, str]:
+    """TOML data of a spec with its ``base`` chain merged in, and the texts it came from."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError(f"{source}: not valid TOML: {exc}") from None
+    base = data.pop("base", None)
+    if base is None:
+        return data, text
+    if not isinstance(base, str):
+        raise SpecError(f"{source}: base: expected the file name of another spec, got {base!r}")
+    path = (base_dir / base).resolve()
+    if path in seen:
+        raise SpecError(f"{source}: base: {base} includes itself")
+    try:
+        base_text = path.read_text()
+    except OSError as exc:
+        raise SpecError(f"{source}: base: cannot read {path}: {exc.strerror}") from None
+    base_data, base_sources = _read_toml(base_text, str(path), path.parent, (*seen, path))
+    return _merge(base_data, data), f"{text}\n# ---- base: {base} ----\n{base_sources}"
+
+
+def parse_spec(text: str, source: str = "<string>", base_dir: Path | str = MODELS) -> ModelSpec:
     """Parse and validate a spec from TOML text.
+
+    A spec may start from another: ``base = "cooperative.toml"`` (relative to
+    ``base_dir``) takes every table of that file and overrides what this one sets.
 
     Parameters
     ----------
@@ -119,6 +200,8 @@ def parse_spec(text: str, source: str = "<string>") -> ModelSpec:
         TOML text.
     source : str
         Name used in error messages.
+    base_dir : path
+        Folder that ``base`` is relative to (default ``models/``).
 
     Returns
     -------
@@ -129,12 +212,9 @@ def parse_spec(text: str, source: str = "<string>") -> ModelSpec:
     SpecError
         Listing every problem as ``source: field: message``.
     """
+    data, texts = _read_toml(text, source, Path(base_dir))
     try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise SpecError(f"{source}: not valid TOML: {exc}") from None
-    try:
-        return ModelSpec(**data, source=text)
+        return ModelSpec(**data, source=texts)
     except ValidationError as exc:
         lines = []
         for err in exc.errors():
@@ -143,6 +223,18 @@ def parse_spec(text: str, source: str = "<string>") -> ModelSpec:
                 msg = "unknown key (a typo?)"
             lines.append(f"{source}: {_location(err['loc'])}: {msg}")
         raise SpecError("\n".join(lines)) from None
+
+
+def spec_of_result(attrs) -> ModelSpec:
+    """Return the model spec a result was fitted with (stored resolved, as JSON)."""
+    try:
+        return ModelSpec.model_validate_json(attrs["model_spec"])
+    except KeyError:
+        raise SpecError(
+            "result has no model_spec attribute (not written by bayes-rheo fit)"
+        ) from None
+    except ValidationError as exc:
+        raise SpecError(f"result model_spec is not a valid spec: {exc}") from None
 
 
 def load_spec(path: Path | str = DEFAULT_MODEL) -> ModelSpec:
@@ -162,4 +254,4 @@ def load_spec(path: Path | str = DEFAULT_MODEL) -> ModelSpec:
         text = path.read_text()
     except OSError as exc:
         raise SpecError(f"{path}: cannot read model spec: {exc.strerror}") from None
-    return parse_spec(text, str(path))
+    return parse_spec(text, str(path), path.parent)

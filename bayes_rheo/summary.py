@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import tomllib
 
 import arviz as az
 import numpy as np
@@ -86,11 +87,13 @@ def warnings_for(summary: dict) -> list[str]:
     return out
 
 
-def identifiability(dt: xr.DataTree, spec_priors) -> list[str]:
+def identifiability(dt, spec) -> list[str]:
     """Say which rheological parameters the data barely constrain.
 
-    Compares the posterior sd of ``log theta`` with its prior sd (``sigma`` of the
-    lognormal prior): a ratio above 0.5 means the data removed less than half the
+    Compares the posterior sd of ``log theta`` with its prior sd: ``sigma`` of the
+    lognormal prior, widened by the group scales where a hierarchy adds shape or
+    material effects (``E[(sigma_g z)^2] = scale^2``; a mixture of shapes counts its
+    squared weights). A ratio above 0.5 means the data removed less than half the
     prior's spread.
     """
     post = dt["posterior"]
@@ -98,15 +101,35 @@ def identifiability(dt: xr.DataTree, spec_priors) -> list[str]:
     for name in PARAMETERS:
         if name not in post.data_vars:
             continue
-        sigma = getattr(spec_priors, name).sigma
+        sigma = getattr(spec.priors, name).sigma
+        structure = getattr(spec.hierarchy, name)
+        scale = getattr(spec.priors.group_scale, name) if spec.priors.group_scale else 0.0
+        weights = _shape_weights(dt)
         for particle in post[name].coords["particle"].values:
-            ratio = float(np.log(post[name].sel(particle=particle)).std()) / sigma
+            var = sigma**2
+            if "shape" in structure:
+                var += scale**2 * float(np.sum(weights.get(str(particle), [1.0]) ** 2))
+            if "material" in structure:
+                var += scale**2
+            ratio = float(np.log(post[name].sel(particle=particle)).std()) / np.sqrt(var)
             if ratio > 0.5:
                 lines.append(
                     f"note: {name}[{particle}] is weakly identified: posterior sd of "
                     f"log {name} is {ratio:.0%} of the prior's (prior-dominated)"
                 )
     return lines
+
+
+def _shape_weights(dt) -> dict[str, np.ndarray]:
+    """Shape composition of each particle type, from the datasets stored with a result."""
+    import json
+
+    texts = json.loads(dt.attrs.get("datasets", "{}"))
+    out = {}
+    for files in texts.values():
+        meta = tomllib.loads(files["meta.toml"])
+        out[meta["particle"]] = np.array(list(meta["shape"].values()), dtype=float)
+    return out
 
 
 def format_table(summary: dict) -> str:

@@ -9,7 +9,7 @@ import pytest
 from bayes_rheo.cli import BUNDLED_DATA, main
 from bayes_rheo.datasets import load_datasets
 from bayes_rheo.model import build_model
-from bayes_rheo.spec import DEFAULT_MODEL, SpecError, load_spec, parse_spec
+from bayes_rheo.spec import DEFAULT_MODEL, MODELS, SpecError, load_spec, parse_spec
 
 
 @pytest.fixture(scope="module")
@@ -21,7 +21,7 @@ def ellipses():
 
 @pytest.fixture(scope="module")
 def spec():
-    return load_spec()
+    return load_spec(MODELS / "unpooled.toml")  # one particle type: no hierarchy
 
 
 @pytest.fixture(scope="module")
@@ -133,6 +133,7 @@ def test_cli_fit_and_summary_end_to_end(tmp_path, capsys):
         [
             "fit",
             str(BUNDLED_DATA / "acrylic-pentagon-10kPa"),
+            str(BUNDLED_DATA / "acrylic-circle-10kPa"),
             "--draws",
             "30",
             "--tune",
@@ -154,9 +155,9 @@ def test_cli_fit_and_summary_end_to_end(tmp_path, capsys):
     summary = json.loads(captured.out)
     assert set(summary) == {"parameters", "diagnostics"}
     assert [(p["name"], p["particle"]) for p in summary["parameters"]] == [
-        ("mu_s", "acrylic-pentagon"),
-        ("A", "acrylic-pentagon"),
-        ("b", "acrylic-pentagon"),
+        (name, particle)
+        for name in ("mu_s", "A", "b")
+        for particle in ("acrylic-circle", "acrylic-pentagon")
     ]
     keys = {
         "name",
@@ -173,6 +174,14 @@ def test_cli_fit_and_summary_end_to_end(tmp_path, capsys):
     assert all(set(p) == keys for p in summary["parameters"])
     assert set(summary["diagnostics"]) == {"chains", "draws", "divergences", "sampling_time_s"}
     assert summary["diagnostics"]["chains"] == 1 and summary["diagnostics"]["draws"] == 30
+    # the hierarchical fit carries what compare needs (the data, the spec)
+    assert main(["compare", str(out), "--format", "json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert set(rep["verdict"]) == {"mu_s", "A", "b"}
+    assert set(rep["verdict"].values()) <= {"shape", "material", "shape+material", "neither"}
+    assert [c["contrast"] for c in rep["contrasts"]][:1] == ["pentagon - circle (acrylic)"]
+    assert main(["compare", str(out), "--against", str(out)]) == 0
+    assert "PSIS-LOO over datasets" in capsys.readouterr().out
     assert "warning:" in captured.err  # 30 draws cannot reach ESS 400
     assert main(["summary", str(out), "--format", "csv"]) == 0
     assert capsys.readouterr().out.startswith("name,particle,mean")

@@ -6,7 +6,7 @@ import pytest
 from bayes_rheo import simulate
 from bayes_rheo.datasets import load_datasets
 from bayes_rheo.fit import fit
-from bayes_rheo.spec import load_spec
+from bayes_rheo.spec import MODELS, load_spec
 
 TRUTH = dict(mu_s=0.32, A=0.5, b=0.8)
 CELL = {"R_i": 0.15, "R_o": 0.30, "wall_speed": 0.02}
@@ -47,7 +47,15 @@ def hdi(x, prob=0.94):
 @pytest.mark.slow
 def test_recovery_and_posterior_predictive_coverage(tmp_path):
     datasets = simulated_pair(tmp_path)
-    dt = fit(datasets, load_spec(), draws=500, tune=700, chains=4, seed=11, progressbar=False)
+    dt = fit(
+        datasets,
+        load_spec(MODELS / "unpooled.toml"),
+        draws=500,
+        tune=700,
+        chains=4,
+        seed=11,
+        progressbar=False,
+    )
     post = dt["posterior"]
     rows = []
     for name, true in TRUTH.items():

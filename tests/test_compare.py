@@ -1,0 +1,210 @@
+"""Shape versus material: contrasts, the verdict rule, LOO bookkeeping, new types.
+
+Fast tests build posterior draws by hand (the rule and the bookkeeping, not the
+sampler); the fit-based checks on simulator data are marked slow.
+"""
+
+import json
+
+import numpy as np
+import pymc as pm
+import pytest
+import xarray as xr
+
+from bayes_rheo.cli import BUNDLED_DATA
+from bayes_rheo.compare import (
+    contrast_pairs,
+    contrasts,
+    dataset_log_likelihood,
+    particle_info,
+    predict_new_type,
+    report,
+    unseen_types,
+    verdict,
+)
+from bayes_rheo.datasets import load_datasets
+from bayes_rheo.model import build_model
+from bayes_rheo.spec import MODELS, SpecError, load_spec, parse_spec
+
+PARTICLES = ["acrylic-circle", "acrylic-ellipse", "acrylic-pentagon", "vi3", "vi4"]
+
+
+def _attrs():
+    datasets = load_datasets([BUNDLED_DATA])
+    return {
+        "datasets": json.dumps(
+            {ds.name: {"meta.toml": (ds.path / "meta.toml").read_text()} for ds in datasets}
+        )
+    }
+
+
+def fake_result(values: dict[str, list[float]], rel_sd=0.02, draws=2000, seed=0):
+    """A result whose posterior of each parameter is lognormal about the given values."""
+    rng = np.random.default_rng(seed)
+    post = {}
+    for name, v in values.items():
+        logv = np.log(np.array(v))[None, None, :] + rel_sd * rng.standard_normal(
+            (2, draws, len(v))
+        )
+        post[name] = (("chain", "draw", "particle"), np.exp(logv))
+    ds = xr.Dataset(post, coords={"particle": PARTICLES})
+    return xr.DataTree.from_dict({"posterior": ds}, name=None), _attrs()
+
+
+def with_attrs(pair):
+    dt, attrs = pair
+    dt.attrs.update(attrs)
+    return dt
+
+
+def test_contrast_pairs_of_the_bundled_particle_types():
+    dt = with_attrs(fake_result({"mu_s": [0.24] * 5}))
+    info = particle_info(dt)
+    assert info["vi3"].shape == {"circle": 0.6, "ellipse": 0.4}
+    names = {p["name"]: p for p in contrast_pairs(info)}
+    assert set(names) == {
+        "ellipse - circle (acrylic)",
+        "pentagon - circle (acrylic)",
+        "vi3 - acrylic (0.6 acrylic-circle + 0.4 acrylic-ellipse)",
+        "vi4 - acrylic (1 acrylic-circle)",
+    }
+    vi3 = names["vi3 - acrylic (0.6 acrylic-circle + 0.4 acrylic-ellipse)"]
+    assert vi3["kind"] == "material" and vi3["b"] == {
+        "acrylic-circle": 0.6,
+        "acrylic-ellipse": 0.4,
+    }
+    assert ("pentagon", "psm4") in unseen_types(dt) and ("circle", "acrylic") not in unseen_types(
+        dt
+    )
+
+
+@pytest.mark.parametrize(
+    ("values", "expected"),
+    [
+        # Table 2 of the paper: mu_s by shape, A by shape and material, b by neither
+        (
+            {
+                "mu_s": [0.24, 0.24, 0.17, 0.26, 0.25],
+                "A": [0.30, 0.28, 0.13, 0.41, 0.17],
+                "b": [1.1] * 5,
+            },
+            {"mu_s": "shape", "A": "shape+material", "b": "neither"},
+        ),
+        # a structure unlike the paper's: mu_s by material only, A by shape only
+        (
+            {
+                "mu_s": [0.24, 0.24, 0.24, 0.32, 0.18],
+                "A": [0.30, 0.45, 0.15, 0.30 * 0.6 + 0.45 * 0.4, 0.30],
+                "b": [1.0, 1.0, 1.0, 1.0, 1.6],
+            },
+            {"mu_s": "material", "A": "shape", "b": "material"},
+        ),
+    ],
+)
+def test_verdict_names_the_structure_in_the_draws(values, expected):
+    dt = with_attrs(fake_result(values))
+    assert {k: v["verdict"] for k, v in verdict(contrasts(dt)).items()} == expected
+
+
+def test_a_wide_posterior_is_not_called_an_effect():
+    # b differing by 15% between shapes but known only to +-50%: no decisive evidence
+    dt = with_attrs(fake_result({"b": [1.0, 1.15, 1.0, 1.0, 1.0]}, rel_sd=0.5))
+    assert verdict(contrasts(dt))["b"]["verdict"] == "neither"
+
+
+def test_dataset_log_likelihood_sums_every_measurement_of_a_dataset():
+    rng = np.random.default_rng(1)
+    rings = ["a/0", "a/1", "b/0"]
+    ll = xr.Dataset(
+        {
+            "log_v": (("chain", "draw", "ring"), rng.normal(size=(1, 5, 3))),
+            "P_obs": (("chain", "draw", "dataset"), rng.normal(size=(1, 5, 2))),
+            "tau_i_obs": (("chain", "draw", "dataset_tau_i"), rng.normal(size=(1, 5, 1))),
+        },
+        coords={"ring": rings, "dataset": ["a", "b"], "dataset_tau_i": ["b"]},
+    )
+    post = xr.Dataset(coords={"dataset": ["a", "b"]})
+    dt = xr.DataTree.from_dict({"posterior": post, "log_likelihood": ll})
+    total = dataset_log_likelihood(dt)
+    expect_a = ll["log_v"][..., :2].sum("ring") + ll["P_obs"].sel(dataset="a")
+    expect_b = (
+        ll["log_v"][..., 2] + ll["P_obs"].sel(dataset="b") + ll["tau_i_obs"].sel(dataset_tau_i="b")
+    )
+    np.testing.assert_allclose(total.sel(dataset="a"), expect_a)
+    np.testing.assert_allclose(total.sel(dataset="b"), expect_b)
+
+
+def test_specs_start_from_the_default_and_say_what_they_change():
+    for name in ("pooled", "shape", "material", "paper", "local", "unpooled"):
+        spec = load_spec(MODELS / f"{name}.toml")
+        assert spec.name == name
+        assert spec.priors == load_spec().priors
+    assert load_spec(MODELS / "paper.toml").hierarchy.b == "pooled"
+    with pytest.raises(SpecError, match="base: cannot read"):
+        parse_spec('base = "nope.toml"\nname = "x"', "x.toml")
+    text = (MODELS / "cooperative.toml").read_text()
+    start = text.index("[priors.group_scale]")
+    stop = text.index("[priors.wall_ratio]")
+    with pytest.raises(SpecError, match="needs \\[priors.group_scale\\]"):
+        parse_spec(text[:start] + text[stop:], "nogroups.toml")
+    with pytest.raises(SpecError, match="hierarchy.A"):
+        parse_spec(text.replace('A = "shape+material"', 'A = "shape+colour"'), "typo.toml")
+
+
+@pytest.fixture(scope="module")
+def hierarchical_prior():
+    datasets = load_datasets([BUNDLED_DATA / "vi3-7.5kPa", BUNDLED_DATA / "acrylic-circle-10kPa"])
+    model = build_model(datasets, load_spec())
+    with model:
+        return model, pm.sample_prior_predictive(draws=50, random_seed=5)
+
+
+def test_hierarchy_combines_shape_composition_and_material(hierarchical_prior):
+    model, prior = hierarchical_prior
+    assert list(model.coords["shape"]) == ["circle", "ellipse"]
+    assert list(model.coords["material"]) == ["acrylic", "ps3"]
+    p = prior["prior"]
+    for name in ("mu_s", "A", "b"):
+        log_vi3 = (
+            np.log(p[f"{name}_population"])
+            + 0.6 * p[f"{name}_shape_effect"].sel(shape="circle")
+            + 0.4 * p[f"{name}_shape_effect"].sel(shape="ellipse")
+            + p[f"{name}_material_effect"].sel(material="ps3")
+        )
+        np.testing.assert_allclose(np.log(p[name].sel(particle="vi3")), log_vi3, rtol=1e-10)
+
+
+def test_prediction_for_a_new_type_uses_known_effects_and_draws_unknown_ones(
+    hierarchical_prior,
+):
+    _, prior = hierarchical_prior
+    dt = xr.DataTree.from_dict({"posterior": prior["prior"].to_dataset()})
+    known = predict_new_type(dt, {"circle": 1.0}, "ps3")
+    p = prior["prior"]
+    expect = (
+        np.log(p["A_population"])
+        + p["A_shape_effect"].sel(shape="circle")
+        + p["A_material_effect"].sel(material="ps3")
+    )
+    np.testing.assert_allclose(np.log(known["A"]), expect)
+    fresh = predict_new_type(dt, {"pentagon": 1.0}, "ps3", seed=1)
+    assert np.all(np.isfinite(fresh["A"])) and not np.allclose(fresh["A"], known["A"])
+
+
+def test_report_is_json_ready():
+    dt = with_attrs(fake_result({"mu_s": [0.24, 0.24, 0.17, 0.26, 0.25]}))
+    rep = report(dt)
+    assert json.loads(json.dumps(rep))["verdict"] == {"mu_s": "shape"}
+
+
+def test_stacking_weights_pick_the_better_model_and_survive_large_elpd():
+    from bayes_rheo.compare import _stacking_weights
+
+    rng = np.random.default_rng(2)
+    good = -800.0 + rng.normal(size=8)  # whole datasets: exp() would underflow
+    w = _stacking_weights(np.array([good, good - 50.0]))
+    assert w[0] > 0.99 and np.isclose(w.sum(), 1.0)
+    # two models better on different halves of the data share the weight
+    a = np.r_[np.zeros(4), -20 * np.ones(4)]
+    w = _stacking_weights(np.array([a, a[::-1]]))
+    assert np.allclose(w, 0.5, atol=0.05)
