@@ -30,6 +30,10 @@ def data_hash(datasets: Sequence[Dataset]) -> str:
     return digest.hexdigest()
 
 
+#: Deterministics left out of the stored posterior (recomputed on demand).
+UNSTORED = ("v_model",)
+
+
 def fit(
     datasets: Sequence[Dataset],
     spec: ModelSpec,
@@ -71,8 +75,12 @@ def fit(
     """
     model = build_model(datasets, spec)
     start = time.perf_counter()
+    # v_model is a second forward solve per dataset in the compiled trace function;
+    # it is not stored (bayes_rheo.derived recomputes every field from the draws).
+    keep = [v.name for v in model.free_RVs + model.deterministics if v.name not in UNSTORED]
     with model:
         dt = pm.sample(
+            var_names=keep,
             draws=draws,
             tune=tune,
             chains=chains,

@@ -142,8 +142,9 @@ def _group_design(datasets: Sequence[Dataset], particles: list[str]) -> GroupDes
 def _particle_parameter(name: str, spec: ModelSpec, design: GroupDesign):
     """Return a rheology parameter per particle type, with the spec's hierarchy (log scale).
 
-    ``log theta[k] = alpha + w[k] . sigma_shape z_shape + sigma_material z_material[m[k]]``
-    (non-centred); ``alpha`` has the spec's prior of the parameter.
+    ``log theta[k] = alpha + w[k] . e_shape + e_material[m[k]]`` with effects
+    ``e = sigma z`` (non-centred) or ``e ~ N(0, sigma)`` (centred, for the parameters
+    listed in ``hierarchy.centred``); ``alpha`` has the spec's prior of the parameter.
     """
     prior = getattr(spec.priors, name)
     structure = getattr(spec.hierarchy, name)
@@ -153,22 +154,22 @@ def _particle_parameter(name: str, spec: ModelSpec, design: GroupDesign):
     pm.Deterministic(f"{name}_population", pt.exp(alpha))  # the intercept, for new types
     log_theta = alpha + pt.zeros(design.weights.shape[0])
     scale = getattr(spec.priors.group_scale, name) if spec.priors.group_scale else None
-    if "shape" in structure:
-        sigma = pm.HalfNormal(f"sigma_shape_{name}", scale)
-        effect = pm.Deterministic(
-            f"{name}_shape_effect",
-            sigma * pm.Normal(f"{name}_shape_z", 0.0, 1.0, dims="shape"),
-            dims="shape",
-        )
-        log_theta = log_theta + pt.dot(design.weights, effect)
-    if "material" in structure:
-        sigma = pm.HalfNormal(f"sigma_material_{name}", scale)
-        effect = pm.Deterministic(
-            f"{name}_material_effect",
-            sigma * pm.Normal(f"{name}_material_z", 0.0, 1.0, dims="material"),
-            dims="material",
-        )
-        log_theta = log_theta + effect[design.material]
+    centred = name in spec.hierarchy.centred
+    effects = {}
+    for group in ("shape", "material"):
+        if group not in structure:
+            continue
+        sigma = pm.HalfNormal(f"sigma_{group}_{name}", scale)
+        label = f"{name}_{group}_effect"
+        if centred:
+            effects[group] = pm.Normal(label, 0.0, sigma, dims=group)
+        else:
+            z = pm.Normal(f"{name}_{group}_z", 0.0, 1.0, dims=group)
+            effects[group] = pm.Deterministic(label, sigma * z, dims=group)
+    if "shape" in effects:
+        log_theta = log_theta + pt.dot(design.weights, effects["shape"])
+    if "material" in effects:
+        log_theta = log_theta + effects["material"][design.material]
     return pm.Deterministic(name, pt.exp(log_theta), dims="particle")
 
 

@@ -117,6 +117,10 @@ class Hierarchy(_Strict):
     mu_s: Structure = "none"
     A: Structure = "none"
     b: Structure = "none"
+    #: Parameters whose group effects are sampled centred (effect ~ N(0, sigma)) rather
+    #: than non-centred (sigma * z): right when the data pin every effect down, where
+    #: the non-centred product makes a curved ridge.
+    centred: list[Literal["mu_s", "A", "b"]] = []
 
     def grouped(self) -> bool:
         """Whether any parameter has group effects (and so needs group scales)."""

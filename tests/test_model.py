@@ -9,7 +9,14 @@ import pytest
 from bayes_rheo.cli import BUNDLED_DATA, main
 from bayes_rheo.datasets import load_datasets
 from bayes_rheo.model import build_model
-from bayes_rheo.spec import DEFAULT_MODEL, MODELS, SpecError, load_spec, parse_spec
+from bayes_rheo.spec import (
+    DEFAULT_MODEL,
+    MODELS,
+    SpecError,
+    load_spec,
+    parse_spec,
+    spec_of_result,
+)
 
 
 @pytest.fixture(scope="module")
@@ -240,5 +247,11 @@ def test_derived_fields_from_a_result(tmp_path):
     np.testing.assert_allclose(gd, mu * g)
     assert np.all(v[:, :-1] > 0) and np.all(v[:, -1] == 0)
     # the same draws through the numpy physics give the model's own v at the rings
-    v_model = dt["posterior"]["v_model"].stack(sample=("chain", "draw")).values.T
+    # (v_model is not stored by fit; the model recomputes it from the draws)
+    assert "v_model" not in dt["posterior"]
+    m = build_model(datasets, spec_of_result(dt.attrs))
+    v_model = pm.compute_deterministics(
+        dt["posterior"].to_dataset(), var_names=["v_model"], model=m, progressbar=False
+    )["v_model"]
+    v_model = v_model.stack(sample=("chain", "draw")).values.T
     np.testing.assert_allclose(fields["v_rings"].values, v_model[fields.sample.values], rtol=1e-8)
