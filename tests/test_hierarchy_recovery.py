@@ -1,0 +1,58 @@
+"""The shape-versus-material comparison on fitted data (slow, opt-in: -m slow).
+
+Each test fits eight datasets hierarchically (tens of minutes on 2 cores).
+"""
+
+import numpy as np
+import pytest
+
+from bayes_rheo import simulate
+from bayes_rheo.cli import BUNDLED_DATA
+from bayes_rheo.compare import contrasts, predict_new_type, verdict
+from bayes_rheo.datasets import load_datasets
+from bayes_rheo.fit import fit
+from bayes_rheo.spec import load_spec
+
+SETTINGS = dict(draws=500, tune=600, chains=4, seed=3, progressbar=False)
+
+
+def _verdict(dt):
+    return {k: v["verdict"] for k, v in verdict(contrasts(dt)).items()}
+
+
+@pytest.mark.slow
+def test_bundled_data_reproduce_the_papers_conclusions():
+    dt = fit(load_datasets([BUNDLED_DATA]), load_spec(), posterior_predictive=False, **SETTINGS)
+    # Fazelpour, Tang & Daniels: mu_s set by shape, A by shape and material, b by neither
+    assert _verdict(dt) == {"mu_s": "shape", "A": "shape+material", "b": "neither"}
+
+
+@pytest.mark.slow
+def test_a_known_structure_unlike_the_papers_is_named(tmp_path):
+    # mu_s set by material only, A by shape only (log-linear in the composition), b shared
+    spec = simulate.load_spec()
+    A_shape = {"circle": 0.30, "ellipse": 0.45, "pentagon": 0.15}
+    mu_s_material = {"acrylic": 0.24, "ps3": 0.32, "psm4": 0.18}
+    for p in spec["particle"].values():
+        p["mu_s"] = mu_s_material[p["material"]]
+        p["A"] = float(np.exp(sum(w * np.log(A_shape[s]) for s, w in p["shape"].items())))
+        p["b"] = 1.1
+    folders = []
+    for name, sim in simulate.simulate_all(spec).items():
+        simulate.write_dataset(tmp_path / name, sim)
+        folders.append(tmp_path / name)
+    dt = fit(load_datasets(folders), load_spec(), posterior_predictive=False, **SETTINGS)
+    assert _verdict(dt) == {"mu_s": "material", "A": "shape", "b": "neither"}
+
+
+@pytest.mark.slow
+def test_left_out_particle_type_lies_in_the_predictive_interval():
+    # leave the acrylic circles out: shape "circle" stays known through Vi3 and Vi4
+    folders = [p for p in sorted(BUNDLED_DATA.iterdir()) if (p / "meta.toml").exists()]
+    kept = [p for p in folders if not p.name.startswith("acrylic-circle")]
+    dt = fit(load_datasets(kept), load_spec(), posterior_predictive=False, **SETTINGS)
+    pred = predict_new_type(dt, {"circle": 1.0}, "acrylic")
+    truth = load_datasets([BUNDLED_DATA / "acrylic-circle-10kPa"])[0].truth
+    for name in ("mu_s", "A", "b"):
+        lo, hi = np.quantile(pred[name].values, [0.03, 0.97])
+        assert lo < truth[name] < hi, (name, lo, truth[name], hi)
