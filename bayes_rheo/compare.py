@@ -450,14 +450,15 @@ def format_report(rep: dict) -> str:
             lines.append(f"  {r['material']} {r['shape']}: " + ", ".join(cells))
     if rep["loo"]:
         for level, rows in rep["loo"].items():
+            w = max(16, *(len(r["model"]) for r in rows))
             lines += ["", f"PSIS-LOO over {level} (best first):"]
             lines.append(
-                f"  {'model':<16} {'elpd':>10} {'se':>7} {'diff':>8} {'dse':>7} {'weight':>7} "
+                f"  {'model':<{w}} {'elpd':>10} {'se':>7} {'diff':>8} {'dse':>7} {'weight':>7} "
                 f"{'k>0.7':>6}"
             )
             for r in rows:
                 lines.append(
-                    f"  {r['model']:<16} {r['elpd']:>10.1f} {r['se']:>7.1f} "
+                    f"  {r['model']:<{w}} {r['elpd']:>10.1f} {r['se']:>7.1f} "
                     f"{r.get('elpd_diff', 0.0):>8.1f} {r.get('dse', 0.0):>7.1f} "
                     f"{r.get('weight', 1.0):>7.2f} {r['n_bad_k']:>3}/{r['n']}"
                 )
