@@ -105,9 +105,24 @@ def _print_summary(dt, fmt: str) -> None:
         print(line, file=sys.stderr if fmt != "table" else sys.stdout)
 
 
+def _fit_with(args: argparse.Namespace, datasets, spec, **options):
+    """Run :func:`bayes_rheo.fit.fit` with the sampler flags of ``fit`` / ``compare``."""
+    from bayes_rheo.fit import fit
+
+    return fit(
+        datasets,
+        spec,
+        draws=args.draws,
+        tune=args.tune,
+        chains=args.chains,
+        seed=args.seed,
+        **options,
+    )
+
+
 def _fit(args: argparse.Namespace) -> int:
     from bayes_rheo.datasets import load_datasets
-    from bayes_rheo.fit import fit, save
+    from bayes_rheo.fit import save
     from bayes_rheo.spec import DEFAULT_MODEL, load_spec
 
     spec = load_spec(args.model or DEFAULT_MODEL)
@@ -116,15 +131,7 @@ def _fit(args: argparse.Namespace) -> int:
         f"fitting {spec.name} to {len(datasets)} dataset(s): "
         + ", ".join(ds.name for ds in datasets)
     )
-    dt = fit(
-        datasets,
-        spec,
-        draws=args.draws,
-        tune=args.tune,
-        chains=args.chains,
-        seed=args.seed,
-        progressbar=not args.no_progress,
-    )
+    dt = _fit_with(args, datasets, spec, progressbar=not args.no_progress)
     out = save(dt, args.out)
     print(f"wrote {out}")
     _print_summary(dt, "table")
@@ -141,7 +148,7 @@ def _compare(args: argparse.Namespace) -> int:
 
     from bayes_rheo.compare import format_report, report
     from bayes_rheo.derived import datasets_from_result
-    from bayes_rheo.fit import fit, load, save
+    from bayes_rheo.fit import load, save
     from bayes_rheo.spec import MODELS, load_spec
 
     dt = load(args.result)
@@ -174,15 +181,8 @@ def _compare(args: argparse.Namespace) -> int:
                     print(f"reusing {target}", file=sys.stderr)
                     continue
                 print(f"fitting {name} ...", file=sys.stderr)
-                others[name] = fit(
-                    datasets,
-                    spec,
-                    draws=args.draws,
-                    tune=args.tune,
-                    chains=args.chains,
-                    seed=args.seed,
-                    progressbar=False,
-                    posterior_predictive=False,
+                others[name] = _fit_with(
+                    args, datasets, spec, progressbar=False, posterior_predictive=False
                 )
                 save(others[name], target)
                 print(f"wrote {target}", file=sys.stderr)

@@ -96,12 +96,12 @@ def _log_combo(post, name, weights: dict[str, float]) -> xr.DataArray:
     return sum(w * np.log(post[name].sel(particle=p)) for p, w in weights.items())
 
 
-def _hdi(x: np.ndarray, prob: float = HDI_PROB) -> tuple[float, float]:
-    x = np.sort(np.ravel(x))
-    n = int(np.floor(prob * x.size))
-    widths = x[n:] - x[: x.size - n]
-    i = int(np.argmin(widths))
-    return float(x[i]), float(x[i + n])
+def _hdi(x, prob: float = HDI_PROB) -> tuple[float, float]:
+    """Highest-density interval of draws of any shape (ArviZ's, on the flattened draws)."""
+    import arviz as az
+
+    lo, hi = az.hdi(np.ravel(x), prob=prob)
+    return float(lo), float(hi)
 
 
 def contrasts(dt: xr.DataTree) -> list[dict]:
