@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -11,12 +12,15 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+import nutpie
 import pymc as pm
 import xarray as xr
+from pymc.backends.arviz import patch_nutpie_idata
+from scipy.optimize import minimize
 
 from bayes_rheo import __version__
 from bayes_rheo.datasets import Dataset
-from bayes_rheo.model import build_model, initial_values
+from bayes_rheo.model import build_model, initial_values, jitter_variables
 from bayes_rheo.spec import ModelSpec
 
 
@@ -32,6 +36,70 @@ def data_hash(datasets: Sequence[Dataset]) -> str:
 
 #: Deterministics left out of the stored posterior (recomputed on demand).
 UNSTORED = ("v_model",)
+
+
+def optimise_start(compiled, maxiter: int = 500) -> tuple[np.ndarray, dict]:
+    """Maximise the log posterior (L-BFGS, unconstrained space) from the data-based start.
+
+    The data-based start (:func:`bayes_rheo.model.initial_values`) leaves ``A``,
+    ``b`` and the per-dataset nuisance parameters at their prior medians, where the
+    log-likelihood of eight datasets is ~-1.5e5: warm-up from there drifts through
+    regions (large ``b``, creeping flow set by the walls alone) it takes hundreds of
+    saturated trees to leave. The optimum is found in seconds with the compiled
+    log-density and gradient. The group scales do not collapse at the optimum: the
+    effects they scale are either pinned by the data (centred) or standardised
+    (non-centred).
+
+    Parameters
+    ----------
+    compiled : nutpie compiled model
+        From ``nutpie.compile_pymc_model`` (no jitter).
+    maxiter : int
+        L-BFGS iterations (the log density stops changing by 1 well before 500).
+
+    Returns
+    -------
+    x : ndarray
+        The optimum, or the start if the optimiser made it worse.
+    info : dict
+        ``logp`` (at ``x``), ``message``, ``time_s``.
+    """
+    t = time.perf_counter()
+    x0 = np.asarray(compiled.initial_point_func(0), dtype=float)
+
+    def objective(x):
+        logp, grad = compiled.logp_func(x)
+        if not np.isfinite(logp):  # a failed forward solve: far worse than anywhere else
+            return 1e30, np.zeros_like(x)
+        return -float(logp), -np.asarray(grad, dtype=float)
+
+    res = minimize(objective, x0, jac=True, method="L-BFGS-B", options={"maxiter": maxiter})
+    x, value = (res.x, res.fun) if res.fun < objective(x0)[0] else (x0, objective(x0)[0])
+    elapsed = time.perf_counter() - t
+    return x, {"logp": -float(value), "message": str(res.message), "time_s": elapsed}
+
+
+#: Half-width of the uniform jitter of each chain's start about the optimum, on the
+#: sampler's (standardised or log) scale: chains start apart, so R-hat can see a
+#: chain that has not left its start.
+JITTER = 0.5
+
+
+def _jitter_mask(model: pm.Model, compiled) -> np.ndarray:
+    names, slices, _ = compiled.shape_info
+    jittered = {model.rvs_to_values[rv].name for rv in jitter_variables(model)}
+    mask = np.zeros(compiled.n_dim, dtype=bool)
+    for name, where in zip(names, slices, strict=True):
+        mask[where] = name in jittered
+    return mask
+
+
+def _jittered(x: np.ndarray, mask: np.ndarray):
+    def start(seed):
+        rng = np.random.default_rng(seed)
+        return x + mask * rng.uniform(-JITTER, JITTER, size=x.shape)
+
+    return start
 
 
 def fit(
@@ -55,12 +123,12 @@ def fit(
     spec : ModelSpec
         The model spec.
     draws, tune, chains : int
-        NUTS settings (nutpie when installed).
+        NUTS settings (nutpie).
     seed : int
         Random seed; runs with the same seed, data, spec and compiled-code cache state
         give identical draws.
     progressbar : bool
-        Show PyMC's progress bar.
+        Show nutpie's progress bar.
     posterior_predictive : bool
         Also draw the posterior predictive of every observed variable.
     nuts : dict, optional
@@ -78,27 +146,47 @@ def fit(
     # v_model is a second forward solve per dataset in the compiled trace function;
     # it is not stored (bayes_rheo.derived recomputes every field from the draws).
     keep = [v.name for v in model.free_RVs + model.deterministics if v.name not in UNSTORED]
+    compiled = nutpie.compile_pymc_model(
+        model, initial_points=initial_values(datasets, spec), jitter_rvs=set(), var_names=keep
+    )
+    compiled_at = time.perf_counter()
+    x_map, found = optimise_start(compiled)
+    compiled = dataclasses.replace(
+        compiled, initial_point_func=_jittered(x_map, _jitter_mask(model, compiled))
+    )
+    sampler = {
+        "target_accept": spec.sampler.target_accept,
+        "adaptation": spec.sampler.adaptation,
+        **(nuts or {}),
+    }
+    sampling_from = time.perf_counter()
+    dt = nutpie.sample(
+        compiled,
+        draws=draws,
+        tune=tune,
+        chains=chains,
+        cores=min(chains, os.cpu_count() or 1),
+        seed=seed,
+        save_warmup=False,
+        progress_bar=progressbar,
+        **sampler,
+    )
+    patch_nutpie_idata(dt, model, sampling_time=time.perf_counter() - sampling_from)
+    wall = time.perf_counter() - start
     with model:
-        dt = pm.sample(
-            var_names=keep,
-            draws=draws,
-            tune=tune,
-            chains=chains,
-            random_seed=seed,
-            progressbar=progressbar,
-            initvals=initial_values(datasets, spec),
-            nuts={
-                "target_accept": spec.sampler.target_accept,
-                "adaptation": spec.sampler.adaptation,
-                **(nuts or {}),
-            },
-        )
-        wall = time.perf_counter() - start
         pm.compute_log_likelihood(dt, progressbar=False)
         if posterior_predictive:
             pm.sample_posterior_predictive(
                 dt, extend_inferencedata=True, random_seed=seed, progressbar=False
             )
+    dt["sample_stats"].attrs.update(
+        {
+            "compile_time_s": compiled_at - start,
+            "start_logp": found["logp"],
+            "start_optimiser": found["message"],
+            "start_time_s": found["time_s"],
+        }
+    )
     dt.attrs.update(
         {
             "bayes_rheo_version": __version__,

@@ -70,9 +70,11 @@ def wall_fluidity_from_data(ds: Dataset, wall: str) -> float:
 def initial_values(datasets: Sequence[Dataset], spec: ModelSpec) -> dict[str, np.ndarray]:
     """Return a starting point for the sampler taken from the measurements (not a prior).
 
-    ``mu_s`` from the slow runs where there are any, the wall stress ratio from the
-    torque and pressure, everything else at the prior median. Starting next to the
-    typical set shortens warm-up, which otherwise dominates the cost of a fit.
+    ``mu_s`` of each particle type from its slow runs where there are any (with a
+    hierarchy: the intercept, and the centred effects by least squares), the wall
+    stress ratio from the torque and pressure, the packing fraction at the wall and
+    far from it from the profile; everything else at the prior median. It is where
+    :func:`bayes_rheo.fit.optimise_start` starts looking for the posterior mode.
 
     Parameters
     ----------
@@ -84,8 +86,9 @@ def initial_values(datasets: Sequence[Dataset], spec: ModelSpec) -> dict[str, np
     Returns
     -------
     dict
-        Values of the standardised coordinates ``mu_s_z`` (or ``mu_s_alpha_z`` with a
-        hierarchy on ``mu_s``) and ``wall_ratio_z``.
+        Values of free variables by name (standardised coordinates such as
+        ``mu_s_z`` or ``mu_s_alpha_z``, ``wall_ratio_z``; and
+        ``phi_i``, ``phi_far``, centred effects on their own scales).
     """
     pri = spec.priors
     particles = sorted({ds.particle for ds in datasets})
@@ -101,13 +104,61 @@ def initial_values(datasets: Sequence[Dataset], spec: ModelSpec) -> dict[str, np
         ratio.append(np.clip(tau_i / (mu_s[ds.particle] * ds.P), 0.8, 1.6))
     mu_s_z = np.log(np.array([mu_s[p] for p in particles]) / pri.mu_s.median) / pri.mu_s.sigma
     start = {
-        "wall_ratio_z": np.log(np.array(ratio) / pri.wall_ratio.median) / pri.wall_ratio.sigma
+        "wall_ratio_z": np.log(np.array(ratio) / pri.wall_ratio.median) / pri.wall_ratio.sigma,
     }
+    if all(ds.has("phi") for ds in datasets):
+        lo, hi = pri.phi_i.low, pri.phi_i.high
+        inner = [_phi_at_wall(ds, "inner") for ds in datasets]
+        start["phi_i"] = np.clip(inner, lo + 0.05 * (hi - lo), hi - 0.05 * (hi - lo))
+        start["phi_far"] = np.array([_phi_at_wall(ds, "outer") for ds in datasets])
     if spec.hierarchy.mu_s == "none":
         start["mu_s_z"] = mu_s_z
-    else:  # the population median from the mean over particle types
-        start["mu_s_alpha_z"] = np.array(np.mean(mu_s_z))
+        return start
+    alpha = np.mean(mu_s_z) * pri.mu_s.sigma
+    structure = spec.hierarchy.mu_s
+    if "mu_s" in spec.hierarchy.centred and structure != "pooled":
+        # alpha and zero-sum effects reproducing the per-type values by least squares
+        # (the composition weights sum to 1, so centring the shape effects moves their
+        # mean into alpha without changing any type's value)
+        design = _group_design(datasets, particles)
+        columns, blocks = [np.ones((len(particles), 1))], [("alpha", 1)]
+        if "shape" in structure:
+            columns.append(design.weights)
+            blocks.append(("mu_s_shape_effect", len(design.shapes)))
+        if "material" in structure:
+            columns.append(np.eye(len(design.materials))[design.material])
+            blocks.append(("mu_s_material_effect", len(design.materials)))
+        coef = np.linalg.lstsq(np.hstack(columns), pri.mu_s.sigma * mu_s_z, rcond=None)[0]
+        alpha = coef[0]
+        coef = coef[1:]
+        for label, n in blocks[1:]:
+            effect, coef = coef[:n], coef[n:]
+            alpha += effect.mean()
+            if n > 1:
+                start[label] = effect - effect.mean()
+    start["mu_s_alpha_z"] = np.array(alpha / pri.mu_s.sigma)
     return start
+
+
+def _phi_at_wall(ds: Dataset, wall: str) -> float:
+    """Mean measured packing fraction of the three rings nearest a wall."""
+    phi = ds.profiles["phi"].to_numpy(dtype=float)
+    phi = phi[np.isfinite(phi)]
+    return float(np.mean(phi[:3] if wall == "inner" else phi[-3:]))
+
+
+def jitter_variables(model: pm.Model) -> set:
+    """Free variables whose start is jittered by U(-1, 1) on the sampler's scale.
+
+    Standardised coordinates (``*_z``) and the log-scale of positive variables: a
+    shift of 1 there is a prior standard deviation or a factor e. Not the packing
+    fractions (a shift of 1 leaves [0, 1]) or the centred group effects (a factor e
+    on ``mu_s``), which start where :func:`initial_values` puts them.
+    """
+    fixed = ("phi_i", "phi_far")
+    return {
+        rv for rv in model.free_RVs if rv.name not in fixed and not rv.name.endswith("_effect")
+    }
 
 
 @dataclass(frozen=True)
@@ -142,9 +193,15 @@ def _group_design(datasets: Sequence[Dataset], particles: list[str]) -> GroupDes
 def _particle_parameter(name: str, spec: ModelSpec, design: GroupDesign):
     """Return a rheology parameter per particle type, with the spec's hierarchy (log scale).
 
-    ``log theta[k] = alpha + w[k] . e_shape + e_material[m[k]]`` with effects
-    ``e = sigma z`` (non-centred) or ``e ~ N(0, sigma)`` (centred, for the parameters
-    listed in ``hierarchy.centred``); ``alpha`` has the spec's prior of the parameter.
+    ``log theta[k] = alpha + w[k] . e_shape + e_material[m[k]]``, the effects of each
+    group summing to zero over its levels (``pm.ZeroSumNormal``), so ``alpha`` is the
+    mean over levels and has the spec's prior of the parameter. Effects free to shift
+    against ``alpha`` would add two directions per parameter that only the priors
+    bound: at the optimum of the eight bundled datasets they made the posterior
+    correlation matrix's smallest eigenvalue 3e-5. Effects are ``sigma z``
+    (non-centred) or drawn with scale ``sigma`` (centred, for the parameters in
+    ``hierarchy.centred``). A group with one level in the data has no contrast to
+    learn: its effect is zero.
     """
     prior = getattr(spec.priors, name)
     structure = getattr(spec.hierarchy, name)
@@ -156,15 +213,17 @@ def _particle_parameter(name: str, spec: ModelSpec, design: GroupDesign):
     scale = getattr(spec.priors.group_scale, name) if spec.priors.group_scale else None
     centred = name in spec.hierarchy.centred
     effects = {}
-    for group in ("shape", "material"):
+    for group, levels in (("shape", design.shapes), ("material", design.materials)):
         if group not in structure:
             continue
         sigma = pm.HalfNormal(f"sigma_{group}_{name}", scale)
         label = f"{name}_{group}_effect"
-        if centred:
-            effects[group] = pm.Normal(label, 0.0, sigma, dims=group)
+        if len(levels) == 1:
+            effects[group] = pm.Deterministic(label, pt.zeros(1), dims=group)
+        elif centred:
+            effects[group] = pm.ZeroSumNormal(label, sigma=sigma, dims=group)
         else:
-            z = pm.Normal(f"{name}_{group}_z", 0.0, 1.0, dims=group)
+            z = pm.ZeroSumNormal(f"{name}_{group}_z", sigma=1.0, dims=group)
             effects[group] = pm.Deterministic(label, sigma * z, dims=group)
     if "shape" in effects:
         log_theta = log_theta + pt.dot(design.weights, effects["shape"])

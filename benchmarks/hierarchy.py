@@ -1,6 +1,6 @@
 """The eight-dataset hierarchical fit and the whole comparison, timed.
 
-Run: python3 -m uv run python benchmarks/hierarchy.py [--draws N] [--tune N] [--specs]
+Run: python3 -m uv run python benchmarks/hierarchy.py [--draws N] [--tune N] [--specs] [--out DIR]
 
 1. The default spec on all bundled datasets, 4 chains (default 1000 draws after 1000
    tuning): wall time including compilation, R-hat, bulk ESS of every particle
@@ -11,13 +11,14 @@ Run: python3 -m uv run python benchmarks/hierarchy.py [--draws N] [--tune N] [--
 
 import argparse
 import time
+from pathlib import Path
 
 import arviz as az
 
 from bayes_rheo.cli import BUNDLED_DATA, COMPARISON_SPECS
 from bayes_rheo.compare import format_report, report
 from bayes_rheo.datasets import load_datasets
-from bayes_rheo.fit import fit
+from bayes_rheo.fit import fit, save
 from bayes_rheo.spec import MODELS, load_spec
 
 
@@ -35,6 +36,13 @@ def timed_fit(datasets, spec, args):
     )
     wall = time.perf_counter() - t
     ss = dt["sample_stats"]
+    if args.out:
+        save(dt, args.out / f"{spec.name}.nc")
+    print(
+        f"{spec.name}: compilation {ss.attrs['compile_time_s']:.0f} s, start (optimiser) "
+        f"{ss.attrs['start_time_s']:.0f} s, log density there {ss.attrs['start_logp']:.1f}",
+        flush=True,
+    )
     names = [n for n in ("mu_s", "A", "b") if n in dt["posterior"]]
     s = az.summary(dt, var_names=names)
     print(
@@ -53,6 +61,7 @@ def main():
     parser.add_argument("--draws", type=int, default=1000)
     parser.add_argument("--tune", type=int, default=1000)
     parser.add_argument("--specs", action="store_true")
+    parser.add_argument("--out", type=Path, help="folder to save every fit in (NAME.nc)")
     args = parser.parse_args()
     datasets = load_datasets([BUNDLED_DATA])
     dt, total = timed_fit(datasets, load_spec(), args)

@@ -23,7 +23,7 @@ from bayes_rheo.compare import (
     verdict,
 )
 from bayes_rheo.datasets import load_datasets
-from bayes_rheo.model import build_model
+from bayes_rheo.model import _group_design, build_model, initial_values
 from bayes_rheo.spec import MODELS, SpecError, load_spec, parse_spec
 
 PARTICLES = ["acrylic-circle", "acrylic-ellipse", "acrylic-pentagon", "vi3", "vi4"]
@@ -172,6 +172,32 @@ def test_hierarchy_combines_shape_composition_and_material(hierarchical_prior):
             + p[f"{name}_material_effect"].sel(material="ps3")
         )
         np.testing.assert_allclose(np.log(p[name].sel(particle="vi3")), log_vi3, rtol=1e-10)
+        # effects sum to zero over their levels: the intercept is the mean over levels
+        for group in ("shape", "material"):
+            total = p[f"{name}_{group}_effect"].sum(group)
+            np.testing.assert_allclose(total, 0.0, atol=1e-12)
+
+
+def test_start_reproduces_slow_run_mu_s_with_zero_sum_effects():
+    datasets = load_datasets([BUNDLED_DATA])
+    spec = load_spec()
+    start = initial_values(datasets, spec)
+    design = _group_design(datasets, sorted({ds.particle for ds in datasets}))
+    for group in ("shape", "material"):
+        assert abs(start[f"mu_s_{group}_effect"].sum()) < 1e-12
+    log_mu_s = (
+        np.log(spec.priors.mu_s.median)
+        + spec.priors.mu_s.sigma * start["mu_s_alpha_z"]
+        + design.weights @ start["mu_s_shape_effect"]
+        + start["mu_s_material_effect"][design.material]
+    )
+    slow = {}
+    for ds in datasets:
+        slow.setdefault(ds.particle, []).append(ds.slow_mu_s)
+    expect = [np.mean(slow[p]) for p in sorted(slow)]
+    # five types, 1 + 3 + 3 coefficients: every type's value is reproduced
+    np.testing.assert_allclose(np.exp(log_mu_s), expect, rtol=1e-10)
+    assert set(start["phi_far"]) and np.all((start["phi_i"] > 0.3) & (start["phi_i"] < 0.95))
 
 
 def test_prediction_for_a_new_type_uses_known_effects_and_draws_unknown_ones(
