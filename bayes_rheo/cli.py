@@ -186,7 +186,8 @@ def _compare(args: argparse.Namespace) -> int:
                 )
                 save(others[name], target)
                 print(f"wrote {target}", file=sys.stderr)
-    rep = report(dt, others or None)
+    with tempfile.TemporaryDirectory() as tmp:
+        rep = report(dt, others or None, datasets=datasets_from_result(dt, tmp))
     if args.format == "json":
         print(json.dumps(rep, indent=2))
     else:

@@ -364,6 +364,103 @@ def predict_new_type(dt: xr.DataTree, shape: dict[str, float], material: str, se
     return xr.Dataset(out)
 
 
+def predict_new_type_speed(
+    dt: xr.DataTree,
+    shape: dict[str, float],
+    material: str,
+    reference,
+    *,
+    n_draws: int = 200,
+    seed: int = 0,
+) -> xr.Dataset:
+    """Posterior predictive of v(r) in the cell for a particle type not in the data.
+
+    The new type's ``mu_s``, ``A``, ``b`` come from :func:`predict_new_type`; the cell,
+    grain size, density and everything the experiment sets (pressure, wall stress
+    relative to yield, basal friction, packing layer, wall fluidities) from the same
+    posterior draw of ``reference``, a fitted dataset standing in for the run (best of
+    the same material, whose grains have the new type's size and density).
+
+    Parameters
+    ----------
+    dt : DataTree
+        A hierarchical fit.
+    shape, material
+        As in :func:`predict_new_type`.
+    reference : Dataset
+        A dataset of the fit.
+    n_draws : int
+        Number of posterior draws used.
+    seed : int
+        Seed for the draws and the fresh effects.
+
+    Returns
+    -------
+    xarray.Dataset
+        ``v`` [m/s] on dims (sample, ring_r) at the reference dataset's rings.
+    """
+    from bayes_rheo import physics as ph
+    from bayes_rheo.spec import spec_of_result
+
+    spec = spec_of_result(dt.attrs)
+    rheology = predict_new_type(dt, shape, material, seed=seed)
+    stacked = {k: rheology[k].stack(sample=("chain", "draw")).values for k in rheology.data_vars}
+    post = dt["posterior"].to_dataset().sel(dataset=reference.name)
+    nuisance = {
+        k: post[k].stack(sample=("chain", "draw")).values
+        for k in ("P", "wall_ratio", "tau0", "r0", "g_i", "g_o")
+    }
+    total = stacked["mu_s"].size
+    picks = np.random.default_rng(seed).choice(total, size=min(n_draws, total), replace=False)
+    grid = ph.Grid.default(reference.R_i, reference.R_o, reference.d, spec.solver.cells_per_grain)
+    rows = []
+    for j in picks:
+        mu_s = stacked["mu_s"][j]
+        sol = ph.solve_flow(
+            R_i=reference.R_i,
+            R_o=reference.R_o,
+            d=reference.d,
+            rho=reference.rho,
+            grid=grid,
+            P=nuisance["P"][j],
+            S0=nuisance["wall_ratio"][j] * mu_s * nuisance["P"][j],
+            tau0=nuisance["tau0"][j],
+            r0=nuisance["r0"][j],
+            mu_s=mu_s,
+            A=stacked["A"][j] if "A" in stacked else 1e-6,
+            b=stacked["b"][j],
+            g_i=nuisance["g_i"][j],
+            g_o=nuisance["g_o"][j],
+        )
+        rows.append(sol.speed_at(reference.r))
+    return xr.Dataset(
+        {"v": (("sample", "ring_r"), np.array(rows))},
+        coords={"sample": picks, "ring_r": reference.r},
+        attrs={"reference": reference.name},
+    )
+
+
+def _speed_summary(dt: xr.DataTree, shape: str, material: str, datasets) -> dict | None:
+    """Median and 94% interval of the predicted v(r) at a few radii (grain diameters)."""
+    if not datasets:
+        return None
+    same = [ds for ds in datasets if ds.material == material]
+    reference = (same or list(datasets))[0]
+    v = predict_new_type_speed(dt, {shape: 1.0}, material, reference, n_draws=100)["v"]
+    out = {"reference": reference.name, "r_minus_R_i_over_d": []}
+    out |= {"median": [], "low": [], "high": []}
+    gap = (reference.r - reference.R_i) / reference.d
+    for target in (2.0, 5.0, 10.0, 20.0):
+        i = int(np.argmin(np.abs(gap - target)))
+        x = v.isel(ring_r=i).values
+        lo, hi = np.quantile(x, [0.03, 0.97])
+        out["r_minus_R_i_over_d"].append(round(float(gap[i]), 1))
+        out["median"].append(float(np.median(x)))
+        out["low"].append(float(lo))
+        out["high"].append(float(hi))
+    return out
+
+
 def unseen_types(dt: xr.DataTree) -> list[tuple[str, str]]:
     """(shape, material) pairs of pure-shape particle types not in the data."""
     info = particle_info(dt)
@@ -373,7 +470,7 @@ def unseen_types(dt: xr.DataTree) -> list[tuple[str, str]]:
     return [(s, m) for m in materials for s in shapes if (s, m) not in seen]
 
 
-def report(dt: xr.DataTree, others: dict[str, xr.DataTree] | None = None) -> dict:
+def report(dt: xr.DataTree, others: dict[str, xr.DataTree] | None = None, datasets=None) -> dict:
     """Everything ``bayes-rheo compare`` prints, as a JSON-ready dict.
 
     Parameters
@@ -382,6 +479,9 @@ def report(dt: xr.DataTree, others: dict[str, xr.DataTree] | None = None) -> dic
         The hierarchical fit the verdict is read from.
     others : dict, optional
         Fits of other specs to the same data, by name, for the LOO comparison.
+    datasets : sequence of Dataset, optional
+        The fitted datasets; with them, each unseen type also gets its predicted
+        v(r) (:func:`predict_new_type_speed`).
     """
     rows = contrasts(dt)
     v = verdict(rows)
@@ -393,6 +493,7 @@ def report(dt: xr.DataTree, others: dict[str, xr.DataTree] | None = None) -> dic
             x = draws[name].values
             lo, hi = _hdi(x)
             row[name] = {"mean": float(x.mean()), "hdi_low": lo, "hdi_high": hi}
+        row["speed"] = _speed_summary(dt, shape, material, datasets)
         predictions.append(row)
     out = {
         "verdict": {k: r["verdict"] for k, r in v.items()},
@@ -448,6 +549,17 @@ def format_report(rep: dict) -> str:
                 if k in r
             ]
             lines.append(f"  {r['material']} {r['shape']}: " + ", ".join(cells))
+            sp = r.get("speed")
+            if sp:
+                cells = [
+                    f"{g:g}d {m:.2g} [{lo:.2g}, {hi:.2g}]"
+                    for g, m, lo, hi in zip(
+                        sp["r_minus_R_i_over_d"], sp["median"], sp["low"], sp["high"], strict=True
+                    )
+                ]
+                lines.append(
+                    f"    v(r) [m/s] at r - R_i = (cell of {sp['reference']}): " + ", ".join(cells)
+                )
     if rep["loo"]:
         for level, rows in rep["loo"].items():
             w = max(16, *(len(r["model"]) for r in rows))

@@ -237,7 +237,7 @@ def _ring_mask(ds: Dataset) -> np.ndarray:
 
 
 def build_model(datasets: Sequence[Dataset], spec: ModelSpec) -> pm.Model:
-    """Build the PyMC model of one or more particle types (no pooling between types).
+    """Build the PyMC model of one or more particle types (pooled as the spec's hierarchy says).
 
     Parameters
     ----------

@@ -71,7 +71,7 @@ def main():
             others[name], wall = timed_fit(datasets, load_spec(MODELS / f"{name}.toml"), args)
             total += wall
     t = time.perf_counter()
-    text = format_report(report(dt, others or None))
+    text = format_report(report(dt, others or None, datasets=datasets))
     total += time.perf_counter() - t
     print(text)
     print(f"whole comparison: {total:.0f} s wall")

@@ -18,11 +18,13 @@ from bayes_rheo.compare import (
     dataset_log_likelihood,
     particle_info,
     predict_new_type,
+    predict_new_type_speed,
     report,
     unseen_types,
     verdict,
 )
 from bayes_rheo.datasets import load_datasets
+from bayes_rheo.derived import posterior_fields
 from bayes_rheo.model import _group_design, build_model, initial_values
 from bayes_rheo.spec import MODELS, SpecError, load_spec, parse_spec
 
@@ -234,3 +236,17 @@ def test_stacking_weights_pick_the_better_model_and_survive_large_elpd():
     a = np.r_[np.zeros(4), -20 * np.ones(4)]
     w = _stacking_weights(np.array([a, a[::-1]]))
     assert np.allclose(w, 0.5, atol=0.05)
+
+
+def test_speed_prediction_for_a_known_type_is_its_own_forward_solve(hierarchical_prior):
+    # a "new" type that is in fact the acrylic circles must give their own v(r) back
+    model, prior = hierarchical_prior
+    spec = load_spec()
+    dt = xr.DataTree.from_dict({"posterior": prior["prior"].to_dataset()})
+    dt.attrs["model_spec"] = spec.model_dump_json()
+    circle = load_datasets([BUNDLED_DATA / "acrylic-circle-10kPa"])[0]
+    pred = predict_new_type_speed(dt, {"circle": 1.0}, "acrylic", circle, n_draws=5)
+    own = posterior_fields(dt, [circle], n_draws=5)[circle.name]
+    np.testing.assert_array_equal(pred["sample"], own["sample"])
+    np.testing.assert_allclose(pred["v"], own["v_rings"], rtol=1e-10)
+    assert np.all(pred["v"] > 0)
