@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import json
 import os
@@ -66,17 +67,44 @@ def optimise_start(compiled, maxiter: int = 500) -> tuple[np.ndarray, dict]:
     """
     t = time.perf_counter()
     x0 = np.asarray(compiled.initial_point_func(0), dtype=float)
+    logp_and_grad = _native_logp(compiled)
 
     def objective(x):
-        logp, grad = compiled.logp_func(x)
+        logp, grad = logp_and_grad(x)
         if not np.isfinite(logp):  # a failed forward solve: far worse than anywhere else
             return 1e30, np.zeros_like(x)
-        return -float(logp), -np.asarray(grad, dtype=float)
+        return -logp, -grad
 
     res = minimize(objective, x0, jac=True, method="L-BFGS-B", options={"maxiter": maxiter})
     x, value = (res.x, res.fun) if res.fun < objective(x0)[0] else (x0, objective(x0)[0])
     elapsed = time.perf_counter() - t
     return x, {"logp": -float(value), "message": str(res.message), "time_s": elapsed}
+
+
+def _native_logp(compiled):
+    """Log density and gradient through nutpie's compiled C function.
+
+    ``compiled.logp_func`` would work too, but from Python it is a second numba
+    compilation of the whole log density (44 s for one dataset, minutes for eight);
+    the C function nutpie samples with is already compiled.
+    """
+    double_p = ctypes.POINTER(ctypes.c_double)
+    c_logp = compiled.compiled_logp_func.ctypes
+    user_data = compiled.user_data.ctypes.data
+
+    def logp_and_grad(x):
+        x = np.ascontiguousarray(x, dtype=float)
+        grad = np.empty_like(x)
+        logp = np.empty(())
+        code = c_logp(
+            x.size, x.ctypes.data_as(double_p), grad.ctypes.data_as(double_p),
+            logp.ctypes.data_as(double_p), user_data,
+        )  # fmt: skip
+        if code not in (0, 3, 4):  # 3, 4: non-finite gradient or density
+            raise RuntimeError(f"log density failed (nutpie error code {code})")
+        return float(logp), grad
+
+    return logp_and_grad
 
 
 #: Half-width of the uniform jitter of each chain's start about the optimum, on the
