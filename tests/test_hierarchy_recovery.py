@@ -8,7 +8,7 @@ import pytest
 
 from bayes_rheo import simulate
 from bayes_rheo.cli import BUNDLED_DATA
-from bayes_rheo.compare import contrasts, predict_new_type, verdict
+from bayes_rheo.compare import contrasts, format_verdict, predict_new_type, verdict
 from bayes_rheo.datasets import load_datasets
 from bayes_rheo.fit import fit
 from bayes_rheo.spec import load_spec
@@ -17,7 +17,9 @@ SETTINGS = dict(draws=500, tune=600, chains=4, seed=3, progressbar=False)
 
 
 def _verdict(dt):
-    return {k: v["verdict"] for k, v in verdict(contrasts(dt)).items()}
+    v = verdict(contrasts(dt))
+    print(format_verdict(v))  # the evidence, shown with pytest -s
+    return {k: row["verdict"] for k, row in v.items()}
 
 
 @pytest.mark.slow
