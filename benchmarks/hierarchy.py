@@ -52,7 +52,7 @@ def timed_fit(datasets, spec, args):
         f"{float(ss['n_steps'].mean()):.0f}",
         flush=True,
     )
-    print(s[["mean", "sd", "hdi_3%", "hdi_97%", "ess_bulk", "r_hat"]].to_string(), flush=True)
+    print(s.to_string(), flush=True)
     return dt, wall
 
 

@@ -13,7 +13,9 @@ from bayes_rheo.datasets import load_datasets
 from bayes_rheo.fit import fit
 from bayes_rheo.spec import load_spec
 
-SETTINGS = dict(draws=500, tune=600, chains=4, seed=3, progressbar=False)
+# 2 x (400 + 300) converges on the eight bundled datasets (R-hat <= 1.02, bulk ESS >= 400
+# for every mu_s and A; BENCHMARKS.md)
+SETTINGS = dict(draws=300, tune=400, chains=2, seed=3, progressbar=False)
 
 
 def _verdict(dt):
