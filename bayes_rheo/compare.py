@@ -400,6 +400,7 @@ def predict_new_type_speed(
         ``v`` [m/s] on dims (sample, ring_r) at the reference dataset's rings.
     """
     from bayes_rheo import physics as ph
+    from bayes_rheo.derived import solve_draw
     from bayes_rheo.spec import spec_of_result
 
     spec = spec_of_result(dt.attrs)
@@ -416,22 +417,11 @@ def predict_new_type_speed(
     rows = []
     for j in picks:
         mu_s = stacked["mu_s"][j]
-        sol = ph.solve_flow(
-            R_i=reference.R_i,
-            R_o=reference.R_o,
-            d=reference.d,
-            rho=reference.rho,
-            grid=grid,
-            P=nuisance["P"][j],
-            S0=nuisance["wall_ratio"][j] * mu_s * nuisance["P"][j],
-            tau0=nuisance["tau0"][j],
-            r0=nuisance["r0"][j],
-            mu_s=mu_s,
-            A=stacked["A"][j] if "A" in stacked else 1e-6,
-            b=stacked["b"][j],
-            g_i=nuisance["g_i"][j],
-            g_o=nuisance["g_o"][j],
-        )
+        params = {k: nuisance[k][j] for k in ("P", "tau0", "r0", "g_i", "g_o")}
+        params["S0"] = nuisance["wall_ratio"][j] * mu_s * nuisance["P"][j]
+        params |= {"mu_s": mu_s, "b": stacked["b"][j]}
+        params["A"] = stacked["A"][j] if "A" in stacked else 1e-6
+        sol = solve_draw(reference, grid, params, spec)
         rows.append(sol.speed_at(reference.r))
     return xr.Dataset(
         {"v": (("sample", "ring_r"), np.array(rows))},

@@ -38,6 +38,32 @@ def _draw_params(post: xr.Dataset, ds: Dataset, flat: int) -> dict:
     )
 
 
+def solve_draw(ds: Dataset, grid: ph.Grid, params: dict, spec) -> ph.FlowSolution:
+    """Forward solve of one posterior draw in ``ds``'s cell with the spec's boundary modes.
+
+    ``params`` are the nine flow parameters of :func:`bayes_rheo.physics.solve_flow`;
+    a wall with boundary mode ``fixed`` takes its fluidity from the data instead.
+    """
+    from bayes_rheo.model import wall_fluidity_from_data
+
+    p = dict(params)
+    boundary = spec.boundary
+    if boundary.inner == "fixed":
+        p["g_i"] = wall_fluidity_from_data(ds, "inner")
+    if boundary.outer == "fixed":
+        p["g_o"] = wall_fluidity_from_data(ds, "outer")
+    return ph.solve_flow(
+        R_i=ds.R_i,
+        R_o=ds.R_o,
+        d=ds.d,
+        rho=ds.rho,
+        grid=grid,
+        inner="zero_flux" if boundary.inner == "zero_flux" else "dirichlet",
+        outer="zero_flux" if boundary.outer == "zero_flux" else "dirichlet",
+        **p,
+    )
+
+
 def posterior_fields(
     dt: xr.DataTree, datasets: Sequence[Dataset], *, n_draws: int = 200, seed: int = 0
 ) -> dict[str, xr.Dataset]:
@@ -62,14 +88,10 @@ def posterior_fields(
         ``(sample, radius)``, and ``v_rings`` [m/s], the speed at the dataset's rings.
         ``sample`` indexes the stacked ``(chain, draw)`` posterior.
     """
-    from bayes_rheo.model import wall_fluidity_from_data
     from bayes_rheo.spec import spec_of_result
 
     post = dt["posterior"].to_dataset()
     spec = spec_of_result(dt.attrs)
-    boundary = spec.boundary
-    inner = "zero_flux" if boundary.inner == "zero_flux" else "dirichlet"
-    outer = "zero_flux" if boundary.outer == "zero_flux" else "dirichlet"
     total = post.sizes["chain"] * post.sizes["draw"]
     picks = np.random.default_rng(seed).choice(total, size=min(n_draws, total), replace=False)
     out = {}
@@ -79,20 +101,7 @@ def posterior_fields(
         v_rings = []
         for flat in picks:
             p = _draw_params(post, ds, int(flat))
-            if boundary.inner == "fixed":
-                p["g_i"] = wall_fluidity_from_data(ds, "inner")
-            if boundary.outer == "fixed":
-                p["g_o"] = wall_fluidity_from_data(ds, "outer")
-            sol = ph.solve_flow(
-                R_i=ds.R_i,
-                R_o=ds.R_o,
-                d=ds.d,
-                rho=ds.rho,
-                grid=grid,
-                inner=inner,
-                outer=outer,
-                **p,
-            )
+            sol = solve_draw(ds, grid, p, spec)
             rows["v"].append(sol.v)
             v_rings.append(sol.speed_at(ds.r))
             rows["gammadot"].append(sol.gammadot)

@@ -76,7 +76,8 @@ def optimise_start(compiled, maxiter: int = 500) -> tuple[np.ndarray, dict]:
         return -logp, -grad
 
     res = minimize(objective, x0, jac=True, method="L-BFGS-B", options={"maxiter": maxiter})
-    x, value = (res.x, res.fun) if res.fun < objective(x0)[0] else (x0, objective(x0)[0])
+    at_start = objective(x0)[0]
+    x, value = (res.x, res.fun) if res.fun < at_start else (x0, at_start)
     elapsed = time.perf_counter() - t
     return x, {"logp": -float(value), "message": str(res.message), "time_s": elapsed}
 
@@ -85,7 +86,8 @@ def _native_logp(compiled):
     """Log density and gradient through nutpie's compiled C function.
 
     ``compiled.logp_func`` would work too, but from Python it is a second numba
-    compilation of the whole log density (44 s for one dataset, minutes for eight);
+    compilation of the whole log density (44 s for one dataset, 265 s for eight
+    when not in numba's disk cache);
     the C function nutpie samples with is already compiled.
     """
     double_p = ctypes.POINTER(ctypes.c_double)

@@ -148,7 +148,7 @@ def _phi_at_wall(ds: Dataset, wall: str) -> float:
 
 
 def jitter_variables(model: pm.Model) -> set:
-    """Free variables whose start is jittered by U(-1, 1) on the sampler's scale.
+    """Free variables whose start is jittered on the sampler's scale (``fit.JITTER``).
 
     Standardised coordinates (``*_z``) and the log-scale of positive variables: a
     shift of 1 there is a prior standard deviation or a factor e. Not the packing
