@@ -1,0 +1,587 @@
+"""Model-free analyses of a dataset, as in the paper (no posterior, no forward solve).
+
+These are the measurements the cooperative model is checked against, computed from
+the profiles and the boundary stresses alone:
+
+- the stress ratio ``mu(r) = tau(r) / P`` with ``tau`` from Eq. 9 (eq:tor2), its
+  ``S0`` and ``tau0`` fitted to every stress the dataset holds (the torque ``tau_i``,
+  the springs ``tau_o``, photoelastic ``tau(r)``) and ``r0`` to the packing fraction
+  (Eq. 8, eq:pf);
+- the shear rate by Fourier derivative of the ring speeds (``gammadot = |v' - v/r| / 2``);
+- the empirical speed fit of Eq. 10 (eq:fit_speed);
+- the kinematic cooperative length: the fluidity equation (Eq. 6, eq:k3) solved for
+  ``xi^2 = (g - g_loc) / (g'' + g'/r)`` with ``g = gammadot / mu`` and its derivatives
+  from the Eq. 10 fit, and ``mu_s`` located at the divergence of ``xi^2``;
+- ``F(phi) = g d / delta_v`` (Eq. 11, eq:g_micro) at every ring.
+
+Everything here is a point estimate with a propagated standard error where one is
+cheap; the posterior of the Bayesian fit is the calibrated version of the same
+quantities (:mod:`bayes_rheo.derived`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import curve_fit
+
+from bayes_rheo import physics as ph
+from bayes_rheo.datasets import Dataset
+
+#: Rings used by the speed fit and the Fourier derivative: speed at least this many
+#: standard errors (rings near the tracking floor carry no slope).
+MIN_SNR = 3.0
+
+
+def resolved(ds: Dataset, min_snr: float = MIN_SNR) -> np.ndarray:
+    """Rings whose speed is at least ``min_snr`` standard errors (inside the cell)."""
+    return (ds.v >= min_snr * ds.v_se) & (ds.r > ds.R_i) & (ds.r < ds.R_o)
+
+
+# --------------------------------------------------------------------------------------
+# Stresses
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StressFit:
+    """Eq. 8 and Eq. 9 fitted to a dataset's packing fraction and stresses.
+
+    Attributes
+    ----------
+    P : float
+        Pressure [Pa]: the reported ``P``, or the weighted mean of a ``P(r)`` profile.
+    S0, tau0 : float
+        Geometric and basal-friction shear stress [Pa] (weighted least squares).
+    S0_se, tau0_se : float
+        Their standard errors [Pa] (NaN when the fit has no redundancy to estimate them).
+    r0 : float
+        Decay length of the packing fraction and of the basal friction [m].
+    phi_i, phi0 : float
+        Packing fraction at the inner wall and its rise across the cell [-].
+    """
+
+    P: float
+    S0: float
+    tau0: float
+    S0_se: float
+    tau0_se: float
+    r0: float
+    phi_i: float
+    phi0: float
+    R_i: float
+
+    def tau(self, r) -> np.ndarray:
+        """Shear stress of Eq. 9 [Pa]."""
+        return ph.shear_stress(
+            np.asarray(r, float), R_i=self.R_i, S0=self.S0, tau0=self.tau0, r0=self.r0
+        )
+
+    def mu(self, r) -> np.ndarray:
+        """Stress ratio ``tau / P`` [-]."""
+        return self.tau(r) / self.P
+
+    def phi(self, r) -> np.ndarray:
+        """Packing fraction of Eq. 8 [-]."""
+        return ph.packing_fraction(
+            np.asarray(r, float), R_i=self.R_i, phi0=self.phi0, r0=self.r0, phi_i=self.phi_i
+        )
+
+
+def fit_packing(ds: Dataset) -> tuple[float, float, float]:
+    """Fit Eq. 8 to ``phi(r)``: return ``(phi_i, phi0, r0)``.
+
+    Raises
+    ------
+    ValueError
+        If the dataset has no ``phi`` column.
+    """
+    if not ds.has("phi"):
+        raise ValueError(
+            f"{ds.path / 'profiles.csv'}: column 'phi' is needed to fit r0 (Eq. 8); "
+            "it is missing or empty"
+        )
+    prof = ds.profiles
+    ok = np.isfinite(prof["phi"].to_numpy(float))
+    r = ds.r[ok]
+    phi = prof["phi"].to_numpy(float)[ok]
+    se = prof["phi_se"].to_numpy(float)[ok] if ds.has("phi_se") else None
+
+    def model(r, phi_i, phi0, log_r0):
+        return ph.packing_fraction(r, R_i=ds.R_i, phi0=phi0, r0=np.exp(log_r0), phi_i=phi_i)
+
+    p0 = (phi[0], phi[-1] - phi[0], np.log(3 * ds.d))
+    (phi_i, phi0, log_r0), _ = curve_fit(model, r, phi, p0=p0, sigma=se, maxfev=10_000)
+    return float(phi_i), float(phi0), float(np.exp(log_r0))
+
+
+def fit_stress(ds: Dataset) -> StressFit:
+    """Fit Eq. 9 to every stress measurement of ``ds`` (linear in ``S0``, ``tau0``).
+
+    ``r0`` comes from the packing fraction (:func:`fit_packing`), as in the paper, where
+    one ``r0`` enters both Eq. 8 and Eq. 9. The observations are ``tau_i`` at ``R_i``,
+    ``tau_o`` at ``R_o`` and the photoelastic ``tau(r)`` rings, each weighted by its
+    standard error; ``P`` is the weighted mean of the reported pressure and, where
+    present, the photoelastic ``P(r)`` rings.
+
+    Raises
+    ------
+    ValueError
+        If the dataset has fewer than two stress measurements (no ``tau0``).
+    """
+    phi_i, phi0, r0 = fit_packing(ds)
+    radii, values, ses = [], [], []
+    if ds.tau_i is not None:
+        radii.append(ds.R_i), values.append(ds.tau_i), ses.append(ds.tau_i_se)
+    if ds.tau_o is not None:
+        radii.append(ds.R_o), values.append(ds.tau_o), ses.append(ds.tau_o_se)
+    prof = ds.profiles
+    if ds.has("tau"):
+        ok = np.isfinite(prof["tau"].to_numpy(float))
+        radii.extend(ds.r[ok])
+        values.extend(prof["tau"].to_numpy(float)[ok])
+        ses.extend(prof["tau_se"].to_numpy(float)[ok])
+    if len(values) < 2:
+        raise ValueError(
+            f"{ds.path / 'meta.toml'}: need at least two shear stresses (tau_i, tau_o or a "
+            "tau(r) profile) to fit S0 and tau0 of Eq. 9"
+        )
+    r = np.asarray(radii)
+    w = 1.0 / np.asarray(ses)
+    design = np.column_stack([(ds.R_i / r) ** 2, 1.0 - np.exp(-(r - ds.R_i) / r0)])
+    coef, *_ = np.linalg.lstsq(design * w[:, None], np.asarray(values) * w, rcond=None)
+    if len(values) > 2:
+        cov = np.linalg.inv((design * w[:, None]).T @ (design * w[:, None]))
+        se_s0, se_t0 = np.sqrt(np.diag(cov))
+    else:
+        cov = np.linalg.inv(design) @ np.diag(np.asarray(ses) ** 2) @ np.linalg.inv(design).T
+        se_s0, se_t0 = np.sqrt(np.diag(cov))
+    P, P_w = ds.P, ds.P_se**-2
+    if ds.has("P"):
+        ok = np.isfinite(prof["P"].to_numpy(float))
+        wp = prof["P_se"].to_numpy(float)[ok] ** -2
+        P = (P * P_w + np.sum(prof["P"].to_numpy(float)[ok] * wp)) / (P_w + wp.sum())
+    return StressFit(
+        P=float(P),
+        S0=float(coef[0]),
+        tau0=float(coef[1]),
+        S0_se=float(se_s0),
+        tau0_se=float(se_t0),
+        r0=r0,
+        phi_i=phi_i,
+        phi0=phi0,
+        R_i=ds.R_i,
+    )
+
+
+# --------------------------------------------------------------------------------------
+# Shear rate by Fourier derivative
+# --------------------------------------------------------------------------------------
+
+
+def fourier_derivative(y: np.ndarray, h: float, smooth: float = 0.0) -> np.ndarray:
+    """Differentiate samples ``y`` at uniform spacing ``h`` by a sine series.
+
+    The line through the end points is removed, the rest (zero at both ends) is
+    extended as an odd function, differentiated in Fourier space with an optional
+    Gaussian low-pass of standard deviation ``smooth`` (same unit as ``h``), and the
+    line's slope added back. A sine series does not ring at the ends the way a plain
+    periodic FFT of a non-periodic profile does.
+    """
+    y = np.asarray(y, dtype=float)
+    n = y.size
+    if n < 3:
+        raise ValueError(f"need at least 3 samples for a Fourier derivative, got {n}")
+    slope = (y[-1] - y[0]) / ((n - 1) * h)
+    rest = y - (y[0] + slope * h * np.arange(n))
+    odd = np.concatenate([rest, -rest[-2:0:-1]])
+    k = 2.0 * np.pi * np.fft.fftfreq(odd.size, d=h)
+    spectrum = np.fft.fft(odd) * 1j * k * np.exp(-0.5 * (k * smooth) ** 2)
+    return np.fft.ifft(spectrum).real[:n] + slope
+
+
+def fourier_shear_rate(ds: Dataset, smooth: float | None = None, min_snr: float = MIN_SNR):
+    """Shear rate at the rings, ``|dv/dr - v/r| / 2``, by Fourier derivative of ``log v``.
+
+    ``log v`` is differentiated rather than ``v`` (it is smooth over the four decades
+    the speed falls); ``dv/dr = v (log v)'``. Only the resolved rings (speed at least
+    ``min_snr`` standard errors, one contiguous run from the inner wall) are used; the
+    rest are NaN, as their slope is tracking noise.
+
+    Parameters
+    ----------
+    ds : Dataset
+        The dataset (rings of uniform width).
+    smooth : float, optional
+        Gaussian low-pass width [m]; default one ring spacing.
+    min_snr : float
+        Resolution threshold.
+
+    Returns
+    -------
+    ndarray
+        gammadot at every ring [1/s] (NaN where unresolved).
+    """
+    r = ds.r
+    keep = resolved(ds, min_snr)
+    # the first unresolved ring ends the run: beyond it the profile is floor-dominated
+    last = int(np.argmin(keep)) if not keep.all() else keep.size
+    out = np.full(r.size, np.nan)
+    if last < 3:
+        return out
+    h = float(np.median(np.diff(r[:last])))
+    dlogv = fourier_derivative(np.log(ds.v[:last]), h, smooth=h if smooth is None else smooth)
+    v = ds.v[:last]
+    out[:last] = 0.5 * np.abs(v * dlogv - v / r[:last])
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# Eq. 10 and the kinematic cooperative length
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SpeedFit:
+    """The empirical profile ``v = v0 exp(a3 r^3 + a2 r^2 + a1 r + a0)`` (Eq. 10).
+
+    ``v0`` is 1 m/s (it is redundant with ``a0``); ``r`` in metres.
+
+    Attributes
+    ----------
+    a3, a2, a1, a0 : float
+        Coefficients [1/m^3, 1/m^2, 1/m, -].
+    r_min, r_max : float
+        Radii of the first and last ring fitted [m].
+    n_rings : int
+        Rings fitted.
+    chi2_dof : float
+        Reduced chi-square of the fit in ``log v``.
+    """
+
+    a3: float
+    a2: float
+    a1: float
+    a0: float
+    r_min: float
+    r_max: float
+    n_rings: int
+    chi2_dof: float
+
+    def v(self, r) -> np.ndarray:
+        """Speed [m/s]."""
+        return ph.empirical_speed(r, v0=1.0, a3=self.a3, a2=self.a2, a1=self.a1, a0=self.a0)
+
+    def dlogv(self, r) -> np.ndarray:
+        """``d log v / dr`` [1/m]."""
+        r = np.asarray(r, float)
+        return (3 * self.a3 * r + 2 * self.a2) * r + self.a1
+
+    def gammadot(self, r) -> np.ndarray:
+        """Shear rate ``|dv/dr - v/r| / 2`` [1/s]."""
+        r = np.asarray(r, float)
+        return 0.5 * np.abs(self.v(r) * (self.dlogv(r) - 1.0 / r))
+
+
+def fit_speed(ds: Dataset, *, r_max: float | None = None, min_snr: float = MIN_SNR) -> SpeedFit:
+    """Weighted least-squares fit of Eq. 10 to ``log v`` at the resolved rings.
+
+    Parameters
+    ----------
+    ds : Dataset
+        The dataset.
+    r_max : float, optional
+        Fit rings with ``r <= r_max`` only [m] (default: every resolved ring of the
+        contiguous run from the inner wall).
+    min_snr : float
+        Rings with a speed below ``min_snr`` standard errors are left out.
+    """
+    keep = resolved(ds, min_snr)
+    last = int(np.argmin(keep)) if not keep.all() else keep.size
+    sel = np.zeros(keep.size, bool)
+    sel[:last] = True
+    if r_max is not None:
+        sel &= ds.r <= r_max
+    if sel.sum() < 6:
+        raise ValueError(
+            f"{ds.path / 'profiles.csv'}: only {int(sel.sum())} rings with v >= {min_snr} "
+            "v_se from the inner wall; Eq. 10 needs at least 6"
+        )
+    # scaled radius keeps the cubic well conditioned; convert back to SI coefficients
+    x = (ds.r[sel] - ds.R_i) / ds.d
+    y = np.log(ds.v[sel])
+    s = ds.v_se[sel] / ds.v[sel]
+    c, cov = np.polyfit(x, y, 3, w=1.0 / s, cov="unscaled")
+    resid = (y - np.polyval(c, x)) / s
+    # p(x) with x = (r - R_i)/d  ->  coefficients in r
+    poly_r = np.polynomial.Polynomial(c[::-1])(
+        np.polynomial.Polynomial([-ds.R_i / ds.d, 1 / ds.d])
+    )
+    a0, a1, a2, a3 = poly_r.coef
+    return SpeedFit(
+        a3=float(a3),
+        a2=float(a2),
+        a1=float(a1),
+        a0=float(a0),
+        r_min=float(ds.r[sel].min()),
+        r_max=float(ds.r[sel].max()),
+        n_rings=int(sel.sum()),
+        chi2_dof=float(np.sum(resid**2) / max(sel.sum() - 4, 1)),
+    )
+
+
+@dataclass(frozen=True)
+class KinematicLength:
+    """The cooperative length measured from the kinematics (Tang et al. 2018).
+
+    Attributes
+    ----------
+    r : ndarray
+        Radii where it is evaluated (inside the fitted rings) [m].
+    mu : ndarray
+        Stress ratio there (:class:`StressFit`) [-].
+    g : ndarray
+        Fluidity ``gammadot / mu`` from the Eq. 10 fit [1/s].
+    laplacian : ndarray
+        ``g'' + g'/r`` [1/(s m^2)].
+    g_loc : ndarray
+        Local fluidity subtracted (zeros when no ``mu_s``, ``b`` were given) [1/s].
+    xi2 : ndarray
+        ``(g - g_loc) / (g'' + g'/r)`` [m^2]; it diverges where the Laplacian vanishes.
+    d : float
+        Grain diameter [m].
+    """
+
+    r: np.ndarray
+    mu: np.ndarray
+    g: np.ndarray
+    laplacian: np.ndarray
+    g_loc: np.ndarray
+    xi2: np.ndarray
+    d: float
+
+
+def kinematic_length(
+    ds: Dataset,
+    speed: SpeedFit | None = None,
+    stress: StressFit | None = None,
+    *,
+    mu_s: float | None = None,
+    b: float | None = None,
+    n: int = 2001,
+) -> KinematicLength:
+    """Solve the fluidity equation (Eq. 6) for ``xi^2`` using derivatives of the Eq. 10 fit.
+
+    ``xi^2 = (g - g_loc) / (g'' + g'/r)``, ``g = gammadot / mu``. Without ``mu_s`` and
+    ``b`` the local fluidity is left out: exact where ``mu < mu_s`` (``g_loc = 0``),
+    the creeping region the measurement is made in, and the divergence (where the
+    Laplacian vanishes) does not depend on it. Derivatives are taken on ``n`` points
+    between the first and last fitted ring by second-order differences of the smooth fit.
+    """
+    speed = speed or fit_speed(ds)
+    stress = stress or fit_stress(ds)
+    r = np.linspace(speed.r_min, speed.r_max, n)
+    mu = stress.mu(r)
+    g = speed.gammadot(r) / mu
+    dg = np.gradient(g, r, edge_order=2)
+    lap = np.gradient(dg, r, edge_order=2) + dg / r
+    if mu_s is not None and b is not None:
+        T = ph.microscopic_time(ds.d, ds.rho, stress.P)
+        g_loc = ph.local_fluidity(mu, mu_s=mu_s, b=b, T=T)
+    else:
+        g_loc = np.zeros_like(g)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xi2 = (g - g_loc) / lap
+    # the end points of second differences are first order: drop them
+    cut = slice(2, -2)
+    return KinematicLength(
+        r=r[cut], mu=mu[cut], g=g[cut], laplacian=lap[cut], g_loc=g_loc[cut], xi2=xi2[cut], d=ds.d
+    )
+
+
+@dataclass(frozen=True)
+class Divergence:
+    """Where the kinematic ``xi^2(mu)`` diverges, and how fast.
+
+    Attributes
+    ----------
+    mu_s : float
+        Stress ratio at the divergence [-].
+    A : float
+        Nonlocal amplitude from the slope, ``d^2 / xi^2 = (mu_s - mu) / A^2`` [-].
+    mu_min, mu_max : float
+        Range of ``mu`` of the creeping branch the line was fitted to [-].
+    """
+
+    mu_s: float
+    A: float
+    mu_min: float
+    mu_max: float
+
+
+def mu_s_from_divergence(kin: KinematicLength) -> Divergence:
+    """Locate ``mu_s`` at the divergence of the kinematic ``xi^2(mu)``.
+
+    Eq. 7 says ``d^2 / xi^2 = (mu_s - mu) / A^2`` on the creeping side (``mu < mu_s``):
+    a straight line in ``mu`` that reaches zero, and ``xi^2`` infinity, at ``mu_s``.
+    The line is fitted to the creeping branch (every point beyond the last sign change
+    of the Laplacian, where ``xi^2 > 0``) and extended to zero. The paper instead draws
+    a horizontal line across the peak of ``xi^2`` and averages its two intersections,
+    which needs both branches; in these cells the flowing side (``mu > mu_s``) lies
+    within about a grain of the inner wall, inside the first ring, and Eq. 10 cannot
+    resolve it. NaN when fewer than ten points are on the creeping branch.
+    """
+    inv = kin.laplacian / kin.g * kin.d**2  # d^2 / xi^2, creeping branch: g_loc = 0
+    negative = np.flatnonzero(~(inv > 0))
+    first = int(negative[-1]) + 1 if negative.size else 0
+    mu, y = kin.mu[first:], inv[first:]
+    if mu.size < 10:
+        return Divergence(float("nan"), float("nan"), float("nan"), float("nan"))
+    slope, intercept = np.polyfit(mu, y, 1)
+    if slope >= 0:
+        return Divergence(float("nan"), float("nan"), float(mu.min()), float(mu.max()))
+    return Divergence(
+        mu_s=float(-intercept / slope),
+        A=float(np.sqrt(-1.0 / slope)),
+        mu_min=float(mu.min()),
+        mu_max=float(mu.max()),
+    )
+
+
+# --------------------------------------------------------------------------------------
+# F(phi), Eq. 11
+# --------------------------------------------------------------------------------------
+
+
+def fluidity_function(ds: Dataset, stress: StressFit | None = None, gammadot=None):
+    """``F(phi) = g d / delta_v`` at every ring (Eq. 11), with ``g = gammadot / mu``.
+
+    Parameters
+    ----------
+    ds : Dataset
+        Needs ``phi`` and ``dv`` columns.
+    stress : StressFit, optional
+        Stress fit (default: :func:`fit_stress`).
+    gammadot : array, optional
+        Shear rate at the rings (default: :func:`fourier_shear_rate`).
+
+    Returns
+    -------
+    dict
+        ``phi``, ``F``, ``F_se`` (from the standard errors of ``v`` and ``delta_v``),
+        and ``r``, at the rings where both the speed and the fluctuation are resolved.
+    """
+    for column in ("phi", "dv"):
+        if not ds.has(column):
+            raise ValueError(
+                f"{ds.path / 'profiles.csv'}: column {column!r} is needed for F(phi) (Eq. 11)"
+            )
+    stress = stress or fit_stress(ds)
+    gd = fourier_shear_rate(ds) if gammadot is None else np.asarray(gammadot, float)
+    prof = ds.profiles
+    dv = prof["dv"].to_numpy(float)
+    dv_se = prof["dv_se"].to_numpy(float) if ds.has("dv_se") else np.zeros_like(dv)
+    phi = prof["phi"].to_numpy(float)
+    ok = np.isfinite(gd) & (dv >= MIN_SNR * dv_se) & np.isfinite(phi)
+    g = gd / stress.mu(ds.r)
+    F = g * ds.d / dv
+    F_se = F * np.hypot(dv_se / dv, ds.v_se / ds.v)
+    return {"r": ds.r[ok], "phi": phi[ok], "F": F[ok], "F_se": F_se[ok]}
+
+
+# --------------------------------------------------------------------------------------
+# Uncertainty by parametric bootstrap
+# --------------------------------------------------------------------------------------
+
+
+def resample(ds: Dataset, rng: np.random.Generator) -> Dataset:
+    """Return a copy of ``ds`` with every measurement redrawn from its standard error.
+
+    Speeds and fluctuations are redrawn log-normally (``v * exp(N(0, v_se / v))``),
+    packing fractions, photoelastic profiles and wall stresses normally.
+    """
+    prof = ds.profiles.copy()
+    n = len(prof)
+    for column, log in (("v", True), ("dv", True), ("phi", False), ("tau", False), ("P", False)):
+        if column not in prof.columns or f"{column}_se" not in prof.columns:
+            continue
+        x, se = prof[column].to_numpy(float), prof[f"{column}_se"].to_numpy(float)
+        z = rng.standard_normal(n)
+        prof[column] = x * np.exp(z * se / x) if log else x + z * se
+
+    def draw(value, se):
+        return None if value is None else float(value + se * rng.standard_normal())
+
+    return dataclasses.replace(
+        ds,
+        profiles=prof,
+        P=draw(ds.P, ds.P_se),
+        tau_i=draw(ds.tau_i, ds.tau_i_se),
+        tau_o=draw(ds.tau_o, ds.tau_o_se),
+    )
+
+
+def bootstrap(ds: Dataset, analysis: Callable[[Dataset], object], n: int = 200, seed: int = 0):
+    """Apply ``analysis`` to ``n`` parametric resamples of ``ds`` (:func:`resample`).
+
+    Resamples where the analysis fails (a fit that does not converge on that draw)
+    are skipped; the list returned may be shorter than ``n``.
+    """
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        try:
+            out.append(analysis(resample(ds, rng)))
+        except (ValueError, RuntimeError, np.linalg.LinAlgError):
+            continue
+    return out
+
+
+def divergence_estimate(ds: Dataset, n: int = 200, seed: int = 0) -> dict:
+    """Kinematic ``mu_s`` and ``A`` (:func:`mu_s_from_divergence`) with bootstrap errors.
+
+    Returns
+    -------
+    dict
+        ``mu_s``, ``A`` (from the data as measured), ``mu_s_sd``, ``A_sd`` (standard
+        deviation over ``n`` parametric resamples), ``n`` (resamples that gave a value).
+    """
+
+    def analysis(x):
+        return mu_s_from_divergence(kinematic_length(x))
+
+    best = analysis(ds)
+    draws = [d for d in bootstrap(ds, analysis, n, seed) if np.isfinite(d.mu_s)]
+    mu_s = np.array([d.mu_s for d in draws])
+    A = np.array([d.A for d in draws])
+    return {
+        "mu_s": best.mu_s,
+        "A": best.A,
+        "mu_s_sd": float(mu_s.std(ddof=1)) if mu_s.size > 1 else float("nan"),
+        "A_sd": float(A.std(ddof=1)) if A.size > 1 else float("nan"),
+        "n": int(mu_s.size),
+    }
+
+
+__all__ = [
+    "MIN_SNR",
+    "bootstrap",
+    "divergence_estimate",
+    "resample",
+    "Divergence",
+    "KinematicLength",
+    "SpeedFit",
+    "StressFit",
+    "fit_packing",
+    "fit_speed",
+    "fit_stress",
+    "fluidity_function",
+    "fourier_derivative",
+    "fourier_shear_rate",
+    "kinematic_length",
+    "mu_s_from_divergence",
+    "resolved",
+]
