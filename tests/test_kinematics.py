@@ -102,14 +102,14 @@ def test_stress_fit_recovers_r0_and_eq9(bundled):
 
 def test_kinematic_xi_and_mu_s_from_noise_free_profile(bundled):
     """Noise-free speeds and the true stresses: the divergence gives mu_s and A."""
-    for ds in (bundled[0], bundled[4]):
+    for ds in bundled:
         clean = noise_free(ds)
         # the rings the measured profile resolves (above the tracking floor)
         speed = km.fit_speed(clean, r_max=km.fit_speed(ds).r_max)
         kin = km.kinematic_length(clean, speed, truth_stress(ds))
         div = km.mu_s_from_divergence(kin)
-        assert div.mu_s == pytest.approx(ds.truth["mu_s"], abs=0.012), ds.name
-        assert div.A == pytest.approx(ds.truth["A"], rel=0.08), ds.name
+        assert div.mu_s == pytest.approx(ds.truth["mu_s"], abs=0.005), ds.name
+        assert div.A == pytest.approx(ds.truth["A"], rel=0.03), ds.name
         # on the creeping branch xi^2 follows Eq. 7
         creeping = (kin.mu < ds.truth["mu_s"] - 0.03) & (kin.xi2 > 0)
         theory = (ds.truth["A"] * ds.d) ** 2 / (ds.truth["mu_s"] - kin.mu[creeping])
