@@ -138,6 +138,18 @@ def _fit(args: argparse.Namespace) -> int:
     return 0
 
 
+#: The figures of ``bayes-rheo plot`` (bayes_rheo.plots.FIGURES, without importing matplotlib).
+FIGURE_NAMES = (
+    "speed",
+    "flow_curve",
+    "shear_rate",
+    "forest",
+    "pair",
+    "cooperative_length",
+    "fluidity_function",
+    "prior_posterior",
+)
+
 #: Specs fitted by ``compare --refit``: the hierarchy structures and local rheology.
 COMPARISON_SPECS = ("pooled", "shape", "material", "paper", "local")
 
@@ -195,6 +207,29 @@ def _compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _plot(args: argparse.Namespace) -> int:
+    import tempfile
+
+    import matplotlib.pyplot as plt
+
+    from bayes_rheo import plots
+    from bayes_rheo.derived import datasets_from_result
+    from bayes_rheo.fit import load
+
+    dt = load(args.result)
+    out = args.out or args.result.with_name(f"{args.result.stem}-figures")
+    names = args.only or list(plots.FIGURES)
+    with tempfile.TemporaryDirectory() as tmp:
+        datasets = datasets_from_result(dt, tmp)
+        figures = plots.figures(dt, datasets, n_draws=args.draws, names=names)
+    for name, fig in figures.items():
+        for suffix in (".png", ".pdf") if args.pdf else (".png",):
+            path = plots.save_figure(fig, out / f"{name}{suffix}", dpi=args.dpi)
+            print(f"wrote {path}  ({plots.FIGURES[name]})")
+        plt.close(fig)
+    return 0
+
+
 def _summary(args: argparse.Namespace) -> int:
     from bayes_rheo.fit import load
 
@@ -244,6 +279,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--format", choices=("table", "json"), default="table")
     p.set_defaults(func=_compare)
+
+    p = sub.add_parser("plot", help="figures of a fit (PNG, optionally PDF)")
+    p.add_argument("result", type=Path, help="a fit (bayes-rheo fit)")
+    p.add_argument(
+        "--out", type=Path, default=None, help="folder (default: RESULT-figures beside RESULT)"
+    )
+    p.add_argument("--pdf", action="store_true", help="also write PDF")
+    p.add_argument("--dpi", type=_positive_int, default=150)
+    p.add_argument(
+        "--draws", type=_positive_int, default=200, help="posterior draws forward-solved"
+    )
+    p.add_argument(
+        "--only",
+        nargs="+",
+        choices=FIGURE_NAMES,
+        default=None,
+        metavar="FIGURE",
+        help="some of: " + ", ".join(FIGURE_NAMES),
+    )
+    p.set_defaults(func=_plot)
 
     p = sub.add_parser("validate", help="check datasets and report every problem")
     p.add_argument("paths", nargs="*", type=Path, help="dataset folders (default: bundled)")

@@ -85,15 +85,20 @@ def posterior_fields(
     dict
         Dataset name to an xarray Dataset with variables ``v`` [m/s], ``gammadot``
         [1/s], ``I`` [-], ``mu`` [-], ``xi`` [m], ``g`` and ``g_loc`` [1/s] on dims
-        ``(sample, radius)``, and ``v_rings`` [m/s], the speed at the dataset's rings.
-        ``sample`` indexes the stacked ``(chain, draw)`` posterior.
+        ``(sample, radius)``; ``v_rings`` [m/s], the speed at the dataset's rings, and
+        ``v_pred`` [m/s], one draw of the observed speed there from the likelihood
+        (the posterior predictive: tracking floor and log-normal noise, as in
+        :func:`bayes_rheo.model.build_model`). ``sample`` indexes the stacked
+        ``(chain, draw)`` posterior.
     """
     from bayes_rheo.spec import spec_of_result
 
     post = dt["posterior"].to_dataset()
     spec = spec_of_result(dt.attrs)
     total = post.sizes["chain"] * post.sizes["draw"]
-    picks = np.random.default_rng(seed).choice(total, size=min(n_draws, total), replace=False)
+    rng = np.random.default_rng(seed)
+    picks = rng.choice(total, size=min(n_draws, total), replace=False)
+    stacked = post[["v_floor", "log_v_extra_sd"]].stack(sample=("chain", "draw"))
     out = {}
     for ds in datasets:
         grid = ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
@@ -110,9 +115,19 @@ def posterior_fields(
             rows["xi"].append(ph.cooperative_length(sol.mu, mu_s=p["mu_s"], A=p["A"], d=ds.d))
             rows["g"].append(sol.g)
             rows["g_loc"].append(sol.g_loc)
+        v_rings = np.array(v_rings)
+        noise = stacked.sel(dataset=ds.name).isel(sample=picks)
+        floor = noise["v_floor"].to_numpy()[:, None]
+        extra = noise["log_v_extra_sd"].to_numpy()[:, None]
+        log_mean = 0.5 * np.logaddexp(2 * np.log(np.maximum(v_rings, 1e-300)), 2 * np.log(floor))
+        log_sd = np.sqrt((ds.v_se / ds.v) ** 2 + extra**2)
+        v_pred = np.exp(log_mean + log_sd * rng.standard_normal(v_rings.shape))
         out[ds.name] = xr.Dataset(
             {f: (("sample", "radius"), np.array(rows[f])) for f in FIELDS}
-            | {"v_rings": (("sample", "ring_r"), np.array(v_rings))},
+            | {
+                "v_rings": (("sample", "ring_r"), v_rings),
+                "v_pred": (("sample", "ring_r"), v_pred),
+            },
             coords={"radius": grid.r, "sample": picks, "ring_r": ds.r},
             attrs={"dataset": ds.name, "particle": ds.particle},
         )

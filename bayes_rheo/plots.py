@@ -1,16 +1,165 @@
-"""Figures (matplotlib, non-interactive backend)."""
+"""Figures of a fit: one function per figure, each returning a matplotlib Figure.
+
+The figures follow the paper's: v(r) on a log axis with posterior predictive bands
+(Fig. 6b, fig:bestfit), mu(I) against the local law (Fig. 6a), gammadot(r) (Fig. 3b,
+fig:spd), xi^2(mu) measured from the kinematics against Eq. 7 (Fig. 7b, fig:xi) and
+F(phi) (Fig. 8, fig:fdv); and the posterior's own: a forest of mu_s, A, b by particle
+type grouped by material and shape, the mu_s-A correlation, prior against posterior.
+
+Bands are central intervals of the posterior draws: the darker 50%, the lighter 94%.
+Distances are from the inner wall in grain diameters. Posterior fields come from
+:func:`bayes_rheo.derived.posterior_fields`; pass them in (``fields=``) to draw several
+figures from one set of forward solves, as :func:`figures` does.
+"""
 
 from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
 
 import matplotlib
 
 matplotlib.use("Agg")
 
 import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import xarray as xr  # noqa: E402
+
+from bayes_rheo import kinematics as km  # noqa: E402
+from bayes_rheo import physics as ph  # noqa: E402
+from bayes_rheo.datasets import Dataset  # noqa: E402
+
+PARAMETERS = ("mu_s", "A", "b")
+LABELS = {"mu_s": r"$\mu_s$", "A": r"$A$", "b": r"$b$"}
+BANDS = (0.94, 0.5)
+SHAPE_COLOURS = {"circle": "C0", "ellipse": "C1", "pentagon": "C2"}
+MATERIAL_MARKERS = ("o", "s", "^", "D", "v", "P")
+
+
+# --------------------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------------------
+
+
+def _x(ds: Dataset, r) -> np.ndarray:
+    return (np.asarray(r) - ds.R_i) / ds.d
+
+
+def _band(ax, x, draws, colour, *, label=None, log=False):
+    """Median line and central 50%/94% bands of ``draws`` (sample, x)."""
+    draws = np.asarray(draws, float)
+    if log:
+        with np.errstate(divide="ignore", invalid="ignore"):
+            y = np.log(np.where(draws > 0, draws, np.nan))
+    else:
+        y = draws
+    # columns with no positive draw (v = 0 at the fixed outer wall) are left blank
+    some = np.isfinite(y).any(axis=0)
+    y = np.where(some, y, 0.0)
+    for prob, alpha in zip(BANDS, (0.18, 0.35), strict=True):
+        lo, hi = np.nanquantile(y, [(1 - prob) / 2, (1 + prob) / 2], axis=0)
+        if log:
+            lo, hi = np.exp(lo), np.exp(hi)
+        ax.fill_between(
+            x,
+            np.where(some, lo, np.nan),
+            np.where(some, hi, np.nan),
+            color=colour,
+            alpha=alpha,
+            lw=0,
+        )
+    med = np.where(some, np.nanmedian(y, axis=0), np.nan)
+    ax.plot(x, np.exp(med) if log else med, color=colour, lw=1.2, label=label)
+
+
+def _grid(n: int, *, ncols: int = 4, size=(3.3, 2.7), sharex=False, sharey=False):
+    ncols = min(ncols, n)
+    nrows = -(-n // ncols)
+    fig, axes = plt.subplots(
+        nrows,
+        ncols,
+        figsize=(size[0] * ncols, size[1] * nrows),
+        layout="constrained",
+        squeeze=False,
+        sharex=sharex,
+        sharey=sharey,
+    )
+    for ax in axes.flat[n:]:
+        ax.set_visible(False)
+    return fig, list(axes.flat[:n])
+
+
+def _fields(dt, datasets, fields, n_draws=200):
+    if fields is None:
+        from bayes_rheo.derived import posterior_fields
+
+        fields = posterior_fields(dt, datasets, n_draws=n_draws)
+    return fields
+
+
+def _posterior(dt: xr.DataTree) -> xr.Dataset:
+    return dt["posterior"].to_dataset()
+
+
+def _draws(post: xr.Dataset, name: str, **sel) -> np.ndarray:
+    return post[name].sel(**sel).to_numpy().ravel()
+
+
+def _particle_order(dt) -> list[str]:
+    """Particle types sorted by material, then by main shape."""
+    from bayes_rheo.compare import particle_info
+
+    info = particle_info(dt)
+    names = [str(p) for p in _posterior(dt)["particle"].to_numpy()]
+    return sorted(names, key=lambda p: (info[p].material, _main_shape(info[p].shape), p))
+
+
+def _main_shape(shape: dict[str, float]) -> str:
+    return max(shape, key=shape.get)
+
+
+def _shape_colour(shape: dict[str, float]):
+    """Colour of a shape composition: the mixture of its shapes' colours."""
+    from matplotlib.colors import to_rgb
+
+    rgb = sum(w * np.array(to_rgb(SHAPE_COLOURS.get(s, "0.4"))) for s, w in shape.items())
+    return tuple(np.clip(rgb, 0, 1))
+
+
+def _dataset_colour(ds: Dataset):
+    return _shape_colour(ds.shape)
+
+
+def _log_errorbar(ax, x, v, se, **kwargs):
+    """Points with log-normal error bars ``v exp(+-se/v)`` (never below zero)."""
+    s = se / v
+    ax.errorbar(x, v, yerr=[v * (1 - np.exp(-s)), v * (np.exp(s) - 1)], **kwargs)
+
+
+def _plain_log_axis(axis):
+    from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
+
+    axis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+    axis.set_major_formatter(ScalarFormatter())
+    axis.set_minor_formatter(NullFormatter())
+
+
+def _resolved_extent(ds: Dataset) -> float:
+    """Radius of the last resolved ring of the run from the inner wall [m]."""
+    keep = km.resolved(ds)
+    last = int(np.argmin(keep)) if not keep.all() else keep.size
+    return float(ds.r[max(last - 1, 0)])
+
+
+# --------------------------------------------------------------------------------------
+# figures
+# --------------------------------------------------------------------------------------
 
 
 def speed_profiles(datasets, *, floor=None):
-    """Plot v(r) of every dataset on a log axis, distance from the inner wall in d.
+    """Plot the measured v(r) of every dataset on one log axis (data only).
 
     Parameters
     ----------
@@ -25,8 +174,7 @@ def speed_profiles(datasets, *, floor=None):
     """
     fig, ax = plt.subplots(figsize=(7.5, 5.0), layout="constrained")
     for ds in datasets:
-        x = (ds.r - ds.R_i) / ds.d
-        ax.errorbar(x, ds.v, yerr=ds.v_se, fmt="o-", ms=3, lw=0.8, capsize=0, label=ds.name)
+        ax.errorbar(_x(ds, ds.r), ds.v, yerr=ds.v_se, fmt="o-", ms=3, lw=0.8, label=ds.name)
         if floor is None:
             floor = ds.truth.get("v_floor")
     if floor:
@@ -35,10 +183,415 @@ def speed_profiles(datasets, *, floor=None):
     ax.set_yscale("log")
     ax.set_xlabel("(r - R_i) / d")
     ax.set_ylabel("v [m/s]")
-    ax.set_title("Bundled synthetic datasets: tangential speed")
+    title = "synthetic datasets" if all(ds.synthetic for ds in datasets) else "datasets"
+    ax.set_title(f"Tangential speed of the {title}")
     ax.legend(fontsize=7, ncol=2)
     ax.grid(True, which="major", alpha=0.3)
     return fig
 
 
-__all__ = ["speed_profiles"]
+def speed(dt: xr.DataTree, datasets: Sequence[Dataset], *, fields=None):
+    """v(r) per dataset, log axis: data, the model's v (median, 50/94%) and the predictive.
+
+    The grey band is the posterior predictive of the measured speed (tracking floor and
+    noise included): the data should fall inside it. The coloured band is the model's
+    speed itself, which keeps falling below the floor. The dash-dotted line is the
+    Eq. 10 fit, on the rings it was fitted to.
+    """
+    fields = _fields(dt, datasets, fields)
+    fig, axes = _grid(len(datasets))
+    for ax, ds in zip(axes, datasets, strict=True):
+        f = fields[ds.name]
+        colour = _dataset_colour(ds)
+        pred = f["v_pred"].to_numpy()
+        lo, hi = np.quantile(pred, [0.03, 0.97], axis=0)
+        ax.vlines(_x(ds, ds.r), lo, hi, color="0.6", lw=3.5, alpha=0.6, label="predictive 94%")
+        _band(ax, _x(ds, f["radius"]), f["v"].to_numpy(), colour, label="model v(r)", log=True)
+        _log_errorbar(ax, _x(ds, ds.r), ds.v, ds.v_se, fmt="o", ms=2.5, color="k", lw=0.6)
+        try:
+            fit = km.fit_speed(ds)
+            r = np.linspace(fit.r_min, fit.r_max, 200)
+            ax.plot(_x(ds, r), fit.v(r), "-.", color="0.2", lw=1, label="Eq. 10 fit")
+        except ValueError:
+            pass
+        ax.set_yscale("log")
+        ax.set_ylim(max(np.nanmin(ds.v) / 30, 1e-12), np.nanmax(ds.v) * 3)
+        ax.set_title(ds.name, fontsize=9)
+        ax.set_xlabel("(r - R_i) / d")
+        ax.set_ylabel("v [m/s]")
+    axes[0].legend(fontsize=7, loc="upper right")
+    fig.suptitle("Tangential speed: data, posterior of the model, posterior predictive")
+    return fig
+
+
+def shear_rate(dt: xr.DataTree, datasets: Sequence[Dataset], *, fields=None):
+    """gammadot(r) per dataset: posterior bands, the Fourier derivative of the data, Eq. 10."""
+    fields = _fields(dt, datasets, fields)
+    fig, axes = _grid(len(datasets))
+    for ax, ds in zip(axes, datasets, strict=True):
+        f = fields[ds.name]
+        colour = _dataset_colour(ds)
+        _band(ax, _x(ds, f["radius"]), f["gammadot"].to_numpy(), colour, label="model", log=True)
+        gd = km.fourier_shear_rate(ds)
+        ax.plot(_x(ds, ds.r), gd, "o", ms=3, color="k", label="Fourier derivative")
+        try:
+            fit = km.fit_speed(ds)
+            r = np.linspace(fit.r_min, fit.r_max, 200)
+            ax.plot(_x(ds, r), fit.gammadot(r), "-.", color="0.2", lw=1, label="Eq. 10 fit")
+        except ValueError:
+            pass
+        ok = gd[np.isfinite(gd)]
+        if ok.size:
+            ax.set_ylim(ok.min() / 30, ok.max() * 5)
+        ax.set_yscale("log")
+        ax.set_title(ds.name, fontsize=9)
+        ax.set_xlabel("(r - R_i) / d")
+        ax.set_ylabel(r"$\dot\gamma$ [1/s]")
+    axes[0].legend(fontsize=7)
+    fig.suptitle("Shear rate (rings below 3 standard errors of speed left out)")
+    return fig
+
+
+def flow_curve(dt: xr.DataTree, datasets: Sequence[Dataset], *, fields=None):
+    """mu(I) per particle type: the model's curves, the local law and the kinematic points.
+
+    Solid: the model's (I(r), mu(r)) along the cell (posterior median of mu at each
+    radius against the median I), one per dataset. Dashed with a band: the local law
+    ``mu = mu_s + b I`` (Eq. 4) of the posterior. Points: ``I`` from the Fourier shear
+    rate and ``mu`` from the wall stresses (model-free). Where the points sit below the
+    local law the flow is nonlocal: the creeping regime, ``mu < mu_s`` at finite ``I``.
+    """
+    fields = _fields(dt, datasets, fields)
+    post = _posterior(dt)
+    particles = _particle_order(dt)
+    fig, axes = _grid(len(particles), ncols=3, size=(3.8, 3.0))
+    I_grid = np.logspace(-9, -1, 200)
+    for ax, particle in zip(axes, particles, strict=True):
+        mu_s = _draws(post, "mu_s", particle=particle)
+        b = _draws(post, "b", particle=particle)
+        law = mu_s[:, None] + b[:, None] * I_grid[None, :]
+        _band(ax, I_grid, law[:: max(1, law.shape[0] // 400)], "0.3", label="local law")
+        ax.lines[-1].set_linestyle("--")
+        top = np.quantile(mu_s, 0.97)
+        own = [ds for ds in datasets if ds.particle == particle]
+        for j, ds in enumerate(own):
+            f = fields[ds.name]
+            colour = _dataset_colour(ds)
+            # from the first ring to the last resolved one: where the data say something
+            r = f["radius"].to_numpy()
+            inside = (r >= ds.r[0]) & (r <= _resolved_extent(ds))
+            I_med = np.median(f["I"].to_numpy()[:, inside], axis=0)
+            mu_med = np.median(f["mu"].to_numpy()[:, inside], axis=0)
+            style = ("-", "--", ":")[j % 3]
+            ax.plot(I_med, mu_med, style, color=colour, lw=1.4, label=f"model {ds.name}")
+            top = max(top, mu_med.max())
+            try:
+                st = km.fit_stress(ds)
+                T = ph.microscopic_time(ds.d, ds.rho, st.P)
+                I_kin = km.fourier_shear_rate(ds) * T
+                marker = ("o", "s", "^")[j % 3]
+                ax.plot(I_kin, st.mu(ds.r), marker, ms=3, mfc="none", color=colour)
+            except ValueError:
+                pass
+        ax.set_xscale("log")
+        ax.set_xlim(1e-8, 1e-1)
+        ax.set_ylim(0.05, 1.25 * top)
+        ax.set_title(particle, fontsize=9)
+        ax.set_xlabel("I")
+        ax.set_ylabel(r"$\mu$")
+        ax.legend(fontsize=6, loc="upper left")
+    fig.suptitle(r"$\mu(I)$: model along the cell, local law (Eq. 4), kinematic points")
+    return fig
+
+
+def forest(dt: xr.DataTree, datasets: Sequence[Dataset] | None = None):
+    """mu_s, A, b of every particle type, 50% and 94% intervals, grouped by material.
+
+    Colour is the shape composition (mixtures mix the colours), marker the material.
+    With synthetic ``datasets``, the generating values are marked with a red cross.
+    """
+    post = _posterior(dt)
+    from bayes_rheo.compare import particle_info
+
+    info = particle_info(dt)
+    particles = _particle_order(dt)
+    materials = sorted({info[p].material for p in particles})
+    fig, axes = plt.subplots(
+        1, 3, figsize=(11, 0.45 * len(particles) + 1.6), sharey=True, layout="constrained"
+    )
+    y = np.arange(len(particles))[::-1]
+    truths = {ds.particle: ds.truth for ds in datasets or () if ds.synthetic}
+    for ax, name in zip(axes, PARAMETERS, strict=True):
+        for yi, p in zip(y, particles, strict=True):
+            x = _draws(post, name, particle=p)
+            colour = _shape_colour(info[p].shape)
+            marker = MATERIAL_MARKERS[materials.index(info[p].material) % len(MATERIAL_MARKERS)]
+            for prob, lw in zip(BANDS, (1.2, 3.5), strict=True):
+                lo, hi = np.quantile(x, [(1 - prob) / 2, (1 + prob) / 2])
+                ax.plot([lo, hi], [yi, yi], color=colour, lw=lw, solid_capstyle="butt")
+            ax.plot(np.median(x), yi, marker, color="k", mfc=colour, ms=6)
+            truth = truths.get(p, {}).get(name)
+            if truth is not None:
+                ax.plot(truth, yi, "x", color="C3", ms=7, mew=1.5)
+        for k in range(1, len(particles)):
+            if info[particles[k]].material != info[particles[k - 1]].material:
+                ax.axhline(y[k] + 0.5, color="0.7", lw=0.8)
+        ax.set_title(LABELS[name])
+        ax.grid(True, axis="x", alpha=0.3)
+        if name == "b":
+            ax.set_xscale("log")
+            _plain_log_axis(ax.xaxis)
+
+    def label(p):
+        mix = " + ".join(f"{w:g} {s}" for s, w in info[p].shape.items())
+        return f"{p}\n{info[p].material}: {mix}"
+
+    axes[0].set_yticks(y, [label(p) for p in particles], fontsize=7)
+    title = "Posterior by particle type (median, 50% and 94% intervals)"
+    fig.suptitle(title + (", generating values x" if truths else ""))
+    return fig
+
+
+def pair(dt: xr.DataTree, *, max_draws: int = 500):
+    """Plot the joint posterior of mu_s and A of every particle type, with its correlation.
+
+    In the creeping regime the data constrain the decay length ``A d / sqrt(mu_s - mu)``
+    of the speed profile rather than mu_s and A separately: a higher mu_s trades for a
+    smaller A. The correlation printed in the legend is of the posterior draws.
+    """
+    post = _posterior(dt)
+    from bayes_rheo.compare import particle_info
+
+    info = particle_info(dt)
+    rng = np.random.default_rng(0)
+    fig, ax = plt.subplots(figsize=(6.5, 5.0), layout="constrained")
+    for p in _particle_order(dt):
+        mu_s, A = _draws(post, "mu_s", particle=p), _draws(post, "A", particle=p)
+        pick = rng.choice(mu_s.size, size=min(max_draws, mu_s.size), replace=False)
+        rho = np.corrcoef(mu_s, A)[0, 1]
+        ax.scatter(
+            mu_s[pick],
+            A[pick],
+            s=4,
+            alpha=0.35,
+            color=_shape_colour(info[p].shape),
+            label=f"{p}  (corr {rho:+.2f})",
+        )
+    ax.set_xlabel(LABELS["mu_s"])
+    ax.set_ylabel(LABELS["A"])
+    ax.set_yscale("log")
+    _plain_log_axis(ax.yaxis)
+    ax.legend(fontsize=7, markerscale=3)
+    ax.set_title(r"Joint posterior of $\mu_s$ and $A$")
+    return fig
+
+
+def cooperative_length(dt: xr.DataTree, datasets: Sequence[Dataset]):
+    """xi^2(mu) / d^2 per dataset: kinematic (Eq. 6 solved for xi^2) against Eq. 7.
+
+    Dash-dotted: the kinematic measurement from the Eq. 10 fit and the wall stresses.
+    Band: Eq. 7, ``(A d)^2 / |mu - mu_s|``, over the posterior of mu_s and A. Vertical
+    lines: mu_s from the divergence of the kinematic xi^2 (grey band: its bootstrap
+    standard error), the posterior median of mu_s, and the slow-run value.
+    """
+    post = _posterior(dt)
+    fig, axes = _grid(len(datasets))
+    for ax, ds in zip(axes, datasets, strict=True):
+        colour = _dataset_colour(ds)
+        mu_s = _draws(post, "mu_s", particle=ds.particle)
+        A = _draws(post, "A", particle=ds.particle)
+        try:
+            kin = km.kinematic_length(ds)
+        except ValueError as exc:
+            ax.text(0.5, 0.5, str(exc), transform=ax.transAxes, fontsize=6, wrap=True)
+            continue
+        mu = np.linspace(kin.mu.min(), max(kin.mu.max(), np.quantile(mu_s, 0.97)) * 1.05, 300)
+        step = max(1, mu_s.size // 400)
+        theory = A[::step, None] ** 2 / np.abs(mu[None, :] - mu_s[::step, None])
+        _band(ax, mu, theory, colour, label="Eq. 7 (posterior)", log=True)
+        positive = kin.xi2 > 0
+        ax.plot(
+            kin.mu[positive],
+            kin.xi2[positive] / ds.d**2,
+            "-.",
+            color="k",
+            lw=1.2,
+            label="kinematic",
+        )
+        est = km.divergence_estimate(ds, n=100)
+        if np.isfinite(est["mu_s"]):
+            ax.axvspan(est["mu_s"] - est["mu_s_sd"], est["mu_s"] + est["mu_s_sd"], color="0.8")
+            ax.axvline(est["mu_s"], color="k", lw=0.8, ls="-.")
+        ax.axvline(np.median(mu_s), color=colour, lw=1)
+        if ds.slow_mu_s is not None:
+            ax.axvline(ds.slow_mu_s, color="0.3", lw=0.8, ls=":", label="slow run")
+        ax.set_yscale("log")
+        ax.set_ylim(0.05, 500)
+        ax.set_title(ds.name, fontsize=9)
+        ax.set_xlabel(r"$\mu$")
+        ax.set_ylabel(r"$\xi^2 / d^2$")
+    axes[0].legend(fontsize=7, loc="upper left")
+    fig.suptitle(r"Cooperative length: kinematic $\xi^2(\mu)$ against Eq. 7")
+    return fig
+
+
+def fluidity_function(dt: xr.DataTree, datasets: Sequence[Dataset], *, fields=None):
+    """F(phi) = g d / delta_v (Eq. 11): from the kinematics and from the posterior g.
+
+    Filled points: ``g`` from the Fourier shear rate and the wall stresses. Open
+    points: ``g`` of the posterior (median at each ring). Both use the measured
+    velocity fluctuation ``delta_v``.
+    """
+    fields = _fields(dt, datasets, fields)
+    fig, ax = plt.subplots(figsize=(7.0, 5.0), layout="constrained")
+    for ds in datasets:
+        if not (ds.has("phi") and ds.has("dv")):
+            continue
+        colour = _dataset_colour(ds)
+        marker = "o" if "10kPa" in ds.name else "s"
+        F = km.fluidity_function(ds)
+        ax.errorbar(F["phi"], F["F"], yerr=F["F_se"], fmt=marker, ms=3.5, color=colour, lw=0.6)
+        f = fields[ds.name]
+        g_post = np.median(f["g"].to_numpy(), axis=0)
+        at = np.isin(ds.r, F["r"])
+        g_rings = np.interp(ds.r[at], f["radius"].to_numpy(), g_post)
+        dv = ds.profiles["dv"].to_numpy(float)[at]
+        phi = ds.profiles["phi"].to_numpy(float)[at]
+        ax.plot(phi, g_rings * ds.d / dv, marker, ms=4, mfc="none", color=colour, label=ds.name)
+    ax.set_ylim(0, None)
+    ax.set_xlabel(r"$\phi$")
+    ax.set_ylabel(r"$F(\phi) = g\,d / \delta v$")
+    ax.legend(fontsize=7, ncol=2)
+    ax.set_title(r"$F(\phi)$, Eq. 11: kinematic (filled) and posterior $g$ (open)")
+    return fig
+
+
+def prior_draws(dt: xr.DataTree, draws: int = 2000, seed: int = 0) -> xr.Dataset:
+    """Prior draws of mu_s, A and b of the model a result was fitted with.
+
+    The model is rebuilt from the spec and the datasets stored in the result.
+    """
+    import pymc as pm
+
+    from bayes_rheo.derived import datasets_from_result
+    from bayes_rheo.model import build_model
+    from bayes_rheo.spec import spec_of_result
+
+    with tempfile.TemporaryDirectory() as tmp:
+        datasets = datasets_from_result(dt, tmp)
+        model = build_model(datasets, spec_of_result(dt.attrs))
+    names = [n for n in PARAMETERS if n in model.named_vars]
+    with model:
+        prior = pm.sample_prior_predictive(draws=draws, var_names=names, random_seed=seed)
+    return prior["prior"].to_dataset()
+
+
+def prior_posterior(dt: xr.DataTree, prior: xr.Dataset | None = None):
+    """Prior (grey) against posterior (one curve per particle type) of mu_s, A and b.
+
+    A posterior as wide as its prior says the data did not inform the parameter:
+    b in the creeping regime, where the local law is reached only at the inner wall.
+    """
+    post = _posterior(dt)
+    prior = prior_draws(dt) if prior is None else prior
+    from bayes_rheo.compare import particle_info
+
+    info = particle_info(dt)
+    names = [n for n in PARAMETERS if n in post]
+    fig, axes = plt.subplots(1, len(names), figsize=(4.0 * len(names), 3.4), layout="constrained")
+    for ax, name in zip(np.atleast_1d(axes), names, strict=True):
+        # densities per unit log(x), so the log axis shows their true shapes
+        pr = np.log(prior[name].to_numpy().ravel())
+        lo, hi = np.quantile(pr, [0.005, 0.995])
+        dens, edges = np.histogram(pr, bins=np.linspace(lo, hi, 60), density=True)
+        ax.stairs(dens, np.exp(edges), fill=True, color="0.82", label="prior (one type)")
+        for p in _particle_order(dt):
+            x = np.log(_draws(post, name, particle=p))
+            dens, edges = np.histogram(x, bins=60, density=True)
+            ax.stairs(dens, np.exp(edges), color=_shape_colour(info[p].shape), lw=1.1, label=p)
+        ax.set_xscale("log")
+        _plain_log_axis(ax.xaxis)
+        ax.set_title(LABELS[name])
+        ax.set_yticks([])
+    np.atleast_1d(axes)[-1].legend(fontsize=6)
+    fig.suptitle("Prior against posterior (log axis)")
+    return fig
+
+
+#: Figure name -> what it shows; the names of :func:`figures` and ``bayes-rheo plot``.
+FIGURES = {
+    "speed": "v(r), log axis, posterior predictive bands (Fig. 6b)",
+    "flow_curve": "mu(I) with the local law and posterior bands (Fig. 6a)",
+    "shear_rate": "gammadot(r): posterior, Fourier derivative, Eq. 10 (Fig. 3b)",
+    "forest": "mu_s, A, b by particle type, grouped by material and shape",
+    "pair": "joint posterior of mu_s and A",
+    "cooperative_length": "xi^2(mu), kinematic against Eq. 7 (Fig. 7b)",
+    "fluidity_function": "F(phi) = g d / delta_v (Fig. 8)",
+    "prior_posterior": "prior against posterior of mu_s, A, b",
+}
+
+
+def figures(
+    dt: xr.DataTree,
+    datasets: Sequence[Dataset],
+    *,
+    n_draws: int = 200,
+    prior=None,
+    names: Sequence[str] | None = None,
+) -> dict[str, plt.Figure]:
+    """Draw the figures of :data:`FIGURES` (or ``names``), sharing one set of forward solves.
+
+    Raises
+    ------
+    ValueError
+        For a name not in :data:`FIGURES`.
+    """
+    names = list(FIGURES) if names is None else list(names)
+    unknown = [n for n in names if n not in FIGURES]
+    if unknown:
+        raise ValueError(f"unknown figure {unknown[0]!r}; expected one of {', '.join(FIGURES)}")
+    needs_fields = {"speed", "flow_curve", "shear_rate", "fluidity_function"}
+    fields = _fields(dt, datasets, None, n_draws=n_draws) if needs_fields & set(names) else None
+    make = {
+        "speed": lambda: speed(dt, datasets, fields=fields),
+        "flow_curve": lambda: flow_curve(dt, datasets, fields=fields),
+        "shear_rate": lambda: shear_rate(dt, datasets, fields=fields),
+        "forest": lambda: forest(dt, datasets),
+        "pair": lambda: pair(dt),
+        "cooperative_length": lambda: cooperative_length(dt, datasets),
+        "fluidity_function": lambda: fluidity_function(dt, datasets, fields=fields),
+        "prior_posterior": lambda: prior_posterior(dt, prior),
+    }
+    return {name: make[name]() for name in names}
+
+
+def save_figure(fig, path: Path | str, **kwargs) -> Path:
+    """Write ``fig`` atomically (temporary file beside ``path``, then rename)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, **kwargs)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+__all__ = [
+    "FIGURES",
+    "cooperative_length",
+    "figures",
+    "flow_curve",
+    "fluidity_function",
+    "forest",
+    "pair",
+    "prior_draws",
+    "prior_posterior",
+    "save_figure",
+    "shear_rate",
+    "speed",
+    "speed_profiles",
+]
