@@ -60,13 +60,12 @@ def _simulate(args: argparse.Namespace) -> int:
         print(f"wrote {out / name}")
     datasets = load_datasets([out / name for name in sims])
     if not args.no_figure:
-        from bayes_rheo.plots import speed_profiles
+        import matplotlib
 
-        fig = speed_profiles(datasets)
-        target = out / "speed_profiles.png"
-        tmp = target.with_name(".speed_profiles.tmp.png")
-        fig.savefig(tmp, dpi=120)
-        tmp.replace(target)
+        matplotlib.use("Agg")
+        from bayes_rheo.plots import save_figure, speed_profiles
+
+        target = save_figure(speed_profiles(datasets), out / "speed_profiles.png", dpi=120)
         print(f"wrote {target}")
     return 0
 
@@ -210,6 +209,9 @@ def _compare(args: argparse.Namespace) -> int:
 def _plot(args: argparse.Namespace) -> int:
     import tempfile
 
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only, whatever the environment's backend
     import matplotlib.pyplot as plt
 
     from bayes_rheo import plots

@@ -6,7 +6,8 @@ fig:spd), xi^2(mu) measured from the kinematics against Eq. 7 (Fig. 7b, fig:xi) 
 F(phi) (Fig. 8, fig:fdv); and the posterior's own: a forest of mu_s, A, b by particle
 type grouped by material and shape, the mu_s-A correlation, prior against posterior.
 
-Bands are central intervals of the posterior draws: the darker 50%, the lighter 94%.
+Bands are central intervals of the posterior draws (the darker 50%, the lighter 94%);
+the forest's intervals are HDIs, as in ``bayes-rheo summary``.
 Distances are from the inner wall in grain diameters. Posterior fields come from
 :func:`bayes_rheo.derived.posterior_fields`; pass them in (``fields=``) to draw several
 figures from one set of forward solves, as :func:`figures` does.
@@ -19,17 +20,14 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
-import matplotlib
+import arviz as az
+import matplotlib.pyplot as plt
+import numpy as np
+import xarray as xr
 
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import xarray as xr  # noqa: E402
-
-from bayes_rheo import kinematics as km  # noqa: E402
-from bayes_rheo import physics as ph  # noqa: E402
-from bayes_rheo.datasets import Dataset  # noqa: E402
+from bayes_rheo import kinematics as km
+from bayes_rheo import physics as ph
+from bayes_rheo.datasets import Dataset
 
 PARAMETERS = ("mu_s", "A", "b")
 LABELS = {"mu_s": r"$\mu_s$", "A": r"$A$", "b": r"$b$"}
@@ -305,7 +303,7 @@ def flow_curve(dt: xr.DataTree, datasets: Sequence[Dataset], *, fields=None):
 
 
 def forest(dt: xr.DataTree, datasets: Sequence[Dataset] | None = None):
-    """mu_s, A, b of every particle type, 50% and 94% intervals, grouped by material.
+    """mu_s, A, b of every particle type, 50% and 94% HDIs, grouped by material.
 
     Colour is the shape composition (mixtures mix the colours), marker the material.
     With synthetic ``datasets``, the generating values are marked with a red cross.
@@ -327,7 +325,7 @@ def forest(dt: xr.DataTree, datasets: Sequence[Dataset] | None = None):
             colour = _shape_colour(info[p].shape)
             marker = MATERIAL_MARKERS[materials.index(info[p].material) % len(MATERIAL_MARKERS)]
             for prob, lw in zip(BANDS, (1.2, 3.5), strict=True):
-                lo, hi = np.quantile(x, [(1 - prob) / 2, (1 + prob) / 2])
+                lo, hi = az.hdi(x, prob=prob)  # as bayes-rheo summary and compare report
                 ax.plot([lo, hi], [yi, yi], color=colour, lw=lw, solid_capstyle="butt")
             ax.plot(np.median(x), yi, marker, color="k", mfc=colour, ms=6)
             truth = truths.get(p, {}).get(name)
@@ -347,7 +345,7 @@ def forest(dt: xr.DataTree, datasets: Sequence[Dataset] | None = None):
         return f"{p}\n{info[p].material}: {mix}"
 
     axes[0].set_yticks(y, [label(p) for p in particles], fontsize=7)
-    title = "Posterior by particle type (median, 50% and 94% intervals)"
+    title = "Posterior by particle type (median, 50% and 94% HDI)"
     fig.suptitle(title + (", generating values x" if truths else ""))
     return fig
 

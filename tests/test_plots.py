@@ -1,0 +1,111 @@
+"""Figures and ``bayes-rheo plot``, on a result made of prior draws (no sampling)."""
+
+import json
+
+import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+import pymc as pm
+import pytest
+import xarray as xr
+
+from bayes_rheo import plots
+from bayes_rheo.cli import FIGURE_NAMES, main
+from bayes_rheo.datasets import load_datasets
+from bayes_rheo.fit import save
+from bayes_rheo.model import build_model
+from bayes_rheo.simulate import DEFAULT_SPEC
+from bayes_rheo.spec import load_spec
+
+matplotlib.use("Agg")
+DATA = DEFAULT_SPEC.parent
+NAMES = ["acrylic-circle-10kPa", "acrylic-pentagon-10kPa", "vi4-0.58kPa"]
+FLOW = ["mu_s", "A", "b", "P", "S0", "tau0", "r0", "g_i", "g_o", "v_floor", "log_v_extra_sd"]
+
+
+@pytest.fixture(scope="module")
+def result():
+    """A result whose posterior is prior draws, with the attrs a fit writes."""
+    datasets = load_datasets([DATA / n for n in NAMES])
+    spec = load_spec()
+    with build_model(datasets, spec):
+        prior = pm.sample_prior_predictive(draws=40, var_names=FLOW, random_seed=2)
+    post = prior["prior"].to_dataset()
+    # mu_s and A near the generating values, so the forward solves look like a posterior's
+    rng = np.random.default_rng(0)
+    for name, spread in (("mu_s", 0.03), ("A", 0.05)):
+        truth = {ds.particle: ds.truth[name] for ds in datasets}
+        centre = xr.DataArray([truth[str(p)] for p in post["particle"].values], dims="particle")
+        noise = rng.standard_normal(post[name].shape)
+        post[name] = centre * np.exp(spread * post[name].copy(data=noise))
+    dt = xr.DataTree.from_dict({"posterior": post})
+    dt.attrs.update(
+        model_spec=spec.model_dump_json(),
+        model_name=spec.name,
+        datasets=json.dumps(
+            {
+                ds.name: {f: (ds.path / f).read_text() for f in ("meta.toml", "profiles.csv")}
+                for ds in datasets
+            }
+        ),
+    )
+    return dt, datasets
+
+
+def test_figure_names_agree():
+    assert tuple(plots.FIGURES) == FIGURE_NAMES
+
+
+def test_every_figure_draws_its_data(result):
+    dt, datasets = result
+    prior = plots.prior_draws(dt, draws=200)
+    assert set(prior.data_vars) >= {"mu_s", "A", "b"}
+    figs = plots.figures(dt, datasets, n_draws=10, prior=prior)
+    assert list(figs) == list(plots.FIGURES)
+    per_dataset = {"speed", "shear_rate", "cooperative_length"}
+    for name, fig in figs.items():
+        axes = [ax for ax in fig.axes if ax.get_visible()]
+        if name in per_dataset:
+            assert [ax.get_title() for ax in axes[: len(datasets)]] == NAMES, name
+        for ax in axes:
+            assert ax.lines or ax.collections or ax.patches, (name, ax.get_title())
+        plt.close(fig)
+    # the data points of v(r) are the dataset's speeds
+    fig = plots.speed(dt, datasets[:1], fields=None)
+    ys = [line.get_ydata() for line in fig.axes[0].lines if len(line.get_ydata()) == 40]
+    assert any(np.allclose(y, datasets[0].v) for y in ys)
+    plt.close(fig)
+
+
+def test_unknown_figure_is_rejected(result):
+    dt, datasets = result
+    with pytest.raises(ValueError, match="unknown figure 'velocity'.*speed"):
+        plots.figures(dt, datasets, names=["velocity"])
+
+
+def test_cli_plot_writes_png_and_pdf(result, tmp_path, capsys):
+    dt, _ = result
+    path = save(dt, tmp_path / "prior.nc")
+    code = main(["plot", str(path), "--only", "forest", "pair", "--pdf", "--draws", "5"])
+    assert code == 0
+    folder = tmp_path / "prior-figures"
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "forest.pdf",
+        "forest.png",
+        "pair.pdf",
+        "pair.png",
+    ]
+    assert (folder / "forest.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (folder / "pair.pdf").read_bytes()[:5] == b"%PDF-"
+    assert "wrote" in capsys.readouterr().out
+    out = tmp_path / "figs"
+    assert main(["plot", str(path), "--out", str(out), "--only", "speed", "--draws", "5"]) == 0
+    assert [p.name for p in out.iterdir()] == ["speed.png"]
+
+
+def test_cli_plot_bad_input(tmp_path, capsys):
+    assert main(["plot", str(tmp_path / "missing.nc")]) == 1
+    assert "no such result file" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["plot", str(tmp_path / "x.nc"), "--only", "velocity"])
+    assert "invalid choice: 'velocity'" in capsys.readouterr().err
