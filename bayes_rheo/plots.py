@@ -354,8 +354,8 @@ def pair(dt: xr.DataTree, *, max_draws: int = 500):
     """Plot the joint posterior of mu_s and A of every particle type, with its correlation.
 
     In the creeping regime the data constrain the decay length ``A d / sqrt(mu_s - mu)``
-    of the speed profile rather than mu_s and A separately: a higher mu_s trades for a
-    smaller A. The correlation printed in the legend is of the posterior draws.
+    of the speed profile rather than mu_s and A separately: a higher mu_s goes with a
+    larger A. The correlation printed in the legend is of the posterior draws.
     """
     post = _posterior(dt)
     from bayes_rheo.compare import particle_info
