@@ -53,11 +53,12 @@ class StressFit:
     Attributes
     ----------
     P : float
-        Pressure [Pa]: the reported ``P``, or the weighted mean of a ``P(r)`` profile.
+        Pressure [Pa]: the weighted mean of the reported ``P`` and any ``P(r)`` profile.
     S0, tau0 : float
         Geometric and basal-friction shear stress [Pa] (weighted least squares).
     S0_se, tau0_se : float
-        Their standard errors [Pa] (NaN when the fit has no redundancy to estimate them).
+        Their standard errors [Pa], propagated from the stresses' standard errors
+        (``r0`` held fixed).
     r0 : float
         Decay length of the packing fraction and of the basal friction [m].
     phi_i, phi0 : float
@@ -152,13 +153,9 @@ def fit_stress(ds: Dataset) -> StressFit:
     r = np.asarray(radii)
     w = 1.0 / np.asarray(ses)
     design = np.column_stack([(ds.R_i / r) ** 2, 1.0 - np.exp(-(r - ds.R_i) / r0)])
-    coef, *_ = np.linalg.lstsq(design * w[:, None], np.asarray(values) * w, rcond=None)
-    if len(values) > 2:
-        cov = np.linalg.inv((design * w[:, None]).T @ (design * w[:, None]))
-        se_s0, se_t0 = np.sqrt(np.diag(cov))
-    else:
-        cov = np.linalg.inv(design) @ np.diag(np.asarray(ses) ** 2) @ np.linalg.inv(design).T
-        se_s0, se_t0 = np.sqrt(np.diag(cov))
+    weighted = design * w[:, None]
+    coef, *_ = np.linalg.lstsq(weighted, np.asarray(values) * w, rcond=None)
+    se_s0, se_t0 = np.sqrt(np.diag(np.linalg.inv(weighted.T @ weighted)))
     P, P_w = ds.P, ds.P_se**-2
     if ds.has("P"):
         ok = np.isfinite(prof["P"].to_numpy(float))

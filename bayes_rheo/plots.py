@@ -144,6 +144,25 @@ def _plain_log_axis(axis):
     axis.set_minor_formatter(NullFormatter())
 
 
+def _eq10_line(ax, ds: Dataset, quantity: str) -> None:
+    """Draw the Eq. 10 fit's ``v`` or ``gammadot`` over the rings it was fitted to."""
+    try:
+        fit = km.fit_speed(ds)
+    except ValueError:
+        ax.text(
+            0.97,
+            0.97,
+            "Eq. 10: too few resolved rings",
+            transform=ax.transAxes,
+            ha="right",
+            va="top",
+            fontsize=6,
+        )
+        return
+    r = np.linspace(fit.r_min, fit.r_max, 200)
+    ax.plot(_x(ds, r), getattr(fit, quantity)(r), "-.", color="0.2", lw=1, label="Eq. 10 fit")
+
+
 def _resolved_extent(ds: Dataset) -> float:
     """Radius of the last resolved ring of the run from the inner wall [m]."""
     keep = km.resolved(ds)
@@ -206,12 +225,7 @@ def speed(dt: xr.DataTree, datasets: Sequence[Dataset], *, fields=None):
         ax.vlines(_x(ds, ds.r), lo, hi, color="0.6", lw=3.5, alpha=0.6, label="predictive 94%")
         _band(ax, _x(ds, f["radius"]), f["v"].to_numpy(), colour, label="model v(r)", log=True)
         _log_errorbar(ax, _x(ds, ds.r), ds.v, ds.v_se, fmt="o", ms=2.5, color="k", lw=0.6)
-        try:
-            fit = km.fit_speed(ds)
-            r = np.linspace(fit.r_min, fit.r_max, 200)
-            ax.plot(_x(ds, r), fit.v(r), "-.", color="0.2", lw=1, label="Eq. 10 fit")
-        except ValueError:
-            pass
+        _eq10_line(ax, ds, "v")
         ax.set_yscale("log")
         ax.set_ylim(max(np.nanmin(ds.v) / 30, 1e-12), np.nanmax(ds.v) * 3)
         ax.set_title(ds.name, fontsize=9)
@@ -232,12 +246,7 @@ def shear_rate(dt: xr.DataTree, datasets: Sequence[Dataset], *, fields=None):
         _band(ax, _x(ds, f["radius"]), f["gammadot"].to_numpy(), colour, label="model", log=True)
         gd = km.fourier_shear_rate(ds)
         ax.plot(_x(ds, ds.r), gd, "o", ms=3, color="k", label="Fourier derivative")
-        try:
-            fit = km.fit_speed(ds)
-            r = np.linspace(fit.r_min, fit.r_max, 200)
-            ax.plot(_x(ds, r), fit.gammadot(r), "-.", color="0.2", lw=1, label="Eq. 10 fit")
-        except ValueError:
-            pass
+        _eq10_line(ax, ds, "gammadot")
         ok = gd[np.isfinite(gd)]
         if ok.size:
             ax.set_ylim(ok.min() / 30, ok.max() * 5)
