@@ -220,7 +220,7 @@ def _plot(args: argparse.Namespace) -> int:
 
     dt = load(args.result)
     out = args.out or args.result.with_name(f"{args.result.stem}-figures")
-    names = args.only or list(plots.FIGURES)
+    names = args.only
     with tempfile.TemporaryDirectory() as tmp:
         datasets = datasets_from_result(dt, tmp)
         figures = plots.figures(dt, datasets, n_draws=args.draws, names=names)

@@ -323,12 +323,19 @@ def forest(dt: xr.DataTree, datasets: Sequence[Dataset] | None = None):
     info = particle_info(dt)
     particles = _particle_order(dt)
     materials = sorted({info[p].material for p in particles})
+    present = [n for n in PARAMETERS if n in post]  # a local-rheology fit has no A
     fig, axes = plt.subplots(
-        1, 3, figsize=(11, 0.45 * len(particles) + 1.6), sharey=True, layout="constrained"
+        1,
+        len(present),
+        figsize=(3.7 * len(present), 0.45 * len(particles) + 1.6),
+        sharey=True,
+        layout="constrained",
+        squeeze=False,
     )
+    axes = axes[0]
     y = np.arange(len(particles))[::-1]
     truths = {ds.particle: ds.truth for ds in datasets or () if ds.synthetic}
-    for ax, name in zip(axes, PARAMETERS, strict=True):
+    for ax, name in zip(axes, present, strict=True):
         for yi, p in zip(y, particles, strict=True):
             x = _draws(post, name, particle=p)
             colour = _shape_colour(info[p].shape)
@@ -538,6 +545,10 @@ FIGURES = {
 }
 
 
+#: Figures that need the cooperative amplitude A (not drawn for a local-rheology fit).
+NEEDS_A = {"pair", "cooperative_length"}
+
+
 def figures(
     dt: xr.DataTree,
     datasets: Sequence[Dataset],
@@ -548,15 +559,26 @@ def figures(
 ) -> dict[str, plt.Figure]:
     """Draw the figures of :data:`FIGURES` (or ``names``), sharing one set of forward solves.
 
+    By default every figure the result supports: a local-rheology fit (no ``A``) has
+    no :data:`NEEDS_A` figures.
+
     Raises
     ------
     ValueError
         For a name not in :data:`FIGURES`.
     """
-    names = list(FIGURES) if names is None else list(names)
+    has_A = "A" in dt["posterior"]
+    if names is None:
+        names = [n for n in FIGURES if has_A or n not in NEEDS_A]
+    names = list(names)
     unknown = [n for n in names if n not in FIGURES]
     if unknown:
         raise ValueError(f"unknown figure {unknown[0]!r}; expected one of {', '.join(FIGURES)}")
+    if not has_A and NEEDS_A & set(names):
+        raise ValueError(
+            f"figure {sorted(NEEDS_A & set(names))[0]!r} needs A, and this result "
+            f"({dt.attrs.get('model_name', 'a local-rheology fit')}) has none"
+        )
     needs_fields = {"speed", "flow_curve", "shear_rate", "fluidity_function"}
     fields = _fields(dt, datasets, None, n_draws=n_draws) if needs_fields & set(names) else None
     make = {

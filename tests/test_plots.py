@@ -23,17 +23,19 @@ NAMES = ["acrylic-circle-10kPa", "acrylic-pentagon-10kPa", "vi4-0.58kPa"]
 FLOW = ["mu_s", "A", "b", "P", "S0", "tau0", "r0", "g_i", "g_o", "v_floor", "log_v_extra_sd"]
 
 
-@pytest.fixture(scope="module")
-def result():
+def prior_result(spec, names=NAMES):
     """A result whose posterior is prior draws, with the attrs a fit writes."""
-    datasets = load_datasets([DATA / n for n in NAMES])
-    spec = load_spec()
-    with build_model(datasets, spec):
-        prior = pm.sample_prior_predictive(draws=40, var_names=FLOW, random_seed=2)
+    datasets = load_datasets([DATA / n for n in names])
+    model = build_model(datasets, spec)
+    with model:
+        flow = [n for n in FLOW if n in model.named_vars]
+        prior = pm.sample_prior_predictive(draws=40, var_names=flow, random_seed=2)
     post = prior["prior"].to_dataset()
     # mu_s and A near the generating values, so the forward solves look like a posterior's
     rng = np.random.default_rng(0)
     for name, spread in (("mu_s", 0.03), ("A", 0.05)):
+        if name not in post:
+            continue
         truth = {ds.particle: ds.truth[name] for ds in datasets}
         centre = xr.DataArray([truth[str(p)] for p in post["particle"].values], dims="particle")
         noise = rng.standard_normal(post[name].shape)
@@ -50,6 +52,11 @@ def result():
         ),
     )
     return dt, datasets
+
+
+@pytest.fixture(scope="module")
+def result():
+    return prior_result(load_spec())
 
 
 def test_figure_names_agree():
@@ -109,3 +116,16 @@ def test_cli_plot_bad_input(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["plot", str(tmp_path / "x.nc"), "--only", "velocity"])
     assert "invalid choice: 'velocity'" in capsys.readouterr().err
+
+
+def test_local_rheology_result_gets_the_figures_it_supports():
+    from bayes_rheo.spec import MODELS
+
+    dt, datasets = prior_result(load_spec(MODELS / "local.toml"), names=NAMES[:1])
+    assert "A" not in dt["posterior"]
+    figs = plots.figures(dt, datasets, n_draws=5, prior=plots.prior_draws(dt, draws=50))
+    assert set(figs) == set(plots.FIGURES) - plots.NEEDS_A
+    assert [ax.get_title() for ax in figs["forest"].axes] == ["$\\mu_s$", "$b$"]
+    with pytest.raises(ValueError, match="'pair' needs A"):
+        plots.figures(dt, datasets, names=["pair"])
+    plt.close("all")
