@@ -206,7 +206,12 @@ def fourier_shear_rate(ds: Dataset, smooth: float | None = None, min_snr: float 
     ``log v`` is differentiated rather than ``v`` (it is smooth over the four decades
     the speed falls); ``dv/dr = v (log v)'``. Only the resolved rings (speed at least
     ``min_snr`` standard errors, one contiguous run from the inner wall) are used; the
-    rest are NaN, as their slope is tracking noise.
+    rest are NaN, as their slope is tracking noise. The two end rings of the run are
+    NaN too: a derivative there depends on how the profile continues beyond the data.
+    On the generating profiles of the bundled cells (no noise) the first ring, half a
+    ring from the wall's boundary layer, came out 0.36-0.44 high in ``log gammadot``
+    with this derivative and 0.19-0.21 high even with one-sided differences; the
+    interior rings are within 0.004 (median).
 
     Parameters
     ----------
@@ -220,19 +225,32 @@ def fourier_shear_rate(ds: Dataset, smooth: float | None = None, min_snr: float 
     Returns
     -------
     ndarray
-        gammadot at every ring [1/s] (NaN where unresolved).
+        gammadot at every ring [1/s] (NaN where unresolved and at the run's end rings).
+
+    Raises
+    ------
+    ValueError
+        If the rings of the run are not evenly spaced (a Fourier derivative needs it).
     """
     r = ds.r
     keep = resolved(ds, min_snr)
     # the first unresolved ring ends the run: beyond it the profile is floor-dominated
     last = int(np.argmin(keep)) if not keep.all() else keep.size
     out = np.full(r.size, np.nan)
-    if last < 3:
+    if last < 5:
         return out
-    h = float(np.median(np.diff(r[:last])))
+    steps = np.diff(r[:last])
+    h = float(np.median(steps))
+    if np.max(np.abs(steps - h)) > 0.01 * h:
+        i = int(np.argmax(np.abs(steps - h)))
+        raise ValueError(
+            f"{ds.path / 'profiles.csv'}: rings at r = {r[i]:.6g} and {r[i + 1]:.6g} m are "
+            f"{steps[i]:.3g} m apart, the others {h:.3g} m: the Fourier shear rate needs "
+            "evenly spaced rings"
+        )
     dlogv = fourier_derivative(np.log(ds.v[:last]), h, smooth=h if smooth is None else smooth)
     v = ds.v[:last]
-    out[:last] = 0.5 * np.abs(v * dlogv - v / r[:last])
+    out[1 : last - 1] = (0.5 * np.abs(v * dlogv - v / r[:last]))[1:-1]
     return out
 
 
@@ -424,17 +442,22 @@ def mu_s_from_divergence(kin: KinematicLength) -> Divergence:
 
     Eq. 7 says ``d^2 / xi^2 = (mu_s - mu) / A^2`` on the creeping side (``mu < mu_s``):
     a straight line in ``mu`` that reaches zero, and ``xi^2`` infinity, at ``mu_s``.
-    The line is fitted to the creeping branch (every point beyond the last sign change
-    of the Laplacian, where ``xi^2 > 0``) and extended to zero. The paper instead draws
+    The line is fitted to the creeping branch (the longest run of points with
+    ``xi^2 > 0``) and extended to zero. The paper instead draws
     a horizontal line across the peak of ``xi^2`` and averages its two intersections,
     which needs both branches; in these cells the flowing side (``mu > mu_s``) lies
     within about a grain of the inner wall, inside the first ring, and Eq. 10 cannot
     resolve it. NaN when fewer than ten points are on the creeping branch.
     """
-    inv = kin.laplacian / kin.g * kin.d**2  # d^2 / xi^2, creeping branch: g_loc = 0
-    negative = np.flatnonzero(~(inv > 0))
-    first = int(negative[-1]) + 1 if negative.size else 0
-    mu, y = kin.mu[first:], inv[first:]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = kin.d**2 / kin.xi2
+    positive = np.concatenate([[False], inv > 0, [False]])
+    edges = np.flatnonzero(np.diff(positive.astype(int)))
+    starts, stops = edges[::2], edges[1::2]
+    if starts.size == 0:
+        return Divergence(float("nan"), float("nan"), float("nan"), float("nan"))
+    k = int(np.argmax(stops - starts))
+    mu, y = kin.mu[starts[k] : stops[k]], inv[starts[k] : stops[k]]
     if mu.size < 10:
         return Divergence(float("nan"), float("nan"), float("nan"), float("nan"))
     slope, intercept = np.polyfit(mu, y, 1)
@@ -453,39 +476,57 @@ def mu_s_from_divergence(kin: KinematicLength) -> Divergence:
 # --------------------------------------------------------------------------------------
 
 
-def fluidity_function(ds: Dataset, stress: StressFit | None = None, gammadot=None):
+def _fluidity_F(ds: Dataset) -> np.ndarray:
+    """``g d / delta_v`` at every ring (NaN where the shear rate is not measured)."""
+    g = fourier_shear_rate(ds) / fit_stress(ds).mu(ds.r)
+    return g * ds.d / ds.profiles["dv"].to_numpy(float)
+
+
+def fluidity_function(ds: Dataset, n_boot: int = 200, seed: int = 0) -> dict:
     """``F(phi) = g d / delta_v`` at every ring (Eq. 11), with ``g = gammadot / mu``.
+
+    ``gammadot`` is the Fourier shear rate (:func:`fourier_shear_rate`) and ``mu`` the
+    stress ratio of :func:`fit_stress`. The standard error of ``F`` is the spread of
+    ``log F`` over ``n_boot`` parametric resamples (:func:`bootstrap`): it carries the
+    noise of the derivative, of ``delta_v`` and of the stresses.
 
     Parameters
     ----------
     ds : Dataset
         Needs ``phi`` and ``dv`` columns.
-    stress : StressFit, optional
-        Stress fit (default: :func:`fit_stress`).
-    gammadot : array, optional
-        Shear rate at the rings (default: :func:`fourier_shear_rate`).
+    n_boot : int
+        Resamples for the standard error.
+    seed : int
+        Seed of the resamples.
 
     Returns
     -------
     dict
-        ``phi``, ``F``, ``F_se`` (from the standard errors of ``v`` and ``delta_v``),
-        and ``r``, at the rings where both the speed and the fluctuation are resolved.
+        ``r``, ``phi``, ``F`` and ``F_se`` at the rings where both the speed and the
+        fluctuation are resolved.
     """
     for column in ("phi", "dv"):
         if not ds.has(column):
             raise ValueError(
                 f"{ds.path / 'profiles.csv'}: column {column!r} is needed for F(phi) (Eq. 11)"
             )
-    stress = stress or fit_stress(ds)
-    gd = fourier_shear_rate(ds) if gammadot is None else np.asarray(gammadot, float)
+    F = _fluidity_F(ds)
     prof = ds.profiles
     dv = prof["dv"].to_numpy(float)
     dv_se = prof["dv_se"].to_numpy(float) if ds.has("dv_se") else np.zeros_like(dv)
     phi = prof["phi"].to_numpy(float)
-    ok = np.isfinite(gd) & (dv >= MIN_SNR * dv_se) & np.isfinite(phi)
-    g = gd / stress.mu(ds.r)
-    F = g * ds.d / dv
-    F_se = F * np.hypot(dv_se / dv, ds.v_se / ds.v)
+    ok = np.isfinite(F) & (dv >= MIN_SNR * dv_se) & np.isfinite(phi)
+    draws = np.array(bootstrap(ds, _fluidity_F, n_boot, seed)).reshape(-1, ds.r.size)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        log_draws = np.log(draws)
+    finite = np.isfinite(log_draws)
+    count = finite.sum(axis=0)
+    # rings that come out resolved in fewer than 10 resamples get no error bar
+    filled = np.where(finite, log_draws, 0.0)
+    mean = filled.sum(axis=0) / np.maximum(count, 1)
+    var = (np.where(finite, log_draws - mean, 0.0) ** 2).sum(axis=0) / np.maximum(count - 1, 1)
+    F_se = np.where(count >= 10, F * np.sqrt(var), np.nan)
+    ok &= np.isfinite(F_se)
     return {"r": ds.r[ok], "phi": phi[ok], "F": F[ok], "F_se": F_se[ok]}
 
 
@@ -498,7 +539,8 @@ def resample(ds: Dataset, rng: np.random.Generator) -> Dataset:
     """Return a copy of ``ds`` with every measurement redrawn from its standard error.
 
     Speeds and fluctuations are redrawn log-normally (``v * exp(N(0, v_se / v))``),
-    packing fractions, photoelastic profiles and wall stresses normally.
+    packing fractions, photoelastic profiles and wall stresses normally. The copy's
+    ``content_hash()`` is empty: it is not the content of any file.
     """
     prof = ds.profiles.copy()
     n = len(prof)
@@ -514,6 +556,7 @@ def resample(ds: Dataset, rng: np.random.Generator) -> Dataset:
 
     return dataclasses.replace(
         ds,
+        _sha256="",  # not the content of any file
         profiles=prof,
         P=draw(ds.P, ds.P_se),
         tau_i=draw(ds.tau_i, ds.tau_i_se),

@@ -34,6 +34,7 @@ LABELS = {"mu_s": r"$\mu_s$", "A": r"$A$", "b": r"$b$"}
 BANDS = (0.94, 0.5)
 SHAPE_COLOURS = {"circle": "C0", "ellipse": "C1", "pentagon": "C2"}
 MATERIAL_MARKERS = ("o", "s", "^", "D", "v", "P")
+DATASET_MARKERS = ("o", "s", "^", "D", "v", "P", "X", "<", ">", "h")
 
 
 # --------------------------------------------------------------------------------------
@@ -144,20 +145,22 @@ def _plain_log_axis(axis):
     axis.set_minor_formatter(NullFormatter())
 
 
+def _reason(exc: Exception) -> str:
+    """Return a data error's message without its file path (the panel names the dataset)."""
+    return str(exc).split(": ", 1)[-1]
+
+
+def _note(ax, text: str, y: float = 0.02) -> None:
+    """Say in the panel what could not be drawn, rather than leave it out silently."""
+    ax.text(0.98, y, text, transform=ax.transAxes, ha="right", va="bottom", fontsize=5, wrap=True)
+
+
 def _eq10_line(ax, ds: Dataset, quantity: str) -> None:
     """Draw the Eq. 10 fit's ``v`` or ``gammadot`` over the rings it was fitted to."""
     try:
         fit = km.fit_speed(ds)
-    except ValueError:
-        ax.text(
-            0.97,
-            0.97,
-            "Eq. 10: too few resolved rings",
-            transform=ax.transAxes,
-            ha="right",
-            va="top",
-            fontsize=6,
-        )
+    except (ValueError, RuntimeError) as exc:
+        _note(ax, f"no Eq. 10 fit: {_reason(exc)}", 0.9)
         return
     r = np.linspace(fit.r_min, fit.r_max, 200)
     ax.plot(_x(ds, r), getattr(fit, quantity)(r), "-.", color="0.2", lw=1, label="Eq. 10 fit")
@@ -244,7 +247,11 @@ def shear_rate(dt: xr.DataTree, datasets: Sequence[Dataset], *, fields=None):
         f = fields[ds.name]
         colour = _dataset_colour(ds)
         _band(ax, _x(ds, f["radius"]), f["gammadot"].to_numpy(), colour, label="model", log=True)
-        gd = km.fourier_shear_rate(ds)
+        try:
+            gd = km.fourier_shear_rate(ds)
+        except ValueError as exc:
+            _note(ax, f"no Fourier derivative: {_reason(exc)}", 0.5)
+            gd = np.full(ds.r.size, np.nan)
         ax.plot(_x(ds, ds.r), gd, "o", ms=3, color="k", label="Fourier derivative")
         _eq10_line(ax, ds, "gammadot")
         ok = gd[np.isfinite(gd)]
@@ -287,6 +294,8 @@ def flow_curve(dt: xr.DataTree, datasets: Sequence[Dataset], *, fields=None):
             # from the first ring to the last resolved one: where the data say something
             r = f["radius"].to_numpy()
             inside = (r >= ds.r[0]) & (r <= _resolved_extent(ds))
+            if not inside.any():
+                continue
             I_med = np.median(f["I"].to_numpy()[:, inside], axis=0)
             mu_med = np.median(f["mu"].to_numpy()[:, inside], axis=0)
             style = ("-", "--", ":")[j % 3]
@@ -298,8 +307,8 @@ def flow_curve(dt: xr.DataTree, datasets: Sequence[Dataset], *, fields=None):
                 I_kin = km.fourier_shear_rate(ds) * T
                 marker = ("o", "s", "^")[j % 3]
                 ax.plot(I_kin, st.mu(ds.r), marker, ms=3, mfc="none", color=colour)
-            except ValueError:
-                pass
+            except (ValueError, RuntimeError) as exc:
+                _note(ax, f"{ds.name}: no kinematic points ({_reason(exc)})", 0.02 + 0.05 * j)
         ax.set_xscale("log")
         ax.set_xlim(1e-8, 1e-1)
         ax.set_ylim(0.05, 1.25 * top)
@@ -416,27 +425,23 @@ def cooperative_length(dt: xr.DataTree, datasets: Sequence[Dataset]):
         A = _draws(post, "A", particle=ds.particle)
         try:
             kin = km.kinematic_length(ds)
-        except ValueError as exc:
-            ax.text(0.5, 0.5, str(exc), transform=ax.transAxes, fontsize=6, wrap=True)
+        except (ValueError, RuntimeError) as exc:
+            _note(ax, f"no kinematic xi: {_reason(exc)}", 0.5)
             continue
         mu = np.linspace(kin.mu.min(), max(kin.mu.max(), np.quantile(mu_s, 0.97)) * 1.05, 300)
         step = max(1, mu_s.size // 400)
         theory = A[::step, None] ** 2 / np.abs(mu[None, :] - mu_s[::step, None])
         _band(ax, mu, theory, colour, label="Eq. 7 (posterior)", log=True)
-        positive = kin.xi2 > 0
-        ax.plot(
-            kin.mu[positive],
-            kin.xi2[positive] / ds.d**2,
-            "-.",
-            color="k",
-            lw=1.2,
-            label="kinematic",
-        )
+        # xi^2 <= 0 (the flowing side, unresolved) is a gap in the line, not a jump
+        xi2 = np.where(kin.xi2 > 0, kin.xi2, np.nan) / ds.d**2
+        ax.plot(kin.mu, xi2, "-.", color="k", lw=1.2, label="kinematic")
         est = km.divergence_estimate(ds, n=100)
         if np.isfinite(est["mu_s"]):
-            ax.axvspan(est["mu_s"] - est["mu_s_sd"], est["mu_s"] + est["mu_s_sd"], color="0.8")
-            ax.axvline(est["mu_s"], color="k", lw=0.8, ls="-.")
-        ax.axvline(np.median(mu_s), color=colour, lw=1)
+            if np.isfinite(est["mu_s_sd"]):
+                lo, hi = est["mu_s"] - est["mu_s_sd"], est["mu_s"] + est["mu_s_sd"]
+                ax.axvspan(lo, hi, color="0.8")
+            ax.axvline(est["mu_s"], color="k", lw=0.8, ls="-.", label="kinematic mu_s")
+        ax.axvline(np.median(mu_s), color=colour, lw=1, label="posterior mu_s")
         if ds.slow_mu_s is not None:
             ax.axvline(ds.slow_mu_s, color="0.3", lw=0.8, ls=":", label="slow run")
         ax.set_yscale("log")
@@ -458,20 +463,28 @@ def fluidity_function(dt: xr.DataTree, datasets: Sequence[Dataset], *, fields=No
     """
     fields = _fields(dt, datasets, fields)
     fig, ax = plt.subplots(figsize=(7.0, 5.0), layout="constrained")
-    for ds in datasets:
-        if not (ds.has("phi") and ds.has("dv")):
-            continue
+    skipped = []
+    for j, ds in enumerate(datasets):
         colour = _dataset_colour(ds)
-        marker = "o" if "10kPa" in ds.name else "s"
-        F = km.fluidity_function(ds)
-        ax.errorbar(F["phi"], F["F"], yerr=F["F_se"], fmt=marker, ms=3.5, color=colour, lw=0.6)
+        marker = DATASET_MARKERS[j % len(DATASET_MARKERS)]
+        try:
+            F = km.fluidity_function(ds)
+        except (ValueError, RuntimeError) as exc:
+            skipped.append(f"{ds.name}: {_reason(exc)}")
+            continue
+        ax.errorbar(
+            F["phi"], F["F"], yerr=F["F_se"], fmt=marker, ms=3.5, color=colour, lw=0.6,
+            label=ds.name,
+        )  # fmt: skip
         f = fields[ds.name]
         g_post = np.median(f["g"].to_numpy(), axis=0)
         at = np.isin(ds.r, F["r"])
         g_rings = np.interp(ds.r[at], f["radius"].to_numpy(), g_post)
         dv = ds.profiles["dv"].to_numpy(float)[at]
         phi = ds.profiles["phi"].to_numpy(float)[at]
-        ax.plot(phi, g_rings * ds.d / dv, marker, ms=4, mfc="none", color=colour, label=ds.name)
+        ax.plot(phi, g_rings * ds.d / dv, marker, ms=4, mfc="none", color=colour)
+    for k, note in enumerate(skipped):
+        ax.text(0.01, 0.01 + 0.04 * k, f"not drawn: {note}", transform=ax.transAxes, fontsize=6)
     ax.set_ylim(0, None)
     ax.set_xlabel(r"$\phi$")
     ax.set_ylabel(r"$F(\phi) = g\,d / \delta v$")

@@ -89,6 +89,22 @@ def test_fourier_shear_rate_matches_the_forward_model(bundled):
         assert np.median(err) < 0.1, ds.name
         # rings at the tracking floor carry no slope: left out
         assert not np.isfinite(gd[ds.v < 2 * ds.v_se]).any(), ds.name
+        # so are the end rings of the run, where the derivative depends on the extension
+        run = np.flatnonzero(km.resolved(ds))
+        assert np.isnan(gd[0]) and np.isfinite(gd[1]), ds.name
+        # noise-free: every ring the derivative reports is right, end neighbours included
+        clean = noise_free(ds)
+        gd = km.fourier_shear_rate(clean)
+        ok = np.isfinite(gd) & (ds.r <= ds.r[run].max())
+        err = np.abs(np.log(gd[ok] / np.interp(ds.r[ok], sol.r, sol.gammadot)))
+        assert np.median(err) < 0.005 and err.max() < 0.06, (ds.name, err.max())
+
+
+def test_fourier_shear_rate_needs_even_rings(bundled):
+    ds = bundled[2]
+    gap = dataclasses.replace(ds, profiles=ds.profiles.drop(index=5).reset_index(drop=True))
+    with pytest.raises(ValueError, match=r"profiles\.csv: rings at r = .* evenly spaced"):
+        km.fourier_shear_rate(gap)
 
 
 def test_stress_fit_recovers_r0_and_eq9(bundled):
@@ -96,8 +112,10 @@ def test_stress_fit_recovers_r0_and_eq9(bundled):
         st = km.fit_stress(ds)
         t = ds.truth
         assert st.r0 == pytest.approx(t["r0"], rel=0.35), ds.name
-        # within 3 standard errors of the wall (or profile) stresses that set it
+        # within 3 standard errors of the wall (or profile) stresses that set them
         assert abs(st.S0 - t["S0"]) < 3 * st.S0_se + 0.02 * t["S0"], ds.name
+        assert abs(st.tau0 - t["tau0"]) < 3 * st.tau0_se, ds.name
+        assert abs(st.P - t["P"]) < 3 * ds.P_se, ds.name
 
 
 def test_kinematic_xi_and_mu_s_from_noise_free_profile(bundled):
@@ -117,23 +135,28 @@ def test_kinematic_xi_and_mu_s_from_noise_free_profile(bundled):
 
 
 def test_divergence_estimate_on_bundled_data_covers_truth(bundled):
-    hits = 0
+    z = []
     for ds in bundled:
         est = km.divergence_estimate(ds, n=60, seed=1)
         assert est["n"] >= 50
         assert est["mu_s_sd"] > 0
-        z = abs(est["mu_s"] - ds.truth["mu_s"]) / est["mu_s_sd"]
-        hits += z < 2.5
-    assert hits >= 7
+        z.append(abs(est["mu_s"] - ds.truth["mu_s"]) / est["mu_s_sd"])
+    # Vi3's measured P is a 2-sigma low draw: its mu_s is 2.5 sd high
+    assert max(z) < 3.5 and sum(x < 2 for x in z) >= 6, np.round(z, 2)
 
 
 def test_fluidity_function_matches_the_simulated_F(bundled):
+    z = []
     for ds in bundled:
-        F = km.fluidity_function(ds)
+        F = km.fluidity_function(ds, n_boot=100)
         assert F["F"].size >= 10, ds.name
         true = ds.truth["F_slope"] * (ds.truth["phi_rcp"] - F["phi"])
         assert np.median(np.abs(np.log(F["F"] / true))) < 0.2, ds.name
-        assert np.all(F["F_se"] > 0)
+        # the bootstrap error carries at least the 10% noise of delta_v
+        assert np.median(F["F_se"] / F["F"]) > 0.1, ds.name
+        z.extend(np.log(F["F"] / true) / (F["F_se"] / F["F"]))
+    # calibrated: the generating F (at the measured phi) within 2 standard errors
+    assert np.mean(np.abs(z) < 2) > 0.8
 
 
 def test_missing_columns_name_the_file(tmp_path):

@@ -84,6 +84,37 @@ def test_every_figure_draws_its_data(result):
     plt.close(fig)
 
 
+def test_panels_show_their_own_dataset(result):
+    """The kinematic xi^2 line in each panel is that dataset's, and F(phi) says who is who."""
+    from bayes_rheo import kinematics as km
+
+    dt, datasets = result
+    fig = plots.cooperative_length(dt, datasets)
+    for ax, ds in zip(fig.axes, datasets, strict=True):
+        kin = km.kinematic_length(ds)
+        (line,) = [ln for ln in ax.lines if ln.get_label() == "kinematic"]
+        np.testing.assert_array_equal(line.get_xdata(), kin.mu)
+        shown = np.isfinite(line.get_ydata())
+        np.testing.assert_allclose(line.get_ydata()[shown], kin.xi2[shown] / ds.d**2)
+    fig = plots.fluidity_function(dt, datasets, fields=plots._fields(dt, datasets, None, 5))
+    labels = fig.axes[0].get_legend_handles_labels()[1]
+    assert labels == NAMES
+    plt.close("all")
+
+
+def test_a_dataset_the_kinematics_cannot_use_is_named_not_fatal(result):
+    import dataclasses
+
+    dt, datasets = result
+    one_stress = dataclasses.replace(datasets[0], tau_o=None, tau_o_se=None)
+    mixed = [one_stress, *datasets[1:]]
+    fig = plots.fluidity_function(dt, mixed, fields=plots._fields(dt, mixed, None, 5))
+    texts = [t.get_text() for t in fig.axes[0].texts]
+    assert any("acrylic-circle-10kPa" in t and "two shear stresses" in t for t in texts)
+    assert fig.axes[0].get_legend_handles_labels()[1] == NAMES[1:]
+    plt.close("all")
+
+
 def test_unknown_figure_is_rejected(result):
     dt, datasets = result
     with pytest.raises(ValueError, match="unknown figure 'velocity'.*speed"):
