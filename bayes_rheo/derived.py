@@ -91,6 +91,7 @@ def posterior_fields(
         :func:`bayes_rheo.model.build_model`). ``sample`` indexes the stacked
         ``(chain, draw)`` posterior.
     """
+    from bayes_rheo.model import observed_log_speed
     from bayes_rheo.spec import spec_of_result
 
     post = dt["posterior"].to_dataset()
@@ -119,8 +120,9 @@ def posterior_fields(
         noise = stacked.sel(dataset=ds.name).isel(sample=picks)
         floor = noise["v_floor"].to_numpy()[:, None]
         extra = noise["log_v_extra_sd"].to_numpy()[:, None]
-        log_mean = 0.5 * np.logaddexp(2 * np.log(np.maximum(v_rings, 1e-300)), 2 * np.log(floor))
-        log_sd = np.sqrt((ds.v_se / ds.v) ** 2 + extra**2)
+        log_mean, log_sd = observed_log_speed(
+            np.log(np.maximum(v_rings, 1e-300)), floor, ds.v_se / ds.v, extra
+        )
         v_pred = np.exp(log_mean + log_sd * rng.standard_normal(v_rings.shape))
         out[ds.name] = xr.Dataset(
             {f: (("sample", "radius"), np.array(rows[f])) for f in FIELDS}

@@ -20,6 +20,7 @@ from pymc.backends.arviz import patch_nutpie_idata
 from scipy.optimize import minimize
 
 from bayes_rheo import __version__
+from bayes_rheo._atomic import atomic_path
 from bayes_rheo.datasets import Dataset
 from bayes_rheo.model import build_model, initial_values, jitter_variables
 from bayes_rheo.spec import ModelSpec
@@ -270,14 +271,8 @@ def save(dt: xr.DataTree, path: Path | str) -> Path:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
         return path
-    fd, tmp_name = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".nc")
-    os.close(fd)
-    try:
-        dt.to_netcdf(tmp_name, engine="h5netcdf")
-        os.replace(tmp_name, path)
-    except BaseException:
-        Path(tmp_name).unlink(missing_ok=True)
-        raise
+    with atomic_path(path, suffix=".nc") as tmp:
+        dt.to_netcdf(tmp, engine="h5netcdf")
     return path
 
 

@@ -41,6 +41,15 @@ def resolved(ds: Dataset, min_snr: float = MIN_SNR) -> np.ndarray:
     return (ds.v >= min_snr * ds.v_se) & (ds.r > ds.R_i) & (ds.r < ds.R_o)
 
 
+def resolved_run(ds: Dataset, min_snr: float = MIN_SNR) -> int:
+    """Count the resolved rings in one run from the inner wall.
+
+    The first unresolved ring ends the run: beyond it the profile is floor-dominated.
+    """
+    keep = resolved(ds, min_snr)
+    return int(np.argmin(keep)) if not keep.all() else keep.size
+
+
 # --------------------------------------------------------------------------------------
 # Stresses
 # --------------------------------------------------------------------------------------
@@ -233,9 +242,7 @@ def fourier_shear_rate(ds: Dataset, smooth: float | None = None, min_snr: float 
         If the rings of the run are not evenly spaced (a Fourier derivative needs it).
     """
     r = ds.r
-    keep = resolved(ds, min_snr)
-    # the first unresolved ring ends the run: beyond it the profile is floor-dominated
-    last = int(np.argmin(keep)) if not keep.all() else keep.size
+    last = resolved_run(ds, min_snr)
     out = np.full(r.size, np.nan)
     if last < 5:
         return out
@@ -314,10 +321,8 @@ def fit_speed(ds: Dataset, *, r_max: float | None = None, min_snr: float = MIN_S
     min_snr : float
         Rings with a speed below ``min_snr`` standard errors are left out.
     """
-    keep = resolved(ds, min_snr)
-    last = int(np.argmin(keep)) if not keep.all() else keep.size
-    sel = np.zeros(keep.size, bool)
-    sel[:last] = True
+    sel = np.zeros(ds.r.size, bool)
+    sel[: resolved_run(ds, min_snr)] = True
     if r_max is not None:
         sel &= ds.r <= r_max
     if sel.sum() < 6:
@@ -624,4 +629,5 @@ __all__ = [
     "kinematic_length",
     "mu_s_from_divergence",
     "resolved",
+    "resolved_run",
 ]

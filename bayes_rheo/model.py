@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 import pymc as pm
@@ -232,6 +233,18 @@ def _particle_parameter(name: str, spec: ModelSpec, design: GroupDesign):
     return pm.Deterministic(name, pt.exp(log_theta), dims="particle")
 
 
+def observed_log_speed(log_v, floor, rel, extra, xp: ModuleType = np):
+    """Mean and standard deviation of the measured ``log v`` at the rings.
+
+    The observed speed is ``|true speed + tracking noise|``: above a floor of the
+    tracking noise's size, ``log`` of ``sqrt(v^2 + floor^2)``. The spread is the
+    reported relative error ``rel = v_se / v`` and a latent extra scale, in quadrature.
+    ``xp`` is numpy or ``pytensor.tensor`` (the likelihood and the predictive share it).
+    """
+    mean = 0.5 * xp.logaddexp(2.0 * log_v, 2.0 * xp.log(floor))
+    return mean, xp.sqrt(rel**2 + extra**2)
+
+
 def _ring_mask(ds: Dataset) -> np.ndarray:
     return (ds.r > ds.R_i) & (ds.r < ds.R_o)
 
@@ -346,10 +359,11 @@ def build_model(datasets: Sequence[Dataset], spec: ModelSpec) -> pm.Model:
                 rheology=spec.rheology,
             )
             log_v_model.append(fg.log_v_at)
-            # observed speed = |true speed + tracking noise|: above a latent floor
-            log_mu.append(0.5 * pt.logaddexp(2.0 * fg.log_v_at, 2.0 * pt.log(floor[j])))
-            rel = ds.v_se[mask] / ds.v[mask]
-            log_sd.append(pt.sqrt(rel**2 + extra[j] ** 2))
+            mean, sd = observed_log_speed(
+                fg.log_v_at, floor[j], ds.v_se[mask] / ds.v[mask], extra[j], xp=pt
+            )
+            log_mu.append(mean)
+            log_sd.append(sd)
             log_obs.append(np.log(ds.v[mask]))
         mu_log_v = pt.concatenate(log_mu)
         pm.Deterministic("v_model", pt.exp(pt.concatenate(log_v_model)), dims="ring")

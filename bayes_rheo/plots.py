@@ -15,7 +15,6 @@ figures from one set of forward solves, as :func:`figures` does.
 
 from __future__ import annotations
 
-import os
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -27,6 +26,7 @@ import xarray as xr
 
 from bayes_rheo import kinematics as km
 from bayes_rheo import physics as ph
+from bayes_rheo._atomic import atomic_path
 from bayes_rheo.datasets import Dataset
 
 PARAMETERS = ("mu_s", "A", "b")
@@ -168,9 +168,7 @@ def _eq10_line(ax, ds: Dataset, quantity: str) -> None:
 
 def _resolved_extent(ds: Dataset) -> float:
     """Radius of the last resolved ring of the run from the inner wall [m]."""
-    keep = km.resolved(ds)
-    last = int(np.argmin(keep)) if not keep.all() else keep.size
-    return float(ds.r[max(last - 1, 0)])
+    return float(ds.r[max(km.resolved_run(ds) - 1, 0)])
 
 
 # --------------------------------------------------------------------------------------
@@ -610,15 +608,8 @@ def figures(
 def save_figure(fig, path: Path | str, **kwargs) -> Path:
     """Write ``fig`` atomically (temporary file beside ``path``, then rename)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=path.suffix)
-    os.close(fd)
-    try:
+    with atomic_path(path, suffix=path.suffix) as tmp:
         fig.savefig(tmp, **kwargs)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
     return path
 
 

@@ -11,8 +11,6 @@ for photoelastic particles. Every generating value is written to ``[provenance.t
 
 from __future__ import annotations
 
-import os
-import tempfile
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +20,7 @@ import pandas as pd
 from scipy.optimize import brentq
 
 from bayes_rheo import physics as ph
+from bayes_rheo._atomic import atomic_path
 
 DEFAULT_SPEC = Path(__file__).resolve().parent.parent / "data" / "simulation.toml"
 
@@ -286,15 +285,8 @@ def to_toml(meta: dict) -> str:
 
 
 def _atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "w", newline="") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
+        f.write(text)
 
 
 def write_dataset(folder: Path, sim: SimulatedDataset) -> None:
