@@ -22,9 +22,11 @@ import numpy as np
 import pymc as pm
 import pytensor.tensor as pt
 
+from bayes_rheo import kernel
 from bayes_rheo import physics as ph
 from bayes_rheo.datasets import Dataset
 from bayes_rheo.graph import flow_graph
+from bayes_rheo.ops import log_speed_batch_op
 from bayes_rheo.spec import ModelSpec
 
 RHEOLOGY = ("mu_s", "A", "b")
@@ -249,7 +251,70 @@ def _ring_mask(ds: Dataset) -> np.ndarray:
     return (ds.r > ds.R_i) & (ds.r < ds.R_o)
 
 
-def build_model(datasets: Sequence[Dataset], spec: ModelSpec) -> pm.Model:
+def _wall_modes(spec: ModelSpec) -> tuple[str, str]:
+    """The forward model's boundary modes: ``latent`` and ``fixed`` are Dirichlet walls."""
+    inner = "zero_flux" if spec.boundary.inner == "zero_flux" else "dirichlet"
+    outer = "zero_flux" if spec.boundary.outer == "zero_flux" else "dirichlet"
+    return inner, outer
+
+
+def kernel_inputs(datasets: Sequence[Dataset], spec: ModelSpec):
+    """Constant inputs of :func:`bayes_rheo.kernel.log_speed_batch` for ``datasets``.
+
+    Returns
+    -------
+    layout : ndarray, shape (D, 8)
+    offsets : ndarray of int64, shape (D + 1,)
+    r_eval : ndarray, shape (M,)
+        The rings strictly inside each cell, datasets concatenated (the ``ring`` dim).
+    """
+    inner, outer = _wall_modes(spec)
+    rows, rings = [], []
+    for ds in datasets:
+        grid = ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
+        rows.append(
+            kernel.layout(
+                R_i=ds.R_i, R_o=ds.R_o, d=ds.d, rho=ds.rho, n=grid.n,
+                inner=inner, outer=outer, rheology=spec.rheology,
+            )
+        )  # fmt: skip
+        rings.append(ds.r[_ring_mask(ds)])
+    offsets = np.concatenate([[0], np.cumsum([r.size for r in rings])]).astype(np.int64)
+    return np.array(rows), offsets, np.concatenate(rings)
+
+
+def model_log_speed(datasets: Sequence[Dataset], spec: ModelSpec, params, *, forward="kernel"):
+    """Symbolic ``log v`` at every ring (the ``ring`` dim) from a (D, 9) parameter matrix.
+
+    ``forward="kernel"``: one :class:`bayes_rheo.ops.LogSpeedBatch` call for all
+    datasets. ``forward="graph"``: the reference, a PyTensor forward graph per dataset.
+    """
+    if forward == "kernel":
+        layout, offsets, r_eval = kernel_inputs(datasets, spec)
+        return log_speed_batch_op(params, layout, offsets, r_eval)[0]
+    if forward != "graph":
+        raise ValueError(f"forward: expected 'kernel' or 'graph', got {forward!r}")
+    inner, outer = _wall_modes(spec)
+    out = []
+    for j, ds in enumerate(datasets):
+        grid = ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
+        fg = flow_graph(
+            ds.r[_ring_mask(ds)],
+            grid=grid,
+            d=ds.d,
+            rho=ds.rho,
+            **{name: params[j, i] for i, name in enumerate(kernel.PARAMS)},
+            inner=inner,
+            outer=outer,
+            rheology=spec.rheology,
+        )
+        out.append(fg.log_v_at)
+    return pt.concatenate(out)
+
+
+def build_model(
+    datasets: Sequence[Dataset], spec: ModelSpec, *, forward: str = "kernel"
+) -> pm.Model:
     """Build the PyMC model of one or more particle types (pooled as the spec's hierarchy says).
 
     Parameters
@@ -258,6 +323,11 @@ def build_model(datasets: Sequence[Dataset], spec: ModelSpec) -> pm.Model:
         Datasets; those with the same ``particle`` share ``mu_s``, ``A``, ``b``.
     spec : ModelSpec
         Model spec (priors, boundary modes, resolution).
+    forward : {"kernel", "graph"}
+        The likelihood's forward model: the fused numba kernel (one Op for every
+        dataset, :func:`model_log_speed`) or the reference PyTensor graph (one copy
+        of :func:`bayes_rheo.graph.flow_graph` per dataset; slow to compile, kept to
+        test the kernel against).
 
     Returns
     -------
@@ -332,48 +402,40 @@ def build_model(datasets: Sequence[Dataset], spec: ModelSpec) -> pm.Model:
             dims="dataset",
         )
 
-        log_mu, log_sd, log_obs, log_v_model = [], [], [], []
-        for j, ds in enumerate(datasets):
-            grid = ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
-            mask = _ring_mask(ds)
-            inner = "zero_flux" if spec.boundary.inner == "zero_flux" else "dirichlet"
-            outer = "zero_flux" if spec.boundary.outer == "zero_flux" else "dirichlet"
-            gi = wall_fluidity_from_data(ds, "inner") if spec.boundary.inner == "fixed" else g_i[j]
-            go = wall_fluidity_from_data(ds, "outer") if spec.boundary.outer == "fixed" else g_o[j]
-            fg = flow_graph(
-                ds.r[mask],
-                grid=grid,
-                d=ds.d,
-                rho=ds.rho,
-                P=P[j],
-                S0=S0[j],
-                tau0=tau0[j],
-                r0=r0[j],
-                mu_s=mu_s[k[j]],
-                A=A[k[j]] if A is not None else 0.0,
-                b=b[k[j]],
-                g_i=gi,
-                g_o=go,
-                inner=inner,
-                outer=outer,
-                rheology=spec.rheology,
-            )
-            log_v_model.append(fg.log_v_at)
-            mean, sd = observed_log_speed(
-                fg.log_v_at, floor[j], ds.v_se[mask] / ds.v[mask], extra[j], xp=pt
-            )
-            log_mu.append(mean)
-            log_sd.append(sd)
-            log_obs.append(np.log(ds.v[mask]))
-        mu_log_v = pt.concatenate(log_mu)
-        pm.Deterministic("v_model", pt.exp(pt.concatenate(log_v_model)), dims="ring")
+        fixed_i = spec.boundary.inner == "fixed"
+        fixed_o = spec.boundary.outer == "fixed"
+        columns = {
+            "P": P,
+            "S0": S0,
+            "tau0": tau0,
+            "r0": r0,
+            "mu_s": mu_s[k],
+            "A": A[k] if A is not None else np.ones(len(datasets)),  # unused if local
+            "b": b[k],
+            "g_i": np.array([wall_fluidity_from_data(ds, "inner") for ds in datasets])
+            if fixed_i
+            else g_i,
+            "g_o": np.array([wall_fluidity_from_data(ds, "outer") for ds in datasets])
+            if fixed_o
+            else g_o,
+        }
+        params = pt.stack([pt.as_tensor(columns[name]) for name in kernel.PARAMS], axis=1)
+        log_v_at = model_log_speed(datasets, spec, params, forward=forward)
+        masks = [_ring_mask(ds) for ds in datasets]
+        rel = np.concatenate([ds.v_se[m] / ds.v[m] for ds, m in zip(datasets, masks, strict=True)])
+        ring_dataset = np.repeat(np.arange(len(datasets)), [int(m.sum()) for m in masks])
+        mu_log_v, log_sd = observed_log_speed(
+            log_v_at, floor[ring_dataset], rel, extra[ring_dataset], xp=pt
+        )
+        log_obs = [np.log(ds.v[m]) for ds, m in zip(datasets, masks, strict=True)]
+        pm.Deterministic("v_model", pt.exp(log_v_at), dims="ring")
         # A failed solve (NaN) is a rejected point: an infinite mean gives a log
         # probability of -inf, never NaN.
         solved = pt.all(pt.isfinite(mu_log_v))
         pm.Normal(
             "log_v",
             mu=pt.switch(solved, mu_log_v, np.inf),
-            sigma=pt.concatenate(log_sd),
+            sigma=log_sd,
             observed=pm.Data("log_v_data", np.concatenate(log_obs), dims="ring"),
             dims="ring",
         )

@@ -391,3 +391,91 @@ def _numba_funcify_tridiagonal_solve(
         return kernel(lower, diag, upper, rhs)
 
     return tridiagonal_solve_numba, _CACHE_SALT
+
+
+# --------------------------------------------------------------------------------------
+# The fused likelihood kernel as one Op
+# --------------------------------------------------------------------------------------
+
+
+class LogSpeedBatch(Op):
+    """``log v`` at the rings of every dataset, and its Jacobian, in one kernel call.
+
+    Inputs: ``params`` (D, 9) float64 (columns :data:`bayes_rheo.kernel.PARAMS`),
+    ``layout`` (D, 8) float64, ``offsets`` (D + 1,) int64 and ``r_eval`` (M,) float64, as
+    in :func:`bayes_rheo.kernel.log_speed_batch`. Outputs: ``logv`` (M,) and ``jac``
+    (M, 9). Only ``params`` is differentiable; its gradient is the Jacobian contracted
+    with the cotangent of ``logv`` ring by ring and summed per dataset, so taking the
+    gradient adds no second solve to the graph.
+    """
+
+    __props__ = ()
+
+    def make_node(self, params, layout, offsets, r_eval) -> Apply:
+        """Build the node (casting float inputs to float64, ``offsets`` to int64)."""
+        params = pt.as_tensor_variable(params)
+        layout = pt.as_tensor_variable(layout)
+        offsets = pt.as_tensor_variable(offsets)
+        r_eval = _as_float64_vector(r_eval, "r_eval")
+        if params.type.ndim != 2 or layout.type.ndim != 2 or offsets.type.ndim != 1:
+            raise ValueError("log_speed_batch: params and layout must be matrices, offsets a vector")
+        params = pt.cast(params, "float64") if params.type.dtype != "float64" else params
+        layout = pt.cast(layout, "float64") if layout.type.dtype != "float64" else layout
+        offsets = pt.cast(offsets, "int64") if offsets.type.dtype != "int64" else offsets
+        m = r_eval.type.shape[0]
+        outputs = [
+            pt.vector(dtype="float64", shape=(m,)),
+            pt.matrix(dtype="float64", shape=(m, 9)),
+        ]
+        return Apply(self, [params, layout, offsets, r_eval], outputs)
+
+    def perform(self, node, inputs, output_storage) -> None:
+        """Run the kernel (the numba function called from python)."""
+        from bayes_rheo.kernel import log_speed_batch
+
+        params, layout, offsets, r_eval = inputs
+        logv, jac = log_speed_batch(
+            np.ascontiguousarray(params), np.ascontiguousarray(layout), offsets, r_eval
+        )
+        output_storage[0][0] = logv
+        output_storage[1][0] = jac
+
+    def infer_shape(self, node, shapes) -> list[tuple]:
+        """Return ``[(M,), (M, 9)]``."""
+        (m,) = shapes[3]
+        return [(m,), (m, 9)]
+
+    def connection_pattern(self, node) -> list[list[bool]]:
+        """Only ``params`` is connected to the outputs."""
+        return [[True, True], [False, False], [False, False], [False, False]]
+
+    def pullback(self, inputs, outputs, cotangents) -> list[Variable]:
+        """``d logp / d params[k] = sum over dataset k's rings of g_logv[i] jac[i, :]``."""
+        from pytensor.gradient import disconnected_type, grad_not_implemented
+
+        params, _layout, offsets, _r = inputs
+        _logv, jac = outputs
+        g_logv, g_jac = cotangents
+        if not isinstance(g_jac.type, DisconnectedType):
+            return [grad_not_implemented(self, 0, params)] + [disconnected_type()] * 3
+        counts = offsets[1:] - offsets[:-1]
+        ring_dataset = pt.repeat(pt.arange(params.shape[0]), counts)
+        grad = pt.zeros_like(params)[ring_dataset].inc(g_logv[:, None] * jac)
+        return [grad] + [disconnected_type()] * 3
+
+
+log_speed_batch_op = LogSpeedBatch()
+
+
+@register_funcify_default_op_cache_key(LogSpeedBatch)
+def _numba_funcify_log_speed_batch(
+    op: LogSpeedBatch, node: Apply | None = None, **kwargs: object
+) -> tuple[Callable, int]:
+    """Numba implementation of `LogSpeedBatch`: the kernel itself."""
+    from bayes_rheo.kernel import KERNEL_VERSION, log_speed_batch
+
+    @numba_njit(fastmath=False)
+    def log_speed_batch_numba(params, layout, offsets, r_eval):
+        return log_speed_batch(params, layout, offsets, r_eval)
+
+    return log_speed_batch_numba, _CACHE_SALT ^ KERNEL_VERSION
