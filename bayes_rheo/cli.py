@@ -122,6 +122,7 @@ def _fit_with(args: argparse.Namespace, datasets, spec, **options):
 def _fit(args: argparse.Namespace) -> int:
     from bayes_rheo.datasets import load_datasets
     from bayes_rheo.fit import save
+    from bayes_rheo.progress import Phases
     from bayes_rheo.spec import DEFAULT_MODEL, load_spec
 
     spec = load_spec(args.model or DEFAULT_MODEL)
@@ -130,8 +131,13 @@ def _fit(args: argparse.Namespace) -> int:
         f"fitting {spec.name} to {len(datasets)} dataset(s): "
         + ", ".join(ds.name for ds in datasets)
     )
-    dt = _fit_with(args, datasets, spec, progressbar=not args.no_progress)
+    phases = Phases("quiet" if args.quiet else ("phases" if args.no_progress else "progress"))
+    dt = _fit_with(args, datasets, spec, progress=phases)
+    if not args.out.parent.exists():
+        phases.say(f"creating the folder {args.out.parent}")
+    phases.say(f"writing {args.out}")
     out = save(dt, args.out)
+    phases.done()
     print(f"wrote {out}")
     _print_summary(dt, "table")
     return 0
@@ -193,7 +199,7 @@ def _compare(args: argparse.Namespace) -> int:
                     continue
                 print(f"fitting {name} ...", file=sys.stderr)
                 others[name] = _fit_with(
-                    args, datasets, spec, progressbar=False, posterior_predictive=False
+                    args, datasets, spec, progress="phases", posterior_predictive=False
                 )
                 save(others[name], target)
                 print(f"wrote {target}", file=sys.stderr)
@@ -256,7 +262,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tune", type=_positive_int, default=1000)
     p.add_argument("--chains", type=_positive_int, default=4)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    p.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no sampler progress (the phase lines on stderr remain)",
+    )
+    p.add_argument(
+        "--quiet", action="store_true", help="nothing on stderr but warnings and errors"
+    )
     p.set_defaults(func=_fit)
 
     p = sub.add_parser("summary", help="posterior summary of mu_s, A, b")

@@ -19,10 +19,17 @@ import xarray as xr
 from pymc.backends.arviz import patch_nutpie_idata
 from scipy.optimize import minimize
 
-from bayes_rheo import __version__
+from bayes_rheo import __version__, kernel
 from bayes_rheo._atomic import atomic_path
 from bayes_rheo.datasets import Dataset
-from bayes_rheo.model import build_model, initial_values, jitter_variables
+from bayes_rheo.model import (
+    build_model,
+    initial_values,
+    kernel_inputs,
+    measurements,
+    wall_fluidity_from_data,
+)
+from bayes_rheo.progress import Phases
 from bayes_rheo.spec import ModelSpec
 
 
@@ -40,31 +47,32 @@ def data_hash(datasets: Sequence[Dataset]) -> str:
 UNSTORED = ("v_model",)
 
 
-def optimise_start(compiled, maxiter: int = 500) -> tuple[np.ndarray, dict]:
-    """Maximise the log posterior (L-BFGS, unconstrained space) from the data-based start.
+def optimise_start(compiled, maxiter: int = 5000) -> tuple[np.ndarray, dict]:
+    """Find the posterior mode (unconstrained space) from the data-based start.
 
     The data-based start (:func:`bayes_rheo.model.initial_values`) leaves ``A``,
     ``b`` and the per-dataset nuisance parameters at their prior medians, where the
-    log-likelihood of eight datasets is ~-1.5e5: warm-up from there drifts through
-    regions (large ``b``, creeping flow set by the walls alone) it takes hundreds of
-    saturated trees to leave. The optimum is found in seconds with the compiled
-    log-density and gradient. The group scales do not collapse at the optimum: the
-    effects they scale are either pinned by the data (centred) or standardised
-    (non-centred).
+    log-likelihood of eight datasets is ~-1.5e5. L-BFGS climbs from there with the
+    compiled log density and gradient; the posterior is badly conditioned (the
+    curvature at the mode spans six decades on the bundled data), so L-BFGS alone
+    stops short (after 500 iterations, 25 log units below the mode with gradients of
+    ~90), and a few Newton steps with the finite-difference Hessian
+    (:func:`hessian`, trust region) finish it to a gradient of ~1e-8.
 
     Parameters
     ----------
     compiled : nutpie compiled model
         From ``nutpie.compile_pymc_model`` (no jitter).
     maxiter : int
-        L-BFGS iterations (the log density stops changing by 1 well before 500).
+        L-BFGS iterations at most.
 
     Returns
     -------
     x : ndarray
-        The optimum, or the start if the optimiser made it worse.
+        The mode, or the best point found.
     info : dict
-        ``logp`` (at ``x``), ``message``, ``time_s``.
+        ``logp`` (at ``x``), ``grad_max`` (largest gradient component there),
+        ``message``, ``time_s``, ``hessian`` (of the log density at ``x``).
     """
     t = time.perf_counter()
     x0 = np.asarray(compiled.initial_point_func(0), dtype=float)
@@ -76,11 +84,50 @@ def optimise_start(compiled, maxiter: int = 500) -> tuple[np.ndarray, dict]:
             return 1e30, np.zeros_like(x)
         return -logp, -grad
 
-    res = minimize(objective, x0, jac=True, method="L-BFGS-B", options={"maxiter": maxiter})
-    at_start = objective(x0)[0]
-    x, value = (res.x, res.fun) if res.fun < at_start else (x0, at_start)
-    elapsed = time.perf_counter() - t
-    return x, {"logp": -float(value), "message": str(res.message), "time_s": elapsed}
+    res = minimize(
+        objective,
+        x0,
+        jac=True,
+        method="L-BFGS-B",
+        options={"maxiter": maxiter, "maxfun": 2 * maxiter},
+    )
+    x = res.x if res.fun < objective(x0)[0] else x0
+    message = f"L-BFGS: {res.message} ({res.nit} iterations)"
+    polish = minimize(
+        objective,
+        x,
+        jac=True,
+        hess=lambda y: -hessian(logp_and_grad, y),
+        method="trust-exact",
+        options={"maxiter": 50, "gtol": 1e-6},
+    )
+    if polish.fun <= objective(x)[0]:
+        x = polish.x
+        message += f"; Newton: {polish.message} ({polish.nit} iterations)"
+    logp, grad = logp_and_grad(x)
+    info = {
+        "logp": float(logp),
+        "grad_max": float(np.max(np.abs(grad))),
+        "message": message,
+        "time_s": time.perf_counter() - t,
+        "hessian": hessian(logp_and_grad, x),
+    }
+    return x, info
+
+
+def hessian(logp_and_grad, x: np.ndarray, step: float = 1e-5) -> np.ndarray:
+    """Symmetrised central-difference Hessian of the log density from its gradient.
+
+    ``2 n`` gradient calls (0.05 s for the eight bundled datasets, n = 101).
+    """
+    n = x.size
+    H = np.empty((n, n))
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = step
+        H[:, i] = (logp_and_grad(x + e)[1] - logp_and_grad(x - e)[1]) / (2 * step)
+    H = 0.5 * (H + H.T)
+    return np.where(np.isfinite(H), H, 0.0)
 
 
 def _native_logp(compiled):
@@ -110,27 +157,49 @@ def _native_logp(compiled):
     return logp_and_grad
 
 
-#: Half-width of the uniform jitter of each chain's start about the optimum, on the
-#: sampler's (standardised or log) scale: chains start apart, so R-hat can see a
-#: chain that has not left its start.
-JITTER = 0.5
+def laplace_starts(x_map: np.ndarray, H: np.ndarray, *, floor: float = 1.0):
+    """Chain starts drawn from the Laplace approximation at the posterior mode.
 
+    Every chain starting at the mode itself would begin where the gradient vanishes,
+    and nutpie (nuts-rs) sets its first mass matrix from the gradient at the start
+    (variance ~ 1/|gradient|): coordinates with a near-zero gradient begin with a huge
+    variance, and the early warm-up trees saturate until the adaptation recovers. A
+    draw from ``N(x_map, (-H)^-1)`` has a gradient of the size the posterior's
+    curvature sets in every direction, and the chains start apart, so R-hat can see a
+    chain that has not left its start. Eigenvalues of ``-H`` below ``floor`` (a
+    direction that is not concave, e.g. at a point that is not the mode) are raised
+    to it: no start is thrown further than ``1 / sqrt(floor)`` in unconstrained units,
+    a prior standard deviation of the standardised coordinates.
 
-def _jitter_mask(model: pm.Model, compiled) -> np.ndarray:
-    names, slices, _ = compiled.shape_info
-    jittered = {model.rvs_to_values[rv].name for rv in jitter_variables(model)}
-    mask = np.zeros(compiled.n_dim, dtype=bool)
-    for name, where in zip(names, slices, strict=True):
-        mask[where] = name in jittered
-    return mask
+    Parameters
+    ----------
+    x_map : ndarray
+        The mode (unconstrained space), from :func:`optimise_start`.
+    H : ndarray
+        Hessian of the log density there.
+    floor : float
+        Least curvature kept.
 
+    Returns
+    -------
+    start : callable
+        ``start(seed) -> ndarray``, a Laplace draw for each chain's seed.
+    info : dict
+        ``precision_eigenvalues`` (min, max) and ``raised`` (how many were raised).
+    """
+    lam, vec = np.linalg.eigh(-H)
+    scale = vec / np.sqrt(np.maximum(lam, floor))
+    n = x_map.size
 
-def _jittered(x: np.ndarray, mask: np.ndarray):
-    def start(seed):
+    def start(seed) -> np.ndarray:
         rng = np.random.default_rng(seed)
-        return x + mask * rng.uniform(-JITTER, JITTER, size=x.shape)
+        return x_map + scale @ rng.standard_normal(n)
 
-    return start
+    info = {
+        "precision_eigenvalues": (float(lam.min()), float(lam.max())),
+        "raised": int(np.sum(lam < floor)),
+    }
+    return start, info
 
 
 def fit(
@@ -141,11 +210,17 @@ def fit(
     tune: int = 1000,
     chains: int = 4,
     seed: int = 0,
-    progressbar: bool = True,
+    progress: str | Phases = "progress",
     posterior_predictive: bool = True,
     nuts: dict | None = None,
+    save_warmup: bool = False,
 ) -> xr.DataTree:
     """Sample the posterior of the model of ``datasets`` under ``spec``.
+
+    Phases: build the model, compile its log density (nutpie, numba), find the mode
+    (L-BFGS), draw each chain's start from the Laplace approximation there, sample
+    (nutpie NUTS), then the pointwise log-likelihood and the posterior predictive from
+    the fused kernel in numpy (no second compilation).
 
     Parameters
     ----------
@@ -158,12 +233,15 @@ def fit(
     seed : int
         Random seed; runs with the same seed, data, spec and compiled-code cache state
         give identical draws.
-    progressbar : bool
-        Show nutpie's progress bar.
+    progress : {"progress", "phases", "quiet"} or Phases
+        What to write on stderr: phase lines and the sampler's progress, phase lines
+        only, or nothing (see :class:`bayes_rheo.progress.Phases`).
     posterior_predictive : bool
         Also draw the posterior predictive of every observed variable.
     nuts : dict, optional
         Sampler options overriding the spec's ``[sampler]`` (nutpie keywords).
+    save_warmup : bool
+        Keep the warm-up draws and their statistics (``warmup_*`` groups).
 
     Returns
     -------
@@ -172,25 +250,42 @@ def fit(
         observed_data, constant_data; attrs carry the spec, the data hash, the
         package version and the datasets themselves (so the file is self-contained).
     """
-    model = build_model(datasets, spec)
+    phases = progress if isinstance(progress, Phases) else Phases(progress)
+    particles = sorted({ds.particle for ds in datasets})
+    phases.say(
+        f"building the {spec.name} model: {len(datasets)} dataset(s), "
+        f"{len(particles)} particle type(s)"
+    )
     start = time.perf_counter()
-    # v_model is a second forward solve per dataset in the compiled trace function;
-    # it is not stored (bayes_rheo.derived recomputes every field from the draws).
+    model = build_model(datasets, spec)
+    phases.say("compiling the log density (numba; cached on disk after the first run)")
+    # v_model is not stored (bayes_rheo.derived recomputes every field from the draws).
     keep = [v.name for v in model.free_RVs + model.deterministics if v.name not in UNSTORED]
     compiled = nutpie.compile_pymc_model(
         model, initial_points=initial_values(datasets, spec), jitter_rvs=set(), var_names=keep
     )
     compiled_at = time.perf_counter()
+    phases.say(f"finding the posterior mode (L-BFGS, {compiled.n_dim} unconstrained parameters)")
     x_map, found = optimise_start(compiled)
-    compiled = dataclasses.replace(
-        compiled, initial_point_func=_jittered(x_map, _jitter_mask(model, compiled))
+    start_fn, laplace = laplace_starts(x_map, found["hessian"])
+    lo, hi = laplace["precision_eigenvalues"]
+    phases.say(
+        f"mode found in {found['time_s']:.1f} s: log density {found['logp']:.1f}, largest "
+        f"gradient {found['grad_max']:.1e}; chains start from the Laplace approximation "
+        f"there (curvature {lo:.2g} to {hi:.2g})"
     )
+    compiled = dataclasses.replace(compiled, initial_point_func=start_fn)
     sampler = {
         "target_accept": spec.sampler.target_accept,
         "adaptation": spec.sampler.adaptation,
         **(nuts or {}),
     }
+    phases.say(
+        f"sampling: {chains} chain(s) x ({tune} tuning + {draws} draws), "
+        f"{sampler['adaptation']} mass matrix, target_accept {sampler['target_accept']}"
+    )
     sampling_from = time.perf_counter()
+    callback = phases.sampler_callback()
     dt = nutpie.sample(
         compiled,
         draws=draws,
@@ -198,24 +293,34 @@ def fit(
         chains=chains,
         cores=min(chains, os.cpu_count() or 1),
         seed=seed,
-        save_warmup=False,
-        progress_bar=progressbar,
+        save_warmup=save_warmup,
+        progress_bar=phases.bar,
+        **({"progress_callback": callback} if callback else {}),
         **sampler,
     )
-    patch_nutpie_idata(dt, model, sampling_time=time.perf_counter() - sampling_from)
+    sampled_at = time.perf_counter()
+    patch_nutpie_idata(dt, model, sampling_time=sampled_at - sampling_from)
+    ss = dt["sample_stats"]
+    phases.say(
+        f"sampled in {sampled_at - sampling_from:.1f} s: {int(ss['diverging'].sum())} "
+        f"divergences, {float(ss['n_steps'].mean()):.0f} leapfrog steps per draw; "
+        "post-processing (log-likelihood"
+        + (", posterior predictive" if posterior_predictive else "")
+        + ")"
+    )
+    add_observation_groups(
+        dt, datasets, spec, seed=seed, posterior_predictive=posterior_predictive, model=model
+    )
     wall = time.perf_counter() - start
-    with model:
-        pm.compute_log_likelihood(dt, progressbar=False)
-        if posterior_predictive:
-            pm.sample_posterior_predictive(
-                dt, extend_inferencedata=True, random_seed=seed, progressbar=False
-            )
     dt["sample_stats"].attrs.update(
         {
             "compile_time_s": compiled_at - start,
             "start_logp": found["logp"],
             "start_optimiser": found["message"],
             "start_time_s": found["time_s"],
+            "start_grad_max": found["grad_max"],
+            "laplace_raised_eigenvalues": laplace["raised"],
+            "postprocess_time_s": time.perf_counter() - sampled_at,
         }
     )
     dt.attrs.update(
@@ -238,6 +343,103 @@ def fit(
         }
     )
     return dt
+
+
+def flow_parameters(post: xr.Dataset, datasets: Sequence[Dataset], spec: ModelSpec):
+    """Return the kernel's (..., dataset, 9) parameter array of every posterior draw.
+
+    Parameters
+    ----------
+    post : xarray.Dataset
+        Posterior (dims ``chain, draw``, and ``dataset`` / ``particle``).
+    datasets : sequence of Dataset
+        The fitted datasets, in the model's order.
+    spec : ModelSpec
+        The spec (boundary modes: a ``fixed`` wall takes its fluidity from the data).
+
+    Returns
+    -------
+    ndarray, shape (chain, draw, dataset, 9)
+    """
+    names = [ds.name for ds in datasets]
+
+    def per_dataset(name):
+        return post[name].sel(dataset=names).transpose("chain", "draw", "dataset").to_numpy()
+
+    def per_particle(name):
+        values = post[name].sel(particle=[ds.particle for ds in datasets])
+        return values.transpose("chain", "draw", "particle").to_numpy()
+
+    shape = (post.sizes["chain"], post.sizes["draw"], len(datasets))
+    columns = {name: per_dataset(name) for name in ("P", "S0", "tau0", "r0")}
+    columns |= {"mu_s": per_particle("mu_s"), "b": per_particle("b")}
+    columns["A"] = per_particle("A") if "A" in post else np.ones(shape)
+    for wall, key in (("inner", "g_i"), ("outer", "g_o")):
+        if getattr(spec.boundary, wall) == "fixed":
+            fixed = [wall_fluidity_from_data(ds, wall) for ds in datasets]
+            columns[key] = np.broadcast_to(np.array(fixed), shape)
+        else:
+            columns[key] = per_dataset(key)
+    return np.stack([columns[name] for name in kernel.PARAMS], axis=-1)
+
+
+def posterior_log_speed(post: xr.Dataset, datasets: Sequence[Dataset], spec: ModelSpec):
+    """Return the forward model's log v at every ring (``ring`` dim) for every draw.
+
+    Returns
+    -------
+    ndarray, shape (chain, draw, ring)
+    """
+    params = flow_parameters(post, datasets, spec)
+    layout, offsets, r_eval = kernel_inputs(datasets, spec)
+    flat = params.reshape(-1, *params.shape[2:])
+    out = np.empty((flat.shape[0], r_eval.size))
+    for i in range(flat.shape[0]):
+        out[i] = kernel.log_speed_batch(flat[i], layout, offsets, r_eval)[0]
+    return out.reshape(*params.shape[:2], r_eval.size)
+
+
+def add_observation_groups(
+    dt: xr.DataTree,
+    datasets: Sequence[Dataset],
+    spec: ModelSpec,
+    *,
+    seed: int = 0,
+    posterior_predictive: bool = True,
+    model: pm.Model | None = None,
+) -> None:
+    """Add the ``log_likelihood`` (and ``posterior_predictive``) groups from the draws.
+
+    Every measurement of :func:`bayes_rheo.model.measurements` is evaluated on the
+    posterior with numpy and the fused kernel: the same expressions the model was built
+    from, so nothing is compiled after sampling. Equal to
+    ``pm.compute_log_likelihood`` and to the model's observation distributions
+    (``tests/test_fit.py``).
+    """
+    post = dt["posterior"].to_dataset()
+    latent = {
+        name: post[name].transpose("chain", "draw", ...).to_numpy()
+        for name in ("v_floor", "log_v_extra_sd", "P", "S0", "tau0", "r0", "phi0", "phi_i")
+    }
+    latent["mu_s"] = post["mu_s"].transpose("chain", "draw", "particle").to_numpy()
+    latent["log_v_at"] = posterior_log_speed(post, datasets, spec)
+    coords = {"chain": post["chain"].to_numpy(), "draw": post["draw"].to_numpy()}
+    loglik, predictive = {}, {}
+    rng = np.random.default_rng(seed)
+    for obs in measurements(datasets, latent, xp=np):
+        dims = ("chain", "draw", obs.dim)
+        z = (obs.observed - obs.mu) / obs.sigma
+        loglik[obs.name] = (dims, -0.5 * z * z - np.log(obs.sigma) - 0.5 * np.log(2 * np.pi))
+        if posterior_predictive:
+            noise = rng.standard_normal(np.broadcast_shapes(np.shape(obs.mu), np.shape(obs.sigma)))
+            predictive[obs.name] = (dims, obs.mu + obs.sigma * noise)
+        coords[obs.dim] = obs.labels
+    attrs = {"created_by": f"bayes_rheo {__version__} (numpy, fused kernel)"}
+    dt["log_likelihood"] = xr.DataTree(xr.Dataset(loglik, coords=coords, attrs=attrs))
+    if posterior_predictive:
+        dt["posterior_predictive"] = xr.DataTree(
+            xr.Dataset(predictive, coords=coords, attrs=attrs)
+        )
 
 
 def save(dt: xr.DataTree, path: Path | str) -> Path:

@@ -223,7 +223,9 @@ def _dataset(p, R_i, R_o, d, rho, n, inner, outer, local, r_eval, logv, jac, W1,
         else:
             base = k - 1
             w[0], w[1], w[2], w[3] = -1.0, 13.0, 13.0, -1.0
-        cell = (w[0] * F[base] + w[1] * F[base + 1] + w[2] * F[base + 2] + w[3] * F[base + 3]) / 24.0
+        cell = (
+            w[0] * F[base] + w[1] * F[base + 1] + w[2] * F[base + 2] + w[3] * F[base + 3]
+        ) / 24.0
         # clip to the bracket of the end values (derivative as PyTensor's clip/minimum)
         if F[k] <= F[k + 1]:
             klo, khi = k, k + 1

@@ -150,20 +150,6 @@ def _phi_at_wall(ds: Dataset, wall: str) -> float:
     return float(np.mean(phi[:3] if wall == "inner" else phi[-3:]))
 
 
-def jitter_variables(model: pm.Model) -> set:
-    """Free variables whose start is jittered on the sampler's scale (``fit.JITTER``).
-
-    Standardised coordinates (``*_z``) and the log-scale of positive variables: a
-    shift of 1 there is a prior standard deviation or a factor e. Not the packing
-    fractions (a shift of 1 leaves [0, 1]) or the centred group effects (a factor e
-    on ``mu_s``), which start where :func:`initial_values` puts them.
-    """
-    fixed = ("phi_i", "phi_far")
-    return {
-        rv for rv in model.free_RVs if rv.name not in fixed and not rv.name.endswith("_effect")
-    }
-
-
 @dataclass(frozen=True)
 class GroupDesign:
     """Shapes and materials of the particle types.
@@ -252,7 +238,7 @@ def _ring_mask(ds: Dataset) -> np.ndarray:
 
 
 def _wall_modes(spec: ModelSpec) -> tuple[str, str]:
-    """The forward model's boundary modes: ``latent`` and ``fixed`` are Dirichlet walls."""
+    """Return the forward boundary modes (``latent`` and ``fixed`` are Dirichlet walls)."""
     inner = "zero_flux" if spec.boundary.inner == "zero_flux" else "dirichlet"
     outer = "zero_flux" if spec.boundary.outer == "zero_flux" else "dirichlet"
     return inner, outer
@@ -421,134 +407,179 @@ def build_model(
         }
         params = pt.stack([pt.as_tensor(columns[name]) for name in kernel.PARAMS], axis=1)
         log_v_at = model_log_speed(datasets, spec, params, forward=forward)
-        masks = [_ring_mask(ds) for ds in datasets]
-        rel = np.concatenate([ds.v_se[m] / ds.v[m] for ds, m in zip(datasets, masks, strict=True)])
-        ring_dataset = np.repeat(np.arange(len(datasets)), [int(m.sum()) for m in masks])
-        mu_log_v, log_sd = observed_log_speed(
-            log_v_at, floor[ring_dataset], rel, extra[ring_dataset], xp=pt
-        )
-        log_obs = [np.log(ds.v[m]) for ds, m in zip(datasets, masks, strict=True)]
         pm.Deterministic("v_model", pt.exp(log_v_at), dims="ring")
-        # A failed solve (NaN) is a rejected point: an infinite mean gives a log
-        # probability of -inf, never NaN.
-        solved = pt.all(pt.isfinite(mu_log_v))
-        pm.Normal(
-            "log_v",
-            mu=pt.switch(solved, mu_log_v, np.inf),
-            sigma=log_sd,
-            observed=pm.Data("log_v_data", np.concatenate(log_obs), dims="ring"),
-            dims="ring",
-        )
-
-        # stresses and packing
-        pm.Normal(
-            "P_obs",
-            mu=P,
-            sigma=np.array([ds.P_se for ds in datasets]),
-            observed=pm.Data("P_data", P_obs, dims="dataset"),
-            dims="dataset",
-        )
-        has_i = [j for j, ds in enumerate(datasets) if ds.tau_i is not None]
-        if has_i:
-            model.add_coords({"dataset_tau_i": [names[j] for j in has_i]})
-            pm.Normal(
-                "tau_i_obs",
-                mu=S0[has_i],
-                sigma=np.array([datasets[j].tau_i_se for j in has_i]),
-                observed=pm.Data(
-                    "tau_i_data",
-                    np.array([datasets[j].tau_i for j in has_i]),
-                    dims="dataset_tau_i",
-                ),
-                dims="dataset_tau_i",
-            )
-        has_o = [j for j, ds in enumerate(datasets) if ds.tau_o is not None]
-        if has_o:
-            model.add_coords({"dataset_tau_o": [names[j] for j in has_o]})
-            tau_o = pt.stack(
-                [
-                    ph.shear_stress(
-                        datasets[j].R_o,
-                        R_i=datasets[j].R_i,
-                        S0=S0[j],
-                        tau0=tau0[j],
-                        r0=r0[j],
-                        xp=pt,
-                    )
-                    for j in has_o
-                ]
-            )
-            pm.Normal(
-                "tau_o_obs",
-                mu=tau_o,
-                sigma=np.array([datasets[j].tau_o_se for j in has_o]),
-                observed=pm.Data(
-                    "tau_o_data",
-                    np.array([datasets[j].tau_o for j in has_o]),
-                    dims="dataset_tau_o",
-                ),
-                dims="dataset_tau_o",
-            )
         # phi(R_i) and phi0 are anticorrelated (their sum, the far-field packing, is what
         # the profile fixes best): sample phi_i and the far-field value instead.
         phi_i = pm.Uniform("phi_i", pri.phi_i.low, pri.phi_i.high, dims="dataset")
         phi_far = pm.Normal("phi_far", phi_i, pri.phi0.sigma, dims="dataset")
         phi0 = pm.Deterministic("phi0", phi_far - phi_i, dims="dataset")
-        _profile_likelihood(
-            "phi",
-            datasets,
-            lambda j, r: ph.packing_fraction(
-                r, R_i=datasets[j].R_i, phi0=phi0[j], r0=r0[j], phi_i=phi_i[j], xp=pt
-            ),
-            model,
-        )
-        _profile_likelihood(
-            "tau",
-            datasets,
-            lambda j, r: ph.shear_stress(
-                r, R_i=datasets[j].R_i, S0=S0[j], tau0=tau0[j], r0=r0[j], xp=pt
-            ),
-            model,
-        )
-        _profile_likelihood("P", datasets, lambda j, r: P[j] + 0.0 * r, model)
-        has_slow = [j for j, ds in enumerate(datasets) if ds.slow_mu_s is not None]
-        if has_slow:
-            model.add_coords({"dataset_slow": [names[j] for j in has_slow]})
+        latent = dict(
+            log_v_at=log_v_at, v_floor=floor, log_v_extra_sd=extra, P=P, S0=S0, tau0=tau0,
+            r0=r0, phi0=phi0, phi_i=phi_i, mu_s=mu_s,
+        )  # fmt: skip
+        for obs in measurements(datasets, latent, xp=pt):
+            if obs.dim not in model.coords:
+                model.add_coords({obs.dim: obs.labels})
             pm.Normal(
-                "slow_mu_s_obs",
-                mu=mu_s[k[has_slow]],
-                sigma=np.array([datasets[j].slow_mu_s_se for j in has_slow]),
-                observed=pm.Data(
-                    "slow_mu_s_data",
-                    np.array([datasets[j].slow_mu_s for j in has_slow]),
-                    dims="dataset_slow",
-                ),
-                dims="dataset_slow",
+                obs.name,
+                mu=obs.mu,
+                sigma=obs.sigma,
+                observed=pm.Data(obs.data_name, obs.observed, dims=obs.dim),
+                dims=obs.dim,
             )
     return model
 
 
-def _profile_likelihood(column, datasets, predict, model) -> None:
-    """Gaussian likelihood of a profile column (rings where it was measured)."""
-    mus, obs, ses, labels = [], [], [], []
-    for j, ds in enumerate(datasets):
-        if not ds.has(column):
-            continue
-        values = ds.profiles[column].to_numpy(dtype=float)
-        keep = np.isfinite(values)
-        r = ds.r[keep]
-        mus.append(predict(j, r))
-        obs.append(values[keep])
-        ses.append(ds.profiles[f"{column}_se"].to_numpy(dtype=float)[keep])
-        labels.extend(f"{ds.name}/{i}" for i in range(int(keep.sum())))
-    if not mus:
-        return
-    dim = f"{column}_ring"
-    model.add_coords({dim: labels})
-    pm.Normal(
-        f"{column}_r_obs",
-        mu=pt.concatenate(mus),
-        sigma=np.concatenate(ses),
-        observed=pm.Data(f"{column}_r_data", np.concatenate(obs), dims=dim),
-        dims=dim,
+@dataclass(frozen=True)
+class Measurement:
+    """One Gaussian observation block of the model: ``observed ~ Normal(mu, sigma)``.
+
+    Attributes
+    ----------
+    name : str
+        The observed variable (``log_v``, ``P_obs``, ...).
+    data_name : str
+        Its ``pm.Data`` container.
+    dim, labels : str, list of str
+        Its dimension and coordinate labels.
+    mu, sigma : tensor or ndarray
+        Mean and standard deviation (symbolic in the model; arrays with leading draw
+        axes in :func:`bayes_rheo.fit.pointwise`).
+    observed : ndarray
+        The data.
+    """
+
+    name: str
+    data_name: str
+    dim: str
+    labels: list
+    mu: object
+    sigma: object
+    observed: np.ndarray
+
+
+def measurements(datasets: Sequence[Dataset], latent: dict, xp: ModuleType = np):
+    """Every measurement of ``datasets`` with its mean and spread under the latent values.
+
+    The one description of the likelihood: :func:`build_model` makes a ``pm.Normal`` of
+    each (``xp=pytensor.tensor``, latent values symbolic, shape ``(dataset,)``), and the
+    post-processing evaluates the same expressions on posterior draws (``xp=numpy``,
+    shape ``(..., dataset)``) for the pointwise log-likelihood and the posterior
+    predictive, with no compilation.
+
+    Parameters
+    ----------
+    datasets : sequence of Dataset
+        The datasets, in the model's order.
+    latent : dict
+        ``log_v_at`` (the forward model at the rings, dim ``ring``), ``v_floor``,
+        ``log_v_extra_sd``, ``P``, ``S0``, ``tau0``, ``r0``, ``phi0``, ``phi_i`` (dim
+        ``dataset``) and ``mu_s`` (dim ``particle``).
+    xp : module
+        numpy or pytensor.tensor.
+
+    Returns
+    -------
+    list of Measurement
+    """
+    names = [ds.name for ds in datasets]
+    particles = sorted({ds.particle for ds in datasets})
+    k = np.array([particles.index(ds.particle) for ds in datasets])
+    P, S0, tau0, r0 = (latent[key] for key in ("P", "S0", "tau0", "r0"))
+    out = []
+
+    def add(name, data, dim, labels, mu, sigma, observed):
+        if isinstance(sigma, list):
+            sigma = np.asarray(sigma, dtype=float)
+        out.append(Measurement(name, data, dim, labels, mu, sigma, np.asarray(observed, float)))
+
+    masks = [_ring_mask(ds) for ds in datasets]
+    rel = np.concatenate([ds.v_se[m] / ds.v[m] for ds, m in zip(datasets, masks, strict=True)])
+    ring_dataset = np.repeat(np.arange(len(datasets)), [int(m.sum()) for m in masks])
+    mu_log_v, log_sd = observed_log_speed(
+        latent["log_v_at"],
+        latent["v_floor"][..., ring_dataset],
+        rel,
+        latent["log_v_extra_sd"][..., ring_dataset],
+        xp=xp,
     )
+    # A failed solve (NaN) is a rejected point: an infinite mean gives a log
+    # probability of -inf, never NaN.
+    solved = xp.all(xp.isfinite(mu_log_v), axis=-1, keepdims=True)
+    ring_labels = [
+        f"{ds.name}/{i}"
+        for ds, m in zip(datasets, masks, strict=True)
+        for i in range(int(m.sum()))
+    ]  # noqa: E501
+    add(
+        "log_v", "log_v_data", "ring", ring_labels,
+        xp.where(solved, mu_log_v, np.inf), log_sd,
+        np.concatenate([np.log(ds.v[m]) for ds, m in zip(datasets, masks, strict=True)]),
+    )  # fmt: skip
+    add(
+        "P_obs",
+        "P_data",
+        "dataset",
+        names,
+        P,
+        [ds.P_se for ds in datasets],
+        [ds.P for ds in datasets],
+    )  # noqa: E501
+    has_i = [j for j, ds in enumerate(datasets) if ds.tau_i is not None]
+    if has_i:
+        add(
+            "tau_i_obs", "tau_i_data", "dataset_tau_i", [names[j] for j in has_i],
+            S0[..., has_i], [datasets[j].tau_i_se for j in has_i],
+            [datasets[j].tau_i for j in has_i],
+        )  # fmt: skip
+    has_o = [j for j, ds in enumerate(datasets) if ds.tau_o is not None]
+    if has_o:
+        tau_o = xp.stack(
+            [
+                ph.shear_stress(
+                    datasets[j].R_o, R_i=datasets[j].R_i, S0=S0[..., j], tau0=tau0[..., j],
+                    r0=r0[..., j], xp=xp,
+                )
+                for j in has_o
+            ],
+            axis=-1,
+        )  # fmt: skip
+        add(
+            "tau_o_obs", "tau_o_data", "dataset_tau_o", [names[j] for j in has_o], tau_o,
+            [datasets[j].tau_o_se for j in has_o], [datasets[j].tau_o for j in has_o],
+        )  # fmt: skip
+    profiles = {
+        "phi": lambda j, r: ph.packing_fraction(
+            r, R_i=datasets[j].R_i, phi0=latent["phi0"][..., j, None], r0=r0[..., j, None],
+            phi_i=latent["phi_i"][..., j, None], xp=xp,
+        ),
+        "tau": lambda j, r: ph.shear_stress(
+            r, R_i=datasets[j].R_i, S0=S0[..., j, None], tau0=tau0[..., j, None],
+            r0=r0[..., j, None], xp=xp,
+        ),
+        "P": lambda j, r: P[..., j, None] + 0.0 * r,
+    }  # fmt: skip
+    for column, predict in profiles.items():
+        mus, obs, ses, labels = [], [], [], []
+        for j, ds in enumerate(datasets):
+            if not ds.has(column):
+                continue
+            values = ds.profiles[column].to_numpy(dtype=float)
+            keep = np.isfinite(values)
+            mus.append(predict(j, ds.r[keep]))
+            obs.append(values[keep])
+            ses.append(ds.profiles[f"{column}_se"].to_numpy(dtype=float)[keep])
+            labels.extend(f"{ds.name}/{i}" for i in range(int(keep.sum())))
+        if mus:
+            add(
+                f"{column}_r_obs", f"{column}_r_data", f"{column}_ring", labels,
+                xp.concatenate(mus, axis=-1), np.concatenate(ses), np.concatenate(obs),
+            )  # fmt: skip
+    has_slow = [j for j, ds in enumerate(datasets) if ds.slow_mu_s is not None]
+    if has_slow:
+        add(
+            "slow_mu_s_obs", "slow_mu_s_data", "dataset_slow", [names[j] for j in has_slow],
+            latent["mu_s"][..., k[has_slow]], [datasets[j].slow_mu_s_se for j in has_slow],
+            [datasets[j].slow_mu_s for j in has_slow],
+        )  # fmt: skip
+    return out

@@ -418,7 +418,9 @@ class LogSpeedBatch(Op):
         offsets = pt.as_tensor_variable(offsets)
         r_eval = _as_float64_vector(r_eval, "r_eval")
         if params.type.ndim != 2 or layout.type.ndim != 2 or offsets.type.ndim != 1:
-            raise ValueError("log_speed_batch: params and layout must be matrices, offsets a vector")
+            raise ValueError(
+                "log_speed_batch: params and layout must be matrices, offsets a vector"
+            )
         params = pt.cast(params, "float64") if params.type.dtype != "float64" else params
         layout = pt.cast(layout, "float64") if layout.type.dtype != "float64" else layout
         offsets = pt.cast(offsets, "int64") if offsets.type.dtype != "int64" else offsets

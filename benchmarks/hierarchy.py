@@ -31,7 +31,7 @@ def timed_fit(datasets, spec, args):
         tune=args.tune,
         chains=4,
         seed=1,
-        progressbar=False,
+        progress="phases",
         posterior_predictive=False,
     )
     wall = time.perf_counter() - t

@@ -98,7 +98,7 @@ def nuts_fit(datasets, spec):
         tune=tune,
         chains=4,
         seed=1,
-        progressbar=False,
+        progress="phases",
         posterior_predictive=False,
     )
     wall = time.perf_counter() - t
@@ -164,7 +164,7 @@ def black_box(datasets, spec):
             cores=2,
             step=pm.DEMetropolisZ(),
             random_seed=1,
-            progressbar=False,
+            progress="phases",
             compute_convergence_checks=False,
         )
     wall = time.perf_counter() - t

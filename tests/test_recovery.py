@@ -54,7 +54,7 @@ def test_recovery_and_posterior_predictive_coverage(tmp_path):
         tune=700,
         chains=4,
         seed=11,
-        progressbar=False,
+        progress="quiet",
     )
     post = dt["posterior"]
     rows = []

@@ -1,0 +1,147 @@
+"""Where a fit's time goes: the fused kernel against the old graph, and the default fit.
+
+Run: python3 -m uv run python benchmarks/fit_speed.py [--fit] [--draws N] [--tune N]
+
+1. Per dataset, logp + gradient of the one-dataset model through nutpie's compiled C
+   function: with the fused kernel (the default) and with the reference PyTensor graph
+   (build_model(forward="graph")), beside the bare compiled tridiagonal solve of the
+   same grid (a PyTensor function) and the kernel alone; medians of 7 repeats, all in
+   this run. Also the compile time of both one-dataset models.
+2. With --fit, the default fit of the eight bundled datasets (4 chains): wall time,
+   compile, mode, sampling, post-processing, leapfrog steps per draw in each warm-up
+   window of 100 draws and after warm-up, bulk ESS, R-hat, divergences.
+"""
+
+import argparse
+import time
+
+import arviz as az
+import numpy as np
+import nutpie
+import pytensor
+import pytensor.tensor as pt
+
+from bayes_rheo import kernel
+from bayes_rheo import physics as ph
+from bayes_rheo.cli import BUNDLED_DATA
+from bayes_rheo.datasets import load_datasets
+from bayes_rheo.fit import _native_logp, fit
+from bayes_rheo.model import build_model, initial_values, kernel_inputs
+from bayes_rheo.ops import tridiagonal_solve
+from bayes_rheo.spec import load_spec
+
+
+def median_time(fn, repeat=7, number=300):
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        for _ in range(number):
+            fn()
+        times.append((time.perf_counter() - t) / number)
+    return float(np.median(times))
+
+
+def per_dataset(datasets, spec):
+    print("1. logp + gradient per dataset (medians, us; one-dataset models)")
+    print(
+        f"{'dataset':24s} {'N':>4s} {'kernel model':>13s} {'graph model':>12s} {'bare solve':>11s} "
+        f"{'kernel alone':>13s} {'model/solve':>12s} {'compile k/g [s]':>16s}"
+    )
+    for ds in datasets:
+        row = {}
+        for forward in ("kernel", "graph"):
+            t = time.perf_counter()
+            m = build_model([ds], spec, forward=forward)
+            c = nutpie.compile_pymc_model(
+                m, initial_points=initial_values([ds], spec), jitter_rvs=set()
+            )
+            row[f"compile_{forward}"] = time.perf_counter() - t
+            f = _native_logp(c)
+            x = np.asarray(c.initial_point_func(0), dtype=float)
+            f(x)
+            row[forward] = median_time(lambda f=f, x=x: f(x))
+        n = ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain).n + 1
+        vecs = [pt.dvector(k) for k in "ldur"]
+        solve = pytensor.function(vecs, tridiagonal_solve(*vecs), mode="NUMBA")
+        solve.trust_input = True
+        rng = np.random.default_rng(0)
+        args = [
+            rng.uniform(0.5, 1, n),
+            -rng.uniform(2.5, 3, n),
+            rng.uniform(0.5, 1, n),
+            rng.normal(size=n),
+        ]
+        row["solve"] = median_time(lambda s=solve, a=args: s(*a), number=2000)
+        layout, offsets, r = kernel_inputs([ds], spec)
+        params = np.array([[ds.truth[k] for k in kernel.PARAMS]])
+        row["alone"] = median_time(
+            lambda p=params, lay=layout, o=offsets, r=r: kernel.log_speed_batch(p, lay, o, r),
+            number=2000,
+        )
+        print(
+            f"{ds.name:24s} {n - 1:4d} {row['kernel'] * 1e6:13.1f} {row['graph'] * 1e6:12.1f} "
+            f"{row['solve'] * 1e6:11.1f} {row['alone'] * 1e6:13.1f} {row['kernel'] / row['solve']:12.2f} "
+            f"{row['compile_kernel']:7.1f} / {row['compile_graph']:5.1f}",
+            flush=True,
+        )
+
+
+def default_fit(datasets, spec, args):
+    t = time.perf_counter()
+    dt = fit(
+        datasets,
+        spec,
+        draws=args.draws,
+        tune=args.tune,
+        chains=4,
+        seed=1,
+        progress="phases",
+        posterior_predictive=True,
+        save_warmup=True,
+    )
+    wall = time.perf_counter() - t
+    ss = dt["sample_stats"]
+    a = ss.attrs
+    print("2. default fit of the eight bundled datasets")
+    print(
+        f"   wall {wall:.1f} s = compile {a['compile_time_s']:.1f} s + mode {a['start_time_s']:.1f} s "
+        f"+ sampling {float(dt['posterior'].attrs['sampling_time']):.1f} s + post-processing "
+        f"{a['postprocess_time_s']:.1f} s"
+    )
+    warm = dt["warmup_sample_stats"]["n_steps"].values  # (chain, draw)
+    windows = [f"{warm[:, i : i + 100].mean():.0f}" for i in range(0, warm.shape[1], 100)]
+    print(f"   leapfrog steps per draw, warm-up windows of 100: {' '.join(windows)}")
+    print(
+        f"   after warm-up: {float(ss['n_steps'].mean()):.0f} (max tree depth reached in "
+        f"{float((ss['n_steps'] >= 1023).mean()) * 100:.1f}% of draws)"
+    )
+    s = az.summary(dt, var_names=["mu_s", "A", "b"])
+    print(
+        f"   R-hat max {s['r_hat'].max():.3f}, bulk ESS min {s['ess_bulk'].min():.0f}, "
+        f"divergences {int(ss['diverging'].sum())}"
+    )
+    print(s.to_string())
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--fit", action="store_true")
+    parser.add_argument("--draws", type=int, default=1000)
+    parser.add_argument("--tune", type=int, default=1000)
+    args = parser.parse_args()
+    spec = load_spec()
+    datasets = load_datasets([BUNDLED_DATA])
+    per_dataset(
+        [
+            ds
+            for ds in datasets
+            if ds.name in ("acrylic-ellipse-10kPa", "vi3-7.5kPa", "vi4-0.58kPa")
+        ],
+        spec,
+    )
+    if args.fit:
+        default_fit(datasets, spec, args)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,87 @@
+"""The fit pipeline: mode, Laplace starts, and the post-processing without compilation."""
+
+import numpy as np
+import pymc as pm
+import pytensor
+import pytest
+
+from bayes_rheo.cli import BUNDLED_DATA
+from bayes_rheo.datasets import load_datasets
+from bayes_rheo.fit import fit, laplace_starts
+from bayes_rheo.model import build_model
+from bayes_rheo.progress import Phases
+from bayes_rheo.spec import load_spec
+
+
+@pytest.fixture(scope="module")
+def small_fit():
+    datasets = load_datasets([BUNDLED_DATA / "vi4-0.58kPa"])  # photoelastic profiles too
+    spec = load_spec()
+    dt = fit(datasets, spec, draws=40, tune=40, chains=1, seed=5, progress="quiet")
+    return dt, datasets, spec
+
+
+def test_log_likelihood_equals_pymc(small_fit):
+    dt, datasets, spec = small_fit
+    reference = pm.compute_log_likelihood(
+        dt.copy(), model=build_model(datasets, spec), extend_inferencedata=False, progressbar=False
+    )
+    ours = dt["log_likelihood"]
+    assert set(ours.data_vars) == set(reference.data_vars)
+    assert {"log_v", "P_obs", "tau_r_obs", "P_r_obs"} <= set(ours.data_vars)
+    for name in ours.data_vars:
+        np.testing.assert_allclose(ours[name].values, reference[name].values, rtol=1e-9, atol=1e-9)
+
+
+def test_posterior_predictive_follows_the_models_observation_distributions(small_fit):
+    dt, datasets, spec = small_fit
+    model = build_model(datasets, spec)
+    post = dt["posterior"].to_dataset()
+    values = [model.rvs_to_values[rv] for rv in model.free_RVs]
+    pp = dt["posterior_predictive"]
+    for obs in model.observed_RVs:
+        _, _, mu, sigma = obs.owner.inputs
+        mu, sigma = model.replace_rvs_by_values([mu, sigma])
+        f = pytensor.function(values, [mu, sigma], mode="FAST_COMPILE", on_unused_input="ignore")
+        z = []
+        for draw in range(0, post.sizes["draw"], 4):
+            point = {}
+            for rv, value in zip(model.free_RVs, values, strict=True):
+                x = post[rv.name].isel(chain=0, draw=draw).values
+                transform = model.rvs_to_transforms[rv]
+                point[value.name] = (
+                    transform.forward(x, *rv.owner.inputs).eval() if transform is not None else x
+                )
+            m, s = f(*[point[v.name] for v in values])
+            z.append((pp[obs.name].isel(chain=0, draw=draw).values - m) / s)
+        z = np.concatenate(z)
+        assert abs(z.mean()) < 4 / np.sqrt(z.size), obs.name
+        assert abs(z.std() - 1) < 0.2, obs.name
+
+
+def test_laplace_starts_follow_the_curvature_and_cap_flat_directions():
+    H = -np.diag([1e4, 1.0, 1e-6])  # stiff, unit, and (nearly) flat
+    start, info = laplace_starts(np.zeros(3), H, floor=1.0)
+    draws = np.array([start(seed) for seed in range(4000)])
+    np.testing.assert_allclose(draws.std(axis=0), [1e-2, 1.0, 1.0], rtol=0.06)
+    assert info["raised"] == 1 and info["precision_eigenvalues"] == pytest.approx((1e-6, 1e4))
+    np.testing.assert_array_equal(start(7), start(7))
+
+
+def test_phases_write_lines_with_elapsed_time(capsys):
+    import io
+
+    buffer = io.StringIO()
+    phases = Phases("phases", stream=buffer)
+    phases.say("compiling")
+    phases.done()
+    lines = buffer.getvalue().splitlines()
+    assert len(lines) == 2 and lines[0].startswith("bayes-rheo [") and "compiling" in lines[0]
+    assert lines[1].split("] ")[1].startswith("done in ")
+    assert phases.sampler_callback() is None  # phases only: no sampler lines
+    quiet = io.StringIO()
+    Phases("quiet", stream=quiet).say("nothing")
+    assert quiet.getvalue() == ""
+    assert Phases("progress", stream=io.StringIO()).sampler_callback() is not None
+    with pytest.raises(ValueError, match="verbosity"):
+        Phases("loud")

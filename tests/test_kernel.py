@@ -1,0 +1,211 @@
+"""The fused likelihood kernel against the reference forward model (numpy and PyTensor)."""
+
+import numpy as np
+import pytensor
+import pytensor.tensor as pt
+import pytest
+
+from bayes_rheo import kernel as K
+from bayes_rheo import physics as ph
+from bayes_rheo.graph import flow_graph
+from bayes_rheo.ops import log_speed_batch_op
+
+CELL = dict(R_i=0.10, R_o=0.27, d=0.0085, rho=1140.0)
+RINGS = CELL["R_i"] + CELL["d"] * (0.25 + 0.5 * np.arange(40))
+# creeping: the wall stress ratio 2% above mu_s, the flow localised at the wall
+CREEPING = dict(
+    P=10000.0, S0=2450.0, tau0=600.0, r0=0.03, mu_s=0.24, A=0.28, b=1.1, g_i=0.05, g_o=1e-6
+)
+# flowing: mu > mu_s over several grains, a short cooperative length
+FLOWING = dict(CREEPING, S0=3300.0, tau0=300.0, A=0.15, b=0.6, g_i=2.0, g_o=1e-3)
+MODES = [
+    ("dirichlet", "dirichlet", "cooperative"),
+    ("zero_flux", "dirichlet", "cooperative"),
+    ("dirichlet", "zero_flux", "cooperative"),
+    ("zero_flux", "zero_flux", "cooperative"),
+    ("dirichlet", "dirichlet", "local"),
+]
+
+
+def _params(case: dict) -> np.ndarray:
+    return np.array([case[name] for name in K.PARAMS])
+
+
+def _sweep(seed: int, count: int) -> list[np.ndarray]:
+    """Parameter sets about both regimes, each parameter moved by up to ~30%."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for base in (CREEPING, FLOWING):
+        for _ in range(count):
+            out.append(_params(base) * np.exp(rng.uniform(-0.3, 0.3, K.NPAR)))
+    return out
+
+
+def _run(params, *, n, inner, outer, rheology, rings=RINGS, cell=CELL):
+    layout = K.layout(**cell, n=n, inner=inner, outer=outer, rheology=rheology)[None]
+    offsets = np.array([0, rings.size])
+    return K.log_speed_batch(np.atleast_2d(params), layout, offsets, rings)
+
+
+def _reference_jacobian(n, inner, outer, rheology, cell=CELL, rings=RINGS):
+    """Compiled log v and its Jacobian from the PyTensor reference graph."""
+    grid = ph.Grid.make(cell["R_i"], cell["R_o"], n)
+    theta = pt.dvector("theta")
+    fg = flow_graph(
+        rings,
+        grid=grid,
+        d=cell["d"],
+        rho=cell["rho"],
+        **{name: theta[i] for i, name in enumerate(K.PARAMS)},
+        inner=inner,
+        outer=outer,
+        rheology=rheology,
+    )
+    jac = pytensor.gradient.jacobian(fg.log_v_at, theta)
+    return pytensor.function([theta], [fg.log_v_at, jac], mode="FAST_COMPILE")
+
+
+@pytest.mark.parametrize(("inner", "outer", "rheology"), MODES)
+def test_values_and_jacobian_equal_the_reference_graph(inner, outer, rheology):
+    n = 160
+    reference = _reference_jacobian(n, inner, outer, rheology)
+    worst_v, worst_j = 0.0, 0.0
+    for theta in _sweep(1, 3):
+        ref_v, ref_j = reference(theta)
+        logv, jac = _run(theta, n=n, inner=inner, outer=outer, rheology=rheology)
+        assert np.all(np.isfinite(logv))
+        worst_v = max(worst_v, np.max(np.abs(logv - ref_v) / np.abs(ref_v)))
+        # per ring, relative to the largest sensitivity of that ring
+        scale = np.max(np.abs(ref_j), axis=1, keepdims=True) + 1e-300
+        worst_j = max(worst_j, np.max(np.abs(jac - ref_j) / scale))
+    assert worst_v < 1e-12
+    assert worst_j < 1e-10
+
+
+@pytest.mark.parametrize(("inner", "outer", "rheology"), MODES)
+def test_values_equal_the_numpy_forward_model(inner, outer, rheology):
+    grid = ph.Grid.make(CELL["R_i"], CELL["R_o"], 200)
+    for theta in _sweep(2, 2):
+        kw = dict(zip(K.PARAMS, theta, strict=True))
+        if rheology == "local":
+            mu = ph.shear_stress(
+                grid.r, R_i=CELL["R_i"], S0=kw["S0"], tau0=kw["tau0"], r0=kw["r0"]
+            )
+            mu = mu / kw["P"]
+            T = ph.microscopic_time(CELL["d"], CELL["rho"], kw["P"])
+            gd = mu * ph.local_fluidity(mu, mu_s=kw["mu_s"], b=kw["b"], T=T)
+            v = grid.r * ph.angular_velocity(gd, grid=grid)
+            ref = ph.HermiteInterpolator(grid, RINGS)(v, gd, grid=grid)
+        else:
+            ref = ph.speed_profile(RINGS, **CELL, **kw, inner=inner, outer=outer, grid=grid)
+        logv, _ = _run(theta, n=200, inner=inner, outer=outer, rheology=rheology)
+        np.testing.assert_allclose(logv, np.log(np.maximum(ref, 1e-300)), rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize(("inner", "outer", "rheology"), MODES)
+def test_jacobian_against_finite_differences(inner, outer, rheology):
+    theta = _params(FLOWING if inner == "zero_flux" else CREEPING)
+    _, jac = _run(theta, n=160, inner=inner, outer=outer, rheology=rheology)
+    for j in range(K.NPAR):
+        step = 1e-6 * theta[j]
+        up, down = theta.copy(), theta.copy()
+        up[j] += step
+        down[j] -= step
+        fd = (
+            _run(up, n=160, inner=inner, outer=outer, rheology=rheology)[0]
+            - _run(down, n=160, inner=inner, outer=outer, rheology=rheology)[0]
+        ) / (2 * step)
+        # d log v / d log theta_j, to the accuracy of a central difference
+        np.testing.assert_allclose(jac[:, j] * theta[j], fd * theta[j], rtol=1e-5, atol=1e-6)
+
+
+def test_a_batch_of_different_grids_equals_one_call_per_dataset():
+    cells = [
+        (dict(CELL), 160, _params(CREEPING)),
+        (dict(CELL, d=0.0056, rho=1150.0), 243, _params(FLOWING)),
+        (dict(R_i=0.05, R_o=0.2, d=0.01, rho=1060.0), 120, _params(CREEPING) * 0.9),
+    ]
+    layouts, params, rings, alone = [], [], [], []
+    for cell, n, theta in cells:
+        r = cell["R_i"] + cell["d"] * (
+            0.25 + 0.5 * np.arange(int((cell["R_o"] - cell["R_i"]) / cell["d"] * 2) - 1)
+        )
+        layouts.append(K.layout(**cell, n=n))
+        params.append(theta)
+        rings.append(r)
+        alone.append(
+            _run(
+                theta,
+                n=n,
+                inner="dirichlet",
+                outer="dirichlet",
+                rheology="cooperative",
+                rings=r,
+                cell=cell,
+            )
+        )
+    for order in ([0, 1, 2], [2, 0, 1], [1, 2, 0]):
+        offsets = np.concatenate([[0], np.cumsum([rings[k].size for k in order])])
+        logv, jac = K.log_speed_batch(
+            np.array([params[k] for k in order]),
+            np.array([layouts[k] for k in order]),
+            offsets,
+            np.concatenate([rings[k] for k in order]),
+        )
+        for pos, k in enumerate(order):
+            part = slice(offsets[pos], offsets[pos + 1])
+            np.testing.assert_array_equal(logv[part], alone[k][0])
+            np.testing.assert_array_equal(jac[part], alone[k][1])
+
+
+def test_a_failed_solve_is_nan_for_its_own_dataset_only():
+    rings = np.concatenate([RINGS, RINGS])
+    layout = np.array([K.layout(**CELL, n=160)] * 2)
+    bad = _params(CREEPING)
+    bad[K.PARAMS.index("A")] = np.nan
+    logv, jac = K.log_speed_batch(
+        np.array([bad, _params(CREEPING)]), layout, np.array([0, 40, 80]), rings
+    )
+    assert np.all(np.isnan(logv[:40])) and np.all(np.isnan(jac[:40]))
+    assert np.all(np.isfinite(logv[40:])) and np.all(np.isfinite(jac[40:]))
+    negative = _params(CREEPING)
+    negative[K.PARAMS.index("P")] = -1.0
+    assert np.all(
+        np.isnan(
+            _run(negative, n=160, inner="dirichlet", outer="dirichlet", rheology="cooperative")[0]
+        )
+    )
+
+
+def test_constants_agree_with_the_reference():
+    assert (
+        K._Z_MAX == ph._Z_MAX and K._Z_SERIES == ph._Z_SERIES and K._WALL_CELLS == ph._WALL_CELLS
+    )
+    np.testing.assert_array_equal([K._GT0, K._GT1], ph._GAUSS_T)
+
+
+def test_layout_rejects_unknown_modes_and_bad_cells():
+    with pytest.raises(ValueError, match="inner"):
+        K.layout(**CELL, n=100, inner="slip")
+    with pytest.raises(ValueError, match="rheology"):
+        K.layout(**CELL, n=100, rheology="viscous")
+    with pytest.raises(ValueError, match="R_i < R_o"):
+        K.layout(R_i=0.3, R_o=0.2, d=0.01, rho=1000.0, n=100)
+
+
+def test_op_gradient_is_the_jacobian_contracted_per_dataset():
+    rings = np.concatenate([RINGS, RINGS[:30]])
+    layout = np.array([K.layout(**CELL, n=160), K.layout(**CELL, n=120)])
+    offsets = np.array([0, 40, 70])
+    theta = np.array([_params(CREEPING), _params(FLOWING)])
+    weights = np.random.default_rng(3).normal(size=rings.size)
+    P = pt.dmatrix("P")
+    logv, _ = log_speed_batch_op(P, layout, offsets, rings)
+    cost = pt.dot(weights, logv)
+    for mode in ("NUMBA", "FAST_COMPILE"):
+        f = pytensor.function([P], [logv, pytensor.grad(cost, P)], mode=mode)
+        value, grad = f(theta)
+        ref_v, ref_j = K.log_speed_batch(theta, layout, offsets, rings)
+        np.testing.assert_array_equal(value, ref_v)
+        expected = np.stack([weights[:40] @ ref_j[:40], weights[40:] @ ref_j[40:]])
+        np.testing.assert_allclose(grad, expected, rtol=1e-13)
