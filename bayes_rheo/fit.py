@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 import nutpie
-import pymc as pm
 import xarray as xr
 from pymc.backends.arviz import patch_nutpie_idata
 from scipy.optimize import minimize
@@ -309,7 +308,7 @@ def fit(
         + ")"
     )
     add_observation_groups(
-        dt, datasets, spec, seed=seed, posterior_predictive=posterior_predictive, model=model
+        dt, datasets, spec, seed=seed, posterior_predictive=posterior_predictive
     )
     wall = time.perf_counter() - start
     dt["sample_stats"].attrs.update(
@@ -406,7 +405,6 @@ def add_observation_groups(
     *,
     seed: int = 0,
     posterior_predictive: bool = True,
-    model: pm.Model | None = None,
 ) -> None:
     """Add the ``log_likelihood`` (and ``posterior_predictive``) groups from the draws.
 

@@ -78,21 +78,21 @@ def _source_version() -> int:
 KERNEL_VERSION = _source_version()
 
 
-@_jit
-def _stress_ratio(x, R_i, P, S0, tau0, r0, dmu):
-    """``mu(x)`` [-], filling ``dmu`` with its partials; returns ``(mu, dmu/dx)``."""
+@numba.njit(inline="always")
+def _stress_ratio(x, e, R_i, S0, tau0, r0, iP):
+    """Eq. 9 over P at radius ``x`` given ``e = exp(-(x - R_i) / r0)``.
+
+    Returns ``mu``, ``dmu/dx`` and the partials with respect to P, S0, tau0 and r0 (the
+    only parameters ``mu`` depends on).
+    """
     q = (R_i / x) ** 2
-    e = math.exp(-(x - R_i) / r0)
-    tau = S0 * q + tau0 * (1.0 - e)
-    mu = tau / P
-    for j in range(NPAR):
-        dmu[j] = 0.0
-    dmu[_P] = -mu / P
-    dmu[_S0] = q / P
-    dmu[_TAU0] = (1.0 - e) / P
-    dmu[_R0] = -tau0 * e * (x - R_i) / (r0 * r0) / P
-    mu_x = (-2.0 * S0 * q / x + tau0 * e / r0) / P
-    return mu, mu_x
+    mu = (S0 * q + tau0 * (1.0 - e)) * iP
+    mu_x = (-2.0 * S0 * q / x + tau0 * e / r0) * iP
+    d_P = -mu * iP
+    d_S0 = q * iP
+    d_tau0 = (1.0 - e) * iP
+    d_r0 = -tau0 * e * (x - R_i) / (r0 * r0) * iP
+    return mu, mu_x, d_P, d_S0, d_tau0, d_r0
 
 
 @_jit
@@ -159,15 +159,11 @@ def _dataset(p, R_i, R_o, d, rho, n, inner, outer, local, r_eval, logv, jac, W1,
     decay = math.exp(-L * h / r0)  # exp(-(r - R_i) / r0) on the uniform grid: a power
     e = 1.0
     for k in range(N1):
-        x = r[k]
-        q = (R_i / x) ** 2
         if k > 0:
             e *= decay
-        mu[k] = (S0 * q + tau0 * (1.0 - e)) * iP
-        dmu[k, _P] = -mu[k] * iP
-        dmu[k, _S0] = q * iP
-        dmu[k, _TAU0] = (1.0 - e) * iP
-        dmu[k, _R0] = -tau0 * e * (x - R_i) / (r0 * r0) * iP
+        mu[k], _, dmu[k, _P], dmu[k, _S0], dmu[k, _TAU0], dmu[k, _R0] = _stress_ratio(
+            r[k], e, R_i, S0, tau0, r0, iP
+        )
 
     g = W1[2, :N1]
     dg = W2[1, :N1]
@@ -255,14 +251,11 @@ def _dataset(p, R_i, R_o, d, rho, n, inner, outer, local, r_eval, logv, jac, W1,
     dsl = W2[6, :N1]
     for k in range(N1):
         rk = r[k]
-        ir = 1.0 / rk
         v[k] = rk * omega[k]
         sl[k] = v[k] / rk - 2.0 * gd[k]
         for j in range(NPAR):
             dv[k, j] = rk * domega[k, j]
             dsl[k, j] = domega[k, j] - 2.0 * dgd[k, j]  # d(v/r) = d omega
-        if ir != ir:  # pragma: no cover (r > 0)
-            pass
     for i in range(m):
         ri = r_eval[i]
         k = int(math.floor((ri - R_i) / L * n))
@@ -395,16 +388,14 @@ def _cooperative(
             tq = _GT0 if qd == 0 else _GT1
             t = t_lo + width * tq
             x = R_i + L * (k * h + h * t)
-            q = (R_i / x) ** 2
             e = math.exp(-(x - R_i) / r0)
-            mq = (S0 * q + tau0 * (1.0 - e)) * iP
-            mq_x = (-2.0 * S0 * q / x + tau0 * e / r0) * iP
+            mq, mq_x, d_P, d_S0, d_tau0, d_r0 = _stress_ratio(x, e, R_i, S0, tau0, r0, iP)
             for j in range(NPAR):
                 dmt[j] = mq_x * L * h * (dtlo[j] + dwid[j] * tq)
-            dmt[_P] -= mq * iP
-            dmt[_S0] += q * iP
-            dmt[_TAU0] += (1.0 - e) * iP
-            dmt[_R0] -= tau0 * e * (x - R_i) / (r0 * r0) * iP
+            dmt[_P] += d_P
+            dmt[_S0] += d_S0
+            dmt[_TAU0] += d_tau0
+            dmt[_R0] += d_r0
             excess = max(mq - mu_s, 0.0)
             F = excess * excess
             sq = math.sqrt(x / L)

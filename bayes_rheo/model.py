@@ -444,7 +444,7 @@ class Measurement:
         Its dimension and coordinate labels.
     mu, sigma : tensor or ndarray
         Mean and standard deviation (symbolic in the model; arrays with leading draw
-        axes in :func:`bayes_rheo.fit.pointwise`).
+        axes in :func:`bayes_rheo.fit.add_observation_groups`).
     observed : ndarray
         The data.
     """
@@ -510,7 +510,7 @@ def measurements(datasets: Sequence[Dataset], latent: dict, xp: ModuleType = np)
         f"{ds.name}/{i}"
         for ds, m in zip(datasets, masks, strict=True)
         for i in range(int(m.sum()))
-    ]  # noqa: E501
+    ]
     add(
         "log_v", "log_v_data", "ring", ring_labels,
         xp.where(solved, mu_log_v, np.inf), log_sd,
@@ -524,7 +524,7 @@ def measurements(datasets: Sequence[Dataset], latent: dict, xp: ModuleType = np)
         P,
         [ds.P_se for ds in datasets],
         [ds.P for ds in datasets],
-    )  # noqa: E501
+    )
     has_i = [j for j, ds in enumerate(datasets) if ds.tau_i is not None]
     if has_i:
         add(
