@@ -1,13 +1,18 @@
 """Where a fit's time goes: the fused kernel against the old graph, and the default fit.
 
-Run: python3 -m uv run python benchmarks/fit_speed.py [--fit] [--draws N] [--tune N]
+Run: python3 -m uv run python benchmarks/fit_speed.py [--no-per-dataset] [--conditioning]
+     [--fit] [--draws N] [--tune N]
 
 1. Per dataset, logp + gradient of the one-dataset model through nutpie's compiled C
    function: with the fused kernel (the default) and with the reference PyTensor graph
    (build_model(forward="graph")), beside the bare compiled tridiagonal solve of the
    same grid (a PyTensor function) and the kernel alone; medians of 7 repeats, all in
    this run. Also the compile time of both one-dataset models.
-2. With --fit, the default fit of the eight bundled datasets (4 chains): wall time,
+2. With --conditioning, the posterior's curvature at the mode of the eight-dataset
+   model: L-BFGS stopped at 500 iterations against optimise_start (L-BFGS to
+   convergence, then Newton), the eigenvalue range of -H, its diagonal per variable,
+   and the condition number left after an exact diagonal scaling.
+3. With --fit, the default fit of the eight bundled datasets (4 chains): wall time,
    compile, mode, sampling, post-processing, leapfrog steps per draw in each warm-up
    window of 100 draws and after warm-up, bulk ESS, R-hat, divergences.
 """
@@ -86,6 +91,53 @@ def per_dataset(datasets, spec):
         )
 
 
+def conditioning(datasets, spec):
+    from scipy.optimize import minimize
+
+    from bayes_rheo.fit import hessian, optimise_start
+
+    model = build_model(datasets, spec)
+    compiled = nutpie.compile_pymc_model(
+        model, initial_points=initial_values(datasets, spec), jitter_rvs=set()
+    )
+    f = _native_logp(compiled)
+    x0 = np.asarray(compiled.initial_point_func(0), dtype=float)
+
+    def objective(x):
+        logp, grad = f(x)
+        return (1e30, np.zeros_like(x)) if not np.isfinite(logp) else (-logp, -grad)
+
+    short = minimize(objective, x0, jac=True, method="L-BFGS-B", options={"maxiter": 500})
+    print("2. curvature at the mode, eight bundled datasets")
+    print(
+        f"   L-BFGS, 500 iterations: log density {-short.fun:.1f}, largest gradient "
+        f"{np.abs(short.jac).max():.3g} ({short.message})"
+    )
+    x, info = optimise_start(compiled)
+    print(
+        f"   optimise_start: log density {info['logp']:.1f}, largest gradient "
+        f"{info['grad_max']:.2g}, {info['time_s']:.1f} s ({info['message']})"
+    )
+    H = -hessian(f, x)
+    lam = np.linalg.eigvalsh(H)
+    print(
+        f"   eigenvalues of -H: {lam.min():.3g} to {lam.max():.3g} (condition {lam.max() / lam.min():.2g})"
+    )
+    diag = np.diag(H)
+    names, slices, _ = compiled.shape_info
+    for name, where in zip(names, slices, strict=True):
+        part = diag[where]
+        if part.size:
+            print(f"     {name:32s} diagonal {part.min():10.3g} .. {part.max():10.3g}")
+    scale = 1 / np.sqrt(diag)
+    scaled = np.linalg.eigvalsh(H * scale[:, None] * scale[None, :])
+    print(
+        f"   after exact diagonal scaling: eigenvalues {scaled.min():.3g} to {scaled.max():.3g}, "
+        f"condition {scaled.max() / scaled.min():.3g}, sqrt {np.sqrt(scaled.max() / scaled.min()):.0f}; "
+        f"{int(np.sum(scaled < 1e-3))} below 1e-3"
+    )
+
+
 def default_fit(datasets, spec, args):
     t = time.perf_counter()
     dt = fit(
@@ -102,7 +154,7 @@ def default_fit(datasets, spec, args):
     wall = time.perf_counter() - t
     ss = dt["sample_stats"]
     a = ss.attrs
-    print("2. default fit of the eight bundled datasets")
+    print("3. default fit of the eight bundled datasets")
     print(
         f"   wall {wall:.1f} s = compile {a['compile_time_s']:.1f} s + mode {a['start_time_s']:.1f} s "
         f"+ sampling {float(dt['posterior'].attrs['sampling_time']):.1f} s + post-processing "
@@ -126,19 +178,18 @@ def default_fit(datasets, spec, args):
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--fit", action="store_true")
+    parser.add_argument("--conditioning", action="store_true")
+    parser.add_argument("--no-per-dataset", action="store_true")
     parser.add_argument("--draws", type=int, default=1000)
     parser.add_argument("--tune", type=int, default=1000)
     args = parser.parse_args()
     spec = load_spec()
     datasets = load_datasets([BUNDLED_DATA])
-    per_dataset(
-        [
-            ds
-            for ds in datasets
-            if ds.name in ("acrylic-ellipse-10kPa", "vi3-7.5kPa", "vi4-0.58kPa")
-        ],
-        spec,
-    )
+    if not args.no_per_dataset:
+        chosen = ("acrylic-ellipse-10kPa", "vi3-7.5kPa", "vi4-0.58kPa")
+        per_dataset([ds for ds in datasets if ds.name in chosen], spec)
+    if args.conditioning:
+        conditioning(datasets, spec)
     if args.fit:
         default_fit(datasets, spec, args)
 
