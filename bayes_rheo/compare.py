@@ -4,15 +4,24 @@ Everything is computed from posterior draws of a hierarchical fit (``bayes-rheo 
 with a spec whose hierarchy has shape and material effects) and, for the model
 comparison, from fits of the other structures to the same data.
 
-Verdict rule (the documented one; the numbers it rests on are reported beside it).
-For each parameter theta and each contrast between particle types that differ only
-in shape (same material) or only in material (same shape composition), compute the
-posterior probability that the two differ by more than ``ROPE`` (10%) in theta:
-``P(|log theta_1 - log theta_2| > log 1.1)``. Shape *matters* when a shape contrast
-reaches ``DECISIVE`` (0.95); material likewise. The verdict is ``"shape+material"``,
-``"shape"``, ``"material"`` or ``"neither"``. A 10% region of practical equivalence
-keeps a real but negligible difference (and a weakly identified parameter, whose
-contrasts are wide) from being called an effect.
+Decision rule: a region of practical equivalence (ROPE), as in Kruschke's HDI+ROPE
+rule, applied per parameter theta and per kind of effect. The contrasts of a kind are
+the pairs of particle types that differ only in shape (same material) or only in
+material (same shape composition); each is ``d = log theta_1 - log theta_2`` and the
+ROPE is ``|d| <= log(1 + ROPE)`` (10%). For each kind:
+
+- **present**: some contrast lies outside the ROPE with posterior probability
+  >= ``DECISIVE`` (0.95): ``p_present = max_k P(|d_k| > log 1.1)``;
+- **absent**: all of its contrasts lie inside the ROPE together with posterior
+  probability >= ``DECISIVE``: ``p_absent = P(|d_k| <= log 1.1 for every k)``;
+- **undetermined**: neither; the data do not decide.
+
+The verdict per parameter names what is established: ``"shape+material"``,
+``"shape"`` or ``"material"`` for the kinds present; ``"neither"`` only when every kind
+with a contrast in the data is shown absent; ``"undetermined"`` when no kind is present
+and at least one is not shown absent (a weakly identified parameter, whose contrasts
+are wide, lands here, never in ``"neither"``). The report says in words what data
+would settle an undetermined parameter.
 """
 
 from __future__ import annotations
@@ -32,6 +41,11 @@ ROPE = 0.10
 #: Posterior probability of a difference beyond the ROPE that counts as an effect.
 DECISIVE = 0.95
 HDI_PROB = 0.94
+RULE = (
+    f"per kind of effect: present if some contrast differs by more than {ROPE:.0%} with "
+    f"P >= {DECISIVE}; absent if every contrast lies within {ROPE:.0%} with P >= "
+    f"{DECISIVE}; otherwise undetermined"
+)
 
 
 @dataclass(frozen=True)
@@ -104,27 +118,36 @@ def _hdi(x, prob: float = HDI_PROB) -> tuple[float, float]:
     return float(lo), float(hi)
 
 
-def contrasts(dt: xr.DataTree) -> list[dict]:
-    """Posterior of every contrast for mu_s, A, b (ratio theta_a / theta_b)."""
+def _contrast_draws(dt: xr.DataTree) -> list[tuple[dict, str, np.ndarray]]:
+    """(pair, parameter, draws of d = log theta_a - log theta_b) for every contrast."""
     post = dt["posterior"]
-    rows = []
+    out = []
     for pair in contrast_pairs(particle_info(dt)):
         for name in PARAMETERS:
-            if name not in post.data_vars:
-                continue
-            diff = (_log_combo(post, name, pair["a"]) - _log_combo(post, name, pair["b"])).values
-            lo, hi = _hdi(np.exp(diff))
-            rows.append(
-                {
-                    "parameter": name,
-                    "contrast": pair["name"],
-                    "kind": pair["kind"],
-                    "ratio_mean": float(np.mean(np.exp(diff))),
-                    "ratio_hdi_low": lo,
-                    "ratio_hdi_high": hi,
-                    "p_beyond_rope": float(np.mean(np.abs(diff) > np.log1p(ROPE))),
-                }
-            )
+            if name in post.data_vars:
+                diff = _log_combo(post, name, pair["a"]) - _log_combo(post, name, pair["b"])
+                out.append((pair, name, np.ravel(diff.values)))
+    return out
+
+
+def contrasts(dt: xr.DataTree) -> list[dict]:
+    """Posterior of every contrast for mu_s, A, b (ratio theta_a / theta_b)."""
+    rows = []
+    rope = np.log1p(ROPE)
+    for pair, name, diff in _contrast_draws(dt):
+        lo, hi = _hdi(np.exp(diff))
+        rows.append(
+            {
+                "parameter": name,
+                "contrast": pair["name"],
+                "kind": pair["kind"],
+                "ratio_mean": float(np.mean(np.exp(diff))),
+                "ratio_hdi_low": lo,
+                "ratio_hdi_high": hi,
+                "p_beyond_rope": float(np.mean(np.abs(diff) > rope)),
+                "p_inside_rope": float(np.mean(np.abs(diff) <= rope)),
+            }
+        )
     return rows
 
 
@@ -149,46 +172,133 @@ def group_scales(dt: xr.DataTree) -> list[dict]:
     return rows
 
 
-def verdict(contrast_rows: list[dict]) -> dict[str, dict]:
-    """Apply the documented rule to the contrasts: one word per parameter, with evidence."""
+def effect_state(p_present: float, p_absent: float) -> str:
+    """``"present"``, ``"absent"`` or ``"undetermined"`` by the ROPE rule."""
+    if p_present >= DECISIVE:
+        return "present"
+    if p_absent >= DECISIVE:
+        return "absent"
+    return "undetermined"
+
+
+def verdict(dt: xr.DataTree) -> dict[str, dict]:
+    """Apply the rule: per parameter, each kind's state, its probabilities, and the word.
+
+    Returns
+    -------
+    dict
+        ``{param: {"verdict": word, "effects": {kind: {"state", "p_present",
+        "p_absent", "contrasts"}}}}``; a kind with no contrast in the data is left out
+        of ``effects``.
+    """
+    rope = np.log1p(ROPE)
+    by_param: dict[str, dict[str, list[np.ndarray]]] = {}
+    for pair, name, diff in _contrast_draws(dt):
+        by_param.setdefault(name, {}).setdefault(pair["kind"], []).append(diff)
     out = {}
     for name in PARAMETERS:
-        rows = [r for r in contrast_rows if r["parameter"] == name]
-        if not rows:
+        if name not in by_param:
             continue
-        evidence = {}
-        for kind in ("shape", "material"):
-            ps = [r["p_beyond_rope"] for r in rows if r["kind"] == kind]
-            evidence[kind] = max(ps) if ps else None
-        shape = (evidence["shape"] or 0.0) >= DECISIVE
-        material = (evidence["material"] or 0.0) >= DECISIVE
-        word = {
-            (True, True): "shape+material",
-            (True, False): "shape",
-            (False, True): "material",
-            (False, False): "neither",
-        }[(shape, material)]
-        out[name] = {
-            "verdict": word,
-            "p_shape_effect": evidence["shape"],
-            "p_material_effect": evidence["material"],
-        }
+        effects = {}
+        for kind, diffs in by_param[name].items():
+            d = np.abs(np.stack(diffs))  # (contrast, draw)
+            p_present = float(np.max(np.mean(d > rope, axis=1)))
+            p_absent = float(np.mean(np.all(d <= rope, axis=0)))
+            effects[kind] = {
+                "state": effect_state(p_present, p_absent),
+                "p_present": p_present,
+                "p_absent": p_absent,
+                "contrasts": len(diffs),
+            }
+        present = [
+            k for k in ("shape", "material") if effects.get(k, {}).get("state") == "present"
+        ]
+        if present:
+            word = "+".join(present)
+        elif all(e["state"] == "absent" for e in effects.values()):
+            word = "neither"
+        else:
+            word = "undetermined"
+        out[name] = {"verdict": word, "effects": effects}
     return out
 
 
-def format_verdict(v: dict[str, dict]) -> str:
-    """One plain line per parameter, e.g. ``mu_s: shape (P shape 1.00, material 0.12)``."""
+def yielded_width(dt: xr.DataTree) -> dict[str, float]:
+    """Posterior median width of the layer where mu > mu_s, in grains, per dataset.
+
+    From the stress profile of Eq. 9 with each draw's S0, tau0, r0, P and its particle
+    type's mu_s; empty when the result does not carry them.
+    """
+    post = dt["posterior"]
+    if not all(v in post.data_vars for v in ("S0", "tau0", "r0", "P", "mu_s")):
+        return {}
+    from bayes_rheo.physics import shear_stress
+
+    out = {}
+    for files in json.loads(dt.attrs.get("datasets", "{}")).values():
+        meta = tomllib.loads(files["meta.toml"])
+        name, cell, d = meta["dataset"], meta["cell"], meta["d"]
+        if name not in post["S0"].coords["dataset"]:
+            continue
+        r = np.linspace(cell["R_i"], cell["R_o"], 400)[:, None]
+
+        def draws(var, **where):
+            return np.ravel(post[var].sel(**where).values)[None, :]
+
+        tau = shear_stress(
+            r,
+            R_i=cell["R_i"],
+            S0=draws("S0", dataset=name),
+            tau0=draws("tau0", dataset=name),
+            r0=draws("r0", dataset=name),
+        )
+        yielded = tau / draws("P", dataset=name) > draws("mu_s", particle=meta["particle"])
+        width = yielded.mean(axis=0) * (cell["R_o"] - cell["R_i"]) / d
+        out[name] = float(np.median(width))
+    return out
+
+
+def what_would_settle(name: str, dt: xr.DataTree) -> str:
+    """In words, what data would decide an undetermined parameter."""
+    if name == "b":
+        widths = yielded_width(dt)
+        if widths and max(widths.values()) < 3.0:
+            return (
+                "the flows are creeping: mu > mu_s over at most "
+                f"{max(widths.values()):.1f} grains at the inner wall in any dataset "
+                "(posterior median); b needs data where mu > mu_s over several grains "
+                "(a higher wall stress ratio tau_i / P)"
+            )
+        return (
+            "b is set by the flowing layer (mu > mu_s); more datasets per type with a "
+            "wider flowing layer, or v(r) measured more precisely there, would decide it"
+        )
+    if name == "A":
+        return (
+            "A sets the decay length of v(r) into the creeping zone; v(r) tracked over "
+            "more decades of that decay, or more datasets per type at other pressures, "
+            "would decide it"
+        )
+    return (
+        "mu_s is set by where the flow turns from flowing to creeping; datasets per type "
+        "at other wall stress ratios, or a more precise slow-run mu_s, would decide it"
+    )
+
+
+def format_verdict(v: dict[str, dict], dt: xr.DataTree | None = None) -> str:
+    """One line per parameter: the word, each kind's state and probabilities.
+
+    An undetermined parameter also gets what would settle it (from ``dt`` if given).
+    """
     lines = []
     for name, row in v.items():
-        ps, pm_ = row["p_shape_effect"], row["p_material_effect"]
-
-        def f(x):
-            return "n/a" if x is None else f"{x:.2f}"
-
-        lines.append(
-            f"{name}: {row['verdict']}  (P(>{ROPE:.0%} difference): shape {f(ps)}, "
-            f"material {f(pm_)})"
-        )
+        cells = [
+            f"{kind} {e['state']} (P present {e['p_present']:.2f}, absent {e['p_absent']:.2f})"
+            for kind, e in row["effects"].items()
+        ]
+        lines.append(f"{name}: {row['verdict']}  [" + "; ".join(cells) + "]")
+        if row["verdict"] == "undetermined" and dt is not None:
+            lines.append(f"    {name} is undetermined: {what_would_settle(name, dt)}")
     return "\n".join(lines)
 
 
@@ -410,6 +520,7 @@ def predict_new_type_speed(
     nuisance = {
         k: post[k].stack(sample=("chain", "draw")).values
         for k in ("P", "wall_ratio", "tau0", "r0", "g_i", "g_o")
+        if k in post  # a wall fluidity the model does not sample is set by solve_draw
     }
     total = stacked["mu_s"].size
     picks = np.random.default_rng(seed).choice(total, size=min(n_draws, total), replace=False)
@@ -417,7 +528,9 @@ def predict_new_type_speed(
     rows = []
     for j in picks:
         mu_s = stacked["mu_s"][j]
-        params = {k: nuisance[k][j] for k in ("P", "tau0", "r0", "g_i", "g_o")}
+        params = {
+            k: nuisance[k][j] if k in nuisance else 0.0 for k in ("P", "tau0", "r0", "g_i", "g_o")
+        }
         params["S0"] = nuisance["wall_ratio"][j] * mu_s * nuisance["P"][j]
         params |= {"mu_s": mu_s, "b": stacked["b"][j]}
         params["A"] = stacked["A"][j] if "A" in stacked else 1e-6
@@ -474,7 +587,7 @@ def report(dt: xr.DataTree, others: dict[str, xr.DataTree] | None = None, datase
         v(r) (:func:`predict_new_type_speed`).
     """
     rows = contrasts(dt)
-    v = verdict(rows)
+    v = verdict(dt)
     predictions = []
     for shape, material in unseen_types(dt):
         draws = predict_new_type(dt, {shape: 1.0}, material)
@@ -487,10 +600,11 @@ def report(dt: xr.DataTree, others: dict[str, xr.DataTree] | None = None, datase
         predictions.append(row)
     out = {
         "verdict": {k: r["verdict"] for k, r in v.items()},
-        "evidence": v,
-        "rule": (
-            f"an effect is present when some contrast has P(difference > {ROPE:.0%}) >= {DECISIVE}"
-        ),
+        "effects": {k: r["effects"] for k, r in v.items()},
+        "undetermined": {
+            k: what_would_settle(k, dt) for k, r in v.items() if r["verdict"] == "undetermined"
+        },
+        "rule": RULE,
         "group_scales": group_scales(dt),
         "contrasts": rows,
         "predictions": predictions,
@@ -504,7 +618,16 @@ def report(dt: xr.DataTree, others: dict[str, xr.DataTree] | None = None, datase
 
 def format_report(rep: dict) -> str:
     """Human-readable tables of :func:`report`."""
-    lines = ["verdict (" + rep["rule"] + "):", format_verdict(rep["evidence"]), ""]
+    lines = ["verdict (" + rep["rule"] + "):"]
+    for name, word in rep["verdict"].items():
+        cells = [
+            f"{kind} {e['state']} (P present {e['p_present']:.2f}, absent {e['p_absent']:.2f})"
+            for kind, e in rep["effects"][name].items()
+        ]
+        lines.append(f"  {name}: {word}  [" + "; ".join(cells) + "]")
+    for name, why in rep["undetermined"].items():
+        lines.append(f"  {name} is undetermined: {why}")
+    lines.append("")
     if rep["group_scales"]:
         lines.append(f"{'param':<6} {'sigma_shape':>22} {'sigma_material':>22} {'P(s>m)':>7}")
         for r in rep["group_scales"]:
@@ -523,12 +646,14 @@ def format_report(rep: dict) -> str:
                 f"{'-' if p is None else f'{p:.2f}':>7}"
             )
         lines.append("")
-    lines.append(f"{'param':<6} {'contrast':<44} {'ratio':>7} {'94% HDI':>17} {'P(>10%)':>8}")
+    lines.append(
+        f"{'param':<6} {'contrast':<44} {'ratio':>7} {'94% HDI':>17} {'P(>10%)':>8} {'P(<10%)':>8}"
+    )
     for r in rep["contrasts"]:
         lines.append(
             f"{r['parameter']:<6} {r['contrast']:<44} {r['ratio_mean']:>7.3f} "
             f"{f'[{r["ratio_hdi_low"]:.3f}, {r["ratio_hdi_high"]:.3f}]':>17} "
-            f"{r['p_beyond_rope']:>8.2f}"
+            f"{r['p_beyond_rope']:>8.2f} {r['p_inside_rope']:>8.2f}"
         )
     if rep["predictions"]:
         lines += ["", "particle types not in the data (posterior predictive, mean [94% HDI]):"]

@@ -30,8 +30,9 @@ def _draw_params(post: xr.Dataset, ds: Dataset, flat: int) -> dict:
         S0=value("S0", on_ds),
         tau0=value("tau0", on_ds),
         r0=value("r0", on_ds),
-        g_i=value("g_i", on_ds),
-        g_o=value("g_o", on_ds),
+        # a wall fluidity the model does not sample is set by solve_draw (or unused)
+        g_i=value("g_i", on_ds) if "g_i" in post else 0.0,
+        g_o=value("g_o", on_ds) if "g_o" in post else 0.0,
         mu_s=value("mu_s", on_p),
         A=value("A", on_p) if "A" in post else 1e-6,
         b=value("b", on_p),

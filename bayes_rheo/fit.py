@@ -26,7 +26,8 @@ from bayes_rheo.model import (
     initial_values,
     kernel_inputs,
     measurements,
-    wall_fluidity_from_data,
+    sampled_walls,
+    unsampled_wall_fluidity,
 )
 from bayes_rheo.progress import Phases
 from bayes_rheo.spec import ModelSpec
@@ -354,7 +355,8 @@ def flow_parameters(post: xr.Dataset, datasets: Sequence[Dataset], spec: ModelSp
     datasets : sequence of Dataset
         The fitted datasets, in the model's order.
     spec : ModelSpec
-        The spec (boundary modes: a ``fixed`` wall takes its fluidity from the data).
+        The spec (a wall fluidity it does not sample comes from
+        :func:`bayes_rheo.model.unsampled_wall_fluidity`).
 
     Returns
     -------
@@ -373,12 +375,12 @@ def flow_parameters(post: xr.Dataset, datasets: Sequence[Dataset], spec: ModelSp
     columns = {name: per_dataset(name) for name in ("P", "S0", "tau0", "r0")}
     columns |= {"mu_s": per_particle("mu_s"), "b": per_particle("b")}
     columns["A"] = per_particle("A") if "A" in post else np.ones(shape)
-    for wall, key in (("inner", "g_i"), ("outer", "g_o")):
-        if getattr(spec.boundary, wall) == "fixed":
-            fixed = [wall_fluidity_from_data(ds, wall) for ds in datasets]
-            columns[key] = np.broadcast_to(np.array(fixed), shape)
-        else:
+    for key in ("g_i", "g_o"):
+        if key in sampled_walls(spec):
             columns[key] = per_dataset(key)
+        else:
+            values = [unsampled_wall_fluidity(ds, spec, key) for ds in datasets]
+            columns[key] = np.broadcast_to(np.array(values), shape)
     return np.stack([columns[name] for name in kernel.PARAMS], axis=-1)
 
 

@@ -399,7 +399,7 @@ def _cooperative(
             excess = max(mq - mu_s, 0.0)
             F = excess * excess
             sq = math.sqrt(x / L)
-            imq = 1.0 / mq
+            imq = 1.0 / mq if excess > 0.0 else 0.0  # S = 0 unyielded, mu = 0 included
             S = L2 * sq * F * iAd2bT * imq
             # dS = S (dsq / sq + dF / F - d mu / mu - d log(A^2 b T)), written without 1/F
             cx = 0.5 * S / x * L * h  # d S / d t through sqrt(x)

@@ -237,6 +237,29 @@ def _ring_mask(ds: Dataset) -> np.ndarray:
     return (ds.r > ds.R_i) & (ds.r < ds.R_o)
 
 
+def sampled_walls(spec: ModelSpec) -> tuple[str, ...]:
+    """Wall fluidities the model samples: ``g_i``, ``g_o`` of ``latent`` cooperative walls.
+
+    A ``fixed`` wall takes its fluidity from the data, a ``zero_flux`` wall has none, and
+    the local rheology has no fluidity equation: none of these is a parameter.
+    """
+    if spec.rheology != "cooperative":
+        return ()
+    walls = (("g_i", spec.boundary.inner), ("g_o", spec.boundary.outer))
+    return tuple(key for key, mode in walls if mode == "latent")
+
+
+def unsampled_wall_fluidity(ds: Dataset, spec: ModelSpec, key: str) -> float:
+    """Return the wall fluidity used where it is not sampled (see :func:`sampled_walls`).
+
+    From the data for a ``fixed`` wall; 0 where the forward model does not use it.
+    """
+    wall = "inner" if key == "g_i" else "outer"
+    if spec.rheology == "cooperative" and getattr(spec.boundary, wall) == "fixed":
+        return wall_fluidity_from_data(ds, wall)
+    return 0.0
+
+
 def _wall_modes(spec: ModelSpec) -> tuple[str, str]:
     """Return the forward boundary modes (``latent`` and ``fixed`` are Dirichlet walls)."""
     inner = "zero_flux" if spec.boundary.inner == "zero_flux" else "dirichlet"
@@ -369,16 +392,17 @@ def build_model(
             "r0", d * _lognormal("r0_over_d", pri.r0_over_d, dims="dataset"), dims="dataset"
         )
         wall_rate = np.array([ds.wall_speed / ds.d for ds in datasets])
-        g_i = pm.Deterministic(
-            "g_i",
-            wall_rate * _lognormal("g_i_d_over_U", pri.g_i_d_over_U, dims="dataset"),
-            dims="dataset",
-        )
-        g_o = pm.Deterministic(
-            "g_o",
-            wall_rate * _lognormal("g_o_d_over_U", pri.g_o_d_over_U, dims="dataset"),
-            dims="dataset",
-        )
+        walls = {}
+        for key in ("g_i", "g_o"):
+            if key in sampled_walls(spec):
+                prior = getattr(pri, f"{key}_d_over_U")
+                walls[key] = pm.Deterministic(
+                    key,
+                    wall_rate * _lognormal(f"{key}_d_over_U", prior, dims="dataset"),
+                    dims="dataset",
+                )
+            else:
+                walls[key] = np.array([unsampled_wall_fluidity(ds, spec, key) for ds in datasets])
         extra = pm.HalfNormal("log_v_extra_sd", spec.likelihood.extra_log_sd, dims="dataset")
         floor_ref = np.array([np.min(ds.v_se) for ds in datasets])
         floor = pm.Deterministic(
@@ -388,8 +412,6 @@ def build_model(
             dims="dataset",
         )
 
-        fixed_i = spec.boundary.inner == "fixed"
-        fixed_o = spec.boundary.outer == "fixed"
         columns = {
             "P": P,
             "S0": S0,
@@ -398,12 +420,7 @@ def build_model(
             "mu_s": mu_s[k],
             "A": A[k] if A is not None else np.ones(len(datasets)),  # unused if local
             "b": b[k],
-            "g_i": np.array([wall_fluidity_from_data(ds, "inner") for ds in datasets])
-            if fixed_i
-            else g_i,
-            "g_o": np.array([wall_fluidity_from_data(ds, "outer") for ds in datasets])
-            if fixed_o
-            else g_o,
+            **walls,
         }
         params = pt.stack([pt.as_tensor(columns[name]) for name in kernel.PARAMS], axis=1)
         log_v_at = model_log_speed(datasets, spec, params, forward=forward)

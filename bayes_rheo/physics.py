@@ -197,7 +197,8 @@ def local_fluidity(mu, *, mu_s, b, T, xp: ModuleType = np):
     array
         g_loc [1/s].
     """
-    return xp.maximum(mu - mu_s, 0.0) / (b * mu * T)
+    yielded = mu > mu_s  # no local flow at or below yield, including mu = 0
+    return xp.where(yielded, (mu - mu_s) / (b * xp.where(yielded, mu, 1.0) * T), 0.0)
 
 
 def cooperative_length(mu, *, mu_s, A, d):
@@ -470,8 +471,9 @@ def _source_loads(stress_ratio, *, grid: Grid, mu_s, A, b, T, d, xp: ModuleType 
         t = t_lo + width * tq
         r, r_s = grid.r_of_s(s0 + h * t, xp=xp)
         mu = stress_ratio(r)
-        F = xp.maximum(mu - mu_s, 0.0) ** 2
-        S = (r_s * r_s) * xp.sqrt(r / r_s) * F / (Ad2 * b * T * mu)
+        yielded = mu > mu_s  # mu_s > 0, so mu > 0 where the source is nonzero
+        F_over_mu = xp.where(yielded, (mu - mu_s) ** 2 / xp.where(yielded, mu, 1.0), 0.0)
+        S = (r_s * r_s) * xp.sqrt(r / r_s) * F_over_mu / (Ad2 * b * T)
         left = left + wq * width * (1.0 - t) * S
         right = right + wq * width * t * S
     return (h * h) * left, (h * h) * right

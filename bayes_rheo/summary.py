@@ -36,7 +36,9 @@ def summarize(dt: xr.DataTree, hdi_prob: float = HDI_PROB) -> dict:
     Returns
     -------
     dict
-        ``{"parameters": [...], "diagnostics": {...}}``.
+        ``{"parameters": [...], "diagnostics": {...}}``; when the result carries its
+        model spec, each parameter row also has ``prior_sd_ratio`` and
+        ``prior_dominated`` (:func:`prior_sd_ratios`).
     """
     post = dt["posterior"]
     names = [p for p in PARAMETERS if p in post.data_vars]
@@ -60,6 +62,14 @@ def summarize(dt: xr.DataTree, hdi_prob: float = HDI_PROB) -> dict:
                     "ess_tail": _float(row["ess_tail"]),
                 }
             )
+    if "model_spec" in dt.attrs:
+        from bayes_rheo.spec import spec_of_result
+
+        ratios = prior_sd_ratios(dt, spec_of_result(dt.attrs))
+        for row in rows:
+            ratio = ratios[(row["name"], row["particle"])]
+            row["prior_sd_ratio"] = ratio
+            row["prior_dominated"] = bool(ratio > PRIOR_DOMINATED)
     stats = dt["sample_stats"]
     return {
         "parameters": rows,
@@ -87,48 +97,85 @@ def warnings_for(summary: dict) -> list[str]:
     return out
 
 
-def identifiability(dt, spec) -> list[str]:
-    """Say which rheological parameters the data barely constrain.
+#: Posterior sd of log theta above this fraction of the prior's: prior-dominated.
+PRIOR_DOMINATED = 0.5
+#: Above this fraction (and up to PRIOR_DOMINATED): informed, but weakly identified.
+WEAKLY_IDENTIFIED = 0.25
 
-    Compares the posterior sd of ``log theta`` with its prior sd: ``sigma`` of the
-    lognormal prior, widened by the group scales where a hierarchy adds shape or
-    material effects (``E[(sigma_g z)^2] = scale^2``; a mixture of shapes counts its
-    squared weights). A ratio above 0.5 means the data removed less than half the
-    prior's spread.
+
+def prior_sd_ratios(dt: xr.DataTree, spec) -> dict[tuple[str, str], float]:
+    """Posterior sd of ``log theta`` over its prior sd, per parameter and particle type.
+
+    The prior sd is that of the marginal prior of ``log theta`` for the type: the
+    lognormal prior's ``sigma`` and, where the hierarchy adds shape or material effects
+    (``pm.ZeroSumNormal`` over the levels in the data, scale ``sigma_g ~
+    HalfNormal(s)``, so ``E[sigma_g^2] = s^2``), the effects' variance
+    ``s^2 w^T (I - J / n) w`` for the type's weights ``w`` over the ``n`` levels (its
+    shape composition; a one-hot material). A ratio near 1 means the data did not
+    narrow the prior; above ``PRIOR_DOMINATED`` (0.5) the parameter is called
+    prior-dominated.
     """
     post = dt["posterior"]
-    lines = []
+    meta = _metas(dt)
+    shapes = sorted({s for m in meta.values() for s in m["shape"]})
+    materials = sorted({m["material"] for m in meta.values()})
+    out = {}
     for name in PARAMETERS:
         if name not in post.data_vars:
             continue
-        sigma = getattr(spec.priors, name).sigma
         structure = getattr(spec.hierarchy, name)
         scale = getattr(spec.priors.group_scale, name) if spec.priors.group_scale else 0.0
-        weights = _shape_weights(dt)
-        for particle in post[name].coords["particle"].values:
-            var = sigma**2
-            if "shape" in structure:
-                var += scale**2 * float(np.sum(weights.get(str(particle), [1.0]) ** 2))
-            if "material" in structure:
-                var += scale**2
-            ratio = float(np.log(post[name].sel(particle=particle)).std()) / np.sqrt(var)
-            if ratio > 0.5:
-                lines.append(
-                    f"note: {name}[{particle}] is weakly identified: posterior sd of "
-                    f"log {name} is {ratio:.0%} of the prior's (prior-dominated)"
-                )
-    return lines
+        for particle in map(str, post[name].coords["particle"].values):
+            var = getattr(spec.priors, name).sigma ** 2
+            m = meta.get(particle)
+            if m is not None:
+                if "shape" in structure:
+                    w = np.array([m["shape"].get(s, 0.0) for s in shapes])
+                    var += scale**2 * _zero_sum_variance(w)
+                if "material" in structure:
+                    w = np.array([float(m["material"] == x) for x in materials])
+                    var += scale**2 * _zero_sum_variance(w)
+            sd = float(np.log(post[name].sel(particle=particle)).std())
+            out[(name, particle)] = sd / np.sqrt(var)
+    return out
 
 
-def _shape_weights(dt) -> dict[str, np.ndarray]:
-    """Shape composition of each particle type, from the datasets stored with a result."""
+def _zero_sum_variance(w: np.ndarray) -> float:
+    """``w^T (I - J / n) w``: variance of ``w . e`` for unit ZeroSumNormal effects ``e``."""
+    return float(w @ w - w.sum() ** 2 / w.size) if w.size > 1 else 0.0
+
+
+def identifiability(dt, spec) -> list[str]:
+    """Return a note for every parameter of every particle type the data barely constrain.
+
+    Prior-dominated above ``PRIOR_DOMINATED``; weakly identified above
+    ``WEAKLY_IDENTIFIED`` (the data narrowed the prior, but the posterior still spans a
+    wide range: a hierarchical fit pools what all types say about b, which narrows
+    each type's b without deciding it).
+    """
+    notes = []
+    for (name, particle), ratio in prior_sd_ratios(dt, spec).items():
+        if ratio > PRIOR_DOMINATED:
+            kind = "prior-dominated"
+        elif ratio > WEAKLY_IDENTIFIED:
+            kind = "informed, but weakly"
+        else:
+            continue
+        notes.append(
+            f"note: {name}[{particle}] is weakly identified: posterior sd of log {name} is "
+            f"{ratio:.0%} of the prior's ({kind})"
+        )
+    return notes
+
+
+def _metas(dt) -> dict[str, dict]:
+    """meta.toml of each particle type's first dataset, from the datasets stored with a result."""
     import json
 
-    texts = json.loads(dt.attrs.get("datasets", "{}"))
     out = {}
-    for files in texts.values():
+    for files in json.loads(dt.attrs.get("datasets", "{}")).values():
         meta = tomllib.loads(files["meta.toml"])
-        out[meta["particle"]] = np.array(list(meta["shape"].values()), dtype=float)
+        out.setdefault(meta["particle"], meta)
     return out
 
 

@@ -1,7 +1,7 @@
 """Where a fit's time goes: the fused kernel against the old graph, and the default fit.
 
 Run: python3 -m uv run python benchmarks/fit_speed.py [--no-per-dataset] [--conditioning]
-     [--fit] [--draws N] [--tune N]
+     [--geometry] [--fit] [--draws N] [--tune N]
 
 1. Per dataset, logp + gradient of the one-dataset model through nutpie's compiled C
    function: with the fused kernel (the default) and with the reference PyTensor graph
@@ -12,7 +12,15 @@ Run: python3 -m uv run python benchmarks/fit_speed.py [--no-per-dataset] [--cond
    model: L-BFGS stopped at 500 iterations against optimise_start (L-BFGS to
    convergence, then Newton), the eigenvalue range of -H, its diagonal per variable,
    and the condition number left after an exact diagonal scaling.
-3. With --fit, the default fit of the eight bundled datasets (4 chains): wall time,
+3. With --geometry, the posterior away from the mode (eight datasets, --draws/--tune
+   per chain, default 300/300 here): the sampler run in coordinates whitened by the
+   dense Laplace approximation at the mode (x = mode + L y, L L^T = (-H)^-1, through a
+   numba C wrapper of nutpie's log density), its leapfrog steps per draw; the
+   eigenvalues of the posterior covariance of y (all 1 if the Laplace approximation
+   held); and the local curvature at posterior draws, in units of each coordinate's
+   posterior sd, with the parameters of its stiffest directions. A constant mass
+   matrix can only help as far as these agree.
+4. With --fit, the default fit of the eight bundled datasets (4 chains): wall time,
    compile, mode, sampling, post-processing, leapfrog steps per draw in each warm-up
    window of 100 draws and after warm-up, bulk ESS, R-hat, divergences.
 """
@@ -138,6 +146,110 @@ def conditioning(datasets, spec):
     )
 
 
+def _whitened(compiled, mode, L):
+    """nutpie's compiled model sampled in y, x = mode + L y (C wrappers, no recompiling)."""
+    import dataclasses
+
+    import numba
+
+    n = compiled.n_dim
+    inner_logp = compiled.compiled_logp_func.ctypes
+    inner_expand = compiled.compiled_expand_func.ctypes
+    mode, L = np.ascontiguousarray(mode), np.ascontiguousarray(L)
+    double_p = numba.types.CPointer(numba.types.double)
+    u64, i64 = numba.types.uint64, numba.types.int64
+
+    @numba.njit
+    def to_x(y):
+        return mode + L @ y
+
+    @numba.cfunc(i64(u64, double_p, double_p, double_p, numba.types.voidptr))
+    def logp(dim, y_, grad_, logp_, user_data):
+        x = to_x(numba.carray(y_, (n,)))
+        gx = np.empty(n)
+        rc = inner_logp(dim, x.ctypes, gx.ctypes, logp_, user_data)
+        numba.carray(grad_, (n,))[:] = L.T @ gx
+        return rc
+
+    @numba.cfunc(i64(u64, u64, double_p, double_p, numba.types.voidptr))
+    def expand(dim, n_expanded, y_, out_, user_data):
+        x = to_x(numba.carray(y_, (n,)))
+        return inner_expand(dim, n_expanded, x.ctypes, out_, user_data)
+
+    return dataclasses.replace(
+        compiled,
+        compiled_logp_func=logp,
+        compiled_expand_func=expand,
+        initial_point_func=lambda seed: np.random.default_rng(seed).standard_normal(n),
+    )
+
+
+def geometry(datasets, spec, args):
+    from bayes_rheo.fit import UNSTORED, hessian, optimise_start
+
+    draws, tune = min(args.draws, 300), min(args.tune, 300)
+    model = build_model(datasets, spec)
+    keep = [v.name for v in model.free_RVs + model.deterministics if v.name not in UNSTORED]
+    compiled = nutpie.compile_pymc_model(
+        model, initial_points=initial_values(datasets, spec), jitter_rvs=set(), var_names=keep
+    )
+    f = _native_logp(compiled)
+    mode, info = optimise_start(compiled)
+    lam, vec = np.linalg.eigh(-info["hessian"])
+    L = vec / np.sqrt(np.maximum(lam, 1.0))
+    white = _whitened(compiled, mode, L)
+    dt = nutpie.sample(
+        white,
+        draws=draws,
+        tune=tune,
+        chains=4,
+        cores=2,
+        seed=1,
+        progress_bar=False,
+        target_accept=spec.sampler.target_accept,
+        adaptation=spec.sampler.adaptation,
+        store_unconstrained=True,
+    )
+    ss = dt["sample_stats"]
+    print(f"3. geometry away from the mode (4 chains x ({tune} + {draws}), eight datasets)")
+    print(
+        f"   sampled in Laplace-whitened coordinates: {float(ss['n_steps'].mean()):.0f} "
+        f"leapfrog steps per draw, step size {float(ss['step_size'].mean()):.3f}, "
+        f"{int(ss['diverging'].sum())} divergences"
+    )
+    # the unconstrained draws x, in the compiled model's order: transformed values from
+    # the unconstrained group, untransformed ones from the posterior
+    names, slices, shapes = compiled.shape_info
+    columns, labels = [], []
+    for name, shape in zip(names, shapes, strict=False):
+        if len(labels) >= compiled.n_dim:
+            break
+        group = (
+            dt["unconstrained_posterior"]
+            if name in dt["unconstrained_posterior"]
+            else dt["posterior"]
+        )
+        values = group[name].to_numpy()
+        columns.append(values.reshape(values.shape[0] * values.shape[1], -1))
+        labels += [f"{name}[{i}]" for i in range(int(np.prod(shape)))] if len(shape) else [name]
+    X = np.concatenate(columns, axis=1)
+    Y = np.linalg.solve(L, (X - mode).T).T
+    cov = np.linalg.eigvalsh(np.cov(Y.T))
+    print(
+        f"   posterior covariance of y: eigenvalues {cov.min():.2g} to {cov.max():.3g} "
+        f"(1 to 1 if the Laplace approximation held); mean {np.linalg.norm(Y.mean(0)):.1f} "
+        "from the mode"
+    )
+    sd = X.std(axis=0)
+    for k in np.random.default_rng(1).choice(len(X), 5, replace=False):
+        e, U = np.linalg.eigh(-hessian(f, X[k]) * sd[:, None] * sd[None, :])
+        top = np.argsort(-np.abs(U[:, -1]))[:5]
+        print(
+            f"   draw {k:4d}: curvature {e[0]:6.1f} .. {e[-1]:6.0f} (posterior sd units); "
+            "stiffest along " + ", ".join(f"{labels[j]} {U[j, -1]:+.2f}" for j in top)
+        )
+
+
 def default_fit(datasets, spec, args):
     t = time.perf_counter()
     dt = fit(
@@ -154,7 +266,7 @@ def default_fit(datasets, spec, args):
     wall = time.perf_counter() - t
     ss = dt["sample_stats"]
     a = ss.attrs
-    print("3. default fit of the eight bundled datasets")
+    print("4. default fit of the eight bundled datasets")
     print(
         f"   wall {wall:.1f} s = compile {a['compile_time_s']:.1f} s + mode {a['start_time_s']:.1f} s "
         f"+ sampling {float(dt['posterior'].attrs['sampling_time']):.1f} s + post-processing "
@@ -179,6 +291,7 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--fit", action="store_true")
     parser.add_argument("--conditioning", action="store_true")
+    parser.add_argument("--geometry", action="store_true")
     parser.add_argument("--no-per-dataset", action="store_true")
     parser.add_argument("--draws", type=int, default=1000)
     parser.add_argument("--tune", type=int, default=1000)
@@ -190,6 +303,8 @@ def main():
         per_dataset([ds for ds in datasets if ds.name in chosen], spec)
     if args.conditioning:
         conditioning(datasets, spec)
+    if args.geometry:
+        geometry(datasets, spec, args)
     if args.fit:
         default_fit(datasets, spec, args)
 

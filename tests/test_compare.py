@@ -16,6 +16,7 @@ from bayes_rheo.compare import (
     contrast_pairs,
     contrasts,
     dataset_log_likelihood,
+    format_report,
     particle_info,
     predict_new_type,
     predict_new_type_speed,
@@ -105,13 +106,59 @@ def test_contrast_pairs_of_the_bundled_particle_types():
 )
 def test_verdict_names_the_structure_in_the_draws(values, expected):
     dt = with_attrs(fake_result(values))
-    assert {k: v["verdict"] for k, v in verdict(contrasts(dt)).items()} == expected
+    assert {k: v["verdict"] for k, v in verdict(dt).items()} == expected
 
 
-def test_a_wide_posterior_is_not_called_an_effect():
-    # b differing by 15% between shapes but known only to +-50%: no decisive evidence
-    dt = with_attrs(fake_result({"b": [1.0, 1.15, 1.0, 1.0, 1.0]}, rel_sd=0.5))
-    assert verdict(contrasts(dt))["b"]["verdict"] == "neither"
+def test_a_clear_effect_is_present():
+    # pentagons' b 40% above the circles', known to 2%: a shape effect; material none
+    dt = with_attrs(fake_result({"b": [1.0, 1.0, 1.4, 1.0, 1.0]}))
+    effects = verdict(dt)["b"]["effects"]
+    assert effects["shape"]["state"] == "present" and effects["shape"]["p_present"] > 0.99
+    assert effects["material"]["state"] == "absent"
+    assert verdict(dt)["b"]["verdict"] == "shape"
+
+
+def test_a_tight_null_is_absent_and_the_verdict_neither():
+    dt = with_attrs(fake_result({"b": [1.1] * 5}, rel_sd=0.01))
+    row = verdict(dt)["b"]
+    assert row["verdict"] == "neither"
+    assert {e["state"] for e in row["effects"].values()} == {"absent"}
+    assert all(e["p_absent"] > 0.99 for e in row["effects"].values())
+
+
+@pytest.mark.parametrize("shift", [1.0, 1.15])
+def test_a_wide_posterior_is_undetermined_never_neither(shift):
+    # b equal (or 15% apart) between shapes but known only to +-50%: nothing decided
+    dt = with_attrs(fake_result({"b": [1.0, shift, 1.0, 1.0, 1.0]}, rel_sd=0.5))
+    row = verdict(dt)["b"]
+    assert row["verdict"] == "undetermined"
+    for e in row["effects"].values():
+        assert e["state"] == "undetermined"
+        assert e["p_present"] < 0.95 and e["p_absent"] < 0.95
+
+
+def test_absent_needs_every_contrast_of_the_kind_inside_the_rope_together():
+    # each shape contrast 96% inside the ROPE alone, but not all of them at once
+    rng = np.random.default_rng(0)
+    dt = with_attrs(fake_result({"b": [1.0] * 5}))
+    b = dt["posterior"]["b"].values
+    sd = np.log1p(0.10) / 2.06  # P(|z| < 2.06) = 0.96
+    b[..., 1] = np.exp(sd * rng.standard_normal(b.shape[:2]))
+    b[..., 2] = np.exp(sd * rng.standard_normal(b.shape[:2]))
+    b[..., 0] = 1.0
+    rows = [r for r in contrasts(dt) if r["parameter"] == "b" and r["kind"] == "shape"]
+    assert all(r["p_inside_rope"] > 0.95 for r in rows)
+    assert verdict(dt)["b"]["effects"]["shape"]["state"] == "undetermined"
+
+
+def test_the_report_says_what_would_settle_an_undetermined_parameter():
+    dt = with_attrs(fake_result({"mu_s": [0.24] * 5, "b": [1.0] * 5}, rel_sd=0.5))
+    rep = report(dt)
+    assert rep["verdict"]["b"] == "undetermined"
+    assert set(rep["undetermined"]) == {"mu_s", "b"}
+    text = format_report(rep)
+    assert "b is undetermined: " in text and "flowing layer" in text
+    assert json.loads(json.dumps(rep))["effects"]["b"]["shape"]["state"] == "undetermined"
 
 
 def test_dataset_log_likelihood_sums_every_measurement_of_a_dataset():

@@ -8,27 +8,28 @@ import pytest
 
 from bayes_rheo import simulate
 from bayes_rheo.cli import BUNDLED_DATA
-from bayes_rheo.compare import contrasts, format_verdict, predict_new_type, verdict
+from bayes_rheo.compare import format_verdict, predict_new_type, verdict
 from bayes_rheo.datasets import load_datasets
 from bayes_rheo.fit import fit
 from bayes_rheo.spec import load_spec
 
 # 2 x (400 + 300) converges on the eight bundled datasets (R-hat <= 1.02, bulk ESS >= 400
 # for every mu_s and A; BENCHMARKS.md)
-SETTINGS = dict(draws=300, tune=400, chains=2, seed=3, progressbar=False)
+SETTINGS = dict(draws=300, tune=400, chains=2, seed=3, progress="quiet")
 
 
 def _verdict(dt):
-    v = verdict(contrasts(dt))
-    print(format_verdict(v))  # the evidence, shown with pytest -s
+    v = verdict(dt)
+    print(format_verdict(v, dt))  # the evidence, shown with pytest -s
     return {k: row["verdict"] for k, row in v.items()}
 
 
 @pytest.mark.slow
 def test_bundled_data_reproduce_the_papers_conclusions():
     dt = fit(load_datasets([BUNDLED_DATA]), load_spec(), posterior_predictive=False, **SETTINGS)
-    # Fazelpour, Tang & Daniels: mu_s set by shape, A by shape and material, b by neither
-    assert _verdict(dt) == {"mu_s": "shape", "A": "shape+material", "b": "neither"}
+    # Fazelpour, Tang & Daniels: mu_s set by shape, A by shape and material; their
+    # b by neither is not decidable from these creeping flows (b undetermined)
+    assert _verdict(dt) == {"mu_s": "shape", "A": "shape+material", "b": "undetermined"}
 
 
 @pytest.mark.slow
@@ -46,7 +47,7 @@ def test_a_known_structure_unlike_the_papers_is_named(tmp_path):
         simulate.write_dataset(tmp_path / name, sim)
         folders.append(tmp_path / name)
     dt = fit(load_datasets(folders), load_spec(), posterior_predictive=False, **SETTINGS)
-    assert _verdict(dt) == {"mu_s": "material", "A": "shape", "b": "neither"}
+    assert _verdict(dt) == {"mu_s": "material", "A": "shape", "b": "undetermined"}
 
 
 @pytest.mark.slow

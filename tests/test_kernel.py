@@ -209,3 +209,16 @@ def test_op_gradient_is_the_jacobian_contracted_per_dataset():
         np.testing.assert_array_equal(value, ref_v)
         expected = np.stack([weights[:40] @ ref_j[:40], weights[40:] @ ref_j[40:]])
         np.testing.assert_allclose(grad, expected, rtol=1e-13)
+
+
+@pytest.mark.filterwarnings("error")
+def test_zero_stress_at_the_inner_wall_is_finite_and_equals_the_reference():
+    # S0 = 0, basal friction only: mu(R_i) = 0 exactly, yielded further out
+    case = dict(FLOWING, S0=0.0, tau0=3.0e3, r0=0.01)
+    theta = _params(case)
+    logv, jac = _run(theta, n=160, inner="dirichlet", outer="dirichlet", rheology="cooperative")
+    assert np.all(np.isfinite(logv)) and np.all(np.isfinite(jac))
+    ref_v, ref_j = _reference_jacobian(160, "dirichlet", "dirichlet", "cooperative")(theta)
+    np.testing.assert_allclose(logv, ref_v, rtol=1e-12)
+    scale = np.max(np.abs(ref_j), axis=1, keepdims=True)
+    assert np.max(np.abs(jac - ref_j) / scale) < 1e-10

@@ -107,12 +107,19 @@ def test_other_boundary_modes_and_local_rheology_build(ellipses, inner, rheology
     m = build_model(ellipses, parse_spec(text))
     assert np.isfinite(m.compile_logp()(m.initial_point()))
     assert ("A" in m.named_vars) == (rheology == "cooperative")
+    # a wall fluidity the forward model does not use is not a parameter
+    sampled = {"g_i": inner == "latent" and rheology == "cooperative"}
+    sampled["g_o"] = rheology == "cooperative"
+    for key, expected in sampled.items():
+        assert (key in m.named_vars) == expected
+        assert (f"{key}_d_over_U" in m.named_vars) == expected
 
 
 def test_fixed_boundary_takes_wall_fluidity_from_data(ellipses):
     text = DEFAULT_MODEL.read_text().replace('inner = "latent"', 'inner = "fixed"')
     m = build_model(ellipses, parse_spec(text))
     assert np.isfinite(m.compile_logp()(m.initial_point()))
+    assert "g_i" not in m.named_vars and "g_o" in m.named_vars
     vi4 = load_datasets([BUNDLED_DATA / "vi4-0.58kPa"])
     with pytest.raises(ValueError, match=r"meta.toml.*tau_i"):
         build_model(vi4, parse_spec(text))
@@ -177,6 +184,8 @@ def test_cli_fit_and_summary_end_to_end(tmp_path, capsys):
         "r_hat",
         "ess_bulk",
         "ess_tail",
+        "prior_sd_ratio",
+        "prior_dominated",
     }
     assert all(set(p) == keys for p in summary["parameters"])
     assert set(summary["diagnostics"]) == {"chains", "draws", "divergences", "sampling_time_s"}
@@ -185,7 +194,13 @@ def test_cli_fit_and_summary_end_to_end(tmp_path, capsys):
     assert main(["compare", str(out), "--format", "json"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert set(rep["verdict"]) == {"mu_s", "A", "b"}
-    assert set(rep["verdict"].values()) <= {"shape", "material", "shape+material", "neither"}
+    assert set(rep["verdict"].values()) <= {
+        "shape",
+        "material",
+        "shape+material",
+        "neither",
+        "undetermined",
+    }
     assert [c["contrast"] for c in rep["contrasts"]][:1] == ["pentagon - circle (acrylic)"]
     assert main(["compare", str(out), "--against", str(out)]) == 0
     assert "PSIS-LOO over datasets" in capsys.readouterr().out

@@ -237,3 +237,29 @@ def test_empirical_speed_and_packing_fraction_closed_forms():
     np.testing.assert_allclose(np.log(v / 0.01), r**3 - 2 * r**2 - 30 * r + 3)
     phi = ph.packing_fraction(r, R_i=R_I, phi0=0.05, r0=0.02, phi_i=0.78)
     assert phi[0] == pytest.approx(0.78) and phi[-1] == pytest.approx(0.83, abs=1e-3)
+
+
+@pytest.mark.filterwarnings("error")
+def test_zero_stress_ratio_is_no_local_flow_not_nan():
+    # S0 = 0 and tau0 = 0: mu = 0 everywhere, a constant-mu case with a closed form:
+    # g = c1 I0(r/xi) + c2 K0(r/xi) with xi = A d / sqrt(mu_s), and gammadot = mu g = 0
+    params = dict(ACRYLIC, S0=0.0, tau0=0.0, mu_s=0.24, A=0.3, b=1.0, g_i=2.0, g_o=0.05)
+    sol = ph.solve_flow(**params, grid=ph.Grid.make(R_I, R_O, 320))
+    xi = params["A"] * params["d"] / np.sqrt(params["mu_s"])
+    np.testing.assert_allclose(sol.g, bessel_solution(sol.r, xi, 2.0, 0.05), rtol=1e-9)
+    assert np.all(sol.g_loc == 0.0) and np.all(sol.gammadot == 0.0) and np.all(sol.v == 0.0)
+
+
+@pytest.mark.filterwarnings("error")
+def test_basal_friction_only_has_zero_stress_at_the_inner_wall():
+    # S0 = 0 with basal friction: mu(R_i) = 0, yielded further out where tau0 / P > mu_s
+    params = dict(ACRYLIC, S0=0.0, tau0=3.0e3, r0=0.01, mu_s=0.24, A=0.3, b=1.0, g_i=0.5)
+    params["g_o"] = 0.0
+    r = rings(R_I, R_O, params["d"])
+    v = ph.speed_profile(r, **params)
+    sol = ph.solve_flow(**params)
+    assert sol.mu[0] == 0.0 and np.any(sol.g_loc > 0)
+    assert np.all(np.isfinite(v)) and np.all(v >= 0) and v.max() > 0
+    v_ref = independent_bvp(params, r)
+    keep = v_ref >= 1e-6 * v_ref.max()
+    assert np.max(np.abs(np.log(v[keep] / v_ref[keep]))) < 1e-3

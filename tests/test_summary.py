@@ -1,0 +1,70 @@
+"""Posterior summaries: the JSON contract and the prior-dominated flag in every fit."""
+
+import json
+
+import numpy as np
+import xarray as xr
+
+from bayes_rheo.cli import BUNDLED_DATA
+from bayes_rheo.datasets import load_datasets
+from bayes_rheo.spec import load_spec
+from bayes_rheo.summary import identifiability, prior_sd_ratios, summarize
+
+PARTICLES = ["acrylic-circle", "acrylic-ellipse", "acrylic-pentagon", "vi3", "vi4"]
+
+
+def grouped_result(log_sd: dict[str, float], spec, draws=2000, seed=0):
+    """A result of five particle types whose log theta have the given posterior sd."""
+    rng = np.random.default_rng(seed)
+    centre = {"mu_s": 0.25, "A": 0.3, "b": 1.0}
+    post = {
+        name: (
+            ("chain", "draw", "particle"),
+            centre[name] * np.exp(sd * rng.standard_normal((2, draws, len(PARTICLES)))),
+        )
+        for name, sd in log_sd.items()
+    }
+    posterior = xr.Dataset(post, coords={"particle": PARTICLES})
+    stats = xr.Dataset({"diverging": (("chain", "draw"), np.zeros((2, draws), bool))})
+    dt = xr.DataTree.from_dict({"posterior": posterior, "sample_stats": stats})
+    datasets = load_datasets([BUNDLED_DATA])
+    dt.attrs["datasets"] = json.dumps(
+        {ds.name: {"meta.toml": (ds.path / "meta.toml").read_text()} for ds in datasets}
+    )
+    dt.attrs["model_spec"] = spec.model_dump_json()
+    return dt
+
+
+def test_the_marginal_prior_of_a_grouped_parameter_includes_its_zero_sum_effects():
+    spec = load_spec()  # shape+material hierarchy on all three
+    sigma, scale = spec.priors.b.sigma, spec.priors.group_scale.b
+    dt = grouped_result({"b": 1.0}, spec)
+    ratios = prior_sd_ratios(dt, spec)
+    # acrylic circles: one of three shapes (w^T (I - J/3) w = 2/3), one of three materials
+    prior_sd = np.sqrt(sigma**2 + scale**2 * (2 / 3 + 2 / 3))
+    sd = float(np.log(dt["posterior"]["b"].sel(particle="acrylic-circle")).std())
+    np.testing.assert_allclose(ratios[("b", "acrylic-circle")], sd / prior_sd, rtol=1e-12)
+    # Vi3 is a 60:40 circle-ellipse mixture: 0.52 - 1/3
+    prior_sd = np.sqrt(sigma**2 + scale**2 * (0.52 - 1 / 3 + 2 / 3))
+    sd = float(np.log(dt["posterior"]["b"].sel(particle="vi3")).std())
+    np.testing.assert_allclose(ratios[("b", "vi3")], sd / prior_sd, rtol=1e-12)
+
+
+def test_every_particle_type_of_a_grouped_fit_is_flagged_when_prior_dominated():
+    spec = load_spec()
+    # b as wide as its prior, mu_s and A pinned down
+    dt = grouped_result({"mu_s": 0.03, "A": 0.04, "b": 0.75}, spec)
+    rows = summarize(dt)["parameters"]
+    flagged = {(r["name"], r["particle"]) for r in rows if r["prior_dominated"]}
+    assert flagged == {("b", p) for p in PARTICLES}
+    assert all(0 < r["prior_sd_ratio"] < 0.2 for r in rows if r["name"] != "b")
+    notes = identifiability(dt, spec)
+    assert len(notes) == len(PARTICLES) and all(
+        "b[" in n and "prior-dominated" in n for n in notes
+    )
+    # narrowed to a third of the prior: informed, flagged weakly identified, not prior-dominated
+    dt = grouped_result({"mu_s": 0.03, "A": 0.04, "b": 0.28}, spec)
+    assert not any(r["prior_dominated"] for r in summarize(dt)["parameters"])
+    notes = identifiability(dt, spec)
+    assert len(notes) == len(PARTICLES) and all("informed, but weakly" in n for n in notes)
+    json.dumps(rows)  # JSON-ready (plain bools and floats)
