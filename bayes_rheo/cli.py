@@ -230,6 +230,8 @@ def _plot(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         datasets = datasets_from_result(dt, tmp)
         figures = plots.figures(dt, datasets, n_draws=args.draws, names=names)
+    if not out.exists():
+        print(f"bayes-rheo plot: creating the folder {out}", file=sys.stderr)
     for name, fig in figures.items():
         for suffix in (".png", ".pdf") if args.pdf else (".png",):
             path = plots.save_figure(fig, out / f"{name}{suffix}", dpi=args.dpi)
@@ -348,12 +350,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         from bayes_rheo.simulate import DEFAULT_SPEC
 
         args.spec = DEFAULT_SPEC
-    from bayes_rheo.datasets import DatasetError
-    from bayes_rheo.spec import SpecError
+    from bayes_rheo.errors import InputError
 
     try:
         return args.func(args)
-    except (DatasetError, SpecError, FileNotFoundError, ValueError) as exc:
+    except (InputError, FileNotFoundError) as exc:  # anything else is a bug: traceback
         print(f"bayes-rheo {args.command}: {exc}", file=sys.stderr)
         return 1
 

@@ -40,6 +40,8 @@ from typing import Any, NamedTuple
 import numpy as np
 import pandas as pd
 
+from bayes_rheo.errors import InputError
+
 META = "meta.toml"
 PROFILES = "profiles.csv"
 
@@ -77,7 +79,7 @@ class Problem:
         return f"{self.file}: {self.location}: {self.message}"
 
 
-class DatasetError(ValueError):
+class DatasetError(InputError, ValueError):
     """A dataset failed validation; ``str()`` lists every problem, one per line.
 
     Parameters
@@ -94,6 +96,11 @@ class DatasetError(ValueError):
     def __init__(self, problems: Iterable[Problem]):
         self.problems = list(problems)
         super().__init__("\n".join(str(p) for p in self.problems))
+
+
+def data_error(file: Path, location: str, message: str) -> DatasetError:
+    """Return a :class:`DatasetError` with one problem."""
+    return DatasetError([Problem(Path(file), location, message)])
 
 
 class _Report:

@@ -21,6 +21,7 @@ from scipy.optimize import minimize
 from bayes_rheo import __version__, kernel
 from bayes_rheo._atomic import atomic_path
 from bayes_rheo.datasets import Dataset
+from bayes_rheo.errors import ResultError
 from bayes_rheo.model import (
     build_model,
     initial_values,
@@ -492,14 +493,14 @@ def load(path: Path | str) -> xr.DataTree:
     """
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{path}: no such result file")
+        raise ResultError(f"{path}: no such result file")
     if path.suffix == ".zarr":
         return xr.open_datatree(path, engine="zarr", consolidated=False).load()
     try:
         with xr.open_datatree(path, engine="h5netcdf") as dt:
             return dt.load()
     except OSError as exc:
-        raise ValueError(f"{path}: not a bayes_rheo result (NetCDF): {exc}") from None
+        raise ResultError(f"{path}: not a bayes_rheo result (NetCDF): {exc}") from None
 
 
 def sampling_time(dt: xr.DataTree) -> float:

@@ -29,7 +29,7 @@ import numpy as np
 from scipy.optimize import curve_fit
 
 from bayes_rheo import physics as ph
-from bayes_rheo.datasets import Dataset
+from bayes_rheo.datasets import Dataset, data_error
 
 #: Rings used by the speed fit and the Fourier derivative: speed at least this many
 #: standard errors (rings near the tracking floor carry no slope).
@@ -110,9 +110,10 @@ def fit_packing(ds: Dataset) -> tuple[float, float, float]:
         If the dataset has no ``phi`` column.
     """
     if not ds.has("phi"):
-        raise ValueError(
-            f"{ds.path / 'profiles.csv'}: column 'phi' is needed to fit r0 (Eq. 8); "
-            "it is missing or empty"
+        raise data_error(
+            ds.path / "profiles.csv",
+            "column phi",
+            "needed to fit r0 (Eq. 8); it is missing or empty",
         )
     prof = ds.profiles
     ok = np.isfinite(prof["phi"].to_numpy(float))
@@ -155,9 +156,11 @@ def fit_stress(ds: Dataset) -> StressFit:
         values.extend(prof["tau"].to_numpy(float)[ok])
         ses.extend(prof["tau_se"].to_numpy(float)[ok])
     if len(values) < 2:
-        raise ValueError(
-            f"{ds.path / 'meta.toml'}: need at least two shear stresses (tau_i, tau_o or a "
-            "tau(r) profile) to fit S0 and tau0 of Eq. 9"
+        raise data_error(
+            ds.path / "meta.toml",
+            "stress",
+            "need at least two shear stresses (tau_i, tau_o or a tau(r) profile) to fit "
+            "S0 and tau0 of Eq. 9",
         )
     r = np.asarray(radii)
     w = 1.0 / np.asarray(ses)
@@ -250,10 +253,11 @@ def fourier_shear_rate(ds: Dataset, smooth: float | None = None, min_snr: float 
     h = float(np.median(steps))
     if np.max(np.abs(steps - h)) > 0.01 * h:
         i = int(np.argmax(np.abs(steps - h)))
-        raise ValueError(
-            f"{ds.path / 'profiles.csv'}: rings at r = {r[i]:.6g} and {r[i + 1]:.6g} m are "
-            f"{steps[i]:.3g} m apart, the others {h:.3g} m: the Fourier shear rate needs "
-            "evenly spaced rings"
+        raise data_error(
+            ds.path / "profiles.csv",
+            "column r",
+            f"rings at r = {r[i]:.6g} and {r[i + 1]:.6g} m are {steps[i]:.3g} m apart, the "
+            f"others {h:.3g} m: the Fourier shear rate needs evenly spaced rings",
         )
     dlogv = fourier_derivative(np.log(ds.v[:last]), h, smooth=h if smooth is None else smooth)
     v = ds.v[:last]
@@ -326,9 +330,11 @@ def fit_speed(ds: Dataset, *, r_max: float | None = None, min_snr: float = MIN_S
     if r_max is not None:
         sel &= ds.r <= r_max
     if sel.sum() < 6:
-        raise ValueError(
-            f"{ds.path / 'profiles.csv'}: only {int(sel.sum())} rings with v >= {min_snr} "
-            "v_se from the inner wall; Eq. 10 needs at least 6"
+        raise data_error(
+            ds.path / "profiles.csv",
+            "column v",
+            f"only {int(sel.sum())} rings with v >= {min_snr} v_se from the inner wall; "
+            "Eq. 10 needs at least 6",
         )
     # scaled radius keeps the cubic well conditioned; convert back to SI coefficients
     x = (ds.r[sel] - ds.R_i) / ds.d
@@ -512,8 +518,8 @@ def fluidity_function(ds: Dataset, n_boot: int = 200, seed: int = 0) -> dict:
     """
     for column in ("phi", "dv"):
         if not ds.has(column):
-            raise ValueError(
-                f"{ds.path / 'profiles.csv'}: column {column!r} is needed for F(phi) (Eq. 11)"
+            raise data_error(
+                ds.path / "profiles.csv", f"column {column}", "needed for F(phi) (Eq. 11)"
             )
     F = _fluidity_F(ds)
     prof = ds.profiles

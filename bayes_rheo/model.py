@@ -24,7 +24,8 @@ import pytensor.tensor as pt
 
 from bayes_rheo import kernel
 from bayes_rheo import physics as ph
-from bayes_rheo.datasets import Dataset
+from bayes_rheo.datasets import Dataset, DatasetError, Problem, data_error
+from bayes_rheo.errors import OptionError
 from bayes_rheo.graph import flow_graph
 from bayes_rheo.ops import log_speed_batch_op
 from bayes_rheo.spec import ModelSpec
@@ -63,9 +64,11 @@ def wall_fluidity_from_data(ds: Dataset, wall: str) -> float:
     gammadot = 0.5 * abs((v2 - v1) / (r2 - r1) - vw / rw)
     tau = ds.tau_i if wall == "inner" else ds.tau_o
     if tau is None:
-        raise ValueError(
-            f"{ds.path / 'meta.toml'}: boundary mode 'fixed' needs stress.tau_{wall[0]} "
-            f"(the wall stress ratio), which dataset {ds.name} does not have"
+        raise data_error(
+            ds.path / "meta.toml",
+            f"stress.tau_{wall[0]}",
+            "boundary mode 'fixed' needs the wall stress (the wall stress ratio), "
+            f"which dataset {ds.name} does not have",
         )
     return float(gammadot / (tau / ds.P))
 
@@ -346,19 +349,29 @@ def build_model(
         the data have them.
     """
     if not datasets:
-        raise ValueError("build_model needs at least one dataset")
+        raise OptionError("build_model needs at least one dataset")
     names = [ds.name for ds in datasets]
     if len(set(names)) != len(names):
-        raise ValueError(f"dataset names must be unique, got {names}")
+        raise DatasetError(
+            [
+                Problem(
+                    ds.path / "meta.toml", "dataset", f"dataset names must be unique, got {names}"
+                )
+                for ds in datasets
+                if names.count(ds.name) > 1
+            ]
+        )
     particles = sorted({ds.particle for ds in datasets})
     for p in particles:
         members = [ds for ds in datasets if ds.particle == p]
         for key in ("d", "rho", "material", "shape"):
             values = {repr(getattr(ds, key)) for ds in members}
             if len(values) > 1:
-                raise ValueError(
+                raise data_error(
+                    members[0].path / "meta.toml",
+                    key,
                     f"datasets of particle {p!r} disagree on {key}: "
-                    + ", ".join(f"{ds.name}={getattr(ds, key)}" for ds in members)
+                    + ", ".join(f"{ds.name}={getattr(ds, key)}" for ds in members),
                 )
     pri = spec.priors
     ring_labels = [f"{ds.name}/{i}" for ds in datasets for i in range(int(_ring_mask(ds).sum()))]

@@ -28,6 +28,7 @@ from bayes_rheo import kinematics as km
 from bayes_rheo import physics as ph
 from bayes_rheo._atomic import atomic_path
 from bayes_rheo.datasets import Dataset
+from bayes_rheo.errors import OptionError
 
 PARAMETERS = ("mu_s", "A", "b")
 LABELS = {"mu_s": r"$\mu_s$", "A": r"$A$", "b": r"$b$"}
@@ -584,9 +585,9 @@ def figures(
     names = list(names)
     unknown = [n for n in names if n not in FIGURES]
     if unknown:
-        raise ValueError(f"unknown figure {unknown[0]!r}; expected one of {', '.join(FIGURES)}")
+        raise OptionError(f"unknown figure {unknown[0]!r}; expected one of {', '.join(FIGURES)}")
     if not has_A and NEEDS_A & set(names):
-        raise ValueError(
+        raise OptionError(
             f"figure {sorted(NEEDS_A & set(names))[0]!r} needs A, and this result "
             f"({dt.attrs.get('model_name', 'a local-rheology fit')}) has none"
         )

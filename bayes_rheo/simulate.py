@@ -21,6 +21,7 @@ from scipy.optimize import brentq
 
 from bayes_rheo import physics as ph
 from bayes_rheo._atomic import atomic_path
+from bayes_rheo.errors import OptionError
 
 DEFAULT_SPEC = Path(__file__).resolve().parent.parent / "data" / "simulation.toml"
 
@@ -74,8 +75,9 @@ def rate_controlled_S0(target_v, r_first, params, *, lo=0.5, hi=3.0):
         return np.log(max(v, 1e-300)) - np.log(target_v)
 
     if misfit(lo) > 0 or misfit(hi) < 0:
-        raise ValueError(
-            f"no S0 in [{lo}, {hi}] mu_s P gives v = {target_v:g} m/s at r = {r_first:g} m"
+        raise OptionError(
+            f"no S0 in [{lo}, {hi}] mu_s P gives v = {target_v:g} m/s at r = {r_first:g} m "
+            "(the simulation spec's wall_speed and slip ask for a flow the rheology cannot make)"
         )
     return brentq(misfit, lo, hi, xtol=1e-12) * scale
 

@@ -8,6 +8,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from bayes_rheo.errors import InputError
+
 MODELS = Path(__file__).resolve().parent.parent / "models"
 DEFAULT_MODEL = MODELS / "cooperative.toml"
 
@@ -152,7 +154,7 @@ class ModelSpec(_Strict):
         return self
 
 
-class SpecError(ValueError):
+class SpecError(InputError, ValueError):
     """A model spec that cannot be used; the message lists every problem."""
 
 

@@ -85,3 +85,19 @@ def test_phases_write_lines_with_elapsed_time(capsys):
     assert Phases("progress", stream=io.StringIO()).sampler_callback() is not None
     with pytest.raises(ValueError, match="verbosity"):
         Phases("loud")
+
+
+@pytest.mark.parametrize(("umask", "mode"), [(0o022, 0o644), (0o077, 0o600), (0o002, 0o664)])
+def test_atomic_files_get_the_users_normal_permissions(tmp_path, umask, mode):
+    import os
+
+    from bayes_rheo._atomic import atomic_path
+
+    old = os.umask(umask)
+    try:
+        with atomic_path(tmp_path / "new" / "result.nc") as tmp:
+            tmp.write_text("x")
+    finally:
+        os.umask(old)
+    assert (tmp_path / "new" / "result.nc").stat().st_mode & 0o777 == mode
+    assert [p.name for p in (tmp_path / "new").iterdir()] == ["result.nc"]

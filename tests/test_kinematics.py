@@ -7,7 +7,7 @@ import pytest
 
 from bayes_rheo import kinematics as km
 from bayes_rheo import physics as ph
-from bayes_rheo.datasets import load_dataset, load_datasets
+from bayes_rheo.datasets import DatasetError, load_dataset, load_datasets
 from bayes_rheo.simulate import DEFAULT_SPEC
 
 DATA = DEFAULT_SPEC.parent
@@ -103,7 +103,7 @@ def test_fourier_shear_rate_matches_the_forward_model(bundled):
 def test_fourier_shear_rate_needs_even_rings(bundled):
     ds = bundled[2]
     gap = dataclasses.replace(ds, profiles=ds.profiles.drop(index=5).reset_index(drop=True))
-    with pytest.raises(ValueError, match=r"profiles\.csv: rings at r = .* evenly spaced"):
+    with pytest.raises(DatasetError, match=r"profiles\.csv: column r: rings at r = .* evenly"):
         km.fourier_shear_rate(gap)
 
 
@@ -162,9 +162,9 @@ def test_fluidity_function_matches_the_simulated_F(bundled):
 def test_missing_columns_name_the_file(tmp_path):
     ds = load_dataset(DATA / "acrylic-circle-10kPa")
     bare = dataclasses.replace(ds, profiles=ds.profiles[["r", "v", "v_se"]])
-    with pytest.raises(ValueError, match=r"profiles\.csv.*'phi'"):
+    with pytest.raises(DatasetError, match=r"profiles\.csv: column phi: needed"):
         km.fit_stress(bare)
-    with pytest.raises(ValueError, match=r"profiles\.csv.*'phi'"):
+    with pytest.raises(DatasetError, match=r"profiles\.csv: column phi: needed"):
         km.fluidity_function(bare)
     few = dataclasses.replace(ds, profiles=ds.profiles.iloc[:4])
     with pytest.raises(ValueError, match="Eq. 10 needs at least 6"):

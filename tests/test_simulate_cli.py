@@ -121,3 +121,26 @@ def test_rate_control_reports_impossible_targets():
 
 def test_spec_file_is_the_one_in_the_repo():
     assert Path(simulate.DEFAULT_SPEC) == BUNDLED_DATA / "simulation.toml"
+
+
+def test_input_errors_are_one_line_and_bugs_keep_their_traceback(monkeypatch, capsys, tmp_path):
+    from bayes_rheo import cli
+    from bayes_rheo.errors import InputError
+
+    # an input error: one line naming the file, exit code 1
+    assert main(["summary", str(tmp_path / "missing.nc")]) == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "missing.nc" in err
+    not_a_result = tmp_path / "fit.nc"
+    not_a_result.write_text("not NetCDF")
+    assert main(["summary", str(not_a_result)]) == 1
+    assert "not a bayes_rheo result" in capsys.readouterr().err
+
+    # anything else raised inside a command is a bug: it is not turned into a message
+    def broken(args):
+        raise ValueError("an internal inconsistency")
+
+    monkeypatch.setattr(cli, "_summary", broken)
+    with pytest.raises(ValueError, match="internal inconsistency"):
+        main(["summary", str(not_a_result)])
+    assert not issubclass(ValueError, InputError)
