@@ -32,7 +32,7 @@ def atomic_path(path: Path | str, suffix: str = "") -> Iterator[Path]:
 
 
 def _umask() -> int:
-    """The process's umask (read by setting it, then restoring it)."""
+    """Return the process umask (read by setting it, then restoring it)."""
     mask = os.umask(0o022)
     os.umask(mask)
     return mask

@@ -8,8 +8,9 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from bayes_rheo import __version__
+from bayes_rheo.resources import shipped
 
-BUNDLED_DATA = Path(__file__).resolve().parent.parent / "data"
+BUNDLED_DATA = shipped("data")
 
 
 def _validate(args: argparse.Namespace) -> int:
@@ -258,7 +259,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("fit", help="sample the posterior (default: all bundled datasets)")
     p.add_argument("datasets", nargs="*", type=Path, help="dataset folders (default: bundled)")
-    p.add_argument("--model", type=Path, default=None, help="model spec (default: cooperative)")
+    p.add_argument(
+        "--model",
+        type=Path,
+        default=None,
+        help="model spec: a TOML file or a shipped spec's name (cooperative, the default; "
+        "unpooled, pooled, shape, material, paper, local)",
+    )
     p.add_argument("--out", type=Path, default=Path("results/fit.nc"), help="result file")
     p.add_argument("--draws", type=_positive_int, default=1000)
     p.add_argument("--tune", type=_positive_int, default=1000)

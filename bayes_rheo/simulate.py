@@ -22,8 +22,9 @@ from scipy.optimize import brentq
 from bayes_rheo import physics as ph
 from bayes_rheo._atomic import atomic_path
 from bayes_rheo.errors import OptionError
+from bayes_rheo.resources import shipped
 
-DEFAULT_SPEC = Path(__file__).resolve().parent.parent / "data" / "simulation.toml"
+DEFAULT_SPEC = shipped("data") / "simulation.toml"
 
 #: The simulator solves on a grid four times finer than the inference default, so the
 #: synthetic data do not share the likelihood's discretisation error.

@@ -9,8 +9,9 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from bayes_rheo.errors import InputError
+from bayes_rheo.resources import shipped
 
-MODELS = Path(__file__).resolve().parent.parent / "models"
+MODELS = shipped("models")
 DEFAULT_MODEL = MODELS / "cooperative.toml"
 
 
@@ -248,16 +249,24 @@ def load_spec(path: Path | str = DEFAULT_MODEL) -> ModelSpec:
 
     Parameters
     ----------
-    path : path
-        TOML file (default ``models/cooperative.toml``).
+    path : path or str
+        TOML file (default ``models/cooperative.toml``), or the name of a shipped spec
+        (``"unpooled"`` for ``models/unpooled.toml``; see ``shipped_specs()``).
 
     Returns
     -------
     ModelSpec
     """
     path = Path(path)
+    if not path.exists() and not path.suffix and (MODELS / f"{path}.toml").is_file():
+        path = MODELS / f"{path}.toml"
     try:
         text = path.read_text()
     except OSError as exc:
         raise SpecError(f"{path}: cannot read model spec: {exc.strerror}") from None
     return parse_spec(text, str(path), path.parent)
+
+
+def shipped_specs() -> list[str]:
+    """Names of the model specs bayes_rheo ships (``--model NAME``)."""
+    return sorted(p.stem for p in MODELS.glob("*.toml"))

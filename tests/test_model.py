@@ -142,7 +142,7 @@ def test_bad_spec_reports_every_problem():
 
 
 def test_cli_fit_and_summary_end_to_end(tmp_path, capsys):
-    out = tmp_path / "fit.nc"
+    out = tmp_path / "new" / "fit.nc"
     code = main(
         [
             "fit",
@@ -162,8 +162,8 @@ def test_cli_fit_and_summary_end_to_end(tmp_path, capsys):
         ]
     )
     assert code == 0 and out.exists()
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
-    capsys.readouterr()
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
+    assert f"creating the folder {out.parent}" in capsys.readouterr().err
     assert main(["summary", str(out), "--format", "json"]) == 0
     captured = capsys.readouterr()
     summary = json.loads(captured.out)
@@ -270,3 +270,13 @@ def test_derived_fields_from_a_result(tmp_path):
     )["v_model"]
     v_model = v_model.stack(sample=("chain", "draw")).values.T
     np.testing.assert_allclose(fields["v_rings"].values, v_model[fields.sample.values], rtol=1e-8)
+
+
+def test_a_shipped_spec_is_found_by_name(tmp_path, monkeypatch):
+    from bayes_rheo.spec import shipped_specs
+
+    monkeypatch.chdir(tmp_path)
+    assert {"cooperative", "unpooled", "local"} <= set(shipped_specs())
+    assert load_spec("unpooled") == load_spec(MODELS / "unpooled.toml")
+    with pytest.raises(SpecError, match="nosuchspec: cannot read"):
+        load_spec("nosuchspec")
