@@ -23,6 +23,8 @@ from bayes_rheo.compare import (
     report,
     unseen_types,
     verdict,
+    what_would_settle,
+    yielded_width,
 )
 from bayes_rheo.datasets import load_datasets
 from bayes_rheo.derived import posterior_fields
@@ -297,3 +299,22 @@ def test_speed_prediction_for_a_known_type_is_its_own_forward_solve(hierarchical
     np.testing.assert_array_equal(pred["sample"], own["sample"])
     np.testing.assert_allclose(pred["v"], own["v_rings"], rtol=1e-10)
     assert np.all(pred["v"] > 0)
+
+
+def test_yielded_width_is_where_the_stress_ratio_exceeds_mu_s():
+    # tau0 = 0: mu = (S0 / P) (R_i / r)^2 > mu_s for r < R_i sqrt(S0 / (P mu_s))
+    dt = with_attrs(fake_result({"mu_s": [0.25] * 5, "b": [1.0] * 5}, rel_sd=1e-6))
+    names = [json_name for json_name in json.loads(dt.attrs["datasets"])]
+    ratio = 1.05  # S0 = 1.05 mu_s P
+    P = np.full((2, 2000, len(names)), 1e4)
+    post = dt["posterior"].to_dataset().assign_coords(dataset=names)
+    post["P"] = (("chain", "draw", "dataset"), P)
+    post["S0"] = (("chain", "draw", "dataset"), ratio * 0.25 * P)
+    post["tau0"] = (("chain", "draw", "dataset"), np.zeros_like(P))
+    post["r0"] = (("chain", "draw", "dataset"), np.full_like(P, 0.02))
+    dt["posterior"] = xr.DataTree(post)
+    widths = yielded_width(dt)
+    ds = load_datasets([BUNDLED_DATA / "acrylic-circle-10kPa"])[0]
+    expected = ds.R_i * (np.sqrt(ratio) - 1) / ds.d
+    assert abs(widths[ds.name] - expected) < (ds.R_o - ds.R_i) / 399 / ds.d
+    assert "creeping" in what_would_settle("b", dt)
