@@ -8,13 +8,13 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from bayes_rheo import __version__
-from bayes_rheo.resources import shipped
+from bayes_rheo.io.resources import shipped
 
 BUNDLED_DATA = shipped("data")
 
 
 def _validate(args: argparse.Namespace) -> int:
-    from bayes_rheo.datasets import validate
+    from bayes_rheo.io.datasets import validate
 
     paths = args.paths or [BUNDLED_DATA]
     problems = validate(paths)
@@ -23,7 +23,7 @@ def _validate(args: argparse.Namespace) -> int:
     if problems:
         print(f"{len(problems)} problem(s) found", file=sys.stderr)
         return 1
-    from bayes_rheo.datasets import load_datasets
+    from bayes_rheo.io.datasets import load_datasets
 
     datasets = load_datasets(paths)
     for ds in datasets:
@@ -33,7 +33,7 @@ def _validate(args: argparse.Namespace) -> int:
 
 def _simulate(args: argparse.Namespace) -> int:
     from bayes_rheo import simulate
-    from bayes_rheo.datasets import load_datasets
+    from bayes_rheo.io.datasets import load_datasets
 
     spec = simulate.load_spec(args.spec)
     sims = simulate.simulate_all(spec)
@@ -84,8 +84,8 @@ def _positive_int(text: str) -> int:
 def _print_summary(dt, fmt: str) -> None:
     import json
 
-    from bayes_rheo.spec import spec_of_result
-    from bayes_rheo.summary import format_table, identifiability, summarize, warnings_for
+    from bayes_rheo.analysis.summary import format_table, identifiability, summarize, warnings_for
+    from bayes_rheo.io.spec import spec_of_result
 
     summary = summarize(dt)
     if fmt == "json":
@@ -106,8 +106,8 @@ def _print_summary(dt, fmt: str) -> None:
 
 
 def _fit_with(args: argparse.Namespace, datasets, spec, **options):
-    """Run :func:`bayes_rheo.fit.fit` with the sampler flags of ``fit`` / ``compare``."""
-    from bayes_rheo.fit import fit
+    """Run :func:`bayes_rheo.inference.fit.fit` with the sampler flags of ``fit`` / ``compare``."""
+    from bayes_rheo.inference.fit import fit
 
     return fit(
         datasets,
@@ -121,10 +121,10 @@ def _fit_with(args: argparse.Namespace, datasets, spec, **options):
 
 
 def _fit(args: argparse.Namespace) -> int:
-    from bayes_rheo.datasets import load_datasets
-    from bayes_rheo.fit import save
-    from bayes_rheo.progress import Phases
-    from bayes_rheo.spec import DEFAULT_MODEL, load_spec
+    from bayes_rheo.inference.progress import Phases
+    from bayes_rheo.io.datasets import load_datasets
+    from bayes_rheo.io.results import save
+    from bayes_rheo.io.spec import DEFAULT_MODEL, load_spec
 
     spec = load_spec(args.model or DEFAULT_MODEL)
     datasets = load_datasets(args.datasets or [BUNDLED_DATA])
@@ -164,10 +164,10 @@ def _compare(args: argparse.Namespace) -> int:
     import json
     import tempfile
 
-    from bayes_rheo.compare import format_report, report
-    from bayes_rheo.derived import datasets_from_result
-    from bayes_rheo.fit import load, save
-    from bayes_rheo.spec import MODELS, load_spec
+    from bayes_rheo.analysis.compare import format_report, report
+    from bayes_rheo.analysis.derived import datasets_from_result
+    from bayes_rheo.io.results import load, save
+    from bayes_rheo.io.spec import MODELS, load_spec
 
     dt = load(args.result)
     if "sigma_shape_mu_s" not in dt["posterior"] and "mu_s_population" not in dt["posterior"]:
@@ -222,8 +222,8 @@ def _plot(args: argparse.Namespace) -> int:
     import matplotlib.pyplot as plt
 
     from bayes_rheo import plots
-    from bayes_rheo.derived import datasets_from_result
-    from bayes_rheo.fit import load
+    from bayes_rheo.analysis.derived import datasets_from_result
+    from bayes_rheo.io.results import load
 
     dt = load(args.result)
     out = args.out or args.result.with_name(f"{args.result.stem}-figures")
@@ -242,7 +242,7 @@ def _plot(args: argparse.Namespace) -> int:
 
 
 def _summary(args: argparse.Namespace) -> int:
-    from bayes_rheo.fit import load
+    from bayes_rheo.io.results import load
 
     _print_summary(load(args.result), args.format)
     return 0

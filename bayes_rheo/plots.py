@@ -9,13 +9,12 @@ type grouped by material and shape, the mu_s-A correlation, prior against poster
 Bands are central intervals of the posterior draws (the darker 50%, the lighter 94%);
 the forest's intervals are HDIs, as in ``bayes-rheo summary``.
 Distances are from the inner wall in grain diameters. Posterior fields come from
-:func:`bayes_rheo.derived.posterior_fields`; pass them in (``fields=``) to draw several
+:func:`bayes_rheo.analysis.derived.posterior_fields`; pass them in (``fields=``) to draw several
 figures from one set of forward solves, as :func:`figures` does.
 """
 
 from __future__ import annotations
 
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -24,11 +23,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 import xarray as xr
 
-from bayes_rheo import kinematics as km
-from bayes_rheo import physics as ph
-from bayes_rheo._atomic import atomic_path
-from bayes_rheo.datasets import Dataset
+from bayes_rheo.analysis import kinematics as km
+from bayes_rheo.analysis.summary import prior_draws
 from bayes_rheo.errors import OptionError
+from bayes_rheo.forward import physics as ph
+from bayes_rheo.io._atomic import atomic_path
+from bayes_rheo.io.datasets import Dataset
 
 PARAMETERS = ("mu_s", "A", "b")
 LABELS = {"mu_s": r"$\mu_s$", "A": r"$A$", "b": r"$b$"}
@@ -93,7 +93,7 @@ def _grid(n: int, *, ncols: int = 4, size=(3.3, 2.7), sharex=False, sharey=False
 
 def _fields(dt, datasets, fields, n_draws=200):
     if fields is None:
-        from bayes_rheo.derived import posterior_fields
+        from bayes_rheo.analysis.derived import posterior_fields
 
         fields = posterior_fields(dt, datasets, n_draws=n_draws)
     return fields
@@ -109,7 +109,7 @@ def _draws(post: xr.Dataset, name: str, **sel) -> np.ndarray:
 
 def _particle_order(dt) -> list[str]:
     """Particle types sorted by material, then by main shape."""
-    from bayes_rheo.compare import particle_info
+    from bayes_rheo.analysis.compare import particle_info
 
     info = particle_info(dt)
     names = [str(p) for p in _posterior(dt)["particle"].to_numpy()]
@@ -326,7 +326,7 @@ def forest(dt: xr.DataTree, datasets: Sequence[Dataset] | None = None):
     With synthetic ``datasets``, the generating values are marked with a red cross.
     """
     post = _posterior(dt)
-    from bayes_rheo.compare import particle_info
+    from bayes_rheo.analysis.compare import particle_info
 
     info = particle_info(dt)
     particles = _particle_order(dt)
@@ -382,7 +382,7 @@ def pair(dt: xr.DataTree, *, max_draws: int = 500):
     larger A. The correlation printed in the legend is of the posterior draws.
     """
     post = _posterior(dt)
-    from bayes_rheo.compare import particle_info
+    from bayes_rheo.analysis.compare import particle_info
 
     info = particle_info(dt)
     rng = np.random.default_rng(0)
@@ -492,26 +492,6 @@ def fluidity_function(dt: xr.DataTree, datasets: Sequence[Dataset], *, fields=No
     return fig
 
 
-def prior_draws(dt: xr.DataTree, draws: int = 2000, seed: int = 0) -> xr.Dataset:
-    """Prior draws of mu_s, A and b of the model a result was fitted with.
-
-    The model is rebuilt from the spec and the datasets stored in the result.
-    """
-    import pymc as pm
-
-    from bayes_rheo.derived import datasets_from_result
-    from bayes_rheo.model import build_model
-    from bayes_rheo.spec import spec_of_result
-
-    with tempfile.TemporaryDirectory() as tmp:
-        datasets = datasets_from_result(dt, tmp)
-        model = build_model(datasets, spec_of_result(dt.attrs))
-    names = [n for n in PARAMETERS if n in model.named_vars]
-    with model:
-        prior = pm.sample_prior_predictive(draws=draws, var_names=names, random_seed=seed)
-    return prior["prior"].to_dataset()
-
-
 def prior_posterior(dt: xr.DataTree, prior: xr.Dataset | None = None):
     """Prior (grey) against posterior (one curve per particle type) of mu_s, A and b.
 
@@ -519,8 +499,8 @@ def prior_posterior(dt: xr.DataTree, prior: xr.Dataset | None = None):
     b in the creeping regime, where the local law is reached only at the inner wall.
     """
     post = _posterior(dt)
-    prior = prior_draws(dt) if prior is None else prior
-    from bayes_rheo.compare import particle_info
+    prior = prior_draws(dt) if prior is None else prior  # numpy: no model rebuilt
+    from bayes_rheo.analysis.compare import particle_info
 
     info = particle_info(dt)
     names = [n for n in PARAMETERS if n in post]

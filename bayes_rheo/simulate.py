@@ -19,10 +19,10 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import brentq
 
-from bayes_rheo import physics as ph
-from bayes_rheo._atomic import atomic_path
 from bayes_rheo.errors import OptionError
-from bayes_rheo.resources import shipped
+from bayes_rheo.forward import physics as ph
+from bayes_rheo.io._atomic import atomic_path
+from bayes_rheo.io.resources import shipped
 
 DEFAULT_SPEC = shipped("data") / "simulation.toml"
 
@@ -60,7 +60,7 @@ def rate_controlled_S0(target_v, r_first, params, *, lo=0.5, hi=3.0):
     r_first : float
         Radius of the first ring [m].
     params : dict
-        Every argument of :func:`bayes_rheo.physics.speed_profile` except ``S0``.
+        Every argument of :func:`bayes_rheo.forward.physics.speed_profile` except ``S0``.
     lo, hi : float
         Search bracket for ``S0 / (mu_s P)``.
 

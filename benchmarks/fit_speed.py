@@ -34,14 +34,15 @@ import nutpie
 import pytensor
 import pytensor.tensor as pt
 
-from bayes_rheo import kernel
-from bayes_rheo import physics as ph
 from bayes_rheo.cli import BUNDLED_DATA
-from bayes_rheo.datasets import load_datasets
-from bayes_rheo.fit import _native_logp, fit
-from bayes_rheo.model import build_model, initial_values, kernel_inputs
-from bayes_rheo.ops import tridiagonal_solve
-from bayes_rheo.spec import load_spec
+from bayes_rheo.forward import kernel
+from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.observation import kernel_inputs
+from bayes_rheo.inference.fit import _native_logp, fit
+from bayes_rheo.inference.model import build_model, initial_values
+from bayes_rheo.inference.ops import tridiagonal_solve
+from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.spec import load_spec
 
 
 def median_time(fn, repeat=7, number=300):
@@ -102,7 +103,7 @@ def per_dataset(datasets, spec):
 def conditioning(datasets, spec):
     from scipy.optimize import minimize
 
-    from bayes_rheo.fit import hessian, optimise_start
+    from bayes_rheo.inference.fit import hessian, optimise_start
 
     model = build_model(datasets, spec)
     compiled = nutpie.compile_pymc_model(
@@ -185,7 +186,7 @@ def _whitened(compiled, mode, L):
 
 
 def geometry(datasets, spec, args):
-    from bayes_rheo.fit import UNSTORED, hessian, optimise_start
+    from bayes_rheo.inference.fit import UNSTORED, hessian, optimise_start
 
     draws, tune = min(args.draws, 300), min(args.tune, 300)
     model = build_model(datasets, spec)

@@ -12,7 +12,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from test_physics import independent_bvp, log_speed_error, rings, sweep_cases  # noqa: E402
 
-from bayes_rheo import physics as ph  # noqa: E402
+from bayes_rheo.forward import physics as ph  # noqa: E402
 
 CASE = dict(
     R_i=0.1,
@@ -80,7 +80,7 @@ def main():
         f" median {np.median(errors):.2e}"
     )
 
-    from bayes_rheo.graph import compile_speed_profile
+    from bayes_rheo.inference.graph import compile_speed_profile
 
     f = compile_speed_profile(r, R_i=0.1, R_o=0.27, d=CASE["d"], rho=CASE["rho"])
     f.trust_input = True

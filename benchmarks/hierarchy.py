@@ -15,11 +15,12 @@ from pathlib import Path
 
 import arviz as az
 
+from bayes_rheo.analysis.compare import format_report, report
 from bayes_rheo.cli import BUNDLED_DATA, COMPARISON_SPECS
-from bayes_rheo.compare import format_report, report
-from bayes_rheo.datasets import load_datasets
-from bayes_rheo.fit import fit, save
-from bayes_rheo.spec import MODELS, load_spec
+from bayes_rheo.inference.fit import fit
+from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.results import save
+from bayes_rheo.io.spec import MODELS, load_spec
 
 
 def timed_fit(datasets, spec, args):

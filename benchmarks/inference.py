@@ -24,15 +24,15 @@ from pytensor.graph.basic import Apply
 from pytensor.graph.op import Op
 from scipy.integrate import solve_bvp
 
-import bayes_rheo.model as model_module
-from bayes_rheo import physics as ph
+import bayes_rheo.inference.model as model_module
 from bayes_rheo.cli import BUNDLED_DATA
-from bayes_rheo.datasets import load_datasets
-from bayes_rheo.fit import fit
-from bayes_rheo.graph import FlowGraph
-from bayes_rheo.model import build_model
-from bayes_rheo.ops import tridiagonal_solve
-from bayes_rheo.spec import load_spec
+from bayes_rheo.forward import physics as ph
+from bayes_rheo.inference.fit import fit
+from bayes_rheo.inference.graph import FlowGraph
+from bayes_rheo.inference.model import build_model
+from bayes_rheo.inference.ops import tridiagonal_solve
+from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.spec import load_spec
 
 QUICK = "--quick" in sys.argv
 NAMES = [BUNDLED_DATA / "acrylic-ellipse-10kPa", BUNDLED_DATA / "acrylic-ellipse-7.5kPa"]

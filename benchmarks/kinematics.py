@@ -24,8 +24,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from test_kinematics import noise_free, truth_solution, truth_stress  # noqa: E402
 
-from bayes_rheo import kinematics as km  # noqa: E402
-from bayes_rheo.datasets import load_datasets  # noqa: E402
+from bayes_rheo.analysis import kinematics as km  # noqa: E402
+from bayes_rheo.io.datasets import load_datasets  # noqa: E402
 from bayes_rheo.simulate import DEFAULT_SPEC  # noqa: E402
 
 
@@ -56,7 +56,7 @@ def main():
     args = parser.parse_args()
     post = None
     if args.result:
-        from bayes_rheo.fit import load
+        from bayes_rheo.io.results import load
 
         post = load(args.result)["posterior"].to_dataset()
     datasets = load_datasets([DEFAULT_SPEC.parent])

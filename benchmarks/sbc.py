@@ -26,9 +26,9 @@ import pymc as pm
 from scipy import stats
 
 from bayes_rheo.cli import BUNDLED_DATA
-from bayes_rheo.datasets import load_datasets
-from bayes_rheo.model import build_model
-from bayes_rheo.spec import load_spec
+from bayes_rheo.inference.model import build_model
+from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.spec import load_spec
 
 PARAMS = ("mu_s", "A", "b")
 

@@ -11,8 +11,7 @@ import pymc as pm
 import pytest
 import xarray as xr
 
-from bayes_rheo.cli import BUNDLED_DATA
-from bayes_rheo.compare import (
+from bayes_rheo.analysis.compare import (
     contrast_pairs,
     contrasts,
     dataset_log_likelihood,
@@ -26,10 +25,11 @@ from bayes_rheo.compare import (
     what_would_settle,
     yielded_width,
 )
-from bayes_rheo.datasets import load_datasets
-from bayes_rheo.derived import posterior_fields
-from bayes_rheo.model import _group_design, build_model, initial_values
-from bayes_rheo.spec import MODELS, SpecError, load_spec, parse_spec
+from bayes_rheo.analysis.derived import posterior_fields
+from bayes_rheo.cli import BUNDLED_DATA
+from bayes_rheo.inference.model import _group_design, build_model, initial_values
+from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.spec import MODELS, SpecError, load_spec, parse_spec
 
 PARTICLES = ["acrylic-circle", "acrylic-ellipse", "acrylic-pentagon", "vi3", "vi4"]
 
@@ -275,7 +275,7 @@ def test_report_is_json_ready():
 
 
 def test_stacking_weights_pick_the_better_model_and_survive_large_elpd():
-    from bayes_rheo.compare import _stacking_weights
+    from bayes_rheo.analysis.compare import _stacking_weights
 
     rng = np.random.default_rng(2)
     good = -800.0 + rng.normal(size=8)  # whole datasets: exp() would underflow

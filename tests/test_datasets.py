@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bayes_rheo.datasets import (
+from bayes_rheo.io.datasets import (
     Dataset,
     DatasetError,
     Problem,

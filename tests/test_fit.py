@@ -6,11 +6,11 @@ import pytensor
 import pytest
 
 from bayes_rheo.cli import BUNDLED_DATA
-from bayes_rheo.datasets import load_datasets
-from bayes_rheo.fit import fit, laplace_starts
-from bayes_rheo.model import build_model
-from bayes_rheo.progress import Phases
-from bayes_rheo.spec import load_spec
+from bayes_rheo.inference.fit import fit, laplace_starts
+from bayes_rheo.inference.model import build_model
+from bayes_rheo.inference.progress import Phases
+from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.spec import load_spec
 
 
 @pytest.fixture(scope="module")
@@ -91,7 +91,7 @@ def test_phases_write_lines_with_elapsed_time(capsys):
 def test_atomic_files_get_the_users_normal_permissions(tmp_path, umask, mode):
     import os
 
-    from bayes_rheo._atomic import atomic_path
+    from bayes_rheo.io._atomic import atomic_path
 
     old = os.umask(umask)
     try:

@@ -5,8 +5,8 @@ import pytensor
 import pytensor.tensor as pt
 import pytest
 
-from bayes_rheo import graph
-from bayes_rheo import physics as ph
+from bayes_rheo.forward import physics as ph
+from bayes_rheo.inference import graph
 
 CELL = dict(R_i=0.1, R_o=0.27, d=0.0085, rho=1140.0)
 CASE = dict(

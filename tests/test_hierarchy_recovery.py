@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 
 from bayes_rheo import simulate
+from bayes_rheo.analysis.compare import format_verdict, predict_new_type, verdict
 from bayes_rheo.cli import BUNDLED_DATA
-from bayes_rheo.compare import format_verdict, predict_new_type, verdict
-from bayes_rheo.datasets import load_datasets
-from bayes_rheo.fit import fit
-from bayes_rheo.spec import load_spec
+from bayes_rheo.inference.fit import fit
+from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.spec import load_spec
 
 # 2 x (400 + 300) converges on the eight bundled datasets (R-hat <= 1.02, bulk ESS >= 400
 # for every mu_s and A; BENCHMARKS.md)

@@ -5,10 +5,10 @@ import pytensor
 import pytensor.tensor as pt
 import pytest
 
-from bayes_rheo import kernel as K
-from bayes_rheo import physics as ph
-from bayes_rheo.graph import flow_graph
-from bayes_rheo.ops import log_speed_batch_op
+from bayes_rheo.forward import kernel as K
+from bayes_rheo.forward import physics as ph
+from bayes_rheo.inference.graph import flow_graph
+from bayes_rheo.inference.ops import log_speed_batch_op
 
 CELL = dict(R_i=0.10, R_o=0.27, d=0.0085, rho=1140.0)
 RINGS = CELL["R_i"] + CELL["d"] * (0.25 + 0.5 * np.arange(40))

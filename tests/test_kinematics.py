@@ -5,9 +5,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from bayes_rheo import kinematics as km
-from bayes_rheo import physics as ph
-from bayes_rheo.datasets import DatasetError, load_dataset, load_datasets
+from bayes_rheo.analysis import kinematics as km
+from bayes_rheo.forward import physics as ph
+from bayes_rheo.io.datasets import DatasetError, load_dataset, load_datasets
 from bayes_rheo.simulate import DEFAULT_SPEC
 
 DATA = DEFAULT_SPEC.parent

@@ -7,9 +7,9 @@ import pymc as pm
 import pytest
 
 from bayes_rheo.cli import BUNDLED_DATA, main
-from bayes_rheo.datasets import load_datasets
-from bayes_rheo.model import build_model
-from bayes_rheo.spec import (
+from bayes_rheo.inference.model import build_model
+from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.spec import (
     DEFAULT_MODEL,
     MODELS,
     SpecError,
@@ -208,7 +208,7 @@ def test_cli_fit_and_summary_end_to_end(tmp_path, capsys):
     assert main(["summary", str(out), "--format", "csv"]) == 0
     assert capsys.readouterr().out.startswith("name,particle,mean")
 
-    from bayes_rheo.fit import load
+    from bayes_rheo.io.results import load
 
     dt = load(out)
     for group in ("posterior", "log_likelihood", "posterior_predictive", "observed_data"):
@@ -231,8 +231,8 @@ def test_cli_rejects_bad_flags_and_files(tmp_path, capsys):
 
 
 def test_derived_fields_from_a_result(tmp_path):
-    from bayes_rheo.derived import datasets_from_result, posterior_fields
-    from bayes_rheo.fit import load
+    from bayes_rheo.analysis.derived import datasets_from_result, posterior_fields
+    from bayes_rheo.io.results import load
 
     result = tmp_path / "fit.nc"
     assert (
@@ -273,7 +273,7 @@ def test_derived_fields_from_a_result(tmp_path):
 
 
 def test_a_shipped_spec_is_found_by_name(tmp_path, monkeypatch):
-    from bayes_rheo.spec import shipped_specs
+    from bayes_rheo.io.spec import shipped_specs
 
     monkeypatch.chdir(tmp_path)
     assert {"cooperative", "unpooled", "local"} <= set(shipped_specs())

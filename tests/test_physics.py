@@ -5,7 +5,7 @@ import pytest
 from scipy.integrate import solve_bvp
 from scipy.special import i0e, i1e, k0e, k1e
 
-from bayes_rheo import physics as ph
+from bayes_rheo.forward import physics as ph
 
 R_I, R_O = 0.1, 0.27
 TOL = 1e-6

@@ -11,11 +11,11 @@ import xarray as xr
 
 from bayes_rheo import plots
 from bayes_rheo.cli import FIGURE_NAMES, main
-from bayes_rheo.datasets import load_datasets
-from bayes_rheo.fit import save
-from bayes_rheo.model import build_model
+from bayes_rheo.inference.model import build_model
+from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.results import save
+from bayes_rheo.io.spec import load_spec
 from bayes_rheo.simulate import DEFAULT_SPEC
-from bayes_rheo.spec import load_spec
 
 matplotlib.use("Agg")
 DATA = DEFAULT_SPEC.parent
@@ -86,7 +86,7 @@ def test_every_figure_draws_its_data(result):
 
 def test_panels_show_their_own_dataset(result):
     """The kinematic xi^2 line in each panel is that dataset's, and F(phi) says who is who."""
-    from bayes_rheo import kinematics as km
+    from bayes_rheo.analysis import kinematics as km
 
     dt, datasets = result
     fig = plots.cooperative_length(dt, datasets)
@@ -150,7 +150,7 @@ def test_cli_plot_bad_input(tmp_path, capsys):
 
 
 def test_local_rheology_result_gets_the_figures_it_supports():
-    from bayes_rheo.spec import MODELS
+    from bayes_rheo.io.spec import MODELS
 
     dt, datasets = prior_result(load_spec(MODELS / "local.toml"), names=NAMES[:1])
     assert "A" not in dt["posterior"]

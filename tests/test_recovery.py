@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from bayes_rheo import simulate
-from bayes_rheo.datasets import load_datasets
-from bayes_rheo.fit import fit
-from bayes_rheo.spec import MODELS, load_spec
+from bayes_rheo.inference.fit import fit
+from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.spec import MODELS, load_spec
 
 TRUTH = dict(mu_s=0.32, A=0.5, b=0.8)
 CELL = {"R_i": 0.15, "R_o": 0.30, "wall_speed": 0.02}

@@ -6,10 +6,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bayes_rheo import physics as ph
 from bayes_rheo import simulate
 from bayes_rheo.cli import BUNDLED_DATA, main
-from bayes_rheo.datasets import load_datasets
+from bayes_rheo.forward import physics as ph
+from bayes_rheo.io.datasets import load_datasets
 
 TRUTH_KEYS = ("R_i", "R_o", "d", "rho", "P", "S0", "tau0", "r0", "mu_s", "A", "b", "g_i", "g_o")
 

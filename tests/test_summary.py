@@ -5,10 +5,10 @@ import json
 import numpy as np
 import xarray as xr
 
+from bayes_rheo.analysis.summary import identifiability, prior_sd_ratios, summarize
 from bayes_rheo.cli import BUNDLED_DATA
-from bayes_rheo.datasets import load_datasets
-from bayes_rheo.spec import load_spec
-from bayes_rheo.summary import identifiability, prior_sd_ratios, summarize
+from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.spec import load_spec
 
 PARTICLES = ["acrylic-circle", "acrylic-ellipse", "acrylic-pentagon", "vi3", "vi4"]
 
@@ -68,3 +68,24 @@ def test_every_particle_type_of_a_grouped_fit_is_flagged_when_prior_dominated():
     notes = identifiability(dt, spec)
     assert len(notes) == len(PARTICLES) and all("informed, but weakly" in n for n in notes)
     json.dumps(rows)  # JSON-ready (plain bools and floats)
+
+
+def test_numpy_prior_draws_follow_the_models_prior():
+    import pymc as pm
+    from scipy.stats import ks_2samp
+
+    from bayes_rheo.analysis.summary import prior_draws
+    from bayes_rheo.inference.model import build_model
+
+    spec = load_spec()
+    datasets = load_datasets([BUNDLED_DATA])
+    dt = grouped_result({"mu_s": 0.03}, spec)
+    ours = prior_draws(dt, draws=4000, seed=1)
+    with build_model(datasets, spec):
+        ref = pm.sample_prior_predictive(draws=4000, var_names=["mu_s", "A", "b"], random_seed=2)
+    ref = ref["prior"]
+    for name in ("mu_s", "A", "b"):
+        for particle in PARTICLES:
+            a = np.log(ours[name].sel(particle=particle).values.ravel())
+            b = np.log(ref[name].sel(particle=particle).values.ravel())
+            assert ks_2samp(a, b).pvalue > 1e-3, (name, particle)

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 import xarray as xr
 
-from bayes_rheo.summary import PARAMETERS
+from bayes_rheo.analysis.summary import PARAMETERS
 
 #: Relative difference below which two particle types count as practically equal.
 ROPE = 0.10
@@ -232,7 +232,7 @@ def yielded_width(dt: xr.DataTree) -> dict[str, float]:
     post = dt["posterior"]
     if not all(v in post.data_vars for v in ("S0", "tau0", "r0", "P", "mu_s")):
         return {}
-    from bayes_rheo.physics import shear_stress
+    from bayes_rheo.forward.physics import shear_stress
 
     out = {}
     for files in json.loads(dt.attrs.get("datasets", "{}")).values():
@@ -509,9 +509,9 @@ def predict_new_type_speed(
     xarray.Dataset
         ``v`` [m/s] on dims (sample, ring_r) at the reference dataset's rings.
     """
-    from bayes_rheo import physics as ph
-    from bayes_rheo.derived import solve_draw
-    from bayes_rheo.spec import spec_of_result
+    from bayes_rheo.analysis.derived import solve_draw
+    from bayes_rheo.forward import physics as ph
+    from bayes_rheo.io.spec import spec_of_result
 
     spec = spec_of_result(dt.attrs)
     rheology = predict_new_type(dt, shape, material, seed=seed)

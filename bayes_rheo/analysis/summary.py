@@ -9,7 +9,7 @@ import arviz as az
 import numpy as np
 import xarray as xr
 
-from bayes_rheo.fit import sampling_time
+from bayes_rheo.io.results import sampling_time
 
 PARAMETERS = ("mu_s", "A", "b")
 HDI_PROB = 0.94
@@ -29,7 +29,7 @@ def summarize(dt: xr.DataTree, hdi_prob: float = HDI_PROB) -> dict:
     Parameters
     ----------
     dt : xarray.DataTree
-        Result of :func:`bayes_rheo.fit.fit`.
+        Result of :func:`bayes_rheo.inference.fit.fit`.
     hdi_prob : float
         HDI probability.
 
@@ -63,7 +63,7 @@ def summarize(dt: xr.DataTree, hdi_prob: float = HDI_PROB) -> dict:
                 }
             )
     if "model_spec" in dt.attrs:
-        from bayes_rheo.spec import spec_of_result
+        from bayes_rheo.io.spec import spec_of_result
 
         ratios = prior_sd_ratios(dt, spec_of_result(dt.attrs))
         for row in rows:
@@ -138,6 +138,64 @@ def prior_sd_ratios(dt: xr.DataTree, spec) -> dict[tuple[str, str], float]:
             sd = float(np.log(post[name].sel(particle=particle)).std())
             out[(name, particle)] = sd / np.sqrt(var)
     return out
+
+
+def prior_draws(dt: xr.DataTree, draws: int = 2000, seed: int = 0) -> xr.Dataset:
+    """Draws of mu_s, A, b per particle type from the prior a result was fitted with.
+
+    The hierarchy of :func:`bayes_rheo.inference.model.build_model`, drawn in numpy:
+    ``log theta = log median + sigma z + w . e_shape + e_material``, each group's
+    effects ``sigma_g`` times a zero-sum normal over the levels in the data
+    (``sigma_g ~ HalfNormal(scale)``; zero for a group with one level), or independent
+    lognormals per type when the parameter has no hierarchy.
+
+    Returns
+    -------
+    xarray.Dataset
+        Variables ``mu_s``, ``A`` (cooperative rheology), ``b`` on dims (chain, draw,
+        particle), one chain.
+    """
+    from bayes_rheo.io.spec import spec_of_result
+
+    spec = spec_of_result(dt.attrs)
+    rng = np.random.default_rng(seed)
+    meta = _metas(dt)
+    particles = sorted(meta)
+    levels = {
+        "shape": sorted({s for m in meta.values() for s in m["shape"]}),
+        "material": sorted({m["material"] for m in meta.values()}),
+    }
+    design = {
+        "shape": np.array(
+            [[meta[p]["shape"].get(s, 0.0) for s in levels["shape"]] for p in particles]
+        ),
+        "material": np.array(
+            [[float(meta[p]["material"] == m) for m in levels["material"]] for p in particles]
+        ),
+    }
+    names = [n for n in PARAMETERS if n != "A" or spec.rheology == "cooperative"]
+    out = {}
+    for name in names:
+        prior = getattr(spec.priors, name)
+        structure = getattr(spec.hierarchy, name)
+        if structure == "none":
+            log_theta = np.log(prior.median) + prior.sigma * rng.standard_normal(
+                (draws, len(particles))
+            )
+        else:
+            log_theta = np.log(prior.median) + prior.sigma * rng.standard_normal((draws, 1))
+            log_theta = np.broadcast_to(log_theta, (draws, len(particles))).copy()
+            scale = getattr(spec.priors.group_scale, name) if spec.priors.group_scale else 0.0
+            for group in ("shape", "material"):
+                n = len(levels[group])
+                if group not in structure or n == 1:
+                    continue
+                sigma = np.abs(scale * rng.standard_normal((draws, 1)))
+                z = rng.standard_normal((draws, n))
+                effects = sigma * (z - z.mean(axis=1, keepdims=True))  # pm.ZeroSumNormal
+                log_theta += effects @ design[group].T
+        out[name] = (("chain", "draw", "particle"), np.exp(log_theta)[None])
+    return xr.Dataset(out, coords={"particle": particles})
 
 
 def _zero_sum_variance(w: np.ndarray) -> float:

@@ -9,7 +9,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from bayes_rheo.errors import InputError
-from bayes_rheo.resources import shipped
+from bayes_rheo.io.resources import shipped
 
 MODELS = shipped("models")
 DEFAULT_MODEL = MODELS / "cooperative.toml"

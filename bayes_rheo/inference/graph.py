@@ -1,8 +1,8 @@
 """The forward model as a PyTensor graph (the layer between physics and the PyMC model).
 
-Nothing is re-derived here: the discretisation is :mod:`bayes_rheo.physics`, called with
+Nothing is re-derived here: the discretisation is :mod:`bayes_rheo.forward.physics`, called with
 ``xp=pytensor.tensor``; the only new piece is the tridiagonal solve, a PyTensor Op with
-an adjoint gradient and a numba implementation (:mod:`bayes_rheo.ops`).
+an adjoint gradient and a numba implementation (:mod:`bayes_rheo.inference.ops`).
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ import numpy as np
 import pytensor
 import pytensor.tensor as pt
 
-from bayes_rheo import physics as ph
-from bayes_rheo.ops import tridiagonal_solve
+from bayes_rheo.forward import physics as ph
+from bayes_rheo.inference.ops import tridiagonal_solve
 
 
 @dataclass
@@ -69,7 +69,7 @@ def flow_graph(
     d, rho : float
         Grain diameter [m] and density [kg/m^3] (constants).
     P, S0, tau0, r0, mu_s, A, b, g_i, g_o : scalar tensors or floats
-        As in :func:`bayes_rheo.physics.solve_flow`.
+        As in :func:`bayes_rheo.forward.physics.solve_flow`.
     inner, outer : {"dirichlet", "zero_flux"}
         Boundary modes.
     rheology : {"cooperative", "local"}

@@ -24,7 +24,7 @@ def shipped(name: str) -> Path:
     packaged = Path(str(files("bayes_rheo") / name))
     if packaged.is_dir():
         return packaged
-    checkout = Path(__file__).resolve().parent.parent / name
+    checkout = Path(__file__).resolve().parents[2] / name
     if checkout.is_dir():
         return checkout
     raise FileNotFoundError(

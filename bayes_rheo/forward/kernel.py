@@ -3,8 +3,8 @@
 For every dataset of a fit, :func:`log_speed_batch` returns ``log v`` at the measured
 rings and its derivatives with respect to the nine flow parameters
 ``(P, S0, tau0, r0, mu_s, A, b, g_i, g_o)`` (:data:`PARAMS`). It is the same
-discretisation as :mod:`bayes_rheo.physics` on the uniform grid the model uses
-(:meth:`bayes_rheo.physics.Grid.default`), computed in one pass per dataset:
+discretisation as :mod:`bayes_rheo.forward.physics` on the uniform grid the model uses
+(:meth:`bayes_rheo.forward.physics.Grid.default`), computed in one pass per dataset:
 
 1. the stress ratio at the nodes and at the Gauss points of the source integral, with
    its partial derivatives (and its radial slope, because the yielded part of a cell
@@ -20,7 +20,7 @@ discretisation as :mod:`bayes_rheo.physics` on the uniform grid the model uses
 
 Forward-mode sensitivities fit here: nine parameters against tens of rings, every
 derivative comes from the one factorisation, and the Jacobian is what the PyTensor Op
-(:mod:`bayes_rheo.ops`) hands back to the gradient, so the compiled model holds one
+(:mod:`bayes_rheo.inference.ops`) hands back to the gradient, so the compiled model holds one
 kernel call instead of a copy of the forward graph per dataset.
 
 The numpy/PyTensor forward model stays the reference: ``tests/test_kernel.py``
@@ -50,7 +50,7 @@ LAYOUT = ("R_i", "R_o", "d", "rho", "n", "inner", "outer", "rheology")
 DIRICHLET, ZERO_FLUX = 0, 1
 COOPERATIVE, LOCAL = 0, 1
 
-# The constants of bayes_rheo.physics (repeated as literals for numba; a test checks
+# The constants of bayes_rheo.forward.physics (repeated as literals for numba; a test checks
 # that they agree).
 _Z_MAX = 9.0e4
 _Z_SERIES = 1.0e-2
@@ -643,7 +643,7 @@ def layout(
     rho : float
         Grain density [kg/m^3].
     n : int
-        Grid intervals (uniform grid, as :meth:`bayes_rheo.physics.Grid.default`).
+        Grid intervals (uniform grid, as :meth:`bayes_rheo.forward.physics.Grid.default`).
     inner, outer : {"dirichlet", "zero_flux"}
         Boundary modes.
     rheology : {"cooperative", "local"}

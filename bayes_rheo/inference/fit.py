@@ -6,11 +6,8 @@ import ctypes
 import dataclasses
 import json
 import os
-import shutil
-import tempfile
 import time
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 import nutpie
@@ -18,31 +15,13 @@ import xarray as xr
 from pymc.backends.arviz import patch_nutpie_idata
 from scipy.optimize import minimize
 
-from bayes_rheo import __version__, kernel
-from bayes_rheo._atomic import atomic_path
-from bayes_rheo.datasets import Dataset
-from bayes_rheo.errors import ResultError
-from bayes_rheo.model import (
-    build_model,
-    initial_values,
-    kernel_inputs,
-    measurements,
-    sampled_walls,
-    unsampled_wall_fluidity,
-)
-from bayes_rheo.progress import Phases
-from bayes_rheo.spec import ModelSpec
-
-
-def data_hash(datasets: Sequence[Dataset]) -> str:
-    """Return the combined content hash of the datasets, in the order given [hex]."""
-    import hashlib
-
-    digest = hashlib.sha256()
-    for ds in datasets:
-        digest.update(ds.content_hash().encode())
-    return digest.hexdigest()
-
+from bayes_rheo import __version__
+from bayes_rheo.forward.observation import measurements, posterior_log_speed
+from bayes_rheo.inference.model import build_model, initial_values
+from bayes_rheo.inference.progress import Phases
+from bayes_rheo.io.datasets import Dataset
+from bayes_rheo.io.results import data_hash
+from bayes_rheo.io.spec import ModelSpec
 
 #: Deterministics left out of the stored posterior (recomputed on demand).
 UNSTORED = ("v_model",)
@@ -51,7 +30,7 @@ UNSTORED = ("v_model",)
 def optimise_start(compiled, maxiter: int = 5000) -> tuple[np.ndarray, dict]:
     """Find the posterior mode (unconstrained space) from the data-based start.
 
-    The data-based start (:func:`bayes_rheo.model.initial_values`) leaves ``A``,
+    The data-based start (:func:`bayes_rheo.inference.model.initial_values`) leaves ``A``,
     ``b`` and the per-dataset nuisance parameters at their prior medians, where the
     log-likelihood of eight datasets is ~-1.5e5. L-BFGS climbs from there with the
     compiled log density and gradient; the posterior is badly conditioned (the
@@ -236,7 +215,7 @@ def fit(
         give identical draws.
     progress : {"progress", "phases", "quiet"} or Phases
         What to write on stderr: phase lines and the sampler's progress, phase lines
-        only, or nothing (see :class:`bayes_rheo.progress.Phases`).
+        only, or nothing (see :class:`bayes_rheo.inference.progress.Phases`).
     posterior_predictive : bool
         Also draw the posterior predictive of every observed variable.
     nuts : dict, optional
@@ -252,53 +231,12 @@ def fit(
         package version and the datasets themselves (so the file is self-contained).
     """
     phases = progress if isinstance(progress, Phases) else Phases(progress)
-    particles = sorted({ds.particle for ds in datasets})
-    phases.say(
-        f"building the {spec.name} model: {len(datasets)} dataset(s), "
-        f"{len(particles)} particle type(s)"
-    )
     start = time.perf_counter()
-    model = build_model(datasets, spec)
-    phases.say("compiling the log density (numba; cached on disk after the first run)")
-    # v_model is not stored (bayes_rheo.derived recomputes every field from the draws).
-    keep = [v.name for v in model.free_RVs + model.deterministics if v.name not in UNSTORED]
-    compiled = nutpie.compile_pymc_model(
-        model, initial_points=initial_values(datasets, spec), jitter_rvs=set(), var_names=keep
-    )
+    model, compiled = _compile(datasets, spec, phases)
     compiled_at = time.perf_counter()
-    phases.say(f"finding the posterior mode (L-BFGS, {compiled.n_dim} unconstrained parameters)")
-    x_map, found = optimise_start(compiled)
-    start_fn, laplace = laplace_starts(x_map, found["hessian"])
-    lo, hi = laplace["precision_eigenvalues"]
-    phases.say(
-        f"mode found in {found['time_s']:.1f} s: log density {found['logp']:.1f}, largest "
-        f"gradient {found['grad_max']:.1e}; chains start from the Laplace approximation "
-        f"there (curvature {lo:.2g} to {hi:.2g})"
-    )
-    compiled = dataclasses.replace(compiled, initial_point_func=start_fn)
-    sampler = {
-        "target_accept": spec.sampler.target_accept,
-        "adaptation": spec.sampler.adaptation,
-        **(nuts or {}),
-    }
-    phases.say(
-        f"sampling: {chains} chain(s) x ({tune} tuning + {draws} draws), "
-        f"{sampler['adaptation']} mass matrix, target_accept {sampler['target_accept']}"
-    )
+    compiled, found, laplace = _start_at_the_mode(compiled, phases)
     sampling_from = time.perf_counter()
-    callback = phases.sampler_callback()
-    dt = nutpie.sample(
-        compiled,
-        draws=draws,
-        tune=tune,
-        chains=chains,
-        cores=min(chains, os.cpu_count() or 1),
-        seed=seed,
-        save_warmup=save_warmup,
-        progress_bar=phases.bar,
-        **({"progress_callback": callback} if callback else {}),
-        **sampler,
-    )
+    dt = _sample(compiled, spec, phases, draws, tune, chains, seed, nuts, save_warmup)
     sampled_at = time.perf_counter()
     patch_nutpie_idata(dt, model, sampling_time=sampled_at - sampling_from)
     ss = dt["sample_stats"]
@@ -312,7 +250,6 @@ def fit(
     add_observation_groups(
         dt, datasets, spec, seed=seed, posterior_predictive=posterior_predictive
     )
-    wall = time.perf_counter() - start
     dt["sample_stats"].attrs.update(
         {
             "compile_time_s": compiled_at - start,
@@ -324,81 +261,85 @@ def fit(
             "postprocess_time_s": time.perf_counter() - sampled_at,
         }
     )
-    dt.attrs.update(
-        {
-            "bayes_rheo_version": __version__,
-            "model_spec": spec.model_dump_json(),
-            "model_name": spec.name,
-            "data_hash": data_hash(datasets),
-            "datasets": json.dumps(
-                {
-                    ds.name: {
-                        "meta.toml": (ds.path / "meta.toml").read_text(),
-                        "profiles.csv": (ds.path / "profiles.csv").read_text(),
-                    }
-                    for ds in datasets
-                }
-            ),
-            "seed": int(seed),
-            "wall_time_s": float(wall),
-        }
-    )
+    dt.attrs.update(_result_attrs(datasets, spec, seed, wall=time.perf_counter() - start))
     return dt
 
 
-def flow_parameters(post: xr.Dataset, datasets: Sequence[Dataset], spec: ModelSpec):
-    """Return the kernel's (..., dataset, 9) parameter array of every posterior draw.
-
-    Parameters
-    ----------
-    post : xarray.Dataset
-        Posterior (dims ``chain, draw``, and ``dataset`` / ``particle``).
-    datasets : sequence of Dataset
-        The fitted datasets, in the model's order.
-    spec : ModelSpec
-        The spec (a wall fluidity it does not sample comes from
-        :func:`bayes_rheo.model.unsampled_wall_fluidity`).
-
-    Returns
-    -------
-    ndarray, shape (chain, draw, dataset, 9)
-    """
-    names = [ds.name for ds in datasets]
-
-    def per_dataset(name):
-        return post[name].sel(dataset=names).transpose("chain", "draw", "dataset").to_numpy()
-
-    def per_particle(name):
-        values = post[name].sel(particle=[ds.particle for ds in datasets])
-        return values.transpose("chain", "draw", "particle").to_numpy()
-
-    shape = (post.sizes["chain"], post.sizes["draw"], len(datasets))
-    columns = {name: per_dataset(name) for name in ("P", "S0", "tau0", "r0")}
-    columns |= {"mu_s": per_particle("mu_s"), "b": per_particle("b")}
-    columns["A"] = per_particle("A") if "A" in post else np.ones(shape)
-    for key in ("g_i", "g_o"):
-        if key in sampled_walls(spec):
-            columns[key] = per_dataset(key)
-        else:
-            values = [unsampled_wall_fluidity(ds, spec, key) for ds in datasets]
-            columns[key] = np.broadcast_to(np.array(values), shape)
-    return np.stack([columns[name] for name in kernel.PARAMS], axis=-1)
+def _compile(datasets: Sequence[Dataset], spec: ModelSpec, phases: Phases):
+    """Build the PyMC model and compile its log density with nutpie (numba)."""
+    particles = sorted({ds.particle for ds in datasets})
+    phases.say(
+        f"building the {spec.name} model: {len(datasets)} dataset(s), "
+        f"{len(particles)} particle type(s)"
+    )
+    model = build_model(datasets, spec)
+    phases.say("compiling the log density (numba; cached on disk after the first run)")
+    # v_model is not stored (bayes_rheo.analysis.derived recomputes every field from the draws)
+    keep = [v.name for v in model.free_RVs + model.deterministics if v.name not in UNSTORED]
+    compiled = nutpie.compile_pymc_model(
+        model, initial_points=initial_values(datasets, spec), jitter_rvs=set(), var_names=keep
+    )
+    return model, compiled
 
 
-def posterior_log_speed(post: xr.Dataset, datasets: Sequence[Dataset], spec: ModelSpec):
-    """Return the forward model's log v at every ring (``ring`` dim) for every draw.
+def _start_at_the_mode(compiled, phases: Phases):
+    """Find the mode and make every chain start from a Laplace draw there."""
+    phases.say(f"finding the posterior mode (L-BFGS, {compiled.n_dim} unconstrained parameters)")
+    x_map, found = optimise_start(compiled)
+    start_fn, laplace = laplace_starts(x_map, found["hessian"])
+    lo, hi = laplace["precision_eigenvalues"]
+    phases.say(
+        f"mode found in {found['time_s']:.1f} s: log density {found['logp']:.1f}, largest "
+        f"gradient {found['grad_max']:.1e}; chains start from the Laplace approximation "
+        f"there (curvature {lo:.2g} to {hi:.2g})"
+    )
+    return dataclasses.replace(compiled, initial_point_func=start_fn), found, laplace
 
-    Returns
-    -------
-    ndarray, shape (chain, draw, ring)
-    """
-    params = flow_parameters(post, datasets, spec)
-    layout, offsets, r_eval = kernel_inputs(datasets, spec)
-    flat = params.reshape(-1, *params.shape[2:])
-    out = np.empty((flat.shape[0], r_eval.size))
-    for i in range(flat.shape[0]):
-        out[i] = kernel.log_speed_batch(flat[i], layout, offsets, r_eval)[0]
-    return out.reshape(*params.shape[:2], r_eval.size)
+
+def _sample(compiled, spec, phases, draws, tune, chains, seed, nuts, save_warmup):
+    """Run nutpie's NUTS with the spec's sampler settings (``nuts`` overrides them)."""
+    sampler = {
+        "target_accept": spec.sampler.target_accept,
+        "adaptation": spec.sampler.adaptation,
+        **(nuts or {}),
+    }
+    phases.say(
+        f"sampling: {chains} chain(s) x ({tune} tuning + {draws} draws), "
+        f"{sampler['adaptation']} mass matrix, target_accept {sampler['target_accept']}"
+    )
+    callback = phases.sampler_callback()
+    return nutpie.sample(
+        compiled,
+        draws=draws,
+        tune=tune,
+        chains=chains,
+        cores=min(chains, os.cpu_count() or 1),
+        seed=seed,
+        save_warmup=save_warmup,
+        progress_bar=phases.bar,
+        **({"progress_callback": callback} if callback else {}),
+        **sampler,
+    )
+
+
+def _result_attrs(datasets: Sequence[Dataset], spec: ModelSpec, seed: int, wall: float) -> dict:
+    """Return the attrs of a result: its spec, data (and their hash), version, seed, wall."""
+    files = {
+        ds.name: {
+            "meta.toml": (ds.path / "meta.toml").read_text(),
+            "profiles.csv": (ds.path / "profiles.csv").read_text(),
+        }
+        for ds in datasets
+    }
+    return {
+        "bayes_rheo_version": __version__,
+        "model_spec": spec.model_dump_json(),
+        "model_name": spec.name,
+        "data_hash": data_hash(datasets),
+        "datasets": json.dumps(files),
+        "seed": int(seed),
+        "wall_time_s": float(wall),
+    }
 
 
 def add_observation_groups(
@@ -411,7 +352,7 @@ def add_observation_groups(
 ) -> None:
     """Add the ``log_likelihood`` (and ``posterior_predictive``) groups from the draws.
 
-    Every measurement of :func:`bayes_rheo.model.measurements` is evaluated on the
+    Every measurement of :func:`bayes_rheo.forward.observation.measurements` is evaluated on the
     posterior with numpy and the fused kernel: the same expressions the model was built
     from, so nothing is compiled after sampling. Equal to
     ``pm.compute_log_likelihood`` and to the model's observation distributions
@@ -441,72 +382,3 @@ def add_observation_groups(
         dt["posterior_predictive"] = xr.DataTree(
             xr.Dataset(predictive, coords=coords, attrs=attrs)
         )
-
-
-def save(dt: xr.DataTree, path: Path | str) -> Path:
-    """Write a result atomically: NetCDF (h5netcdf), or Zarr when ``path`` ends in .zarr.
-
-    The result is written to a temporary file beside ``path`` and renamed, so an
-    interrupted run never leaves a half-written result.
-
-    Parameters
-    ----------
-    dt : xarray.DataTree
-        Result of :func:`fit`.
-    path : path
-        Target.
-
-    Returns
-    -------
-    Path
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if path.suffix == ".zarr":
-        tmp = Path(tempfile.mkdtemp(dir=path.parent, prefix=f".{path.name}."))
-        try:
-            shutil.rmtree(tmp)
-            dt.to_zarr(tmp, consolidated=False)
-            if path.exists():
-                shutil.rmtree(path)
-            os.replace(tmp, path)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        return path
-    with atomic_path(path, suffix=".nc") as tmp:
-        dt.to_netcdf(tmp, engine="h5netcdf")
-    return path
-
-
-def load(path: Path | str) -> xr.DataTree:
-    """Read a result written by :func:`save`.
-
-    Parameters
-    ----------
-    path : path
-        NetCDF file or Zarr store.
-
-    Returns
-    -------
-    xarray.DataTree
-    """
-    path = Path(path)
-    if not path.exists():
-        raise ResultError(f"{path}: no such result file")
-    if path.suffix == ".zarr":
-        return xr.open_datatree(path, engine="zarr", consolidated=False).load()
-    try:
-        with xr.open_datatree(path, engine="h5netcdf") as dt:
-            return dt.load()
-    except OSError as exc:
-        raise ResultError(f"{path}: not a bayes_rheo result (NetCDF): {exc}") from None
-
-
-def sampling_time(dt: xr.DataTree) -> float:
-    """Return the sampling time [s] the sampler recorded (no compilation), else wall time."""
-    attrs = dt["posterior"].attrs
-    for key in ("sampling_time", "sampling_time_s"):
-        if key in attrs:
-            return float(np.asarray(attrs[key]))
-    return float(dt.attrs.get("wall_time_s", float("nan")))

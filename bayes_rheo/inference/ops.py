@@ -9,7 +9,7 @@ so graphs compiled with ``mode="NUMBA"`` (the default in PyTensor 3) or sampled 
 nutpie run the kernel natively instead of falling back to object mode. The C backend
 (``mode="CVM"``) and the python linker (``mode="FAST_COMPILE"``) use `perform`.
 
-Convention (the same as `bayes_rheo.physics.solve_tridiagonal`): row ``i`` of ``A``
+Convention (the same as `bayes_rheo.forward.physics.solve_tridiagonal`): row ``i`` of ``A``
 reads ``lower[i] x[i-1] + diag[i] x[i] + upper[i] x[i+1] = rhs[i]``; ``lower[0]``
 and ``upper[M-1]`` are unused.
 
@@ -401,9 +401,9 @@ def _numba_funcify_tridiagonal_solve(
 class LogSpeedBatch(Op):
     """``log v`` at the rings of every dataset, and its Jacobian, in one kernel call.
 
-    Inputs: ``params`` (D, 9) float64 (columns :data:`bayes_rheo.kernel.PARAMS`),
+    Inputs: ``params`` (D, 9) float64 (columns :data:`bayes_rheo.forward.kernel.PARAMS`),
     ``layout`` (D, 8) float64, ``offsets`` (D + 1,) int64 and ``r_eval`` (M,) float64, as
-    in :func:`bayes_rheo.kernel.log_speed_batch`. Outputs: ``logv`` (M,) and ``jac``
+    in :func:`bayes_rheo.forward.kernel.log_speed_batch`. Outputs: ``logv`` (M,) and ``jac``
     (M, 9). Only ``params`` is differentiable; its gradient is the Jacobian contracted
     with the cotangent of ``logv`` ring by ring and summed per dataset, so taking the
     gradient adds no second solve to the graph.
@@ -433,7 +433,7 @@ class LogSpeedBatch(Op):
 
     def perform(self, node, inputs, output_storage) -> None:
         """Run the kernel (the numba function called from python)."""
-        from bayes_rheo.kernel import log_speed_batch
+        from bayes_rheo.forward.kernel import log_speed_batch
 
         params, layout, offsets, r_eval = inputs
         logv, jac = log_speed_batch(
@@ -474,7 +474,7 @@ def _numba_funcify_log_speed_batch(
     op: LogSpeedBatch, node: Apply | None = None, **kwargs: object
 ) -> tuple[Callable, int]:
     """Numba implementation of `LogSpeedBatch`: the kernel itself."""
-    from bayes_rheo.kernel import KERNEL_VERSION, log_speed_batch
+    from bayes_rheo.forward.kernel import KERNEL_VERSION, log_speed_batch
 
     @numba_njit(fastmath=False)
     def log_speed_batch_numba(params, layout, offsets, r_eval):

@@ -24,15 +24,15 @@ def atomic_path(path: Path | str, suffix: str = "") -> Iterator[Path]:
     try:
         yield Path(tmp)
         # mkstemp creates the file 0600; a result gets the permissions any new file would
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, file_mode())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
 
 
-def _umask() -> int:
-    """Return the process umask (read by setting it, then restoring it)."""
-    mask = os.umask(0o022)
+def file_mode() -> int:
+    """Return the mode a new file gets under the process umask (``0o666 & ~umask``)."""
+    mask = os.umask(0o022)  # read by setting it, then restoring it
     os.umask(mask)
-    return mask
+    return 0o666 & ~mask

@@ -12,8 +12,8 @@ from collections.abc import Sequence
 import numpy as np
 import xarray as xr
 
-from bayes_rheo import physics as ph
-from bayes_rheo.datasets import Dataset
+from bayes_rheo.forward import physics as ph
+from bayes_rheo.io.datasets import Dataset
 
 FIELDS = ("v", "gammadot", "I", "mu", "xi", "g", "g_loc")
 
@@ -42,10 +42,10 @@ def _draw_params(post: xr.Dataset, ds: Dataset, flat: int) -> dict:
 def solve_draw(ds: Dataset, grid: ph.Grid, params: dict, spec) -> ph.FlowSolution:
     """Forward solve of one posterior draw in ``ds``'s cell with the spec's boundary modes.
 
-    ``params`` are the nine flow parameters of :func:`bayes_rheo.physics.solve_flow`;
+    ``params`` are the nine flow parameters of :func:`bayes_rheo.forward.physics.solve_flow`;
     a wall with boundary mode ``fixed`` takes its fluidity from the data instead.
     """
-    from bayes_rheo.model import wall_fluidity_from_data
+    from bayes_rheo.forward.observation import wall_fluidity_from_data
 
     p = dict(params)
     boundary = spec.boundary
@@ -73,7 +73,7 @@ def posterior_fields(
     Parameters
     ----------
     dt : xarray.DataTree
-        Result of :func:`bayes_rheo.fit.fit`.
+        Result of :func:`bayes_rheo.inference.fit.fit`.
     datasets : sequence of Dataset
         The fitted datasets.
     n_draws : int
@@ -89,11 +89,11 @@ def posterior_fields(
         ``(sample, radius)``; ``v_rings`` [m/s], the speed at the dataset's rings, and
         ``v_pred`` [m/s], one draw of the observed speed there from the likelihood
         (the posterior predictive: tracking floor and log-normal noise, as in
-        :func:`bayes_rheo.model.build_model`). ``sample`` indexes the stacked
+        :func:`bayes_rheo.inference.model.build_model`). ``sample`` indexes the stacked
         ``(chain, draw)`` posterior.
     """
-    from bayes_rheo.model import observed_log_speed
-    from bayes_rheo.spec import spec_of_result
+    from bayes_rheo.forward.observation import observed_log_speed
+    from bayes_rheo.io.spec import spec_of_result
 
     post = dt["posterior"].to_dataset()
     spec = spec_of_result(dt.attrs)
@@ -141,7 +141,7 @@ def datasets_from_result(dt: xr.DataTree, folder) -> list[Dataset]:
     """Re-create the datasets stored in a result's attrs inside ``folder`` and load them."""
     from pathlib import Path
 
-    from bayes_rheo.datasets import load_datasets
+    from bayes_rheo.io.datasets import load_datasets
 
     folder = Path(folder)
     stored = json.loads(dt.attrs["datasets"])

@@ -16,7 +16,7 @@ the profiles and the boundary stresses alone:
 
 Everything here is a point estimate with a propagated standard error where one is
 cheap; the posterior of the Bayesian fit is the calibrated version of the same
-quantities (:mod:`bayes_rheo.derived`).
+quantities (:mod:`bayes_rheo.analysis.derived`).
 """
 
 from __future__ import annotations
@@ -28,8 +28,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import curve_fit
 
-from bayes_rheo import physics as ph
-from bayes_rheo.datasets import Dataset, data_error
+from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.observation import shear_rate_from_speed
+from bayes_rheo.io.datasets import Dataset, data_error
 
 #: Rings used by the speed fit and the Fourier derivative: speed at least this many
 #: standard errors (rings near the tracking floor carry no slope).
@@ -261,7 +262,7 @@ def fourier_shear_rate(ds: Dataset, smooth: float | None = None, min_snr: float 
         )
     dlogv = fourier_derivative(np.log(ds.v[:last]), h, smooth=h if smooth is None else smooth)
     v = ds.v[:last]
-    out[1 : last - 1] = (0.5 * np.abs(v * dlogv - v / r[:last]))[1:-1]
+    out[1 : last - 1] = shear_rate_from_speed(v * dlogv, v, r[:last])[1:-1]
     return out
 
 
@@ -309,7 +310,7 @@ class SpeedFit:
     def gammadot(self, r) -> np.ndarray:
         """Shear rate ``|dv/dr - v/r| / 2`` [1/s]."""
         r = np.asarray(r, float)
-        return 0.5 * np.abs(self.v(r) * (self.dlogv(r) - 1.0 / r))
+        return shear_rate_from_speed(self.v(r) * self.dlogv(r), self.v(r), r)
 
 
 def fit_speed(ds: Dataset, *, r_max: float | None = None, min_snr: float = MIN_SNR) -> SpeedFit:

@@ -1,0 +1,6 @@
+"""Reading a result (never PyMC, PyTensor or nutpie).
+
+Derived fields (:mod:`.derived`), summaries and identifiability (:mod:`.summary`),
+shape versus material (:mod:`.compare`), the model-free kinematic analyses
+(:mod:`.kinematics`).
+"""

@@ -1,0 +1,348 @@
+"""The observation model, numpy only: what each measurement is a noisy reading of.
+
+- which rings enter the likelihood (:func:`ring_mask`), the observed ``log v`` above
+  the tracking floor (:func:`observed_log_speed`) and every Gaussian measurement block
+  (:func:`measurements`; written once, evaluated symbolically by the PyMC model and in
+  numpy on posterior draws);
+- the walls: boundary modes as the solver sees them (:func:`wall_modes`), which wall
+  fluidities are parameters (:func:`sampled_walls`) and the value used where not
+  (:func:`unsampled_wall_fluidity`, from the data for a ``fixed`` wall);
+- the fused kernel's inputs for a set of datasets (:func:`kernel_inputs`) and the
+  kernel's parameter matrix of posterior draws (:func:`flow_parameters`,
+  :func:`posterior_log_speed`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from types import ModuleType
+
+import numpy as np
+import xarray as xr
+
+from bayes_rheo.forward import kernel
+from bayes_rheo.forward import physics as ph
+from bayes_rheo.io.datasets import Dataset, data_error
+from bayes_rheo.io.spec import ModelSpec
+
+
+def shear_rate_from_speed(dv_dr, v, r):
+    """``gammadot = |dv/dr - v/r| / 2`` in the Couette cell [1/s]."""
+    return 0.5 * np.abs(dv_dr - v / r)
+
+
+def wall_fluidity_from_data(ds: Dataset, wall: str) -> float:
+    """Fluidity at a wall estimated from the two rings nearest to it [1/s].
+
+    ``g = gammadot / mu`` with ``gammadot = |dv/dr - v/r| / 2`` by a one-sided
+    difference and ``mu`` from the measured wall stresses (the paper's way).
+
+    Parameters
+    ----------
+    ds : Dataset
+        The dataset.
+    wall : {"inner", "outer"}
+        Which wall.
+
+    Returns
+    -------
+    float
+    """
+    r, v = ds.r, ds.v
+    idx = [0, 1] if wall == "inner" else [-2, -1]
+    (r1, r2), (v1, v2) = r[idx], v[idx]
+    rw = r1 if wall == "inner" else r2
+    vw = v1 if wall == "inner" else v2
+    gammadot = shear_rate_from_speed((v2 - v1) / (r2 - r1), vw, rw)
+    tau = ds.tau_i if wall == "inner" else ds.tau_o
+    if tau is None:
+        raise data_error(
+            ds.path / "meta.toml",
+            f"stress.tau_{wall[0]}",
+            "boundary mode 'fixed' needs the wall stress (the wall stress ratio), "
+            f"which dataset {ds.name} does not have",
+        )
+    return float(gammadot / (tau / ds.P))
+
+
+def observed_log_speed(log_v, floor, rel, extra, xp: ModuleType = np):
+    """Mean and standard deviation of the measured ``log v`` at the rings.
+
+    The observed speed is ``|true speed + tracking noise|``: above a floor of the
+    tracking noise's size, ``log`` of ``sqrt(v^2 + floor^2)``. The spread is the
+    reported relative error ``rel = v_se / v`` and a latent extra scale, in quadrature.
+    ``xp`` is numpy or ``pytensor.tensor`` (the likelihood and the predictive share it).
+    """
+    mean = 0.5 * xp.logaddexp(2.0 * log_v, 2.0 * xp.log(floor))
+    return mean, xp.sqrt(rel**2 + extra**2)
+
+
+def ring_mask(ds: Dataset) -> np.ndarray:
+    """Rings strictly inside the cell (the likelihood's ``ring`` dim)."""
+    return (ds.r > ds.R_i) & (ds.r < ds.R_o)
+
+
+def sampled_walls(spec: ModelSpec) -> tuple[str, ...]:
+    """Wall fluidities the model samples: ``g_i``, ``g_o`` of ``latent`` cooperative walls.
+
+    A ``fixed`` wall takes its fluidity from the data, a ``zero_flux`` wall has none, and
+    the local rheology has no fluidity equation: none of these is a parameter.
+    """
+    if spec.rheology != "cooperative":
+        return ()
+    walls = (("g_i", spec.boundary.inner), ("g_o", spec.boundary.outer))
+    return tuple(key for key, mode in walls if mode == "latent")
+
+
+def unsampled_wall_fluidity(ds: Dataset, spec: ModelSpec, key: str) -> float:
+    """Return the wall fluidity used where it is not sampled (see :func:`sampled_walls`).
+
+    From the data for a ``fixed`` wall; 0 where the forward model does not use it.
+    """
+    wall = "inner" if key == "g_i" else "outer"
+    if spec.rheology == "cooperative" and getattr(spec.boundary, wall) == "fixed":
+        return wall_fluidity_from_data(ds, wall)
+    return 0.0
+
+
+def wall_modes(spec: ModelSpec) -> tuple[str, str]:
+    """Return the forward boundary modes (``latent`` and ``fixed`` are Dirichlet walls)."""
+    inner = "zero_flux" if spec.boundary.inner == "zero_flux" else "dirichlet"
+    outer = "zero_flux" if spec.boundary.outer == "zero_flux" else "dirichlet"
+    return inner, outer
+
+
+def kernel_inputs(datasets: Sequence[Dataset], spec: ModelSpec):
+    """Constant inputs of :func:`bayes_rheo.forward.kernel.log_speed_batch` for ``datasets``.
+
+    Returns
+    -------
+    layout : ndarray, shape (D, 8)
+    offsets : ndarray of int64, shape (D + 1,)
+    r_eval : ndarray, shape (M,)
+        The rings strictly inside each cell, datasets concatenated (the ``ring`` dim).
+    """
+    inner, outer = wall_modes(spec)
+    rows, rings = [], []
+    for ds in datasets:
+        grid = ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
+        rows.append(
+            kernel.layout(
+                R_i=ds.R_i, R_o=ds.R_o, d=ds.d, rho=ds.rho, n=grid.n,
+                inner=inner, outer=outer, rheology=spec.rheology,
+            )
+        )  # fmt: skip
+        rings.append(ds.r[ring_mask(ds)])
+    offsets = np.concatenate([[0], np.cumsum([r.size for r in rings])]).astype(np.int64)
+    return np.array(rows), offsets, np.concatenate(rings)
+
+
+def flow_parameters(post: xr.Dataset, datasets: Sequence[Dataset], spec: ModelSpec):
+    """Return the kernel's (..., dataset, 9) parameter array of every posterior draw.
+
+    Parameters
+    ----------
+    post : xarray.Dataset
+        Posterior (dims ``chain, draw``, and ``dataset`` / ``particle``).
+    datasets : sequence of Dataset
+        The fitted datasets, in the model's order.
+    spec : ModelSpec
+        The spec (a wall fluidity it does not sample comes from
+        :func:`bayes_rheo.inference.model.unsampled_wall_fluidity`).
+
+    Returns
+    -------
+    ndarray, shape (chain, draw, dataset, 9)
+    """
+    names = [ds.name for ds in datasets]
+
+    def per_dataset(name):
+        return post[name].sel(dataset=names).transpose("chain", "draw", "dataset").to_numpy()
+
+    def per_particle(name):
+        values = post[name].sel(particle=[ds.particle for ds in datasets])
+        return values.transpose("chain", "draw", "particle").to_numpy()
+
+    shape = (post.sizes["chain"], post.sizes["draw"], len(datasets))
+    columns = {name: per_dataset(name) for name in ("P", "S0", "tau0", "r0")}
+    columns |= {"mu_s": per_particle("mu_s"), "b": per_particle("b")}
+    columns["A"] = per_particle("A") if "A" in post else np.ones(shape)
+    for key in ("g_i", "g_o"):
+        if key in sampled_walls(spec):
+            columns[key] = per_dataset(key)
+        else:
+            values = [unsampled_wall_fluidity(ds, spec, key) for ds in datasets]
+            columns[key] = np.broadcast_to(np.array(values), shape)
+    return np.stack([columns[name] for name in kernel.PARAMS], axis=-1)
+
+
+def posterior_log_speed(post: xr.Dataset, datasets: Sequence[Dataset], spec: ModelSpec):
+    """Return the forward model's log v at every ring (``ring`` dim) for every draw.
+
+    Returns
+    -------
+    ndarray, shape (chain, draw, ring)
+    """
+    params = flow_parameters(post, datasets, spec)
+    layout, offsets, r_eval = kernel_inputs(datasets, spec)
+    flat = params.reshape(-1, *params.shape[2:])
+    out = np.empty((flat.shape[0], r_eval.size))
+    for i in range(flat.shape[0]):
+        out[i] = kernel.log_speed_batch(flat[i], layout, offsets, r_eval)[0]
+    return out.reshape(*params.shape[:2], r_eval.size)
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """One Gaussian observation block of the model: ``observed ~ Normal(mu, sigma)``.
+
+    Attributes
+    ----------
+    name : str
+        The observed variable (``log_v``, ``P_obs``, ...).
+    data_name : str
+        Its ``pm.Data`` container.
+    dim, labels : str, list of str
+        Its dimension and coordinate labels.
+    mu, sigma : tensor or ndarray
+        Mean and standard deviation (symbolic in the model; arrays with leading draw
+        axes in :func:`bayes_rheo.inference.fit.add_observation_groups`).
+    observed : ndarray
+        The data.
+    """
+
+    name: str
+    data_name: str
+    dim: str
+    labels: list
+    mu: object
+    sigma: object
+    observed: np.ndarray
+
+
+def measurements(datasets: Sequence[Dataset], latent: dict, xp: ModuleType = np):
+    """Every measurement of ``datasets`` with its mean and spread under the latent values.
+
+    The one description of the likelihood: :func:`build_model` makes a ``pm.Normal`` of
+    each (``xp=pytensor.tensor``, latent values symbolic, shape ``(dataset,)``), and the
+    post-processing evaluates the same expressions on posterior draws (``xp=numpy``,
+    shape ``(..., dataset)``) for the pointwise log-likelihood and the posterior
+    predictive, with no compilation.
+
+    Parameters
+    ----------
+    datasets : sequence of Dataset
+        The datasets, in the model's order.
+    latent : dict
+        ``log_v_at`` (the forward model at the rings, dim ``ring``), ``v_floor``,
+        ``log_v_extra_sd``, ``P``, ``S0``, ``tau0``, ``r0``, ``phi0``, ``phi_i`` (dim
+        ``dataset``) and ``mu_s`` (dim ``particle``).
+    xp : module
+        numpy or pytensor.tensor.
+
+    Returns
+    -------
+    list of Measurement
+    """
+    names = [ds.name for ds in datasets]
+    particles = sorted({ds.particle for ds in datasets})
+    k = np.array([particles.index(ds.particle) for ds in datasets])
+    P, S0, tau0, r0 = (latent[key] for key in ("P", "S0", "tau0", "r0"))
+    out = []
+
+    def add(name, data, dim, labels, mu, sigma, observed):
+        if isinstance(sigma, list):
+            sigma = np.asarray(sigma, dtype=float)
+        out.append(Measurement(name, data, dim, labels, mu, sigma, np.asarray(observed, float)))
+
+    masks = [ring_mask(ds) for ds in datasets]
+    rel = np.concatenate([ds.v_se[m] / ds.v[m] for ds, m in zip(datasets, masks, strict=True)])
+    ring_dataset = np.repeat(np.arange(len(datasets)), [int(m.sum()) for m in masks])
+    mu_log_v, log_sd = observed_log_speed(
+        latent["log_v_at"],
+        latent["v_floor"][..., ring_dataset],
+        rel,
+        latent["log_v_extra_sd"][..., ring_dataset],
+        xp=xp,
+    )
+    # A failed solve (NaN) is a rejected point: an infinite mean gives a log
+    # probability of -inf, never NaN.
+    solved = xp.all(xp.isfinite(mu_log_v), axis=-1, keepdims=True)
+    ring_labels = [
+        f"{ds.name}/{i}"
+        for ds, m in zip(datasets, masks, strict=True)
+        for i in range(int(m.sum()))
+    ]
+    add(
+        "log_v", "log_v_data", "ring", ring_labels,
+        xp.where(solved, mu_log_v, np.inf), log_sd,
+        np.concatenate([np.log(ds.v[m]) for ds, m in zip(datasets, masks, strict=True)]),
+    )  # fmt: skip
+    add(
+        "P_obs",
+        "P_data",
+        "dataset",
+        names,
+        P,
+        [ds.P_se for ds in datasets],
+        [ds.P for ds in datasets],
+    )
+    has_i = [j for j, ds in enumerate(datasets) if ds.tau_i is not None]
+    if has_i:
+        add(
+            "tau_i_obs", "tau_i_data", "dataset_tau_i", [names[j] for j in has_i],
+            S0[..., has_i], [datasets[j].tau_i_se for j in has_i],
+            [datasets[j].tau_i for j in has_i],
+        )  # fmt: skip
+    has_o = [j for j, ds in enumerate(datasets) if ds.tau_o is not None]
+    if has_o:
+        tau_o = xp.stack(
+            [
+                ph.shear_stress(
+                    datasets[j].R_o, R_i=datasets[j].R_i, S0=S0[..., j], tau0=tau0[..., j],
+                    r0=r0[..., j], xp=xp,
+                )
+                for j in has_o
+            ],
+            axis=-1,
+        )  # fmt: skip
+        add(
+            "tau_o_obs", "tau_o_data", "dataset_tau_o", [names[j] for j in has_o], tau_o,
+            [datasets[j].tau_o_se for j in has_o], [datasets[j].tau_o for j in has_o],
+        )  # fmt: skip
+    profiles = {
+        "phi": lambda j, r: ph.packing_fraction(
+            r, R_i=datasets[j].R_i, phi0=latent["phi0"][..., j, None], r0=r0[..., j, None],
+            phi_i=latent["phi_i"][..., j, None], xp=xp,
+        ),
+        "tau": lambda j, r: ph.shear_stress(
+            r, R_i=datasets[j].R_i, S0=S0[..., j, None], tau0=tau0[..., j, None],
+            r0=r0[..., j, None], xp=xp,
+        ),
+        "P": lambda j, r: P[..., j, None] + 0.0 * r,
+    }  # fmt: skip
+    for column, predict in profiles.items():
+        mus, obs, ses, labels = [], [], [], []
+        for j, ds in enumerate(datasets):
+            if not ds.has(column):
+                continue
+            values = ds.profiles[column].to_numpy(dtype=float)
+            keep = np.isfinite(values)
+            mus.append(predict(j, ds.r[keep]))
+            obs.append(values[keep])
+            ses.append(ds.profiles[f"{column}_se"].to_numpy(dtype=float)[keep])
+            labels.extend(f"{ds.name}/{i}" for i in range(int(keep.sum())))
+        if mus:
+            add(
+                f"{column}_r_obs", f"{column}_r_data", f"{column}_ring", labels,
+                xp.concatenate(mus, axis=-1), np.concatenate(ses), np.concatenate(obs),
+            )  # fmt: skip
+    has_slow = [j for j, ds in enumerate(datasets) if ds.slow_mu_s is not None]
+    if has_slow:
+        add(
+            "slow_mu_s_obs", "slow_mu_s_data", "dataset_slow", [names[j] for j in has_slow],
+            latent["mu_s"][..., k[has_slow]], [datasets[j].slow_mu_s_se for j in has_slow],
+            [datasets[j].slow_mu_s for j in has_slow],
+        )  # fmt: skip
+    return out

@@ -1,0 +1,380 @@
+"""The PyMC model: datasets and a model spec in, a ``pm.Model`` out.
+
+Levels: particle type (shares ``mu_s``, ``A``, ``b``) -> dataset (latent pressure,
+stress profile, packing profile, wall fluidities, noise scales) -> rings.
+
+Parameterisation. Sampling the raw parameters gives a posterior that is strongly
+degenerate: the speed near the wall depends on how far the wall stress ratio sits
+above ``mu_s`` and on the cooperative length there, so ``S0``, ``mu_s`` and ``A``
+trade off. The sampler therefore sees, per dataset, the wall stress ratio relative to
+yield, ``wall_ratio = S0 / (mu_s P)``, and everything else on a log scale with
+standardised (non-centred) coordinates; the physical parameters are deterministic
+functions of those.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pymc as pm
+import pytensor.tensor as pt
+
+from bayes_rheo.errors import OptionError
+from bayes_rheo.forward import kernel
+from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.observation import (
+    kernel_inputs,
+    measurements,
+    ring_mask,
+    sampled_walls,
+    unsampled_wall_fluidity,
+    wall_modes,
+)
+from bayes_rheo.inference.graph import flow_graph
+from bayes_rheo.inference.ops import log_speed_batch_op
+from bayes_rheo.io.datasets import Dataset, DatasetError, Problem, data_error
+from bayes_rheo.io.spec import ModelSpec
+
+RHEOLOGY = ("mu_s", "A", "b")
+
+
+def _lognormal(name, prior, dims=None):
+    """Lognormal variable through a standard-normal coordinate ``name_z``."""
+    z = pm.Normal(f"{name}_z", 0.0, 1.0, dims=dims)
+    return pm.Deterministic(name, prior.median * pt.exp(prior.sigma * z), dims=dims)
+
+
+def initial_values(datasets: Sequence[Dataset], spec: ModelSpec) -> dict[str, np.ndarray]:
+    """Return a starting point for the sampler taken from the measurements (not a prior).
+
+    ``mu_s`` of each particle type from its slow runs where there are any (with a
+    hierarchy: the intercept, and the centred effects by least squares), the wall
+    stress ratio from the torque and pressure, the packing fraction at the wall and
+    far from it from the profile; everything else at the prior median. It is where
+    :func:`bayes_rheo.inference.fit.optimise_start` starts looking for the posterior mode.
+
+    Parameters
+    ----------
+    datasets : sequence of Dataset
+        As passed to :func:`build_model`.
+    spec : ModelSpec
+        The spec.
+
+    Returns
+    -------
+    dict
+        Values of free variables by name (standardised coordinates such as
+        ``mu_s_z`` or ``mu_s_alpha_z``, ``wall_ratio_z``; and
+        ``phi_i``, ``phi_far``, centred effects on their own scales).
+    """
+    pri = spec.priors
+    particles = sorted({ds.particle for ds in datasets})
+    mu_s = {}
+    for p in particles:
+        slow = [ds.slow_mu_s for ds in datasets if ds.particle == p and ds.slow_mu_s is not None]
+        mu_s[p] = float(np.mean(slow)) if slow else pri.mu_s.median
+    ratio = []
+    for ds in datasets:
+        tau_i = (
+            ds.tau_i if ds.tau_i is not None else mu_s[ds.particle] * ds.P * pri.wall_ratio.median
+        )
+        ratio.append(np.clip(tau_i / (mu_s[ds.particle] * ds.P), 0.8, 1.6))
+    mu_s_z = np.log(np.array([mu_s[p] for p in particles]) / pri.mu_s.median) / pri.mu_s.sigma
+    start = {
+        "wall_ratio_z": np.log(np.array(ratio) / pri.wall_ratio.median) / pri.wall_ratio.sigma,
+    }
+    if all(ds.has("phi") for ds in datasets):
+        lo, hi = pri.phi_i.low, pri.phi_i.high
+        inner = [_phi_at_wall(ds, "inner") for ds in datasets]
+        start["phi_i"] = np.clip(inner, lo + 0.05 * (hi - lo), hi - 0.05 * (hi - lo))
+        start["phi_far"] = np.array([_phi_at_wall(ds, "outer") for ds in datasets])
+    if spec.hierarchy.mu_s == "none":
+        start["mu_s_z"] = mu_s_z
+        return start
+    alpha = np.mean(mu_s_z) * pri.mu_s.sigma
+    structure = spec.hierarchy.mu_s
+    if "mu_s" in spec.hierarchy.centred and structure != "pooled":
+        # alpha and zero-sum effects reproducing the per-type values by least squares
+        # (the composition weights sum to 1, so centring the shape effects moves their
+        # mean into alpha without changing any type's value)
+        design = _group_design(datasets, particles)
+        columns, blocks = [np.ones((len(particles), 1))], [("alpha", 1)]
+        if "shape" in structure:
+            columns.append(design.weights)
+            blocks.append(("mu_s_shape_effect", len(design.shapes)))
+        if "material" in structure:
+            columns.append(np.eye(len(design.materials))[design.material])
+            blocks.append(("mu_s_material_effect", len(design.materials)))
+        coef = np.linalg.lstsq(np.hstack(columns), pri.mu_s.sigma * mu_s_z, rcond=None)[0]
+        alpha = coef[0]
+        coef = coef[1:]
+        for label, n in blocks[1:]:
+            effect, coef = coef[:n], coef[n:]
+            alpha += effect.mean()
+            if n > 1:
+                start[label] = effect - effect.mean()
+    start["mu_s_alpha_z"] = np.array(alpha / pri.mu_s.sigma)
+    return start
+
+
+def _phi_at_wall(ds: Dataset, wall: str) -> float:
+    """Mean measured packing fraction of the three rings nearest a wall."""
+    phi = ds.profiles["phi"].to_numpy(dtype=float)
+    phi = phi[np.isfinite(phi)]
+    return float(np.mean(phi[:3] if wall == "inner" else phi[-3:]))
+
+
+@dataclass(frozen=True)
+class GroupDesign:
+    """Shapes and materials of the particle types.
+
+    Attributes
+    ----------
+    shapes, materials : list of str
+        Levels present in the data (sorted).
+    weights : ndarray, shape (particle, shape)
+        Shape composition by number of each particle type.
+    material : ndarray of int, shape (particle,)
+        Material index of each particle type.
+    """
+
+    shapes: list[str]
+    materials: list[str]
+    weights: np.ndarray
+    material: np.ndarray
+
+
+def _group_design(datasets: Sequence[Dataset], particles: list[str]) -> GroupDesign:
+    first = {p: next(ds for ds in datasets if ds.particle == p) for p in particles}
+    shapes = sorted({s for ds in first.values() for s in ds.shape})
+    materials = sorted({ds.material for ds in first.values()})
+    weights = np.array([[first[p].shape.get(s, 0.0) for s in shapes] for p in particles])
+    material = np.array([materials.index(first[p].material) for p in particles])
+    return GroupDesign(shapes, materials, weights, material)
+
+
+def _particle_parameter(name: str, spec: ModelSpec, design: GroupDesign):
+    """Return a rheology parameter per particle type, with the spec's hierarchy (log scale).
+
+    ``log theta[k] = alpha + w[k] . e_shape + e_material[m[k]]``, the effects of each
+    group summing to zero over its levels (``pm.ZeroSumNormal``), so ``alpha`` is the
+    mean over levels and has the spec's prior of the parameter. Effects free to shift
+    against ``alpha`` would add two directions per parameter that only the priors
+    bound: at the optimum of the eight bundled datasets they made the posterior
+    correlation matrix's smallest eigenvalue 3e-5. Effects are ``sigma z``
+    (non-centred) or drawn with scale ``sigma`` (centred, for the parameters in
+    ``hierarchy.centred``). A group with one level in the data has no contrast to
+    learn: its effect is zero.
+    """
+    prior = getattr(spec.priors, name)
+    structure = getattr(spec.hierarchy, name)
+    if structure == "none":
+        return _lognormal(name, prior, dims="particle")
+    alpha = np.log(prior.median) + prior.sigma * pm.Normal(f"{name}_alpha_z", 0.0, 1.0)
+    pm.Deterministic(f"{name}_population", pt.exp(alpha))  # the intercept, for new types
+    log_theta = alpha + pt.zeros(design.weights.shape[0])
+    scale = getattr(spec.priors.group_scale, name) if spec.priors.group_scale else None
+    centred = name in spec.hierarchy.centred
+    effects = {}
+    for group, levels in (("shape", design.shapes), ("material", design.materials)):
+        if group not in structure:
+            continue
+        sigma = pm.HalfNormal(f"sigma_{group}_{name}", scale)
+        label = f"{name}_{group}_effect"
+        if len(levels) == 1:
+            effects[group] = pm.Deterministic(label, pt.zeros(1), dims=group)
+        elif centred:
+            effects[group] = pm.ZeroSumNormal(label, sigma=sigma, dims=group)
+        else:
+            z = pm.ZeroSumNormal(f"{name}_{group}_z", sigma=1.0, dims=group)
+            effects[group] = pm.Deterministic(label, sigma * z, dims=group)
+    if "shape" in effects:
+        log_theta = log_theta + pt.dot(design.weights, effects["shape"])
+    if "material" in effects:
+        log_theta = log_theta + effects["material"][design.material]
+    return pm.Deterministic(name, pt.exp(log_theta), dims="particle")
+
+
+def model_log_speed(datasets: Sequence[Dataset], spec: ModelSpec, params, *, forward="kernel"):
+    """Symbolic ``log v`` at every ring (the ``ring`` dim) from a (D, 9) parameter matrix.
+
+    ``forward="kernel"``: one :class:`bayes_rheo.inference.ops.LogSpeedBatch` call for all
+    datasets. ``forward="graph"``: the reference, a PyTensor forward graph per dataset.
+    """
+    if forward == "kernel":
+        layout, offsets, r_eval = kernel_inputs(datasets, spec)
+        return log_speed_batch_op(params, layout, offsets, r_eval)[0]
+    if forward != "graph":
+        raise ValueError(f"forward: expected 'kernel' or 'graph', got {forward!r}")
+    inner, outer = wall_modes(spec)
+    out = []
+    for j, ds in enumerate(datasets):
+        grid = ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
+        fg = flow_graph(
+            ds.r[ring_mask(ds)],
+            grid=grid,
+            d=ds.d,
+            rho=ds.rho,
+            **{name: params[j, i] for i, name in enumerate(kernel.PARAMS)},
+            inner=inner,
+            outer=outer,
+            rheology=spec.rheology,
+        )
+        out.append(fg.log_v_at)
+    return pt.concatenate(out)
+
+
+def build_model(
+    datasets: Sequence[Dataset], spec: ModelSpec, *, forward: str = "kernel"
+) -> pm.Model:
+    """Build the PyMC model of one or more particle types (pooled as the spec's hierarchy says).
+
+    Parameters
+    ----------
+    datasets : sequence of Dataset
+        Datasets; those with the same ``particle`` share ``mu_s``, ``A``, ``b``.
+    spec : ModelSpec
+        Model spec (priors, boundary modes, resolution).
+    forward : {"kernel", "graph"}
+        The likelihood's forward model: the fused numba kernel (one Op for every
+        dataset, :func:`model_log_speed`) or the reference PyTensor graph (one copy
+        of :func:`bayes_rheo.inference.graph.flow_graph` per dataset; slow to compile, kept to
+        test the kernel against).
+
+    Returns
+    -------
+    pymc.Model
+        Observed variables ``log_v`` (dim ``ring``), ``P_obs``, ``tau_i_obs``,
+        ``tau_o_obs``, ``phi_obs``, ``tau_r_obs``, ``P_r_obs``, ``slow_mu_s_obs`` where
+        the data have them.
+    """
+    _check_datasets(datasets)
+    names = [ds.name for ds in datasets]
+    particles = sorted({ds.particle for ds in datasets})
+    ring_labels = [f"{ds.name}/{i}" for ds in datasets for i in range(int(ring_mask(ds).sum()))]
+    coords = {"particle": particles, "dataset": names, "ring": ring_labels}
+    with pm.Model(coords=coords) as model:
+        pm.Data("ring_r", np.concatenate([ds.r[ring_mask(ds)] for ds in datasets]), dims="ring")
+        design = _group_design(datasets, particles)
+        if spec.hierarchy.grouped():
+            model.add_coords({"shape": design.shapes, "material": design.materials})
+        rheology = {
+            "mu_s": _particle_parameter("mu_s", spec, design),
+            "A": _particle_parameter("A", spec, design)
+            if spec.rheology == "cooperative"
+            else None,
+            "b": _particle_parameter("b", spec, design),
+        }
+        k = np.array([particles.index(ds.particle) for ds in datasets])
+        cell = _dataset_parameters(datasets, spec, rheology["mu_s"][k])
+        columns = {
+            **cell,
+            "mu_s": rheology["mu_s"][k],
+            "A": rheology["A"][k] if rheology["A"] is not None else np.ones(len(datasets)),
+            "b": rheology["b"][k],
+        }  # A is unused by the local rheology
+        params = pt.stack([pt.as_tensor(columns[name]) for name in kernel.PARAMS], axis=1)
+        log_v_at = model_log_speed(datasets, spec, params, forward=forward)
+        pm.Deterministic("v_model", pt.exp(log_v_at), dims="ring")
+        latent = {
+            "log_v_at": log_v_at,
+            "mu_s": rheology["mu_s"],
+            **{key: cell[key] for key in ("P", "S0", "tau0", "r0")},
+            **_nuisance(datasets, spec),
+        }
+        for obs in measurements(datasets, latent, xp=pt):
+            if obs.dim not in model.coords:
+                model.add_coords({obs.dim: obs.labels})
+            pm.Normal(
+                obs.name,
+                mu=obs.mu,
+                sigma=obs.sigma,
+                observed=pm.Data(obs.data_name, obs.observed, dims=obs.dim),
+                dims=obs.dim,
+            )
+    return model
+
+
+def _check_datasets(datasets: Sequence[Dataset]) -> None:
+    """Check names are unique and the datasets of one particle type agree on its grains."""
+    if not datasets:
+        raise OptionError("build_model needs at least one dataset")
+    names = [ds.name for ds in datasets]
+    if len(set(names)) != len(names):
+        raise DatasetError(
+            [
+                Problem(
+                    ds.path / "meta.toml", "dataset", f"dataset names must be unique, got {names}"
+                )
+                for ds in datasets
+                if names.count(ds.name) > 1
+            ]
+        )
+    for p in sorted({ds.particle for ds in datasets}):
+        members = [ds for ds in datasets if ds.particle == p]
+        for key in ("d", "rho", "material", "shape"):
+            values = {repr(getattr(ds, key)) for ds in members}
+            if len(values) > 1:
+                raise data_error(
+                    members[0].path / "meta.toml",
+                    key,
+                    f"datasets of particle {p!r} disagree on {key}: "
+                    + ", ".join(f"{ds.name}={getattr(ds, key)}" for ds in members),
+                )
+
+
+def _dataset_parameters(datasets: Sequence[Dataset], spec: ModelSpec, mu_s) -> dict:
+    """Return each dataset's flow parameters: P, S0, tau0, r0 and the wall fluidities.
+
+    In standardised coordinates: P about its measured value, the wall stress as
+    ``wall_ratio = S0 / (mu_s P)``, tau0 and r0 scaled by P and d, g_i and g_o by the
+    wall shear rate ``U / d`` (sampled only where the forward model uses them).
+    ``mu_s`` is each dataset's particle type's.
+    """
+    pri = spec.priors
+    P_obs = np.array([ds.P for ds in datasets])
+    P = pm.Deterministic(
+        "P", P_obs * pt.exp(pri.P.sigma * pm.Normal("P_z", 0, 1, dims="dataset")), dims="dataset"
+    )
+    wall_ratio = _lognormal("wall_ratio", pri.wall_ratio, dims="dataset")
+    out = {"P": P, "S0": pm.Deterministic("S0", wall_ratio * mu_s * P, dims="dataset")}
+    out["tau0"] = pm.Deterministic(
+        "tau0", P * pm.HalfNormal("tau0_over_P", pri.tau0_over_P.scale, dims="dataset"),
+        dims="dataset",
+    )  # fmt: skip
+    d = np.array([ds.d for ds in datasets])
+    out["r0"] = pm.Deterministic(
+        "r0", d * _lognormal("r0_over_d", pri.r0_over_d, dims="dataset"), dims="dataset"
+    )
+    wall_rate = np.array([ds.wall_speed / ds.d for ds in datasets])
+    for key in ("g_i", "g_o"):
+        if key in sampled_walls(spec):
+            prior = getattr(pri, f"{key}_d_over_U")
+            out[key] = pm.Deterministic(
+                key, wall_rate * _lognormal(f"{key}_d_over_U", prior, dims="dataset"),
+                dims="dataset",
+            )  # fmt: skip
+        else:
+            out[key] = np.array([unsampled_wall_fluidity(ds, spec, key) for ds in datasets])
+    return out
+
+
+def _nuisance(datasets: Sequence[Dataset], spec: ModelSpec) -> dict:
+    """Return the measurement model's latent values: speed floor, extra scatter, phi."""
+    extra = pm.HalfNormal("log_v_extra_sd", spec.likelihood.extra_log_sd, dims="dataset")
+    floor_ref = np.array([np.min(ds.v_se) for ds in datasets])
+    floor = pm.Deterministic(
+        "v_floor",
+        floor_ref
+        * pt.exp(spec.likelihood.floor_log_sd * pm.Normal("v_floor_z", 0, 1, dims="dataset")),
+        dims="dataset",
+    )
+    # phi(R_i) and phi0 are anticorrelated (their sum, the far-field packing, is what
+    # the profile fixes best): sample phi_i and the far-field value instead.
+    pri = spec.priors
+    phi_i = pm.Uniform("phi_i", pri.phi_i.low, pri.phi_i.high, dims="dataset")
+    phi_far = pm.Normal("phi_far", phi_i, pri.phi0.sigma, dims="dataset")
+    phi0 = pm.Deterministic("phi0", phi_far - phi_i, dims="dataset")
+    return {"v_floor": floor, "log_v_extra_sd": extra, "phi0": phi0, "phi_i": phi_i}
