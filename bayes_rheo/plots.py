@@ -29,8 +29,8 @@ from bayes_rheo.errors import OptionError
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.io._atomic import atomic_path
 from bayes_rheo.io.datasets import Dataset
+from bayes_rheo.io.spec import PARAMETERS
 
-PARAMETERS = ("mu_s", "A", "b")
 LABELS = {"mu_s": r"$\mu_s$", "A": r"$A$", "b": r"$b$"}
 BANDS = (0.94, 0.5)
 SHAPE_COLOURS = {"circle": "C0", "ellipse": "C1", "pentagon": "C2"}
@@ -223,8 +223,16 @@ def speed(dt: xr.DataTree, datasets: Sequence[Dataset], *, fields=None):
         f = fields[ds.name]
         colour = _dataset_colour(ds)
         pred = f["v_pred"].to_numpy()
-        lo, hi = np.quantile(pred, [0.03, 0.97], axis=0)
-        ax.vlines(_x(ds, ds.r), lo, hi, color="0.6", lw=3.5, alpha=0.6, label="predictive 94%")
+        lo, hi = np.quantile(pred, [(1 - BANDS[0]) / 2, (1 + BANDS[0]) / 2], axis=0)
+        ax.vlines(
+            _x(ds, ds.r),
+            lo,
+            hi,
+            color="0.6",
+            lw=3.5,
+            alpha=0.6,
+            label=f"predictive {BANDS[0]:.0%}",
+        )
         _band(ax, _x(ds, f["radius"]), f["v"].to_numpy(), colour, label="model v(r)", log=True)
         _log_errorbar(ax, _x(ds, ds.r), ds.v, ds.v_se, fmt="o", ms=2.5, color="k", lw=0.6)
         _eq10_line(ax, ds, "v")
@@ -369,7 +377,7 @@ def forest(dt: xr.DataTree, datasets: Sequence[Dataset] | None = None):
         return f"{p}\n{info[p].material}: {mix}"
 
     axes[0].set_yticks(y, [label(p) for p in particles], fontsize=7)
-    title = "Posterior by particle type (median, 50% and 94% HDI)"
+    title = f"Posterior by particle type (median, {BANDS[1]:.0%} and {BANDS[0]:.0%} HDI)"
     fig.suptitle(title + (", generating values x" if truths else ""))
     return fig
 

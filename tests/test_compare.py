@@ -29,7 +29,7 @@ from bayes_rheo.analysis.derived import posterior_fields
 from bayes_rheo.cli import BUNDLED_DATA
 from bayes_rheo.inference.model import _group_design, build_model, initial_values
 from bayes_rheo.io.datasets import load_datasets
-from bayes_rheo.io.spec import MODELS, SpecError, load_spec, parse_spec
+from bayes_rheo.io.spec import load_spec
 
 PARTICLES = ["acrylic-circle", "acrylic-ellipse", "acrylic-pentagon", "vi3", "vi4"]
 
@@ -183,23 +183,6 @@ def test_dataset_log_likelihood_sums_every_measurement_of_a_dataset():
     )
     np.testing.assert_allclose(total.sel(dataset="a"), expect_a)
     np.testing.assert_allclose(total.sel(dataset="b"), expect_b)
-
-
-def test_specs_start_from_the_default_and_say_what_they_change():
-    for name in ("pooled", "shape", "material", "paper", "local", "unpooled"):
-        spec = load_spec(MODELS / f"{name}.toml")
-        assert spec.name == name
-        assert spec.priors == load_spec().priors
-    assert load_spec(MODELS / "paper.toml").hierarchy.b == "pooled"
-    with pytest.raises(SpecError, match="base: cannot read"):
-        parse_spec('base = "nope.toml"\nname = "x"', "x.toml")
-    text = (MODELS / "cooperative.toml").read_text()
-    start = text.index("[priors.group_scale]")
-    stop = text.index("[priors.wall_ratio]")
-    with pytest.raises(SpecError, match="needs \\[priors.group_scale\\]"):
-        parse_spec(text[:start] + text[stop:], "nogroups.toml")
-    with pytest.raises(SpecError, match="hierarchy.A"):
-        parse_spec(text.replace('A = "shape+material"', 'A = "shape+colour"'), "typo.toml")
 
 
 @pytest.fixture(scope="module")

@@ -7,15 +7,10 @@ import pytest
 
 from bayes_rheo.analysis import kinematics as km
 from bayes_rheo.forward import physics as ph
-from bayes_rheo.io.datasets import DatasetError, load_dataset, load_datasets
+from bayes_rheo.io.datasets import DatasetError, load_dataset
 from bayes_rheo.simulate import DEFAULT_SPEC
 
 DATA = DEFAULT_SPEC.parent
-
-
-@pytest.fixture(scope="module")
-def bundled():
-    return load_datasets([DATA])
 
 
 def truth_solution(ds):

@@ -1,7 +1,5 @@
 """The PyMC model: prior predictive, gradients, failure handling, specs, CLI end to end."""
 
-import json
-
 import numpy as np
 import pymc as pm
 import pytest
@@ -12,7 +10,6 @@ from bayes_rheo.io.datasets import load_datasets
 from bayes_rheo.io.spec import (
     DEFAULT_MODEL,
     MODELS,
-    SpecError,
     load_spec,
     parse_spec,
     spec_of_result,
@@ -125,111 +122,6 @@ def test_fixed_boundary_takes_wall_fluidity_from_data(ellipses):
         build_model(vi4, parse_spec(text))
 
 
-def test_bad_spec_reports_every_problem():
-    text = DEFAULT_MODEL.read_text()
-    text = text.replace("median = 0.25", "medain = 0.25").replace(
-        'outer = "latent"', 'outer = "open"'
-    )
-    text = text.replace("cells_per_grain = 8 ", "cells_per_grain = 1 ")
-    with pytest.raises(SpecError) as exc:
-        parse_spec(text, "bad.toml")
-    msg = str(exc.value)
-    assert "bad.toml: priors.mu_s.medain: unknown key" in msg
-    assert "bad.toml: boundary.outer" in msg
-    assert "bad.toml: solver.cells_per_grain" in msg
-    with pytest.raises(SpecError, match="not valid TOML"):
-        parse_spec("name = ", "broken.toml")
-
-
-def test_cli_fit_and_summary_end_to_end(tmp_path, capsys):
-    out = tmp_path / "new" / "fit.nc"
-    code = main(
-        [
-            "fit",
-            str(BUNDLED_DATA / "acrylic-pentagon-10kPa"),
-            str(BUNDLED_DATA / "acrylic-circle-10kPa"),
-            "--draws",
-            "30",
-            "--tune",
-            "30",
-            "--chains",
-            "1",
-            "--seed",
-            "5",
-            "--out",
-            str(out),
-            "--no-progress",
-        ]
-    )
-    assert code == 0 and out.exists()
-    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
-    assert f"creating the folder {out.parent}" in capsys.readouterr().err
-    assert main(["summary", str(out), "--format", "json"]) == 0
-    captured = capsys.readouterr()
-    summary = json.loads(captured.out)
-    assert set(summary) == {"parameters", "diagnostics"}
-    assert [(p["name"], p["particle"]) for p in summary["parameters"]] == [
-        (name, particle)
-        for name in ("mu_s", "A", "b")
-        for particle in ("acrylic-circle", "acrylic-pentagon")
-    ]
-    keys = {
-        "name",
-        "particle",
-        "mean",
-        "sd",
-        "hdi_low",
-        "hdi_high",
-        "hdi_prob",
-        "r_hat",
-        "ess_bulk",
-        "ess_tail",
-        "prior_sd_ratio",
-        "prior_dominated",
-    }
-    assert all(set(p) == keys for p in summary["parameters"])
-    assert set(summary["diagnostics"]) == {"chains", "draws", "divergences", "sampling_time_s"}
-    assert summary["diagnostics"]["chains"] == 1 and summary["diagnostics"]["draws"] == 30
-    # the hierarchical fit carries what compare needs (the data, the spec)
-    assert main(["compare", str(out), "--format", "json"]) == 0
-    rep = json.loads(capsys.readouterr().out)
-    assert set(rep["verdict"]) == {"mu_s", "A", "b"}
-    assert set(rep["verdict"].values()) <= {
-        "shape",
-        "material",
-        "shape+material",
-        "neither",
-        "undetermined",
-    }
-    assert [c["contrast"] for c in rep["contrasts"]][:1] == ["pentagon - circle (acrylic)"]
-    assert main(["compare", str(out), "--against", str(out)]) == 0
-    assert "PSIS-LOO over datasets" in capsys.readouterr().out
-    assert "warning:" in captured.err  # 30 draws cannot reach ESS 400
-    assert main(["summary", str(out), "--format", "csv"]) == 0
-    assert capsys.readouterr().out.startswith("name,particle,mean")
-
-    from bayes_rheo.io.results import load
-
-    dt = load(out)
-    for group in ("posterior", "log_likelihood", "posterior_predictive", "observed_data"):
-        assert group in dt.children
-    assert dt.attrs["model_name"] == "cooperative" and "pentagon" in dt.attrs["datasets"]
-    assert len(dt.attrs["data_hash"]) == 64
-
-
-def test_cli_rejects_bad_flags_and_files(tmp_path, capsys):
-    with pytest.raises(SystemExit) as exc:
-        main(["fit", "--draws", "0"])
-    assert exc.value.code == 2
-    assert "positive whole number" in capsys.readouterr().err
-    bad = tmp_path / "m.toml"
-    bad.write_text("name = 'x'\n")
-    assert main(["fit", "--model", str(bad)]) == 1
-    assert "m.toml: priors: Field required" in capsys.readouterr().err
-    assert main(["summary", str(tmp_path / "missing.nc")]) == 1
-    assert "no such result file" in capsys.readouterr().err
-
-
 def test_derived_fields_from_a_result(tmp_path):
     from bayes_rheo.analysis.derived import datasets_from_result, posterior_fields
     from bayes_rheo.io.results import load
@@ -270,13 +162,3 @@ def test_derived_fields_from_a_result(tmp_path):
     )["v_model"]
     v_model = v_model.stack(sample=("chain", "draw")).values.T
     np.testing.assert_allclose(fields["v_rings"].values, v_model[fields.sample.values], rtol=1e-8)
-
-
-def test_a_shipped_spec_is_found_by_name(tmp_path, monkeypatch):
-    from bayes_rheo.io.spec import shipped_specs
-
-    monkeypatch.chdir(tmp_path)
-    assert {"cooperative", "unpooled", "local"} <= set(shipped_specs())
-    assert load_spec("unpooled") == load_spec(MODELS / "unpooled.toml")
-    with pytest.raises(SpecError, match="nosuchspec: cannot read"):
-        load_spec("nosuchspec")

@@ -9,14 +9,8 @@ import pytest
 from bayes_rheo import simulate
 from bayes_rheo.cli import BUNDLED_DATA, main
 from bayes_rheo.forward import physics as ph
-from bayes_rheo.io.datasets import load_datasets
 
 TRUTH_KEYS = ("R_i", "R_o", "d", "rho", "P", "S0", "tau0", "r0", "mu_s", "A", "b", "g_i", "g_o")
-
-
-@pytest.fixture(scope="module")
-def bundled():
-    return load_datasets([BUNDLED_DATA])
 
 
 def test_bundled_data_are_the_eight_of_table_1(bundled):

@@ -34,13 +34,15 @@ from dataclasses import dataclass
 import numpy as np
 import xarray as xr
 
-from bayes_rheo.analysis.summary import PARAMETERS
+from bayes_rheo.io.spec import PARAMETERS
 
 #: Relative difference below which two particle types count as practically equal.
 ROPE = 0.10
 #: Posterior probability of a difference beyond the ROPE that counts as an effect.
 DECISIVE = 0.95
 HDI_PROB = 0.94
+#: Pareto k above which a PSIS-LOO term is unreliable (Vehtari et al.).
+PARETO_K_MAX = 0.7
 RULE = (
     f"per kind of effect: present if some contrast differs by more than {ROPE:.0%} with "
     f"P >= {DECISIVE}; absent if every contrast lies within {ROPE:.0%} with P >= "
@@ -398,7 +400,7 @@ def loo_comparison(results: dict[str, xr.DataTree]) -> dict:
                     "weight": float(weights[i]),
                     "p_loo": float(res.p),
                     "pareto_k_max": float(np.nanmax(k)),
-                    "n_bad_k": int(np.sum(k > 0.7)),
+                    "n_bad_k": int(np.sum(k > PARETO_K_MAX)),
                     "n": int(k.size),
                 }
             )
@@ -556,7 +558,7 @@ def _speed_summary(dt: xr.DataTree, shape: str, material: str, datasets) -> dict
     for target in (2.0, 5.0, 10.0, 20.0):
         i = int(np.argmin(np.abs(gap - target)))
         x = v.isel(ring_r=i).values
-        lo, hi = np.quantile(x, [0.03, 0.97])
+        lo, hi = np.quantile(x, [(1 - HDI_PROB) / 2, (1 + HDI_PROB) / 2])
         out["r_minus_R_i_over_d"].append(round(float(gap[i]), 1))
         out["median"].append(float(np.median(x)))
         out["low"].append(float(lo))
@@ -647,7 +649,8 @@ def format_report(rep: dict) -> str:
             )
         lines.append("")
     lines.append(
-        f"{'param':<6} {'contrast':<44} {'ratio':>7} {'94% HDI':>17} {'P(>10%)':>8} {'P(<10%)':>8}"
+        f"{'param':<6} {'contrast':<44} {'ratio':>7} {f'{HDI_PROB:.0%} HDI':>17} "
+        f"{f'P(>{ROPE:.0%})':>8} {f'P(<{ROPE:.0%})':>8}"
     )
     for r in rep["contrasts"]:
         lines.append(
@@ -656,7 +659,10 @@ def format_report(rep: dict) -> str:
             f"{r['p_beyond_rope']:>8.2f} {r['p_inside_rope']:>8.2f}"
         )
     if rep["predictions"]:
-        lines += ["", "particle types not in the data (posterior predictive, mean [94% HDI]):"]
+        lines += [
+            "",
+            f"particle types not in the data (posterior predictive, mean [{HDI_PROB:.0%} HDI]):",
+        ]
         for r in rep["predictions"]:
             cells = [
                 f"{k} {r[k]['mean']:.3g} [{r[k]['hdi_low']:.3g}, {r[k]['hdi_high']:.3g}]"
@@ -681,7 +687,7 @@ def format_report(rep: dict) -> str:
             lines += ["", f"PSIS-LOO over {level} (best first):"]
             lines.append(
                 f"  {'model':<{w}} {'elpd':>10} {'se':>7} {'diff':>8} {'dse':>7} {'weight':>7} "
-                f"{'k>0.7':>6}"
+                f"{f'k>{PARETO_K_MAX}':>6}"
             )
             for r in rows:
                 lines.append(

@@ -10,8 +10,8 @@ import numpy as np
 import xarray as xr
 
 from bayes_rheo.io.results import sampling_time
+from bayes_rheo.io.spec import PARAMETERS
 
-PARAMETERS = ("mu_s", "A", "b")
 HDI_PROB = 0.94
 #: Thresholds below which a plain warning is printed.
 R_HAT_MAX = 1.01
@@ -24,7 +24,7 @@ def _float(x) -> float | None:
 
 
 def summarize(dt: xr.DataTree, hdi_prob: float = HDI_PROB) -> dict:
-    """Summary in the JSON contract of DESIGN section 7.
+    """Summary of mu_s, A, b per particle type, as `bayes-rheo summary --format json` prints it.
 
     Parameters
     ----------

@@ -575,16 +575,6 @@ def fluidity_system(
     return lower, diag, upper, rhs
 
 
-def _newton_cotes_weights(n: int) -> np.ndarray:
-    """Matrix W (n x (n+1)) with ``(W @ F)[k] ~ integral of F over cell k`` / h (4th order)."""
-    W = np.zeros((n, n + 1))
-    for k in range(1, n - 1):
-        W[k, k - 1 : k + 3] = np.array([-1.0, 13.0, 13.0, -1.0]) / 24.0
-    W[0, :4] = np.array([9.0, 19.0, -5.0, 1.0]) / 24.0
-    W[n - 1, n - 3 :] = np.array([1.0, -5.0, 19.0, 9.0]) / 24.0
-    return W
-
-
 def angular_velocity(gammadot, *, grid: Grid, xp: ModuleType = np):
     """Angular velocity ``omega(r) = integral_r^R_o 2 gammadot / s ds`` at the nodes [rad/s].
 

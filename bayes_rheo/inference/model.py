@@ -37,8 +37,6 @@ from bayes_rheo.inference.ops import log_speed_batch_op
 from bayes_rheo.io.datasets import Dataset, DatasetError, Problem, data_error
 from bayes_rheo.io.spec import ModelSpec
 
-RHEOLOGY = ("mu_s", "A", "b")
-
 
 def _lognormal(name, prior, dims=None):
     """Lognormal variable through a standard-normal coordinate ``name_z``."""

@@ -1,7 +1,7 @@
 """The files bayes_rheo ships: the model specs (``models/``) and the bundled datasets (``data/``).
 
-Their one copy is the checkout's top-level ``models/`` and ``data/`` (the layout of the
-design card); a wheel carries them inside the package as ``bayes_rheo/models`` and
+Their one copy is the checkout's top-level ``models/`` and ``data/`` (the project's
+layout); a wheel carries them inside the package as ``bayes_rheo/models`` and
 ``bayes_rheo/data`` (``[tool.hatch.build.targets.wheel.force-include]``), found through
 :mod:`importlib.resources`. An editable install or a checkout has no copy inside the
 package, so the top-level folder beside it is used.

@@ -127,10 +127,11 @@ class Hierarchy(_Strict):
 
     def grouped(self) -> bool:
         """Whether any parameter has group effects (and so needs group scales)."""
-        return any(getattr(self, k) in ("shape", "material", "shape+material") for k in RHEOLOGY)
+        return any(getattr(self, k) in ("shape", "material", "shape+material") for k in PARAMETERS)
 
 
-RHEOLOGY = ("mu_s", "A", "b")
+#: The rheological parameters inferred per particle type (every module's one list).
+PARAMETERS = ("mu_s", "A", "b")
 
 
 class ModelSpec(_Strict):
