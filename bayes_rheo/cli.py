@@ -165,8 +165,7 @@ def _compare(args: argparse.Namespace) -> int:
     import tempfile
 
     from bayes_rheo.analysis.compare import format_report, report
-    from bayes_rheo.analysis.derived import datasets_from_result
-    from bayes_rheo.io.results import load, save
+    from bayes_rheo.io.results import is_fit_of, load, save, stored_datasets
     from bayes_rheo.io.spec import MODELS, load_spec
 
     dt = load(args.result)
@@ -185,16 +184,12 @@ def _compare(args: argparse.Namespace) -> int:
         others[key] = other
     if args.refit:
         with tempfile.TemporaryDirectory() as tmp:
-            datasets = datasets_from_result(dt, tmp)
+            datasets = stored_datasets(dt, tmp)
             for name in COMPARISON_SPECS:
                 target = args.result.with_name(f"{args.result.stem}.{name}{args.result.suffix}")
                 spec = load_spec(MODELS / f"{name}.toml")
                 cached = load(target) if target.exists() else None
-                if (
-                    cached is not None
-                    and cached.attrs.get("data_hash") == dt.attrs.get("data_hash")
-                    and cached.attrs.get("model_spec") == spec.model_dump_json()
-                ):
+                if cached is not None and is_fit_of(cached, datasets, spec):
                     others[name] = cached
                     print(f"reusing {target}", file=sys.stderr)
                     continue
@@ -205,7 +200,7 @@ def _compare(args: argparse.Namespace) -> int:
                 save(others[name], target)
                 print(f"wrote {target}", file=sys.stderr)
     with tempfile.TemporaryDirectory() as tmp:
-        rep = report(dt, others or None, datasets=datasets_from_result(dt, tmp))
+        rep = report(dt, others or None, datasets=stored_datasets(dt, tmp))
     if args.format == "json":
         print(json.dumps(rep, indent=2))
     else:
@@ -222,14 +217,13 @@ def _plot(args: argparse.Namespace) -> int:
     import matplotlib.pyplot as plt
 
     from bayes_rheo import plots
-    from bayes_rheo.analysis.derived import datasets_from_result
-    from bayes_rheo.io.results import load
+    from bayes_rheo.io.results import load, stored_datasets
 
     dt = load(args.result)
     out = args.out or args.result.with_name(f"{args.result.stem}-figures")
     names = args.only
     with tempfile.TemporaryDirectory() as tmp:
-        datasets = datasets_from_result(dt, tmp)
+        datasets = stored_datasets(dt, tmp)
         figures = plots.figures(dt, datasets, n_draws=args.draws, names=names)
     if not out.exists():
         print(f"bayes-rheo plot: creating the folder {out}", file=sys.stderr)

@@ -123,8 +123,8 @@ def test_fixed_boundary_takes_wall_fluidity_from_data(ellipses):
 
 
 def test_derived_fields_from_a_result(tmp_path):
-    from bayes_rheo.analysis.derived import datasets_from_result, posterior_fields
-    from bayes_rheo.io.results import load
+    from bayes_rheo.analysis.derived import posterior_fields
+    from bayes_rheo.io.results import load, stored_datasets
 
     result = tmp_path / "fit.nc"
     assert (
@@ -146,7 +146,7 @@ def test_derived_fields_from_a_result(tmp_path):
         == 0
     )
     dt = load(result)
-    datasets = datasets_from_result(dt, tmp_path / "data")
+    datasets = stored_datasets(dt, tmp_path / "data")
     assert [ds.name for ds in datasets] == ["acrylic-pentagon-7.5kPa"]
     fields = posterior_fields(dt, datasets, n_draws=10)["acrylic-pentagon-7.5kPa"]
     assert fields.sizes["sample"] == 10

@@ -26,14 +26,13 @@ would settle an undetermined parameter.
 
 from __future__ import annotations
 
-import json
-import tomllib
 import warnings
 from dataclasses import dataclass
 
 import numpy as np
 import xarray as xr
 
+from bayes_rheo.io.results import stored_metas
 from bayes_rheo.io.spec import PARAMETERS
 
 #: Relative difference below which two particle types count as practically equal.
@@ -61,8 +60,7 @@ class ParticleInfo:
 def particle_info(dt: xr.DataTree) -> dict[str, ParticleInfo]:
     """Material and shape composition of every particle type in a result."""
     info = {}
-    for files in json.loads(dt.attrs["datasets"]).values():
-        meta = tomllib.loads(files["meta.toml"])
+    for meta in stored_metas(dt).values():
         info[meta["particle"]] = ParticleInfo(meta["material"], dict(meta["shape"]))
     return info
 
@@ -237,8 +235,7 @@ def yielded_width(dt: xr.DataTree) -> dict[str, float]:
     from bayes_rheo.forward.physics import shear_stress
 
     out = {}
-    for files in json.loads(dt.attrs.get("datasets", "{}")).values():
-        meta = tomllib.loads(files["meta.toml"])
+    for meta in stored_metas(dt).values():
         name, cell, d = meta["dataset"], meta["cell"], meta["d"]
         if name not in post["S0"].coords["dataset"]:
             continue

@@ -6,7 +6,6 @@ are never fitted as extra data.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 
 import numpy as np
@@ -135,21 +134,3 @@ def posterior_fields(
             attrs={"dataset": ds.name, "particle": ds.particle},
         )
     return out
-
-
-def datasets_from_result(dt: xr.DataTree, folder) -> list[Dataset]:
-    """Re-create the datasets stored in a result's attrs inside ``folder`` and load them."""
-    from pathlib import Path
-
-    from bayes_rheo.io.datasets import load_datasets
-
-    folder = Path(folder)
-    stored = json.loads(dt.attrs["datasets"])
-    paths = []
-    for name, files in stored.items():
-        target = folder / name
-        target.mkdir(parents=True, exist_ok=True)
-        for file, text in files.items():
-            (target / file).write_text(text)
-        paths.append(target)
-    return load_datasets(paths)

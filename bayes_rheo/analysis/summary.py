@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import math
-import tomllib
 
 import arviz as az
 import numpy as np
 import xarray as xr
 
-from bayes_rheo.io.results import sampling_time
+from bayes_rheo.io.results import sampling_time, stored_metas
 from bayes_rheo.io.spec import PARAMETERS
 
 HDI_PROB = 0.94
@@ -228,11 +227,8 @@ def identifiability(dt, spec) -> list[str]:
 
 def _metas(dt) -> dict[str, dict]:
     """meta.toml of each particle type's first dataset, from the datasets stored with a result."""
-    import json
-
     out = {}
-    for files in json.loads(dt.attrs.get("datasets", "{}")).values():
-        meta = tomllib.loads(files["meta.toml"])
+    for meta in stored_metas(dt).values():
         out.setdefault(meta["particle"], meta)
     return out
 

@@ -20,7 +20,7 @@ from bayes_rheo.forward.observation import measurements, posterior_log_speed
 from bayes_rheo.inference.model import build_model, initial_values
 from bayes_rheo.inference.progress import Phases
 from bayes_rheo.io.datasets import Dataset
-from bayes_rheo.io.results import data_hash
+from bayes_rheo.io.results import ResultAttrs, data_hash
 from bayes_rheo.io.spec import ModelSpec
 
 #: Deterministics left out of the stored posterior (recomputed on demand).
@@ -331,15 +331,16 @@ def _result_attrs(datasets: Sequence[Dataset], spec: ModelSpec, seed: int, wall:
         }
         for ds in datasets
     }
-    return {
-        "bayes_rheo_version": __version__,
-        "model_spec": spec.model_dump_json(),
-        "model_name": spec.name,
-        "data_hash": data_hash(datasets),
-        "datasets": json.dumps(files),
-        "seed": int(seed),
-        "wall_time_s": float(wall),
-    }
+    attrs = ResultAttrs(
+        bayes_rheo_version=__version__,
+        model_spec=spec.model_dump_json(),
+        model_name=spec.name,
+        data_hash=data_hash(datasets),
+        datasets=json.dumps(files),
+        seed=int(seed),
+        wall_time_s=float(wall),
+    )
+    return {**attrs.model_dump(), "result_id": attrs.result_id}
 
 
 def add_observation_groups(

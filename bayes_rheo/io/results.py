@@ -1,24 +1,98 @@
 """Result files: write atomically, read back, and the facts every reader needs.
 
 A result is the xarray DataTree :func:`bayes_rheo.inference.fit.fit` returns; this
-module reads and writes it without importing the sampler.
+module reads and writes it without importing the sampler. Its attrs follow one schema
+(:class:`ResultAttrs`): the package version, the model spec (JSON), the content hash
+of the data and the data themselves (each dataset's ``meta.toml`` and ``profiles.csv``
+as text, so a result file is self-contained), the seed and the wall time. Readers get
+the stored datasets back through :func:`stored_metas` and :func:`stored_datasets`, and
+ask whether a file is a fit of given data with a given spec through :func:`is_fit_of`.
 """
 
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import shutil
 import tempfile
+import tomllib
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import xarray as xr
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from bayes_rheo.errors import ResultError
 from bayes_rheo.io._atomic import atomic_path, file_mode
 from bayes_rheo.io.datasets import Dataset
+
+
+class ResultAttrs(BaseModel):
+    """The attrs every result written by ``bayes-rheo fit`` carries (others are kept)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    bayes_rheo_version: str
+    model_spec: str = Field(description="the resolved model spec, as JSON")
+    model_name: str
+    data_hash: str = Field(pattern=r"^[0-9a-f]{64}$")
+    datasets: str = Field(description="{name: {file: text}} of every dataset, as JSON")
+    seed: int
+    wall_time_s: float
+
+    @property
+    def result_id(self) -> str:
+        """Identity of what was fitted: the spec, the data and the package version."""
+        digest = hashlib.sha256()
+        for part in (self.model_spec, self.data_hash, self.bayes_rheo_version):
+            digest.update(part.encode())
+        return digest.hexdigest()[:16]
+
+
+def result_attrs(dt: xr.DataTree, source: str = "result") -> ResultAttrs:
+    """Validate a result's attrs; a :class:`ResultError` names every bad field."""
+    try:
+        return ResultAttrs.model_validate(dict(dt.attrs))
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(map(str, e['loc'])) or 'attrs'}: {e['msg']}" for e in exc.errors()
+        )
+        raise ResultError(f"{source}: not a result of bayes-rheo fit ({problems})") from None
+
+
+def stored_files(dt: xr.DataTree) -> dict[str, dict[str, str]]:
+    """``{dataset: {file: text}}`` of the datasets stored in a result (empty if none)."""
+    return json.loads(dt.attrs.get("datasets", "{}"))
+
+
+def stored_metas(dt: xr.DataTree) -> dict[str, dict]:
+    """Each stored dataset's parsed ``meta.toml``, by dataset name."""
+    return {name: tomllib.loads(files["meta.toml"]) for name, files in stored_files(dt).items()}
+
+
+def stored_datasets(dt: xr.DataTree, folder: Path | str) -> list[Dataset]:
+    """Write the datasets stored in a result into ``folder`` and load them (validated)."""
+    from bayes_rheo.io.datasets import load_datasets
+
+    folder = Path(folder)
+    paths = []
+    for name, files in stored_files(dt).items():
+        target = folder / name
+        target.mkdir(parents=True, exist_ok=True)
+        for file, text in files.items():
+            (target / file).write_text(text)
+        paths.append(target)
+    return load_datasets(paths)
+
+
+def is_fit_of(dt: xr.DataTree, datasets: Sequence[Dataset], spec) -> bool:
+    """Whether ``dt`` is a fit of exactly these data with exactly this spec."""
+    return (
+        dt.attrs.get("data_hash") == data_hash(datasets)
+        and dt.attrs.get("model_spec") == spec.model_dump_json()
+    )
 
 
 def data_hash(datasets: Sequence[Dataset]) -> str:
@@ -66,13 +140,17 @@ def save(dt: xr.DataTree, path: Path | str) -> Path:
     return path
 
 
-def load(path: Path | str) -> xr.DataTree:
+def load(path: Path | str, check: bool = True) -> xr.DataTree:
     """Read a result written by :func:`save`.
 
     Parameters
     ----------
     path : path
         NetCDF file or Zarr store.
+    check : bool
+        Validate the attrs (:class:`ResultAttrs`): a file that is not a result of
+        ``bayes-rheo fit`` raises :class:`ResultError` naming its bad fields. A result
+        written by another version loads, and says so in a warning.
 
     Returns
     -------
@@ -82,12 +160,25 @@ def load(path: Path | str) -> xr.DataTree:
     if not path.exists():
         raise ResultError(f"{path}: no such result file")
     if path.suffix == ".zarr":
-        return xr.open_datatree(path, engine="zarr", consolidated=False).load()
-    try:
-        with xr.open_datatree(path, engine="h5netcdf") as dt:
-            return dt.load()
-    except OSError as exc:
-        raise ResultError(f"{path}: not a bayes_rheo result (NetCDF): {exc}") from None
+        dt = xr.open_datatree(path, engine="zarr", consolidated=False).load()
+    else:
+        try:
+            with xr.open_datatree(path, engine="h5netcdf") as opened:
+                dt = opened.load()
+        except OSError as exc:
+            raise ResultError(f"{path}: not a bayes_rheo result (NetCDF): {exc}") from None
+    if check:
+        attrs = result_attrs(dt, str(path))
+        from bayes_rheo import __version__
+
+        if attrs.bayes_rheo_version != __version__:
+            import warnings
+
+            warnings.warn(
+                f"{path}: written by bayes_rheo {attrs.bayes_rheo_version}, this is {__version__}",
+                stacklevel=2,
+            )
+    return dt
 
 
 def sampling_time(dt: xr.DataTree) -> float:
