@@ -96,6 +96,9 @@ def test_values_equal_the_numpy_forward_model(inner, outer, rheology):
             gd = mu * ph.local_fluidity(mu, mu_s=kw["mu_s"], b=kw["b"], T=T)
             v = grid.r * ph.angular_velocity(gd, grid=grid)
             ref = ph.HermiteInterpolator(grid, RINGS)(v, gd, grid=grid)
+            # the numpy forward model's local mode is the same model
+            sol = ph.solve_flow(**CELL, **kw, grid=grid, rheology="local")
+            np.testing.assert_allclose(sol.speed_at(RINGS), ref, rtol=1e-14, atol=1e-300)
         else:
             ref = ph.speed_profile(RINGS, **CELL, **kw, inner=inner, outer=outer, grid=grid)
         logv, _ = _run(theta, n=200, inner=inner, outer=outer, rheology=rheology)

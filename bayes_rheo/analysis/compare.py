@@ -532,7 +532,7 @@ def predict_new_type_speed(
         }
         params["S0"] = nuisance["wall_ratio"][j] * mu_s * nuisance["P"][j]
         params |= {"mu_s": mu_s, "b": stacked["b"][j]}
-        params["A"] = stacked["A"][j] if "A" in stacked else 1e-6
+        params["A"] = stacked["A"][j] if "A" in stacked else np.nan  # local rheology
         sol = solve_draw(reference, grid, params, spec)
         rows.append(sol.speed_at(reference.r))
     return xr.Dataset(

@@ -33,7 +33,7 @@ def _draw_params(post: xr.Dataset, ds: Dataset, flat: int) -> dict:
         g_i=value("g_i", on_ds) if "g_i" in post else 0.0,
         g_o=value("g_o", on_ds) if "g_o" in post else 0.0,
         mu_s=value("mu_s", on_p),
-        A=value("A", on_p) if "A" in post else 1e-6,
+        A=value("A", on_p) if "A" in post else np.nan,  # the local rheology has no A
         b=value("b", on_p),
     )
 
@@ -44,24 +44,21 @@ def solve_draw(ds: Dataset, grid: ph.Grid, params: dict, spec) -> ph.FlowSolutio
     ``params`` are the nine flow parameters of :func:`bayes_rheo.forward.physics.solve_flow`;
     a wall with boundary mode ``fixed`` takes its fluidity from the data instead.
     """
-    from bayes_rheo.forward.observation import wall_fluidity_from_data
+    from bayes_rheo.forward.observation import (
+        sampled_walls,
+        unsampled_wall_fluidity,
+        wall_modes,
+    )
 
     p = dict(params)
-    boundary = spec.boundary
-    if boundary.inner == "fixed":
-        p["g_i"] = wall_fluidity_from_data(ds, "inner")
-    if boundary.outer == "fixed":
-        p["g_o"] = wall_fluidity_from_data(ds, "outer")
+    for key in ("g_i", "g_o"):
+        if key not in sampled_walls(spec):
+            p[key] = unsampled_wall_fluidity(ds, spec, key)
+    inner, outer = wall_modes(spec)
     return ph.solve_flow(
-        R_i=ds.R_i,
-        R_o=ds.R_o,
-        d=ds.d,
-        rho=ds.rho,
-        grid=grid,
-        inner="zero_flux" if boundary.inner == "zero_flux" else "dirichlet",
-        outer="zero_flux" if boundary.outer == "zero_flux" else "dirichlet",
-        **p,
-    )
+        R_i=ds.R_i, R_o=ds.R_o, d=ds.d, rho=ds.rho, grid=grid, inner=inner, outer=outer,
+        rheology=spec.rheology, **p,
+    )  # fmt: skip
 
 
 def posterior_fields(

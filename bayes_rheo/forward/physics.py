@@ -844,8 +844,13 @@ def solve_flow(
     inner: BoundaryMode = "dirichlet",
     outer: BoundaryMode = "dirichlet",
     grid: Grid | None = None,
+    rheology: str = "cooperative",
 ) -> FlowSolution:
-    """Solve the cooperative model in the annulus.
+    """Solve the cooperative model (or, with ``rheology="local"``, the local law) in the annulus.
+
+    With the local rheology ``g = g_loc`` (no fluidity equation: ``A``, ``g_i``, ``g_o``
+    and the boundary modes are not used), the same model as the likelihood kernel's
+    local mode.
 
     Parameters
     ----------
@@ -885,6 +890,15 @@ def solve_flow(
     elif not (np.isclose(grid.R_i, R_i) and np.isclose(grid.R_o, R_o)):
         raise ValueError("grid radii do not match R_i, R_o")
     r = grid.r
+    if rheology not in ("cooperative", "local"):
+        raise ValueError(f"rheology: expected 'cooperative' or 'local', got {rheology!r}")
+    if rheology == "local":
+        T = microscopic_time(d, rho, P)
+        mu = shear_stress(r, R_i=R_i, S0=S0, tau0=tau0, r0=r0) / P
+        g = local_fluidity(mu, mu_s=mu_s, b=b, T=T)
+        gammadot = mu * g
+        v = r * angular_velocity(gammadot, grid=grid)
+        return FlowSolution(r, mu * P, mu, g, g, gammadot, v, gammadot * T, grid)
     mu, T, g = fluidity_field(
         grid=grid,
         d=d,
