@@ -69,7 +69,8 @@ def test_recovery_and_posterior_predictive_coverage(tmp_path):
     b = post["b"].values.ravel()
     assert np.quantile(b, 0.0025) <= TRUTH["b"] <= np.quantile(b, 0.9975)
 
-    pp = dt["posterior_predictive"]["log_v"].values.reshape(-1, post.sizes["ring"])
+    predictive = dt["posterior_predictive"]["log_v"]
+    pp = predictive.values.reshape(-1, predictive.sizes["ring"])
     obs = dt["observed_data"]["log_v"].values
     lo, hi = np.quantile(pp, [0.05, 0.95], axis=0)
     inside = (obs >= lo) & (obs <= hi)
