@@ -9,11 +9,11 @@ import pymc as pm
 import pytest
 import xarray as xr
 
-from bayes_rheo import plots
+from bayes_rheo import __version__, plots
 from bayes_rheo.cli import FIGURE_NAMES, main
 from bayes_rheo.inference.model import build_model
 from bayes_rheo.io.datasets import load_datasets
-from bayes_rheo.io.results import save
+from bayes_rheo.io.results import data_hash, save
 from bayes_rheo.io.spec import load_spec
 from bayes_rheo.simulate import DEFAULT_SPEC
 
@@ -42,14 +42,18 @@ def prior_result(spec, names=NAMES):
         post[name] = centre * np.exp(spread * post[name].copy(data=noise))
     dt = xr.DataTree.from_dict({"posterior": post})
     dt.attrs.update(
+        bayes_rheo_version=__version__,
         model_spec=spec.model_dump_json(),
         model_name=spec.name,
+        data_hash=data_hash(datasets),
         datasets=json.dumps(
             {
                 ds.name: {f: (ds.path / f).read_text() for f in ("meta.toml", "profiles.csv")}
                 for ds in datasets
             }
         ),
+        seed=0,
+        wall_time_s=0.0,
     )
     return dt, datasets
 
