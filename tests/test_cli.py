@@ -79,7 +79,8 @@ def test_cli_fit_and_summary_end_to_end(tmp_path, capsys):
     dt = load(out)
     for group in ("posterior", "log_likelihood", "posterior_predictive", "observed_data"):
         assert group in dt.children
-    assert dt.attrs["model_name"] == "cooperative" and "pentagon" in dt.attrs["datasets"]
+    assert dt.attrs["model_name"] == "cooperative" and "datasets" not in dt.attrs
+    assert "acrylic-pentagon-10kPa" in dt["datasets"]["dataset"].values
     assert len(dt.attrs["data_hash"]) == 64
 
 

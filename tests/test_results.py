@@ -11,6 +11,7 @@ from bayes_rheo.errors import ResultError
 from bayes_rheo.io.results import (
     ResultAttrs,
     data_hash,
+    datasets_group,
     is_fit_of,
     load,
     save,
@@ -20,7 +21,8 @@ from bayes_rheo.io.results import (
 from bayes_rheo.io.spec import load_spec
 
 
-def a_result(datasets, spec, version=__version__):
+def a_result(datasets, spec, version=__version__, legacy=False):
+    """A result as fit writes it (legacy: the datasets as a JSON attr, as before)."""
     post = xr.Dataset({"mu_s": (("chain", "draw"), np.ones((1, 3)))})
     dt = xr.DataTree.from_dict({"posterior": post})
     files = {
@@ -32,18 +34,22 @@ def a_result(datasets, spec, version=__version__):
         model_spec=spec.model_dump_json(),
         model_name=spec.name,
         data_hash=data_hash(datasets),
-        datasets=json.dumps(files),
+        datasets=json.dumps(files) if legacy else None,
         seed=0,
         wall_time_s=1.0,
     )
-    dt.attrs.update({**attrs.model_dump(), "result_id": attrs.result_id})
+    if not legacy:
+        dt["datasets"] = xr.DataTree(datasets_group(datasets))
+    dt.attrs.update({**attrs.model_dump(exclude_none=True), "result_id": attrs.result_id})
     return dt
 
 
-def test_a_saved_result_loads_with_its_datasets_and_identity(bundled, tmp_path):
+@pytest.mark.parametrize("suffix", [".nc", ".zarr"])
+@pytest.mark.parametrize("legacy", [False, True])
+def test_a_saved_result_loads_with_its_datasets_and_identity(bundled, tmp_path, legacy, suffix):
     spec = load_spec()
     two = bundled[:2]
-    path = save(a_result(two, spec), tmp_path / "r.nc")
+    path = save(a_result(two, spec, legacy=legacy), tmp_path / f"r{suffix}")
     dt = load(path)
     assert is_fit_of(dt, two, spec) and not is_fit_of(dt, bundled[:3], spec)
     assert not is_fit_of(dt, two, load_spec("pooled"))

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
-import json
 import os
 import time
 from collections.abc import Sequence
@@ -20,7 +19,7 @@ from bayes_rheo.forward.observation import measurements, posterior_log_speed
 from bayes_rheo.inference.model import build_model, initial_values
 from bayes_rheo.inference.progress import Phases
 from bayes_rheo.io.datasets import Dataset
-from bayes_rheo.io.results import ResultAttrs, data_hash
+from bayes_rheo.io.results import ResultAttrs, data_hash, datasets_group
 from bayes_rheo.io.spec import ModelSpec
 
 #: Deterministics left out of the stored posterior (recomputed on demand).
@@ -261,6 +260,7 @@ def fit(
             "postprocess_time_s": time.perf_counter() - sampled_at,
         }
     )
+    dt["datasets"] = xr.DataTree(datasets_group(datasets))
     dt.attrs.update(_result_attrs(datasets, spec, seed, wall=time.perf_counter() - start))
     return dt
 
@@ -323,24 +323,16 @@ def _sample(compiled, spec, phases, draws, tune, chains, seed, nuts, save_warmup
 
 
 def _result_attrs(datasets: Sequence[Dataset], spec: ModelSpec, seed: int, wall: float) -> dict:
-    """Return the attrs of a result: its spec, data (and their hash), version, seed, wall."""
-    files = {
-        ds.name: {
-            "meta.toml": (ds.path / "meta.toml").read_text(),
-            "profiles.csv": (ds.path / "profiles.csv").read_text(),
-        }
-        for ds in datasets
-    }
+    """Return the attrs of a result: its spec, the data's hash, version, seed, wall time."""
     attrs = ResultAttrs(
         bayes_rheo_version=__version__,
         model_spec=spec.model_dump_json(),
         model_name=spec.name,
         data_hash=data_hash(datasets),
-        datasets=json.dumps(files),
         seed=int(seed),
         wall_time_s=float(wall),
     )
-    return {**attrs.model_dump(), "result_id": attrs.result_id}
+    return {**attrs.model_dump(exclude_none=True), "result_id": attrs.result_id}
 
 
 def add_observation_groups(

@@ -3,8 +3,9 @@
 A result is the xarray DataTree :func:`bayes_rheo.inference.fit.fit` returns; this
 module reads and writes it without importing the sampler. Its attrs follow one schema
 (:class:`ResultAttrs`): the package version, the model spec (JSON), the content hash
-of the data and the data themselves (each dataset's ``meta.toml`` and ``profiles.csv``
-as text, so a result file is self-contained), the seed and the wall time. Readers get
+of the data, the seed and the wall time. The data themselves are its ``datasets``
+group (each dataset's ``meta.toml`` and ``profiles.csv`` as text, so a result file is
+self-contained). Readers get
 the stored datasets back through :func:`stored_metas` and :func:`stored_datasets`, and
 ask whether a file is a fit of given data with a given spec through :func:`is_fit_of`.
 """
@@ -38,7 +39,10 @@ class ResultAttrs(BaseModel):
     model_spec: str = Field(description="the resolved model spec, as JSON")
     model_name: str
     data_hash: str = Field(pattern=r"^[0-9a-f]{64}$")
-    datasets: str = Field(description="{name: {file: text}} of every dataset, as JSON")
+    datasets: str | None = Field(
+        default=None,
+        description="results written before the 'datasets' group: {name: {file: text}} as JSON",
+    )
     seed: int
     wall_time_s: float
 
@@ -62,9 +66,35 @@ def result_attrs(dt: xr.DataTree, source: str = "result") -> ResultAttrs:
         raise ResultError(f"{source}: not a result of bayes-rheo fit ({problems})") from None
 
 
+#: The files of a dataset a result stores, and their variables in its ``datasets`` group.
+STORED_FILES = {"meta.toml": "meta_toml", "profiles.csv": "profiles_csv"}
+
+
+def datasets_group(datasets: Sequence[Dataset]) -> xr.Dataset:
+    """Return the ``datasets`` group of a result: each dataset's files as text, on ``dataset``.
+
+    The data a result was fitted to travel with it, so that every reader (summary,
+    compare, plots) works from the file alone; :func:`stored_datasets` gives them back.
+    """
+    variables = {
+        var: ("dataset", np.array([(ds.path / file).read_text() for ds in datasets], object))
+        for file, var in STORED_FILES.items()
+    }
+    return xr.Dataset(variables, coords={"dataset": [ds.name for ds in datasets]})
+
+
 def stored_files(dt: xr.DataTree) -> dict[str, dict[str, str]]:
-    """``{dataset: {file: text}}`` of the datasets stored in a result (empty if none)."""
-    return json.loads(dt.attrs.get("datasets", "{}"))
+    """``{dataset: {file: text}}`` of the datasets stored in a result (empty if none).
+
+    From the ``datasets`` group, or from the JSON attr of results written before it.
+    """
+    if "datasets" in dt.children:
+        group = dt["datasets"].to_dataset()
+        return {
+            str(name): {file: str(group[var].values[i]) for file, var in STORED_FILES.items()}
+            for i, name in enumerate(group["dataset"].values)
+        }
+    return json.loads(dt.attrs.get("datasets") or "{}")
 
 
 def stored_metas(dt: xr.DataTree) -> dict[str, dict]:
