@@ -245,17 +245,24 @@ def measurements(datasets: Sequence[Dataset], latent: dict, xp: ModuleType = np)
     -------
     list of Measurement
     """
-    names = [ds.name for ds in datasets]
-    particles = sorted({ds.particle for ds in datasets})
-    k = np.array([particles.index(ds.particle) for ds in datasets])
-    P, S0, tau0, r0 = (latent[key] for key in ("P", "S0", "tau0", "r0"))
-    out = []
+    return [
+        *_speed(datasets, latent, xp),
+        *_pressure_and_wall_stresses(datasets, latent, xp),
+        *_profiles(datasets, latent, xp),
+        *_slow_run(datasets, latent),
+    ]
 
-    def add(name, data, dim, labels, mu, sigma, observed):
-        if isinstance(sigma, list):
-            sigma = np.asarray(sigma, dtype=float)
-        out.append(Measurement(name, data, dim, labels, mu, sigma, np.asarray(observed, float)))
 
+def _block(name, dim, labels, mu, sigma, observed) -> Measurement:
+    sigma = np.asarray(sigma, dtype=float) if isinstance(sigma, list) else sigma
+    return Measurement(
+        name, f"{name.removesuffix('_obs')}_data", dim, labels, mu, sigma,
+        np.asarray(observed, float),
+    )  # fmt: skip
+
+
+def _speed(datasets, latent, xp) -> list[Measurement]:
+    """Measure log v at every ring inside the cell, above the tracking floor."""
     masks = [ring_mask(ds) for ds in datasets]
     rel = np.concatenate([ds.v_se[m] / ds.v[m] for ds, m in zip(datasets, masks, strict=True)])
     ring_dataset = np.repeat(np.arange(len(datasets)), [int(m.sum()) for m in masks])
@@ -269,31 +276,31 @@ def measurements(datasets: Sequence[Dataset], latent: dict, xp: ModuleType = np)
     # A failed solve (NaN) is a rejected point: an infinite mean gives a log
     # probability of -inf, never NaN.
     solved = xp.all(xp.isfinite(mu_log_v), axis=-1, keepdims=True)
-    ring_labels = [
+    labels = [
         f"{ds.name}/{i}"
         for ds, m in zip(datasets, masks, strict=True)
         for i in range(int(m.sum()))
     ]
-    add(
-        "log_v", "log_v_data", "ring", ring_labels,
-        xp.where(solved, mu_log_v, np.inf), log_sd,
-        np.concatenate([np.log(ds.v[m]) for ds, m in zip(datasets, masks, strict=True)]),
-    )  # fmt: skip
-    add(
-        "P_obs",
-        "P_data",
-        "dataset",
-        names,
-        P,
-        [ds.P_se for ds in datasets],
-        [ds.P for ds in datasets],
-    )
+    observed = np.concatenate([np.log(ds.v[m]) for ds, m in zip(datasets, masks, strict=True)])
+    return [_block("log_v", "ring", labels, xp.where(solved, mu_log_v, np.inf), log_sd, observed)]
+
+
+def _pressure_and_wall_stresses(datasets, latent, xp) -> list[Measurement]:
+    """Measure P of every dataset and the wall stresses (Eq. 9) where given."""
+    names = [ds.name for ds in datasets]
+    P, S0, tau0, r0 = (latent[key] for key in ("P", "S0", "tau0", "r0"))
+    out = [
+        _block(
+            "P_obs", "dataset", names, P, [ds.P_se for ds in datasets], [ds.P for ds in datasets]
+        )
+    ]
     has_i = [j for j, ds in enumerate(datasets) if ds.tau_i is not None]
     if has_i:
-        add(
-            "tau_i_obs", "tau_i_data", "dataset_tau_i", [names[j] for j in has_i],
-            S0[..., has_i], [datasets[j].tau_i_se for j in has_i],
-            [datasets[j].tau_i for j in has_i],
+        out.append(
+            _block(
+                "tau_i_obs", "dataset_tau_i", [names[j] for j in has_i], S0[..., has_i],
+                [datasets[j].tau_i_se for j in has_i], [datasets[j].tau_i for j in has_i],
+            )
         )  # fmt: skip
     has_o = [j for j, ds in enumerate(datasets) if ds.tau_o is not None]
     if has_o:
@@ -307,11 +314,19 @@ def measurements(datasets: Sequence[Dataset], latent: dict, xp: ModuleType = np)
             ],
             axis=-1,
         )  # fmt: skip
-        add(
-            "tau_o_obs", "tau_o_data", "dataset_tau_o", [names[j] for j in has_o], tau_o,
-            [datasets[j].tau_o_se for j in has_o], [datasets[j].tau_o for j in has_o],
+        out.append(
+            _block(
+                "tau_o_obs", "dataset_tau_o", [names[j] for j in has_o], tau_o,
+                [datasets[j].tau_o_se for j in has_o], [datasets[j].tau_o for j in has_o],
+            )
         )  # fmt: skip
-    profiles = {
+    return out
+
+
+def _profiles(datasets, latent, xp) -> list[Measurement]:
+    """Measure the phi(r), tau(r) and P(r) profiles (Eq. 8, 9) where a dataset has them."""
+    P, S0, tau0, r0 = (latent[key] for key in ("P", "S0", "tau0", "r0"))
+    predictors = {
         "phi": lambda j, r: ph.packing_fraction(
             r, R_i=datasets[j].R_i, phi0=latent["phi0"][..., j, None], r0=r0[..., j, None],
             phi_i=latent["phi_i"][..., j, None], xp=xp,
@@ -322,7 +337,8 @@ def measurements(datasets: Sequence[Dataset], latent: dict, xp: ModuleType = np)
         ),
         "P": lambda j, r: P[..., j, None] + 0.0 * r,
     }  # fmt: skip
-    for column, predict in profiles.items():
+    out = []
+    for column, predict in predictors.items():
         mus, obs, ses, labels = [], [], [], []
         for j, ds in enumerate(datasets):
             if not ds.has(column):
@@ -334,15 +350,26 @@ def measurements(datasets: Sequence[Dataset], latent: dict, xp: ModuleType = np)
             ses.append(ds.profiles[f"{column}_se"].to_numpy(dtype=float)[keep])
             labels.extend(f"{ds.name}/{i}" for i in range(int(keep.sum())))
         if mus:
-            add(
-                f"{column}_r_obs", f"{column}_r_data", f"{column}_ring", labels,
-                xp.concatenate(mus, axis=-1), np.concatenate(ses), np.concatenate(obs),
+            out.append(
+                _block(
+                    f"{column}_r_obs", f"{column}_ring", labels, xp.concatenate(mus, axis=-1),
+                    np.concatenate(ses), np.concatenate(obs),
+                )
             )  # fmt: skip
+    return out
+
+
+def _slow_run(datasets, latent) -> list[Measurement]:
+    """Measure the slow-run mu_s of a particle type, where a dataset reports it."""
+    particles = sorted({ds.particle for ds in datasets})
+    k = np.array([particles.index(ds.particle) for ds in datasets])
     has_slow = [j for j, ds in enumerate(datasets) if ds.slow_mu_s is not None]
-    if has_slow:
-        add(
-            "slow_mu_s_obs", "slow_mu_s_data", "dataset_slow", [names[j] for j in has_slow],
+    if not has_slow:
+        return []
+    return [
+        _block(
+            "slow_mu_s_obs", "dataset_slow", [datasets[j].name for j in has_slow],
             latent["mu_s"][..., k[has_slow]], [datasets[j].slow_mu_s_se for j in has_slow],
             [datasets[j].slow_mu_s for j in has_slow],
-        )  # fmt: skip
-    return out
+        )
+    ]  # fmt: skip
