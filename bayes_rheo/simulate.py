@@ -128,60 +128,10 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
     )
     S0 = rate_controlled_S0(common["slip"] * U, r[0], params)
     sol = ph.solve_flow(S0=S0, **params)
-    v = sol.speed_at(r)
-
-    # speed: multiplicative noise, then the tracking floor (magnitude of a noisy mean)
-    floor, rel = common["v_floor"], common["v_rel_se"]
-    v_noisy = v * np.exp(rel * rng.standard_normal(r.size))
-    v_obs = np.hypot(v_noisy, floor * rng.standard_normal(r.size))
-    v_se = np.hypot(rel * v_obs, floor)
-
-    phi = ph.packing_fraction(
-        r, R_i=R_i, phi0=common["phi0"], r0=params["r0"], phi_i=particle["phi_i"]
-    )
-    phi_obs = phi + common["phi_se"] * rng.standard_normal(r.size)
-    g = np.interp(r, sol.r, sol.g)
-    F = common["F_slope"] * (particle["phi_rcp"] - phi)
-    dv = g * d / F
-    dv_obs = np.hypot(dv * np.exp(common["dv_rel_se"] * rng.standard_normal(r.size)), floor)
-    dv_se = np.hypot(common["dv_rel_se"] * dv_obs, floor)
-    profiles = {
-        "r": r,
-        "v": v_obs,
-        "v_se": v_se,
-        "phi": phi_obs,
-        "phi_se": np.full(r.size, common["phi_se"]),
-        "dv": dv_obs,
-        "dv_se": dv_se,
-    }
-
-    tau_wall_i = S0
-    tau_wall_o = float(ph.shear_stress(R_o, R_i=R_i, S0=S0, tau0=params["tau0"], r0=params["r0"]))
-    stress = {"P": P + dataset_spec["P_se"] * rng.standard_normal(), "P_se": dataset_spec["P_se"]}
-    if dataset_spec.get("photoelastic", False):
-        margin = common["photo_margin_d"] * d
-        inside = (r > R_i + margin) & (r < R_o - margin)
-        tau = ph.shear_stress(r, R_i=R_i, S0=S0, tau0=params["tau0"], r0=params["r0"])
-        rel_p = common["photo_rel_se"]
-        tau_obs = tau * (1 + rel_p * rng.standard_normal(r.size))
-        P_obs = P * (1 + rel_p * rng.standard_normal(r.size))
-        nan = np.full(r.size, np.nan)
-        profiles |= {
-            "tau": np.where(inside, tau_obs, nan),
-            "tau_se": np.where(inside, rel_p * tau, nan),
-            "P": np.where(inside, P_obs, nan),
-            "P_se": np.where(inside, rel_p * P, nan),
-        }
-    else:
-        se_i = common["tau_i_rel_se"] * tau_wall_i
-        se_o = common["tau_o_rel_se"] * tau_wall_o
-        stress |= {
-            "tau_i": tau_wall_i + se_i * rng.standard_normal(),
-            "tau_i_se": se_i,
-            "tau_o": tau_wall_o + se_o * rng.standard_normal(),
-            "tau_o_se": se_o,
-        }
-
+    # the random draws, in this order: kinematics, stresses, the slow run
+    profiles = _kinematics(r, sol, params, particle, common, rng)
+    stress, photo = _stresses(r, S0, params, dataset_spec, common, rng)
+    profiles |= photo
     truth = {k: float(v) for k, v in params.items() if k != "grid"} | {
         "S0": float(S0),
         "phi_i": particle["phi_i"],
@@ -189,7 +139,7 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
         "phi_rcp": particle["phi_rcp"],
         "F_slope": common["F_slope"],
         "slip": common["slip"],
-        "v_floor": floor,
+        "v_floor": common["v_floor"],
         "inner": "dirichlet",
         "outer": "dirichlet",
         "S0_paper_reference": dataset_spec["S0_paper"],
@@ -218,6 +168,68 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
         },
     }
     return SimulatedDataset(meta, pd.DataFrame(profiles), truth)
+
+
+def _kinematics(r, sol, params, particle, common, rng) -> dict:
+    """Tracked speed, packing fraction and velocity fluctuations at the rings, with noise.
+
+    Speed: multiplicative noise, then the tracking floor (the magnitude of a noisy
+    mean). Fluctuations: ``dv = g d / F(phi)`` (Eq. 11) with the same floor.
+    """
+    d, floor, rel = params["d"], common["v_floor"], common["v_rel_se"]
+    v = sol.speed_at(r)
+    v_noisy = v * np.exp(rel * rng.standard_normal(r.size))
+    v_obs = np.hypot(v_noisy, floor * rng.standard_normal(r.size))
+    phi = ph.packing_fraction(
+        r, R_i=params["R_i"], phi0=common["phi0"], r0=params["r0"], phi_i=particle["phi_i"]
+    )
+    phi_obs = phi + common["phi_se"] * rng.standard_normal(r.size)
+    F = common["F_slope"] * (particle["phi_rcp"] - phi)
+    dv = np.interp(r, sol.r, sol.g) * d / F
+    dv_obs = np.hypot(dv * np.exp(common["dv_rel_se"] * rng.standard_normal(r.size)), floor)
+    return {
+        "r": r,
+        "v": v_obs,
+        "v_se": np.hypot(rel * v_obs, floor),
+        "phi": phi_obs,
+        "phi_se": np.full(r.size, common["phi_se"]),
+        "dv": dv_obs,
+        "dv_se": np.hypot(common["dv_rel_se"] * dv_obs, floor),
+    }
+
+
+def _stresses(r, S0, params, dataset_spec, common, rng) -> tuple[dict, dict]:
+    """Draw the measured P, and the wall stresses or photoelastic tau(r), P(r) profiles.
+
+    Returns the ``[stress]`` table of ``meta.toml`` and the profile columns to add.
+    """
+    R_i, R_o, P = params["R_i"], params["R_o"], params["P"]
+    tau0, r0 = params["tau0"], params["r0"]
+    stress = {"P": P + dataset_spec["P_se"] * rng.standard_normal(), "P_se": dataset_spec["P_se"]}
+    if dataset_spec.get("photoelastic", False):
+        margin = common["photo_margin_d"] * params["d"]
+        inside = (r > R_i + margin) & (r < R_o - margin)
+        tau = ph.shear_stress(r, R_i=R_i, S0=S0, tau0=tau0, r0=r0)
+        rel_p = common["photo_rel_se"]
+        tau_obs = tau * (1 + rel_p * rng.standard_normal(r.size))
+        P_obs = P * (1 + rel_p * rng.standard_normal(r.size))
+        nan = np.full(r.size, np.nan)
+        return stress, {
+            "tau": np.where(inside, tau_obs, nan),
+            "tau_se": np.where(inside, rel_p * tau, nan),
+            "P": np.where(inside, P_obs, nan),
+            "P_se": np.where(inside, rel_p * P, nan),
+        }
+    tau_wall_o = float(ph.shear_stress(R_o, R_i=R_i, S0=S0, tau0=tau0, r0=r0))
+    se_i = common["tau_i_rel_se"] * S0
+    se_o = common["tau_o_rel_se"] * tau_wall_o
+    stress |= {
+        "tau_i": S0 + se_i * rng.standard_normal(),
+        "tau_i_se": se_i,
+        "tau_o": tau_wall_o + se_o * rng.standard_normal(),
+        "tau_o_se": se_o,
+    }
+    return stress, {}
 
 
 def load_spec(path: Path | str = DEFAULT_SPEC) -> dict:
