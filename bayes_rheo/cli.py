@@ -200,7 +200,7 @@ def _compare(args: argparse.Namespace) -> int:
                 save(others[name], target)
                 print(f"wrote {target}", file=sys.stderr)
     with tempfile.TemporaryDirectory() as tmp:
-        rep = report(dt, others or None, datasets=stored_datasets(dt, tmp))
+        rep = report(dt, others or None, datasets=stored_datasets(dt, tmp), force=args.force)
     if args.format == "json":
         print(json.dumps(rep, indent=2))
     else:
@@ -296,6 +296,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--chains", type=_positive_int, default=4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--format", choices=("table", "json"), default="table")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="give the verdict of a fit that has not converged, every line marked unreliable",
+    )
     p.set_defaults(func=_compare)
 
     p = sub.add_parser("plot", help="figures of a fit (PNG, optionally PDF)")

@@ -57,8 +57,14 @@ def test_cli_fit_and_summary_end_to_end(tmp_path, capsys):
     assert set(summary["diagnostics"]) == {"chains", "draws", "divergences", "sampling_time_s"}
     assert summary["diagnostics"]["chains"] == 1 and summary["diagnostics"]["draws"] == 30
     # the hierarchical fit carries what compare needs (the data, the spec)
+    # 30 draws of one chain have not converged: no verdict unless forced
     assert main(["compare", str(out), "--format", "json"]) == 0
+    withheld = json.loads(capsys.readouterr().out)
+    assert withheld["converged"] is False and withheld["reasons"]
+    assert set(withheld["verdict"].values()) == {"withheld"}
+    assert main(["compare", str(out), "--format", "json", "--force"]) == 0
     rep = json.loads(capsys.readouterr().out)
+    assert rep["unreliable"] is True
     assert set(rep["verdict"]) == {"mu_s", "A", "b"}
     assert set(rep["verdict"].values()) <= {
         "shape",

@@ -301,3 +301,34 @@ def test_yielded_width_is_where_the_stress_ratio_exceeds_mu_s():
     expected = ds.R_i * (np.sqrt(ratio) - 1) / ds.d
     assert abs(widths[ds.name] - expected) < (ds.R_o - ds.R_i) / 399 / ds.d
     assert "creeping" in what_would_settle("b", dt)
+
+
+def unconverged(dt, stuck_chain_shift=0.3):
+    """Make chain 1 of every b sit apart from chain 0 (R-hat >> 1.01), add divergences."""
+    b = dt["posterior"]["b"].values
+    b[1] *= np.exp(stuck_chain_shift)
+    n_chain, n_draw = b.shape[:2]
+    diverging = np.zeros((n_chain, n_draw), bool)
+    diverging[0, :50] = True
+    dt["sample_stats"] = xr.DataTree(xr.Dataset({"diverging": (("chain", "draw"), diverging)}))
+    return dt
+
+
+def test_an_unconverged_fit_gets_no_verdict_unless_forced():
+    values = {"mu_s": [0.24, 0.24, 0.17, 0.26, 0.25], "b": [1.0, 1.0, 1.4, 1.0, 1.0]}
+    converged = report(with_attrs(fake_result(values)))
+    assert converged["converged"] and converged["verdict"]["b"] == "shape"
+    dt = unconverged(with_attrs(fake_result(values)))
+    rep = report(dt)
+    assert rep["converged"] is False and rep["unreliable"] is True
+    assert set(rep["verdict"].values()) == {"withheld"}
+    assert any("b[vi4] R-hat" in r for r in rep["reasons"])
+    assert any("50 divergent transitions" in r for r in rep["reasons"])
+    text = format_report(rep)
+    assert "verdict withheld" in text and "R-hat" in text and "shape present" not in text
+    assert json.loads(json.dumps(rep))["converged"] is False
+    forced = report(dt, force=True)
+    assert forced["verdict"]["mu_s"] == "shape" and forced["unreliable"]
+    lines = format_report(forced).splitlines()
+    start = next(i for i, line in enumerate(lines) if "verdict (" in line)
+    assert all(line.startswith("UNRELIABLE | ") for line in lines[start:] if line.strip())

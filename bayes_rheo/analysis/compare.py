@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import xarray as xr
 
+from bayes_rheo.analysis.summary import convergence
 from bayes_rheo.io.results import stored_metas
 from bayes_rheo.io.spec import PARAMETERS
 
@@ -40,6 +41,8 @@ ROPE = 0.10
 #: Posterior probability of a difference beyond the ROPE that counts as an effect.
 DECISIVE = 0.95
 HDI_PROB = 0.94
+#: The verdict of a fit that has not converged (``compare`` without ``--force``).
+WITHHELD = "withheld"
 #: Pareto k above which a PSIS-LOO term is unreliable (Vehtari et al.).
 PARETO_K_MAX = 0.7
 RULE = (
@@ -572,8 +575,18 @@ def unseen_types(dt: xr.DataTree) -> list[tuple[str, str]]:
     return [(s, m) for m in materials for s in shapes if (s, m) not in seen]
 
 
-def report(dt: xr.DataTree, others: dict[str, xr.DataTree] | None = None, datasets=None) -> dict:
+def report(
+    dt: xr.DataTree,
+    others: dict[str, xr.DataTree] | None = None,
+    datasets=None,
+    force: bool = False,
+) -> dict:
     """Everything ``bayes-rheo compare`` prints, as a JSON-ready dict.
+
+    A fit that has not converged (:func:`bayes_rheo.analysis.summary.convergence`) gets
+    no verdict: every parameter's verdict is ``"withheld"`` and ``"converged": false``
+    with the reasons. With ``force`` the verdict is computed anyway and the report is
+    marked ``"unreliable": true``.
 
     Parameters
     ----------
@@ -584,9 +597,14 @@ def report(dt: xr.DataTree, others: dict[str, xr.DataTree] | None = None, datase
     datasets : sequence of Dataset, optional
         The fitted datasets; with them, each unseen type also gets its predicted
         v(r) (:func:`predict_new_type_speed`).
+    force : bool
+        Give the verdict of an unconverged fit, marked unreliable.
     """
+    checked = convergence(dt)
     rows = contrasts(dt)
     v = verdict(dt)
+    if not checked["converged"] and not force:
+        v = {k: {"verdict": WITHHELD, "effects": r["effects"]} for k, r in v.items()}
     predictions = []
     for shape, material in unseen_types(dt):
         draws = predict_new_type(dt, {shape: 1.0}, material)
@@ -598,6 +616,9 @@ def report(dt: xr.DataTree, others: dict[str, xr.DataTree] | None = None, datase
         row["speed"] = _speed_summary(dt, shape, material, datasets)
         predictions.append(row)
     out = {
+        "converged": checked["converged"],
+        "reasons": checked["reasons"],
+        "unreliable": not checked["converged"],
         "verdict": {k: r["verdict"] for k, r in v.items()},
         "effects": {k: r["effects"] for k, r in v.items()},
         "undetermined": {
@@ -617,13 +638,27 @@ def report(dt: xr.DataTree, others: dict[str, xr.DataTree] | None = None, datase
 
 def format_report(rep: dict) -> str:
     """Human-readable tables of :func:`report`."""
-    lines = ["verdict (" + rep["rule"] + "):"]
+    lines = []
+    if not rep["converged"]:
+        lines += ["the fit has not converged:"] + [f"  {r}" for r in rep["reasons"]]
+        withheld = all(w == WITHHELD for w in rep["verdict"].values())
+        lines.append(
+            "verdict withheld: refit with longer chains (or pass --force to see it, "
+            "marked unreliable)"
+            if withheld
+            else "UNRELIABLE: every line below comes from an unconverged fit"
+        )
+        lines.append("")
+    lines.append("verdict (" + rep["rule"] + "):")
+    mark = "UNRELIABLE " if rep["unreliable"] else ""
     for name, word in rep["verdict"].items():
         cells = [
             f"{kind} {e['state']} (P present {e['p_present']:.2f}, absent {e['p_absent']:.2f})"
             for kind, e in rep["effects"][name].items()
         ]
-        lines.append(f"  {name}: {word}  [" + "; ".join(cells) + "]")
+        if word == WITHHELD:
+            cells = []
+        lines.append(f"  {mark}{name}: {word}" + (f"  [{'; '.join(cells)}]" if cells else ""))
     for name, why in rep["undetermined"].items():
         lines.append(f"  {name} is undetermined: {why}")
     lines.append("")
@@ -692,4 +727,9 @@ def format_report(rep: dict) -> str:
                     f"{r.get('elpd_diff', 0.0):>8.1f} {r.get('dse', 0.0):>7.1f} "
                     f"{r.get('weight', 1.0):>7.2f} {r['n_bad_k']:>3}/{r['n']}"
                 )
+    if rep["unreliable"] and not all(w == WITHHELD for w in rep["verdict"].values()):
+        start = lines.index("verdict (" + rep["rule"] + "):")
+        lines[start:] = [
+            f"UNRELIABLE | {line}" if line.strip() else line for line in lines[start:]
+        ]
     return "\n".join(lines)

@@ -81,6 +81,43 @@ def summarize(dt: xr.DataTree, hdi_prob: float = HDI_PROB) -> dict:
     }
 
 
+#: Divergent transitions, as a fraction of the draws, above which a fit is not trusted
+#: (a few, e.g. 5 of 4000 in the default fit of the bundled data, are reported by
+#: :func:`warnings_for` but do not disqualify it).
+DIVERGENCE_FRACTION_MAX = 0.005
+
+
+def convergence(dt: xr.DataTree) -> dict:
+    """Whether the fit can carry conclusions: R-hat, bulk ESS of mu_s, A, b; divergences.
+
+    Converged when every particle type's mu_s, A and b has R-hat <= ``R_HAT_MAX`` and
+    bulk ESS >= ``ESS_MIN``, and divergent transitions are at most
+    ``DIVERGENCE_FRACTION_MAX`` of the draws.
+
+    Returns
+    -------
+    dict
+        ``{"converged": bool, "reasons": [str, ...]}``.
+    """
+    post = dt["posterior"]
+    names = [p for p in PARAMETERS if p in post.data_vars]
+    table = az.summary(dt, var_names=names, kind="diagnostics")
+    reasons = []
+    for label, row in table.iterrows():
+        if not row["r_hat"] <= R_HAT_MAX:
+            reasons.append(f"{label} R-hat {row['r_hat']:.3f} > {R_HAT_MAX}")
+        if not row["ess_bulk"] >= ESS_MIN:
+            reasons.append(f"{label} bulk ESS {row['ess_bulk']:.0f} < {ESS_MIN}")
+    if "sample_stats" in dt.children and "diverging" in dt["sample_stats"]:
+        diverging = np.asarray(dt["sample_stats"]["diverging"])
+        if diverging.mean() > DIVERGENCE_FRACTION_MAX:
+            reasons.append(
+                f"{int(diverging.sum())} divergent transitions ({diverging.mean():.2%} of the "
+                f"draws, more than {DIVERGENCE_FRACTION_MAX:.1%})"
+            )
+    return {"converged": not reasons, "reasons": reasons}
+
+
 def warnings_for(summary: dict) -> list[str]:
     """Plain-language warnings when R-hat, ESS or divergences fall short."""
     out = []
