@@ -126,7 +126,16 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
         g_i=g_i,
         g_o=common["g_o_over_g_i"] * g_i,
     )
-    S0 = rate_controlled_S0(common["slip"] * U, r[0], params)
+    if "wall_ratio" in dataset_spec:
+        # stress controlled: S0 = wall_ratio mu_s P, and the inner wall at its local
+        # fluidity g_loc(R_i) (a wall that yields), as in a flowing layer
+        S0 = dataset_spec["wall_ratio"] * particle["mu_s"] * P
+        mu_w = ph.shear_stress(R_i, R_i=R_i, S0=S0, tau0=params["tau0"], r0=params["r0"]) / P
+        T = ph.microscopic_time(d, rho, P)
+        params["g_i"] = float(ph.local_fluidity(mu_w, mu_s=particle["mu_s"], b=particle["b"], T=T))
+        params["g_o"] = common["g_o_over_g_i"] * params["g_i"]
+    else:
+        S0 = rate_controlled_S0(common["slip"] * U, r[0], params)
     sol = ph.solve_flow(S0=S0, **params)
     # the random draws, in this order: kinematics, stresses, the slow run
     profiles = _kinematics(r, sol, params, particle, common, rng)

@@ -138,3 +138,29 @@ def test_input_errors_are_one_line_and_bugs_keep_their_traceback(monkeypatch, ca
     with pytest.raises(ValueError, match="internal inconsistency"):
         main(["summary", str(not_a_result)])
     assert not issubclass(ValueError, InputError)
+
+
+def test_the_flowing_scenario_yields_at_the_wall_with_the_local_wall_fluidity(tmp_path):
+    from bayes_rheo.forward import physics as ph
+    from bayes_rheo.io.datasets import load_dataset
+
+    spec = simulate.load_spec(BUNDLED_DATA / "flowing.toml")
+    sims = simulate.simulate_all(spec)
+    assert len(sims) == 8
+    bs = {spec["particle"][p]["b"] for p in spec["particle"]}
+    assert bs == {0.6, 1.6}  # b set by material
+    for name, sim in sims.items():
+        t = sim.truth
+        entry = next(e for e in spec["dataset"] if e["name"] == name)
+        assert t["S0"] == pytest.approx(entry["wall_ratio"] * t["mu_s"] * t["P"])
+        mu_w = ph.shear_stress(t["R_i"], R_i=t["R_i"], S0=t["S0"], tau0=t["tau0"], r0=t["r0"])
+        T = ph.microscopic_time(t["d"], t["rho"], t["P"])
+        g_loc = ph.local_fluidity(mu_w / t["P"], mu_s=t["mu_s"], b=t["b"], T=T)
+        assert t["g_i"] == pytest.approx(float(g_loc), rel=1e-12)
+        # mu > mu_s over one to a few grains at the inner wall
+        r = np.linspace(t["R_i"], t["R_o"], 4001)
+        mu = ph.shear_stress(r, R_i=t["R_i"], S0=t["S0"], tau0=t["tau0"], r0=t["r0"]) / t["P"]
+        width = (r[mu > t["mu_s"]].max() - t["R_i"]) / t["d"]
+        assert 1.0 <= width <= 4.0, (name, width)
+        simulate.write_dataset(tmp_path / name, sim)
+        load_dataset(tmp_path / name)  # valid
