@@ -157,7 +157,7 @@ FIGURE_NAMES = (
 )
 
 #: Specs fitted by ``compare --refit``: the hierarchy structures and local rheology.
-COMPARISON_SPECS = ("pooled", "shape", "material", "paper", "local")
+COMPARISON_SPECS = ("pooled", "shape", "material", "paper", "local", "wall_local")
 
 
 def _compare(args: argparse.Namespace) -> int:

@@ -5,6 +5,7 @@ import pymc as pm
 import pytest
 
 from bayes_rheo.cli import BUNDLED_DATA, main
+from bayes_rheo.forward import physics as ph
 from bayes_rheo.inference.model import build_model
 from bayes_rheo.io.datasets import load_datasets
 from bayes_rheo.io.spec import (
@@ -162,3 +163,27 @@ def test_derived_fields_from_a_result(tmp_path):
     )["v_model"]
     v_model = v_model.stack(sample=("chain", "draw")).values.T
     np.testing.assert_allclose(fields["v_rings"].values, v_model[fields.sample.values], rtol=1e-8)
+
+
+def test_latent_local_inner_wall_is_scaled_by_the_local_fluidity_at_the_wall(ellipses):
+    text = DEFAULT_MODEL.read_text().replace('inner = "latent"', 'inner = "latent_local"')
+    spec = parse_spec(text)
+    m = build_model(ellipses, spec)
+    assert "g_i_over_scale_z" in m.named_vars and "g_i_d_over_U_z" not in m.named_vars
+    point = m.initial_point()
+    point["g_i_over_scale_z"] = np.array([0.3, -0.5])
+    assert np.isfinite(m.compile_logp()(point))
+    outs = m.replace_rvs_by_values([m["g_i"], m["S0"], m["P"], m["mu_s"], m["b"]])
+    fn = m.compile_fn(outs, inputs=m.value_vars, point_fn=True, on_unused_input="ignore")
+    values = fn(point)
+    g_i, S0, P, mu_s, b = (np.asarray(v) for v in values)
+    k = [sorted({ds.particle for ds in ellipses}).index(ds.particle) for ds in ellipses]
+    expected = []
+    for j, ds in enumerate(ellipses):
+        mu_w = S0[j] / P[j]
+        T = ph.microscopic_time(ds.d, ds.rho, P[j])
+        g_loc = ph.local_fluidity(mu_w, mu_s=mu_s[k[j]], b=b[k[j]], T=T)
+        scale = g_loc + spec.priors.g_i_d_over_U.median * ds.wall_speed / ds.d
+        z = point["g_i_over_scale_z"][j]
+        expected.append(scale * np.exp(spec.priors.g_i_d_over_U.sigma * z))
+    np.testing.assert_allclose(g_i, expected, rtol=1e-12)

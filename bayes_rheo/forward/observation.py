@@ -84,7 +84,7 @@ def ring_mask(ds: Dataset) -> np.ndarray:
 
 
 def sampled_walls(spec: ModelSpec) -> tuple[str, ...]:
-    """Wall fluidities the model samples: ``g_i``, ``g_o`` of ``latent`` cooperative walls.
+    """Wall fluidities the model samples: ``g_i``, ``g_o`` of latent cooperative walls.
 
     A ``fixed`` wall takes its fluidity from the data, a ``zero_flux`` wall has none, and
     the local rheology has no fluidity equation: none of these is a parameter.
@@ -92,7 +92,7 @@ def sampled_walls(spec: ModelSpec) -> tuple[str, ...]:
     if spec.rheology != "cooperative":
         return ()
     walls = (("g_i", spec.boundary.inner), ("g_o", spec.boundary.outer))
-    return tuple(key for key, mode in walls if mode == "latent")
+    return tuple(key for key, mode in walls if mode in ("latent", "latent_local"))
 
 
 def unsampled_wall_fluidity(ds: Dataset, spec: ModelSpec, key: str) -> float:

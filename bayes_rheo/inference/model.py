@@ -266,7 +266,7 @@ def build_model(
             "b": _particle_parameter("b", spec, design),
         }
         k = np.array([particles.index(ds.particle) for ds in datasets])
-        cell = _dataset_parameters(datasets, spec, rheology["mu_s"][k])
+        cell = _dataset_parameters(datasets, spec, rheology["mu_s"][k], rheology["b"][k])
         columns = {
             **cell,
             "mu_s": rheology["mu_s"][k],
@@ -323,13 +323,16 @@ def _check_datasets(datasets: Sequence[Dataset]) -> None:
                 )
 
 
-def _dataset_parameters(datasets: Sequence[Dataset], spec: ModelSpec, mu_s) -> dict:
+def _dataset_parameters(datasets: Sequence[Dataset], spec: ModelSpec, mu_s, b) -> dict:
     """Return each dataset's flow parameters: P, S0, tau0, r0 and the wall fluidities.
 
     In standardised coordinates: P about its measured value, the wall stress as
     ``wall_ratio = S0 / (mu_s P)``, tau0 and r0 scaled by P and d, g_i and g_o by the
     wall shear rate ``U / d`` (sampled only where the forward model uses them).
-    ``mu_s`` is each dataset's particle type's.
+    ``mu_s`` and ``b`` are each dataset's particle type's. With the inner mode
+    ``latent_local`` the inner wall's scale is ``g_loc(R_i) + median U / d``: the local
+    fluidity at a wall that yields (it moves with b and mu_s, so the two do not trade
+    off along a ridge), the creeping prior's scale where it does not.
     """
     pri = spec.priors
     P_obs = np.array([ds.P for ds in datasets])
@@ -348,7 +351,9 @@ def _dataset_parameters(datasets: Sequence[Dataset], spec: ModelSpec, mu_s) -> d
     )
     wall_rate = np.array([ds.wall_speed / ds.d for ds in datasets])
     for key in ("g_i", "g_o"):
-        if key in sampled_walls(spec):
+        if key == "g_i" and spec.boundary.inner == "latent_local":
+            out[key] = _inner_wall_about_local(datasets, pri.g_i_d_over_U, out, mu_s, b, d)
+        elif key in sampled_walls(spec):
             prior = getattr(pri, f"{key}_d_over_U")
             out[key] = pm.Deterministic(
                 key, wall_rate * _lognormal(f"{key}_d_over_U", prior, dims="dataset"),
@@ -357,6 +362,22 @@ def _dataset_parameters(datasets: Sequence[Dataset], spec: ModelSpec, mu_s) -> d
         else:
             out[key] = np.array([unsampled_wall_fluidity(ds, spec, key) for ds in datasets])
     return out
+
+
+def _inner_wall_about_local(datasets, prior, cell, mu_s, b, d):
+    """``g_i = (g_loc(R_i) + median U / d) exp(sigma z)``, ``z ~ N(0, 1)``.
+
+    ``g_loc(R_i) = (mu_w - mu_s)^+ / (b mu_w T)`` with ``mu_w = S0 / P`` (the basal
+    term of Eq. 9 vanishes at the wall) and ``T = d sqrt(rho / P)``.
+    """
+    P, S0 = cell["P"], cell["S0"]
+    mu_w = S0 / P
+    T = d * pt.sqrt(np.array([ds.rho for ds in datasets]) / P)
+    g_loc_wall = pt.maximum(mu_w - mu_s, 0.0) / (b * mu_w * T)
+    wall_rate = np.array([ds.wall_speed / ds.d for ds in datasets])
+    scale = g_loc_wall + prior.median * wall_rate
+    z = pm.Normal("g_i_over_scale_z", 0.0, 1.0, dims="dataset")
+    return pm.Deterministic("g_i", scale * pt.exp(prior.sigma * z), dims="dataset")
 
 
 def _nuisance(datasets: Sequence[Dataset], spec: ModelSpec) -> dict:

@@ -82,7 +82,9 @@ class Priors(_Strict):
 class Boundary(_Strict):
     """Boundary-fluidity mode at each wall."""
 
-    inner: Literal["latent", "zero_flux", "fixed"] = "latent"
+    #: ``latent_local`` (inner wall only): latent, with a prior scaled by the local
+    #: fluidity at the wall plus the creeping scale, so that it follows b and mu_s
+    inner: Literal["latent", "latent_local", "zero_flux", "fixed"] = "latent"
     outer: Literal["latent", "zero_flux", "fixed"] = "latent"
 
 
