@@ -1,0 +1,72 @@
+"""Does the default fit converge whatever the seed? Fits of one simulated design, N seeds.
+
+Run: python3 -m uv run python benchmarks/robustness.py [--spec data/flowing.toml]
+     [--seeds 10] [--draws 1000] [--tune 1000] [--model cooperative]
+
+Simulates the datasets of a simulation spec (default: the flowing 2 x 2 scenario of
+data/flowing.toml, a cell, grain size and pressures unlike the bundled data), fits
+them with the model spec once per sampler seed (4 chains), and prints per seed the
+wall time, leapfrog steps per draw, the worst R-hat and bulk ESS over every type's
+mu_s, A, b, the divergences, and whether the fit counts as converged: R-hat <= 1.01,
+bulk ESS >= 400 and divergences under 0.1% of the draws. Then how many converged.
+"""
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import arviz as az
+import numpy as np
+
+from bayes_rheo import simulate
+from bayes_rheo.inference.fit import fit
+from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.spec import load_spec
+
+DIVERGENCES_MAX = 0.001  # the issue's robustness criterion, stricter than compare's gate
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--spec", default="data/flowing.toml")
+    parser.add_argument("--model", default="cooperative")
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--draws", type=int, default=1000)
+    parser.add_argument("--tune", type=int, default=1000)
+    args = parser.parse_args()
+    folder = Path(tempfile.mkdtemp())
+    for name, sim in simulate.simulate_all(simulate.load_spec(args.spec)).items():
+        simulate.write_dataset(folder / name, sim)
+    datasets = load_datasets(sorted(folder.iterdir()))
+    spec = load_spec(args.model)
+    print(
+        f"{len(datasets)} datasets from {args.spec}; model {spec.name}; 4 x ({args.tune} + {args.draws})"
+    )
+    converged = 0
+    for seed in range(args.seeds):
+        t = time.perf_counter()
+        dt = fit(
+            datasets, spec, draws=args.draws, tune=args.tune, chains=4, seed=seed,
+            progress="quiet", posterior_predictive=False,
+        )  # fmt: skip
+        wall = time.perf_counter() - t
+        s = az.summary(dt, var_names=[n for n in ("mu_s", "A", "b") if n in dt["posterior"]])
+        ss = dt["sample_stats"]
+        div = np.asarray(ss["diverging"])
+        ok = (
+            s["r_hat"].max() <= 1.01
+            and s["ess_bulk"].min() >= 400
+            and div.mean() < DIVERGENCES_MAX
+        )
+        converged += ok
+        print(
+            f"seed {seed}: wall {wall:.0f} s, {float(ss['n_steps'].mean()):.0f} steps per draw, "
+            f"R-hat max {s['r_hat'].max():.3f}, bulk ESS min {s['ess_bulk'].min():.0f}, "
+            f"divergences {int(div.sum())}: {'converged' if ok else 'NOT converged'}"
+        )
+    print(f"converged: {converged} of {args.seeds}")
+
+
+if __name__ == "__main__":
+    main()
