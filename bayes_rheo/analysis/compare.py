@@ -650,7 +650,6 @@ def format_report(rep: dict) -> str:
         )
         lines.append("")
     lines.append("verdict (" + rep["rule"] + "):")
-    mark = "UNRELIABLE " if rep["unreliable"] else ""
     for name, word in rep["verdict"].items():
         cells = [
             f"{kind} {e['state']} (P present {e['p_present']:.2f}, absent {e['p_absent']:.2f})"
@@ -658,7 +657,7 @@ def format_report(rep: dict) -> str:
         ]
         if word == WITHHELD:
             cells = []
-        lines.append(f"  {mark}{name}: {word}" + (f"  [{'; '.join(cells)}]" if cells else ""))
+        lines.append(f"  {name}: {word}" + (f"  [{'; '.join(cells)}]" if cells else ""))
     for name, why in rep["undetermined"].items():
         lines.append(f"  {name} is undetermined: {why}")
     lines.append("")
