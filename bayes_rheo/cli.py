@@ -84,7 +84,7 @@ def _positive_int(text: str) -> int:
 def _print_summary(dt, fmt: str) -> None:
     import json
 
-    from bayes_rheo.analysis.summary import format_table, identifiability, summarize, warnings_for
+    from bayes_rheo.analysis.summary import format_table, judgements, summarize, warnings_for
     from bayes_rheo.io.spec import spec_of_result
 
     summary = summarize(dt)
@@ -98,9 +98,8 @@ def _print_summary(dt, fmt: str) -> None:
         writer.writerows(summary["parameters"])
     else:
         print(format_table(summary))
-    notes = warnings_for(summary)
-    if "model_spec" in dt.attrs:
-        notes += identifiability(dt, spec_of_result(dt.attrs))
+    spec = spec_of_result(dt.attrs) if "model_spec" in dt.attrs else None
+    notes = warnings_for(summary) + judgements(dt, spec)
     for line in notes:
         print(line, file=sys.stderr if fmt != "table" else sys.stdout)
 
@@ -156,8 +155,9 @@ FIGURE_NAMES = (
     "prior_posterior",
 )
 
-#: Specs fitted by ``compare --refit``: the hierarchy structures and local rheology.
-COMPARISON_SPECS = ("pooled", "shape", "material", "paper", "local", "wall_local")
+#: Specs fitted by ``compare --refit``: the hierarchy structures, the local rheology and
+#: the inner-wall boundary models.
+COMPARISON_SPECS = ("pooled", "shape", "material", "paper", "local", "wall_local", "wall_latent")
 
 
 def _compare(args: argparse.Namespace) -> int:

@@ -91,7 +91,9 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
     name : str
         Dataset name.
     dataset_spec : dict
-        The ``[[dataset]]`` entry (P, P_se, particle, optional photoelastic).
+        The ``[[dataset]]`` entry (P, P_se, particle, optional photoelastic; optional
+        ``wall_speed`` [m/s] in place of the cell's, and ``wall_ratio`` for a
+        stress-controlled run).
     particle : dict
         The particle type's entry (material, shape, d, rho, mu_s, A, b, phi_i, phi_rcp).
     cell : dict
@@ -106,7 +108,8 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
     SimulatedDataset
     """
     d, rho = particle["d"], particle["rho"]
-    R_i, R_o, U = cell["R_i"], cell["R_o"], cell["wall_speed"]
+    R_i, R_o = cell["R_i"], cell["R_o"]
+    U = dataset_spec.get("wall_speed", cell["wall_speed"])  # a run may drive the wall faster
     P = dataset_spec["P"]
     r = np.arange(R_i + d / 4, R_o - d / 8, d / 2)  # rings of width d/2
     g_i = common["g_i_per_wall_rate"] * U / d

@@ -1,10 +1,11 @@
 """Does the default fit converge whatever the seed? Fits of one simulated design, N seeds.
 
-Run: python3 -m uv run python benchmarks/robustness.py [--spec data/flowing.toml]
+Run: python3 -m uv run python benchmarks/robustness.py [--spec data/mixed.toml]
      [--seeds 10] [--draws 1000] [--tune 1000] [--model cooperative]
 
-Simulates the datasets of a simulation spec (default: the flowing 2 x 2 scenario of
-data/flowing.toml, a cell, grain size and pressures unlike the bundled data), fits
+Simulates the datasets of a simulation spec (default: data/mixed.toml, a cell, grain
+size and pressures unlike the bundled data, each grain shape sheared once creeping
+and once flowing; data/flowing.toml is the flowing 2 x 2 scenario), fits
 them with the model spec once per sampler seed (4 chains), and prints per seed the
 wall time, leapfrog steps per draw, the worst R-hat and bulk ESS over every type's
 mu_s, A, b, the divergences, and whether the fit counts as converged: R-hat <= 1.01,
@@ -20,6 +21,7 @@ import arviz as az
 import numpy as np
 
 from bayes_rheo import simulate
+from bayes_rheo.forward.observation import inner_wall_regimes
 from bayes_rheo.inference.fit import fit
 from bayes_rheo.io.datasets import load_datasets
 from bayes_rheo.io.spec import load_spec
@@ -29,7 +31,7 @@ DIVERGENCES_MAX = 0.001  # the issue's robustness criterion, stricter than compa
 
 def main():
     parser = argparse.ArgumentParser()
-    parser.add_argument("--spec", default="data/flowing.toml")
+    parser.add_argument("--spec", default="data/mixed.toml")
     parser.add_argument("--model", default="cooperative")
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--draws", type=int, default=1000)
@@ -43,6 +45,9 @@ def main():
     print(
         f"{len(datasets)} datasets from {args.spec}; model {spec.name}; 4 x ({args.tune} + {args.draws})"
     )
+    for w in inner_wall_regimes(datasets, spec):
+        print(f"  {w.dataset}: inner wall {w.regime}, {w.reason}")
+    truth = {ds.particle: ds.truth for ds in datasets if ds.truth}
     converged = 0
     for seed in range(args.seeds):
         t = time.perf_counter()
@@ -51,7 +56,14 @@ def main():
             progress="quiet", posterior_predictive=False,
         )  # fmt: skip
         wall = time.perf_counter() - t
-        s = az.summary(dt, var_names=[n for n in ("mu_s", "A", "b") if n in dt["posterior"]])
+        names = [n for n in ("mu_s", "A", "b") if n in dt["posterior"]]
+        s = az.summary(dt, var_names=names, ci_kind="hdi", ci_prob=0.94)
+        outside = [
+            f"{n}[{p}]"
+            for n in names
+            for p, t in truth.items()
+            if not s.loc[f"{n}[{p}]", "hdi94_lb"] <= t[n] <= s.loc[f"{n}[{p}]", "hdi94_ub"]
+        ]
         ss = dt["sample_stats"]
         div = np.asarray(ss["diverging"])
         ok = (
@@ -63,7 +75,8 @@ def main():
         print(
             f"seed {seed}: wall {wall:.0f} s, {float(ss['n_steps'].mean()):.0f} steps per draw, "
             f"R-hat max {s['r_hat'].max():.3f}, bulk ESS min {s['ess_bulk'].min():.0f}, "
-            f"divergences {int(div.sum())}: {'converged' if ok else 'NOT converged'}"
+            f"divergences {int(div.sum())}: {'converged' if ok else 'NOT converged'}; "
+            f"truth outside the 94% HDI: {', '.join(outside) or 'none'}"
         )
     print(f"converged: {converged} of {args.seeds}")
 

@@ -3,6 +3,7 @@
 Each test fits eight datasets hierarchically (tens of minutes on 2 cores).
 """
 
+import arviz as az
 import numpy as np
 import pytest
 
@@ -61,3 +62,31 @@ def test_left_out_particle_type_lies_in_the_predictive_interval():
     for name in ("mu_s", "A", "b"):
         lo, hi = np.quantile(pred[name].values, [0.03, 0.97])
         assert lo < truth[name] < hi, (name, lo, truth[name], hi)
+
+
+@pytest.mark.slow
+def test_b_by_material_is_named_where_the_walls_flow(tmp_path):
+    # data/flowing.toml: the grains yield over a few diameters at the inner wall, which
+    # sits at its local fluidity; b is set by material (0.6 and 1.6). The default model
+    # decides per dataset that these walls are local, so their speeds carry b.
+    from bayes_rheo.analysis.summary import convergence
+    from bayes_rheo.forward.observation import inner_wall_regimes
+
+    spec = simulate.load_spec(BUNDLED_DATA / "flowing.toml")
+    for name, sim in simulate.simulate_all(spec).items():
+        simulate.write_dataset(tmp_path / name, sim)
+    datasets = load_datasets(sorted(tmp_path.iterdir()))
+    model = load_spec()
+    assert {w.regime for w in inner_wall_regimes(datasets, model)} == {"local"}
+    # b mixes slowly along the wall-stress ridge (bulk ESS ~0.1 per draw): 2000 draws
+    dt = fit(
+        datasets, model, draws=2000, tune=1000, chains=4, seed=3, progress="quiet",
+        posterior_predictive=False,
+    )  # fmt: skip
+    status = convergence(dt)
+    assert status["converged"], status["reasons"]
+    table = az.summary(dt, var_names=["b"], ci_kind="hdi", ci_prob=0.94)
+    for particle, entry in spec["particle"].items():
+        lo, hi = table.loc[f"b[{particle}]", ["hdi94_lb", "hdi94_ub"]]
+        assert lo <= entry["b"] <= hi, (particle, lo, entry["b"], hi)
+    assert _verdict(dt) == {"mu_s": "shape", "A": "shape+material", "b": "material"}

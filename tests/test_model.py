@@ -99,7 +99,7 @@ def test_failed_solve_is_a_rejected_point_not_nan(model):
 @pytest.mark.parametrize("inner, rheology", [("zero_flux", "cooperative"), ("latent", "local")])
 def test_other_boundary_modes_and_local_rheology_build(ellipses, inner, rheology):
     text = DEFAULT_MODEL.read_text()
-    text = text.replace('inner = "latent"', f'inner = "{inner}"').replace(
+    text = text.replace('inner = "auto"', f'inner = "{inner}"').replace(
         'rheology = "cooperative"', f'rheology = "{rheology}"'
     )
     m = build_model(ellipses, parse_spec(text))
@@ -114,7 +114,7 @@ def test_other_boundary_modes_and_local_rheology_build(ellipses, inner, rheology
 
 
 def test_fixed_boundary_takes_wall_fluidity_from_data(ellipses):
-    text = DEFAULT_MODEL.read_text().replace('inner = "latent"', 'inner = "fixed"')
+    text = DEFAULT_MODEL.read_text().replace('inner = "auto"', 'inner = "fixed"')
     m = build_model(ellipses, parse_spec(text))
     assert np.isfinite(m.compile_logp()(m.initial_point()))
     assert "g_i" not in m.named_vars and "g_o" in m.named_vars
@@ -165,25 +165,65 @@ def test_derived_fields_from_a_result(tmp_path):
     np.testing.assert_allclose(fields["v_rings"].values, v_model[fields.sample.values], rtol=1e-8)
 
 
-def test_latent_local_inner_wall_is_scaled_by_the_local_fluidity_at_the_wall(ellipses):
-    text = DEFAULT_MODEL.read_text().replace('inner = "latent"', 'inner = "latent_local"')
-    spec = parse_spec(text)
-    m = build_model(ellipses, spec)
-    assert "g_i_over_scale_z" in m.named_vars and "g_i_d_over_U_z" not in m.named_vars
-    point = m.initial_point()
-    point["g_i_over_scale_z"] = np.array([0.3, -0.5])
-    assert np.isfinite(m.compile_logp()(point))
-    outs = m.replace_rvs_by_values([m["g_i"], m["S0"], m["P"], m["mu_s"], m["b"]])
+def _wall_values(m, point):
+    names = ["g_i", "S0", "P", "mu_s", "b", "wall_inertial_number"]
+    outs = m.replace_rvs_by_values([m[n] for n in names])
     fn = m.compile_fn(outs, inputs=m.value_vars, point_fn=True, on_unused_input="ignore")
-    values = fn(point)
-    g_i, S0, P, mu_s, b = (np.asarray(v) for v in values)
+    return (np.asarray(v) for v in fn(point))
+
+
+def test_local_inner_wall_is_the_local_fluidity_at_the_wall(ellipses):
+    spec = parse_spec(DEFAULT_MODEL.read_text().replace('inner = "auto"', 'inner = "local"'))
+    m = build_model(ellipses, spec)
+    assert "g_i_d_over_U_z" not in m.named_vars and "wall_ratio_z" not in m.named_vars
+    point = m.initial_point()
+    point["wall_inertial_number_z"] = np.array([0.7, -1.2])
+    assert np.isfinite(m.compile_logp()(point))
+    g_i, S0, P, mu_s, b, I_w = _wall_values(m, point)
     k = [sorted({ds.particle for ds in ellipses}).index(ds.particle) for ds in ellipses]
-    expected = []
     for j, ds in enumerate(ellipses):
         mu_w = S0[j] / P[j]
+        # mu(I) at the wall: mu_w = mu_s + b I_w, and g_i is the local fluidity there
+        assert mu_w == pytest.approx(mu_s[k[j]] + b[k[j]] * I_w[j], rel=1e-12)
         T = ph.microscopic_time(ds.d, ds.rho, P[j])
         g_loc = ph.local_fluidity(mu_w, mu_s=mu_s[k[j]], b=b[k[j]], T=T)
-        scale = g_loc + spec.priors.g_i_d_over_U.median * ds.wall_speed / ds.d
-        z = point["g_i_over_scale_z"][j]
-        expected.append(scale * np.exp(spec.priors.g_i_d_over_U.sigma * z))
-    np.testing.assert_allclose(g_i, expected, rtol=1e-12)
+        assert g_i[j] == pytest.approx(float(g_loc), rel=1e-10)
+
+
+def _simulated(tmp_path, name):
+    from bayes_rheo import simulate
+
+    spec = simulate.load_spec(BUNDLED_DATA / f"{name}.toml")
+    for ds_name, sim in simulate.simulate_all(spec).items():
+        simulate.write_dataset(tmp_path / ds_name, sim)
+    return spec, load_datasets(sorted(tmp_path.iterdir()))
+
+
+def test_auto_inner_wall_tells_creeping_from_flowing_walls(tmp_path, bundled):
+    from bayes_rheo.forward.observation import inner_wall_regimes
+
+    spec = parse_spec(DEFAULT_MODEL.read_text())
+    assert spec.boundary.inner == "auto"
+    regimes = {w.dataset: w for w in inner_wall_regimes(bundled, spec)}
+    assert all(w.regime == "latent" for w in regimes.values())  # creeping, rate controlled
+    assert "no wall stress" in regimes["vi4-0.58kPa"].reason
+    assert all(w.b_needed > 15 for n, w in regimes.items() if n != "vi4-0.58kPa")
+    sim, mixed = _simulated(tmp_path / "mixed", "mixed")
+    fast = {e["name"] for e in sim["dataset"] if "wall_ratio" in e}
+    for w in inner_wall_regimes(mixed, spec):
+        assert (w.regime == "local") == (w.dataset in fast), w
+    # a mixed design: the model samples each wall in its own coordinates
+    m = build_model(mixed, spec)
+    assert list(m.coords["local_wall"]) == sorted(fast)
+    assert len(m.coords["latent_wall"]) == len(mixed) - len(fast)
+    point = m.initial_point()
+    assert np.isfinite(m.compile_logp()(point))
+    g_i, S0, P, mu_s, b, I_w = _wall_values(m, point)
+    names = [ds.name for ds in mixed]
+    for name in m.coords["local_wall"]:
+        j = names.index(name)
+        ds = mixed[j]
+        k = sorted({d.particle for d in mixed}).index(ds.particle)
+        T = ph.microscopic_time(ds.d, ds.rho, P[j])
+        g_loc = ph.local_fluidity(S0[j] / P[j], mu_s=mu_s[k], b=b[k], T=T)
+        assert g_i[j] == pytest.approx(float(g_loc), rel=1e-10)

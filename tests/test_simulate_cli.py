@@ -164,3 +164,24 @@ def test_the_flowing_scenario_yields_at_the_wall_with_the_local_wall_fluidity(tm
         assert 1.0 <= width <= 4.0, (name, width)
         simulate.write_dataset(tmp_path / name, sim)
         load_dataset(tmp_path / name)  # valid
+
+
+def test_the_mixed_design_has_a_creeping_and_a_flowing_wall_per_type(tmp_path):
+    from bayes_rheo.forward import physics as ph
+    from bayes_rheo.io.datasets import load_dataset
+
+    spec = simulate.load_spec(BUNDLED_DATA / "mixed.toml")
+    for name, sim in simulate.simulate_all(spec).items():
+        t, entry = sim.truth, next(e for e in spec["dataset"] if e["name"] == name)
+        U = entry.get("wall_speed", spec["cell"]["wall_speed"])
+        assert sim.meta["cell"]["wall_speed"] == U
+        mu_w = ph.shear_stress(t["R_i"], R_i=t["R_i"], S0=t["S0"], tau0=t["tau0"], r0=t["r0"])
+        T = ph.microscopic_time(t["d"], t["rho"], t["P"])
+        g_loc = float(ph.local_fluidity(mu_w / t["P"], mu_s=t["mu_s"], b=t["b"], T=T))
+        if "wall_ratio" in entry:  # fast: the wall at its local fluidity
+            assert t["g_i"] == pytest.approx(g_loc, rel=1e-12)
+        else:  # slow: rate controlled, the wall held far below its local fluidity
+            assert t["g_i"] == pytest.approx(0.05 * U / t["d"])
+            assert g_loc > 100 * t["g_i"]
+        simulate.write_dataset(tmp_path / name, sim)
+        load_dataset(tmp_path / name)  # valid

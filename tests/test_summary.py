@@ -89,3 +89,26 @@ def test_numpy_prior_draws_follow_the_models_prior():
             a = np.log(ours[name].sel(particle=particle).values.ravel())
             b = np.log(ref[name].sel(particle=particle).values.ravel())
             assert ks_2samp(a, b).pvalue > 1e-3, (name, particle)
+
+
+def test_summary_judges_nothing_from_an_unconverged_fit():
+    from bayes_rheo.analysis.summary import judgements
+
+    spec = load_spec()
+    dt = grouped_result({"mu_s": 0.03, "A": 0.04, "b": 0.75}, spec)
+    dt["posterior"] = (
+        dt["posterior"]
+        .to_dataset()
+        .assign_coords(local_wall=["acrylic-circle-10kPa"], latent_wall=["vi4-0.58kPa"])
+    )
+    notes = judgements(dt, spec)
+    assert "NOT CONVERGED" not in " ".join(notes)
+    assert any("local fluidity" in n and "acrylic-circle-10kPa" in n for n in notes)
+    assert any("latent fluidity" in n and "vi4-0.58kPa" in n for n in notes)
+    assert sum("prior-dominated" in n for n in notes) == len(PARTICLES)
+    # one chain's b apart from the other's: R-hat >> 1.01
+    b = dt["posterior"]["b"].values
+    b[1] *= np.exp(0.5)
+    notes = judgements(dt, spec)
+    assert notes[0].startswith("NOT CONVERGED") and "b[vi4] R-hat" in notes[0]
+    assert not any("prior-dominated" in n or "informed" in n for n in notes)

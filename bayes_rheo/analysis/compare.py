@@ -264,12 +264,17 @@ def what_would_settle(name: str, dt: xr.DataTree) -> str:
     """In words, what data would decide an undetermined parameter."""
     if name == "b":
         widths = yielded_width(dt)
-        if widths and max(widths.values()) < 3.0:
+        post = dt["posterior"]
+        local = "local_wall" in post.coords and post.sizes["local_wall"] > 0
+        if widths and max(widths.values()) < 3.0 and not local:
             return (
                 "the flows are creeping: mu > mu_s over at most "
                 f"{max(widths.values()):.1f} grains at the inner wall in any dataset "
-                "(posterior median); b needs data where mu > mu_s over several grains "
-                "(a higher wall stress ratio tau_i / P)"
+                "(posterior median), and no inner wall flows at its local fluidity (each is "
+                "held below it, a fluidity of its own that b does not enter); b needs runs "
+                "whose wall yields and flows, sheared fast enough (or stress controlled) "
+                "that the wall's inertial number reaches ~0.01, or mu > mu_s over several "
+                "grains"
             )
         return (
             "b is set by the flowing layer (mu > mu_s); more datasets per type with a "

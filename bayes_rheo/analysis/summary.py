@@ -262,6 +262,50 @@ def identifiability(dt, spec) -> list[str]:
     return notes
 
 
+def inner_wall_notes(dt) -> list[str]:
+    """Which datasets' inner walls sat at their local fluidity (and so carry b).
+
+    Read from the result's wall coordinates (``local_wall``, ``latent_wall``: the model's
+    boundary mode ``auto`` or ``local``); empty for other boundary modes.
+    """
+    post = dt["posterior"]
+
+    def labels(dim):
+        return [str(x) for x in post.coords[dim].values] if dim in post.coords else []
+
+    local, latent = labels("local_wall"), labels("latent_wall")
+    if not local:
+        return []
+    notes = [
+        "note: inner walls at their local fluidity (they yield; their speeds carry b): "
+        + ", ".join(local)
+    ]
+    if latent:
+        notes.append(
+            "note: inner walls with a latent fluidity (creeping, or nothing to decide from; "
+            "b does not enter them): " + ", ".join(latent)
+        )
+    return notes
+
+
+def judgements(dt, spec) -> list[str]:
+    """Return the notes ``summary`` prints under the table: convergence first.
+
+    A fit that has not converged (:func:`convergence`) gets its reasons and no
+    judgement on what the data identify: a posterior that is not sampled says nothing
+    about it.
+    """
+    status = convergence(dt)
+    walls = inner_wall_notes(dt)
+    if not status["converged"]:
+        return [
+            "NOT CONVERGED: the numbers above are not a result, and what the data "
+            "identify is not judged; rerun with more --tune/--draws or another --seed. "
+            + "; ".join(status["reasons"])
+        ] + walls
+    return walls + (identifiability(dt, spec) if spec is not None else [])
+
+
 def _metas(dt) -> dict[str, dict]:
     """meta.toml of each particle type's first dataset, from the datasets stored with a result."""
     out = {}

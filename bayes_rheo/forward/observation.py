@@ -6,7 +6,8 @@
   numpy on posterior draws);
 - the walls: boundary modes as the solver sees them (:func:`wall_modes`), which wall
   fluidities are parameters (:func:`sampled_walls`) and the value used where not
-  (:func:`unsampled_wall_fluidity`, from the data for a ``fixed`` wall);
+  (:func:`unsampled_wall_fluidity`, from the data for a ``fixed`` wall), and whether
+  an inner wall flows at its local fluidity or creeps below it (:func:`inner_wall_regimes`);
 - the fused kernel's inputs for a set of datasets (:func:`kernel_inputs`) and the
   kernel's parameter matrix of posterior draws (:func:`flow_parameters`,
   :func:`posterior_log_speed`).
@@ -84,15 +85,17 @@ def ring_mask(ds: Dataset) -> np.ndarray:
 
 
 def sampled_walls(spec: ModelSpec) -> tuple[str, ...]:
-    """Wall fluidities the model samples: ``g_i``, ``g_o`` of latent cooperative walls.
+    """Wall fluidities that are model quantities: ``g_i``, ``g_o`` of cooperative walls.
 
-    A ``fixed`` wall takes its fluidity from the data, a ``zero_flux`` wall has none, and
+    A ``latent`` wall is sampled; a ``local`` inner wall is a function of the parameters
+    (``g_loc(R_i)``); ``auto`` is one or the other per dataset. A ``fixed`` wall
+    takes its fluidity from the data, a ``zero_flux`` wall has none, and
     the local rheology has no fluidity equation: none of these is a parameter.
     """
     if spec.rheology != "cooperative":
         return ()
     walls = (("g_i", spec.boundary.inner), ("g_o", spec.boundary.outer))
-    return tuple(key for key, mode in walls if mode in ("latent", "latent_local"))
+    return tuple(key for key, mode in walls if mode in ("latent", "local", "auto"))
 
 
 def unsampled_wall_fluidity(ds: Dataset, spec: ModelSpec, key: str) -> float:
@@ -104,6 +107,66 @@ def unsampled_wall_fluidity(ds: Dataset, spec: ModelSpec, key: str) -> float:
     if spec.rheology == "cooperative" and getattr(spec.boundary, wall) == "fixed":
         return wall_fluidity_from_data(ds, wall)
     return 0.0
+
+
+#: How far above the b prior's median (in prior sds of log b) the b that would put an
+#: inner wall at its local fluidity may lie for :func:`inner_wall_regimes` to call it
+#: flowing: 3 sds is b <= 8 with the default prior; creeping walls need b ~ 20-250.
+REGIME_B_SDS = 3.0
+
+
+@dataclass(frozen=True)
+class WallRegime:
+    """Whether a dataset's inner wall flows at its local fluidity, and the evidence.
+
+    ``b_needed = (mu_w - mu_s) / I_w``: the slope of mu(I) that would put the wall at its
+    local fluidity, from the measured wall stress ratio ``mu_w = tau_i / P``, the slow
+    run's ``mu_s`` (the prior median without one) and the wall's inertial number
+    ``I_w = mu_w g T`` from the speed data of the two rings nearest the wall.
+    """
+
+    dataset: str
+    regime: str  # "local" or "latent"
+    b_needed: float | None
+    reason: str
+
+
+def inner_wall_regimes(datasets: Sequence[Dataset], spec: ModelSpec) -> tuple[WallRegime, ...]:
+    """Per dataset, the inner wall of boundary mode ``auto``: ``local`` or ``latent``.
+
+    A wall is ``local`` (it yields and sits at its local fluidity g_loc(R_i), which then
+    carries b) when a b the prior allows, at most ``median exp(REGIME_B_SDS sigma)``,
+    makes the measured wall stress and shear rate agree with the local rheology. A
+    rate-controlled creeping wall is held far below its local fluidity (the grains
+    cannot shear faster than the wall drives them; it would need b of tens to
+    hundreds) or below yield: ``latent``, a fluidity of its own that does not involve
+    b. Without a wall stress there is nothing to decide from: ``latent``.
+    """
+    pri = spec.priors
+    b_max = pri.b.median * float(np.exp(REGIME_B_SDS * pri.b.sigma))
+    out = []
+    for ds in datasets:
+        if spec.boundary.inner != "auto":
+            mode = "local" if spec.boundary.inner == "local" else "latent"
+            out.append(WallRegime(ds.name, mode, None, f'[boundary] inner = "{mode}"'))
+            continue
+        if ds.tau_i is None:
+            out.append(WallRegime(ds.name, "latent", None, "no wall stress tau_i to decide from"))
+            continue
+        mu_w = ds.tau_i / ds.P
+        mu_s = ds.slow_mu_s if ds.slow_mu_s is not None else pri.mu_s.median
+        T = ph.microscopic_time(ds.d, ds.rho, ds.P)
+        I_w = mu_w * wall_fluidity_from_data(ds, "inner") * T
+        b_needed = (mu_w - mu_s) / I_w if I_w > 0 else float("inf")
+        if 0 < b_needed <= b_max:
+            regime, why = "local", f"flows at its local fluidity (b = {b_needed:.2g} would do)"
+        elif b_needed <= 0:
+            regime, why = "latent", f"below yield (mu_w / mu_s = {mu_w / mu_s:.3f})"
+        else:
+            regime = "latent"
+            why = f"creeps below its local fluidity (it would need b = {b_needed:.2g})"
+        out.append(WallRegime(ds.name, regime, float(b_needed), why))
+    return tuple(out)
 
 
 def wall_modes(spec: ModelSpec) -> tuple[str, str]:

@@ -15,7 +15,7 @@ from pymc.backends.arviz import patch_nutpie_idata
 from scipy.optimize import minimize
 
 from bayes_rheo import __version__
-from bayes_rheo.forward.observation import measurements, posterior_log_speed
+from bayes_rheo.forward.observation import inner_wall_regimes, measurements, posterior_log_speed
 from bayes_rheo.inference.model import build_model, initial_values
 from bayes_rheo.inference.progress import Phases
 from bayes_rheo.io.datasets import Dataset
@@ -273,6 +273,9 @@ def _compile(datasets: Sequence[Dataset], spec: ModelSpec, phases: Phases):
         f"{len(particles)} particle type(s)"
     )
     model = build_model(datasets, spec)
+    if spec.rheology == "cooperative" and spec.boundary.inner in ("auto", "local"):
+        for wall in inner_wall_regimes(datasets, spec):
+            phases.say(f"  inner wall of {wall.dataset}: {wall.regime}, {wall.reason}")
     phases.say("compiling the log density (numba; cached on disk after the first run)")
     # v_model is not stored (bayes_rheo.analysis.derived recomputes every field from the draws)
     keep = [v.name for v in model.free_RVs + model.deterministics if v.name not in UNSTORED]

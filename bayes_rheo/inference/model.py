@@ -25,6 +25,7 @@ from bayes_rheo.errors import OptionError
 from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.forward.observation import (
+    inner_wall_regimes,
     kernel_inputs,
     measurements,
     ring_mask,
@@ -80,9 +81,19 @@ def initial_values(datasets: Sequence[Dataset], spec: ModelSpec) -> dict[str, np
         )
         ratio.append(np.clip(tau_i / (mu_s[ds.particle] * ds.P), 0.8, 1.6))
     mu_s_z = np.log(np.array([mu_s[p] for p in particles]) / pri.mu_s.median) / pri.mu_s.sigma
-    start = {
-        "wall_ratio_z": np.log(np.array(ratio) / pri.wall_ratio.median) / pri.wall_ratio.sigma,
-    }
+    ratio = np.array(ratio)
+    local = np.array([w.regime == "local" for w in inner_wall_regimes(datasets, spec)])
+    local &= spec.rheology == "cooperative"
+    start = {}
+    if (~local).any():
+        z = np.log(ratio[~local] / pri.wall_ratio.median) / pri.wall_ratio.sigma
+        start["wall_ratio_z"] = z
+    if local.any():
+        # mu_w = mu_s + b I_w with b at its prior median
+        mu_s_local = np.array([mu_s[ds.particle] for ds in datasets])[local]
+        I_w = np.maximum(ratio[local] - 1.0, 0.02) * mu_s_local / pri.b.median
+        prior = pri.wall_inertial_number
+        start["wall_inertial_number_z"] = np.log(I_w / prior.median) / prior.sigma
     if all(ds.has("phi") for ds in datasets):
         lo, hi = pri.phi_i.low, pri.phi_i.high
         inner = [_phi_at_wall(ds, "inner") for ds in datasets]
@@ -326,20 +337,36 @@ def _check_datasets(datasets: Sequence[Dataset]) -> None:
 def _dataset_parameters(datasets: Sequence[Dataset], spec: ModelSpec, mu_s, b) -> dict:
     """Return each dataset's flow parameters: P, S0, tau0, r0 and the wall fluidities.
 
-    In standardised coordinates: P about its measured value, the wall stress as
-    ``wall_ratio = S0 / (mu_s P)``, tau0 and r0 scaled by P and d, g_i and g_o by the
-    wall shear rate ``U / d`` (sampled only where the forward model uses them).
-    ``mu_s`` and ``b`` are each dataset's particle type's. With the inner mode
-    ``latent_local`` the inner wall's scale is ``g_loc(R_i) + median U / d``: the local
-    fluidity at a wall that yields (it moves with b and mu_s, so the two do not trade
-    off along a ridge), the creeping prior's scale where it does not.
+    In standardised coordinates: P about its measured value, tau0 and r0 scaled by P
+    and d, a latent g_i and g_o by the wall shear rate ``U / d`` (sampled only where the
+    forward model uses them). ``mu_s`` and ``b`` are each dataset's particle type's.
+    The wall stress ratio ``wall_ratio = S0 / (mu_s P)`` is sampled for a latent inner
+    wall; a local one (see :func:`inner_wall_regimes`) samples its inertial number
+    ``I_w`` instead, with ``mu_w = mu_s + b I_w`` and ``g_i = I_w / (mu_w T)``: the
+    speed data pin ``I_w`` and the torque pins ``mu_s + b I_w``, a straight ridge in
+    log coordinates where ``wall_ratio`` and ``b`` would make a curved one.
     """
     pri = spec.priors
     P_obs = np.array([ds.P for ds in datasets])
     P = pm.Deterministic(
         "P", P_obs * pt.exp(pri.P.sigma * pm.Normal("P_z", 0, 1, dims="dataset")), dims="dataset"
     )
-    wall_ratio = _lognormal("wall_ratio", pri.wall_ratio, dims="dataset")
+    local = np.array([w.regime == "local" for w in inner_wall_regimes(datasets, spec)])
+    local &= spec.rheology == "cooperative"
+    names = np.array([ds.name for ds in datasets])
+    walls = {"latent_wall": names[~local], "local_wall": names[local]}
+    pm.modelcontext(None).add_coords({dim: v for dim, v in walls.items() if len(v)})
+    wall_ratio = pt.zeros(len(datasets))
+    if (~local).any():
+        z = pm.Normal("wall_ratio_z", 0.0, 1.0, dims="latent_wall")
+        ratio = pri.wall_ratio.median * pt.exp(pri.wall_ratio.sigma * z)
+        wall_ratio = pt.set_subtensor(wall_ratio[np.flatnonzero(~local)], ratio)
+    if local.any():
+        idx = np.flatnonzero(local)
+        prior = pri.wall_inertial_number
+        I_w = _lognormal("wall_inertial_number", prior, dims="local_wall")
+        wall_ratio = pt.set_subtensor(wall_ratio[idx], 1.0 + b[idx] * I_w / mu_s[idx])
+    wall_ratio = pm.Deterministic("wall_ratio", wall_ratio, dims="dataset")
     out = {"P": P, "S0": pm.Deterministic("S0", wall_ratio * mu_s * P, dims="dataset")}
     out["tau0"] = pm.Deterministic(
         "tau0", P * pm.HalfNormal("tau0_over_P", pri.tau0_over_P.scale, dims="dataset"),
@@ -350,34 +377,27 @@ def _dataset_parameters(datasets: Sequence[Dataset], spec: ModelSpec, mu_s, b) -
         "r0", d * _lognormal("r0_over_d", pri.r0_over_d, dims="dataset"), dims="dataset"
     )
     wall_rate = np.array([ds.wall_speed / ds.d for ds in datasets])
-    for key in ("g_i", "g_o"):
-        if key == "g_i" and spec.boundary.inner == "latent_local":
-            out[key] = _inner_wall_about_local(datasets, pri.g_i_d_over_U, out, mu_s, b, d)
-        elif key in sampled_walls(spec):
-            prior = getattr(pri, f"{key}_d_over_U")
-            out[key] = pm.Deterministic(
-                key, wall_rate * _lognormal(f"{key}_d_over_U", prior, dims="dataset"),
-                dims="dataset",
-            )  # fmt: skip
-        else:
-            out[key] = np.array([unsampled_wall_fluidity(ds, spec, key) for ds in datasets])
+    if "g_i" in sampled_walls(spec):
+        g_i = pt.zeros(len(datasets))
+        if (~local).any():
+            idx = np.flatnonzero(~local)
+            g_lat = _lognormal("g_i_d_over_U", pri.g_i_d_over_U, dims="latent_wall")
+            g_i = pt.set_subtensor(g_i[idx], wall_rate[idx] * g_lat)
+        if local.any():
+            idx = np.flatnonzero(local)
+            T = d[idx] * pt.sqrt(np.array([datasets[k].rho for k in idx]) / P[idx])
+            g_i = pt.set_subtensor(g_i[idx], I_w / (wall_ratio[idx] * mu_s[idx] * T))
+        out["g_i"] = pm.Deterministic("g_i", g_i, dims="dataset")
+    else:
+        out["g_i"] = np.array([unsampled_wall_fluidity(ds, spec, "g_i") for ds in datasets])
+    if "g_o" in sampled_walls(spec):
+        out["g_o"] = pm.Deterministic(
+            "g_o", wall_rate * _lognormal("g_o_d_over_U", pri.g_o_d_over_U, dims="dataset"),
+            dims="dataset",
+        )  # fmt: skip
+    else:
+        out["g_o"] = np.array([unsampled_wall_fluidity(ds, spec, "g_o") for ds in datasets])
     return out
-
-
-def _inner_wall_about_local(datasets, prior, cell, mu_s, b, d):
-    """``g_i = (g_loc(R_i) + median U / d) exp(sigma z)``, ``z ~ N(0, 1)``.
-
-    ``g_loc(R_i) = (mu_w - mu_s)^+ / (b mu_w T)`` with ``mu_w = S0 / P`` (the basal
-    term of Eq. 9 vanishes at the wall) and ``T = d sqrt(rho / P)``.
-    """
-    P, S0 = cell["P"], cell["S0"]
-    mu_w = S0 / P
-    T = d * pt.sqrt(np.array([ds.rho for ds in datasets]) / P)
-    g_loc_wall = pt.maximum(mu_w - mu_s, 0.0) / (b * mu_w * T)
-    wall_rate = np.array([ds.wall_speed / ds.d for ds in datasets])
-    scale = g_loc_wall + prior.median * wall_rate
-    z = pm.Normal("g_i_over_scale_z", 0.0, 1.0, dims="dataset")
-    return pm.Deterministic("g_i", scale * pt.exp(prior.sigma * z), dims="dataset")
 
 
 def _nuisance(datasets: Sequence[Dataset], spec: ModelSpec) -> dict:

@@ -75,6 +75,8 @@ class Priors(_Strict):
     r0_over_d: LogNormalPrior
     g_i_d_over_U: LogNormalPrior
     g_o_d_over_U: LogNormalPrior
+    #: inertial number of an inner wall at its local fluidity (inner "local" or "auto")
+    wall_inertial_number: LogNormalPrior | None = None
     phi_i: UniformPrior
     phi0: RelativePrior
 
@@ -82,9 +84,10 @@ class Priors(_Strict):
 class Boundary(_Strict):
     """Boundary-fluidity mode at each wall."""
 
-    #: ``latent_local`` (inner wall only): latent, with a prior scaled by the local
-    #: fluidity at the wall plus the creeping scale, so that it follows b and mu_s
-    inner: Literal["latent", "latent_local", "zero_flux", "fixed"] = "latent"
+    #: inner wall only: ``local``, the wall at its local fluidity g_loc(R_i) (it carries
+    #: b); ``auto``, local or latent per dataset from its data
+    #: (:func:`bayes_rheo.forward.observation.inner_wall_regimes`)
+    inner: Literal["latent", "local", "auto", "zero_flux", "fixed"] = "latent"
     outer: Literal["latent", "zero_flux", "fixed"] = "latent"
 
 
@@ -154,6 +157,10 @@ class ModelSpec(_Strict):
         if self.hierarchy.grouped() and self.priors.group_scale is None:
             raise ValueError(
                 "a hierarchy with shape or material effects needs [priors.group_scale]"
+            )
+        if self.boundary.inner in ("local", "auto") and self.priors.wall_inertial_number is None:
+            raise ValueError(
+                f'boundary.inner = "{self.boundary.inner}" needs [priors.wall_inertial_number]'
             )
         return self
 
