@@ -208,6 +208,38 @@ def _compare(args: argparse.Namespace) -> int:
     return 0
 
 
+def _design(args: argparse.Namespace) -> int:
+    import json
+
+    from bayes_rheo.analysis.design import design, format_design
+    from bayes_rheo.io.candidates import load_candidates
+    from bayes_rheo.io.results import load
+
+    dt = load(args.result)
+    candidates = load_candidates(args.candidates)
+    target = tuple(args.target)
+    rows = design(dt, candidates, target=target, n_draws=args.draws, seed=args.seed)
+    if args.format == "json":
+        print(json.dumps({"target": list(target), "candidates": rows}, indent=2))
+    else:
+        print(format_design(rows, target))
+    if args.plot is not None:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        from bayes_rheo import plots
+        from bayes_rheo.io._atomic import atomic_path
+
+        fig = plots.design(rows, target[0])
+        with atomic_path(args.plot, suffix=args.plot.suffix or ".png") as tmp:
+            fig.savefig(tmp, dpi=150)
+        plt.close(fig)
+        print(f"wrote {args.plot}", file=sys.stderr)
+    return 0
+
+
 def _plot(args: argparse.Namespace) -> int:
     import tempfile
 
@@ -258,7 +290,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=Path,
         default=None,
         help="model spec: a TOML file or a shipped spec's name (cooperative, the default; "
-        "unpooled, pooled, shape, material, paper, local)",
+        "unpooled, pooled, shape, material, paper, local, wall_local, wall_latent)",
     )
     p.add_argument("--out", type=Path, default=Path("results/fit.nc"), help="result file")
     p.add_argument("--draws", type=_positive_int, default=1000)
@@ -302,6 +334,23 @@ def build_parser() -> argparse.ArgumentParser:
         help="give the verdict of a fit that has not converged, every line marked unreliable",
     )
     p.set_defaults(func=_compare)
+
+    p = sub.add_parser("design", help="which run next: expected information of candidate runs")
+    p.add_argument("result", type=Path, help="a fit (bayes-rheo fit)")
+    p.add_argument(
+        "--candidates", type=Path, required=True, help="candidate runs (models/candidates.toml)"
+    )
+    p.add_argument(
+        "--target", nargs="+", choices=("mu_s", "A", "b"), default=["b"],
+        help="parameters whose information ranks the runs (default b)",
+    )  # fmt: skip
+    p.add_argument("--draws", type=_positive_int, default=100, help="posterior draws averaged")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--format", choices=("table", "json"), default="table")
+    p.add_argument(
+        "--plot", type=Path, default=None, help="write the figure (sd against wall speed) here"
+    )
+    p.set_defaults(func=_design)
 
     p = sub.add_parser("plot", help="figures of a fit (PNG, optionally PDF)")
     p.add_argument("result", type=Path, help="a fit (bayes-rheo fit)")

@@ -329,3 +329,84 @@ def write_dataset(folder: Path, sim: SimulatedDataset) -> None:
     folder = Path(folder)
     _atomic_write(folder / "meta.toml", to_toml(sim.meta))
     _atomic_write(folder / "profiles.csv", sim.profiles.to_csv(index=False, float_format="%.6e"))
+
+
+def candidate_run(dt, candidate, *, draw: int, seed: int = 0, name: str | None = None):
+    """Simulate a design candidate (:mod:`bayes_rheo.io.candidates`) from one posterior draw.
+
+    The run :func:`bayes_rheo.analysis.design.design` predicts, made real: the type's
+    (mu_s, A, b) and the reference cell's basal friction, packing layer and wall
+    fluidities from draw ``draw`` (flat index over chains and draws), the wall stress
+    solved for the reference slip (rate control) or, where the design finds the wall at
+    its local fluidity, stress controlled at the solved stress with ``g_i = g_loc(R_i)``
+    (the same operating point), and the measurement noise of ``data/simulation.toml``.
+
+    Returns
+    -------
+    SimulatedDataset
+    """
+    import tempfile
+
+    from bayes_rheo.analysis import design as dz
+    from bayes_rheo.io.results import stored_datasets
+    from bayes_rheo.io.spec import spec_of_result
+
+    spec = spec_of_result(dt.attrs)
+    post = dt["posterior"]
+    idx = np.array([draw])
+    with tempfile.TemporaryDirectory() as tmp:
+        datasets = {ds.name: ds for ds in stored_datasets(dt, tmp)}
+    cell_name = candidate.cell or next(
+        n for n, ds in datasets.items() if ds.particle == candidate.particle
+    )
+    ds = datasets[cell_name]
+    ref = dz._reference(post, ds, idx)
+    theta = dz._type_draws(dt, post, candidate, idx)
+    U = candidate.wall_speed if candidate.speed_unit == "m/s" else candidate.wall_speed * ds.d
+    params, local, _, _, solved = dz.operating_point(theta, ref, spec, candidate.P, U)
+    if not solved[0]:
+        raise ValueError(
+            f"candidate {candidate.label!r}: no rate-controlled solution at draw {draw}"
+        )
+    P, S0, tau0, r0, mu_s, A, b, g_i, g_o = params[0]
+    common = dict(load_spec()["common"])
+    common |= {
+        "slip": ref.slip,
+        "g_i_per_wall_rate": g_i * ds.d / U,
+        "g_o_over_g_i": g_o / g_i,
+        "tau0_over_P": tau0 / P,
+        "r0_over_d": r0 / ds.d,
+    }
+    phi = (
+        {
+            k: float(dz._flat(post[k].sel({post[k].dims[-1]: ds.name}), idx)[0])
+            for k in ("phi_i", "phi0")
+        }
+        if "phi_i" in post and "phi0" in post
+        else {}
+    )
+    common["phi0"] = phi.get("phi0", common["phi0"])
+    particle = {
+        "material": candidate.material or ds.material,
+        "shape": dict(candidate.shape or ds.shape),
+        "d": ds.d,
+        "rho": ds.rho,
+        "mu_s": float(mu_s),
+        "mu_s_se": ds.slow_mu_s_se or 0.02,
+        "A": float(A),
+        "b": float(b),
+        "phi_i": phi.get("phi_i", 0.77),
+        "phi_rcp": float((ds.truth or {}).get("phi_rcp", 0.84)),
+    }
+    entry = {
+        "particle": candidate.particle or f"{particle['material']}-{'+'.join(particle['shape'])}",
+        "P": candidate.P,
+        "P_se": ds.P_se / ds.P * candidate.P,
+        "S0_paper": 0.0,
+    }
+    if local[0]:
+        entry["wall_ratio"] = float(S0 / (mu_s * P))
+    cell = {"R_i": ds.R_i, "R_o": ds.R_o, "wall_speed": U}
+    label = name or f"candidate-{ds.particle}-{candidate.P / 1000:g}kPa-{U / ds.d:g}dps"
+    rng = np.random.default_rng(seed)
+    return simulate_dataset(label, entry, particle, cell, common, rng)

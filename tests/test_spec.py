@@ -33,7 +33,12 @@ def test_a_shipped_spec_is_found_by_name(tmp_path, monkeypatch):
     from bayes_rheo.io.spec import shipped_specs
 
     monkeypatch.chdir(tmp_path)
-    assert {"cooperative", "unpooled", "local"} <= set(shipped_specs())
+    assert {"cooperative", "unpooled", "local", "wall_local", "wall_latent"} <= set(
+        shipped_specs()
+    )
+    assert "candidates" not in shipped_specs()
+    for name in shipped_specs():
+        assert load_spec(name).name == name
     assert load_spec("unpooled") == load_spec(MODELS / "unpooled.toml")
     with pytest.raises(SpecError, match="nosuchspec: cannot read"):
         load_spec("nosuchspec")

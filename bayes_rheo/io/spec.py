@@ -278,5 +278,8 @@ def load_spec(path: Path | str = DEFAULT_MODEL) -> ModelSpec:
 
 
 def shipped_specs() -> list[str]:
-    """Names of the model specs bayes_rheo ships (``--model NAME``)."""
-    return sorted(p.stem for p in MODELS.glob("*.toml"))
+    """Names of the model specs bayes_rheo ships (``--model NAME``).
+
+    ``models/candidates.toml`` sits beside them but is a design candidate file.
+    """
+    return sorted(p.stem for p in MODELS.glob("*.toml") if p.stem != "candidates")

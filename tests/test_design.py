@@ -1,0 +1,187 @@
+"""Experiment design: the candidate format, the rate-controlled operating point, the
+Fisher information's sensitivities against finite differences, and the ranking."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+import xarray as xr
+
+from bayes_rheo.analysis.design import (
+    COORDS,
+    _reference,
+    design,
+    operating_point,
+    sensitivities,
+)
+from bayes_rheo.cli import BUNDLED_DATA, main
+from bayes_rheo.forward import kernel
+from bayes_rheo.inference.fit import _result_attrs
+from bayes_rheo.io.candidates import CandidateError, load_candidates
+from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.results import datasets_group, save
+from bayes_rheo.io.spec import MODELS, load_spec
+
+CELL = "acrylic-circle-10kPa"
+
+
+@pytest.fixture(scope="module")
+def result():
+    """A posterior about the simulator's truth for the acrylic circles (two draws' spread)."""
+    datasets = load_datasets([BUNDLED_DATA / CELL, BUNDLED_DATA / "acrylic-circle-7.5kPa"])
+    rng = np.random.default_rng(1)
+    shape = (2, 200)
+
+    def lognormal(median, sd, *extra):
+        return median * np.exp(sd * rng.standard_normal((*shape, *extra)))
+
+    names = [ds.name for ds in datasets]
+    post = xr.Dataset(
+        {
+            "mu_s": (("chain", "draw", "particle"), lognormal(0.24, 0.03, 1)),
+            "A": (("chain", "draw", "particle"), lognormal(0.30, 0.03, 1)),
+            "b": (("chain", "draw", "particle"), lognormal(1.1, 0.3, 1)),
+            "tau0_over_P": (("chain", "draw", "dataset"), lognormal(0.03, 0.1, 2)),
+            "r0_over_d": (("chain", "draw", "dataset"), lognormal(3.0, 0.1, 2)),
+            "g_i_d_over_U": (("chain", "draw", "latent_wall"), lognormal(0.05, 0.1, 2)),
+            "g_o_d_over_U": (("chain", "draw", "dataset"), lognormal(5e-6, 0.3, 2)),
+            "log_v_extra_sd": (("chain", "draw", "dataset"), lognormal(0.02, 0.2, 2)),
+            "v_floor": (("chain", "draw", "dataset"), lognormal(2e-7, 0.1, 2)),
+        },
+        coords={"particle": ["acrylic-circle"], "dataset": names, "latent_wall": names},
+    )
+    dt = xr.DataTree.from_dict({"posterior": post})
+    dt["datasets"] = xr.DataTree(datasets_group(datasets))
+    dt.attrs.update(_result_attrs(datasets, load_spec(), seed=0, wall=0.0))
+    return dt
+
+
+def test_the_shipped_candidates_expand_their_grid():
+    cands = load_candidates(MODELS / "candidates.toml")
+    assert len(cands) == 22 and len({c.label for c in cands}) == 22
+    grid = [c for c in cands if c.particle == "acrylic-circle"]
+    assert {c.P for c in grid} == {2500.0, 5000.0, 10000.0}
+    assert {c.speed_unit for c in grid} == {"d/s"}
+    new = next(c for c in cands if c.particle is None)
+    assert new.shape == {"pentagon": 1.0} and new.material == "ps3"
+
+
+def test_a_bad_candidate_file_names_every_field(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(
+        "[[candidate]]\nparticle = 'acrylic-circle'\nshape = { circle = 1.0 }\nP = 5000.0\n"
+        "wall_speed = 0.01\n\n"
+        "[[grid]]\nparticle = 'acrylic-circle'\nP = [5000.0, -1.0]\nwall_speed_over_d = [1.0]\n"
+        "speed = 3\n"
+    )
+    with pytest.raises(CandidateError) as err:
+        load_candidates(bad)
+    lines = str(err.value).splitlines()
+    assert all(line.startswith(f"{bad}: ") for line in lines)
+    text = str(err.value)
+    assert "candidate[0]: give either particle or shape and material" in text
+    assert "grid[0].speed: unknown key" in text
+    bad.write_text("[[candidate]]\nparticle = 'x'\nP = 5000.0\n")
+    with pytest.raises(CandidateError, match=r"candidate\[0\]: give one of wall_speed"):
+        load_candidates(bad)
+
+
+@pytest.mark.parametrize(("U_over_d", "local_wall"), [(1.0, False), (30.0, True)])
+def test_the_run_is_rate_controlled_and_its_sensitivities_match_finite_differences(
+    result, U_over_d, local_wall
+):
+    spec = load_spec()
+    post = result["posterior"]
+    ds = load_datasets([BUNDLED_DATA / CELL])[0]
+    idx = np.arange(0, 400, 20)
+    ref = dataclasses.replace(_reference(post, ds, idx), local_wall=local_wall)
+    theta = np.column_stack(
+        [post[p].stack(s=("chain", "draw")).values[0, idx] for p in ("mu_s", "A", "b")]
+    )
+    U = U_over_d * ds.d
+    params, local, logv, jac, solved = operating_point(theta, ref, spec, 5000.0, U)
+    assert solved.all()
+    np.testing.assert_allclose(logv[:, 0], np.log(ref.slip * U), atol=1e-3)
+    # a wall whose reference yields sits at its local fluidity; a creeping one does not
+    assert local.all() if local_wall else not local.any()
+    J = sensitivities(params, local, jac)
+    # finite differences of log v at the rings in log coordinates, with the wall rule
+    from bayes_rheo.analysis.design import _g_loc, _layout
+    from bayes_rheo.forward import physics as ph
+
+    rings = ds.r[(ds.r > ds.R_i) & (ds.r < ds.R_o)]
+    layout, offsets, r_eval = _layout(ds, spec, len(idx), rings)
+
+    def log_v(p):
+        p = p.copy()
+        T = ph.microscopic_time(ds.d, ds.rho, p[:, 0])
+        g_loc = _g_loc(p[:, 1], p[:, 0], p[:, 4], p[:, 6], T)
+        p[:, 7] = np.where(local, g_loc, p[:, 7])
+        return kernel.log_speed_batch(p, layout, offsets, r_eval)[0].reshape(len(idx), -1)
+
+    eps = 1e-5
+    for k, coord in enumerate(COORDS):
+        col = kernel.PARAMS.index(coord)
+        up, down = params.copy(), params.copy()
+        up[:, col] *= np.exp(eps)
+        down[:, col] *= np.exp(-eps)
+        fd = (log_v(up) - log_v(down)) / (2 * eps)
+        scale = np.abs(J[:, :, k]).max() + 1e-6
+        np.testing.assert_allclose(J[:, :, k], fd, atol=1e-4 * scale + 1e-7, err_msg=coord)
+
+
+def test_faster_walls_rank_higher_for_b_and_no_run_loses_information(result):
+    cands = [c for c in load_candidates(MODELS / "candidates.toml") if c.particle]
+    rows = design(result, cands, target=("b",), n_draws=30)
+    assert [r["rank"] for r in rows] == list(range(1, len(rows) + 1))
+    assert all(r["draws_used"] == 30 for r in rows)
+    for r in rows:
+        for p in ("mu_s", "A", "b"):
+            assert r[f"sd_predicted_{p}"] <= r[f"sd_now_{p}"] * (1 + 1e-9)
+    by_speed = {}
+    for r in rows:
+        by_speed.setdefault(r["P"], []).append((r["wall_speed_over_d"], r["sd_predicted_b"]))
+    for series in by_speed.values():
+        sd = [s for _, s in sorted(series)]
+        assert sd[-1] < sd[0]  # the fastest wall informs b most
+    assert rows[0]["wall_speed_over_d"] == 100.0
+    json.dumps(rows)
+
+
+def test_design_cli_writes_table_json_and_figure(result, tmp_path, capsys):
+    path = tmp_path / "fit.nc"
+    save(result, path)
+    cands = tmp_path / "c.toml"
+    cands.write_text(
+        "[[grid]]\nparticle = 'acrylic-circle'\nP = [5000.0]\nwall_speed_over_d = [1.0, 30.0]\n"
+    )
+    fig = tmp_path / "design.png"
+    code = main(
+        ["design", str(path), "--candidates", str(cands), "--format", "json", "--draws", "20",
+         "--plot", str(fig)]
+    )  # fmt: skip
+    assert code == 0 and fig.stat().st_size > 10_000
+    out = json.loads(capsys.readouterr().out)
+    assert out["target"] == ["b"] and len(out["candidates"]) == 2
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[[grid]]\nparticle = 'nope'\nP = [5000.0]\nwall_speed = [0.01]\n")
+    assert main(["design", str(path), "--candidates", str(bad)]) != 0
+    assert "'nope' is not in the fit" in capsys.readouterr().err
+
+
+def test_a_candidate_run_simulates_at_the_designed_operating_point(result, tmp_path):
+    from bayes_rheo import simulate
+    from bayes_rheo.io.candidates import Candidate
+
+    cand = Candidate("fast", "acrylic-circle", None, None, CELL, 5000.0, 30.0, "d/s")
+    sim = simulate.candidate_run(result, cand, draw=7, seed=2, name="fast")
+    simulate.write_dataset(tmp_path / "fast", sim)
+    ds = load_datasets([tmp_path / "fast"])[0]
+    ref = load_datasets([BUNDLED_DATA / CELL])[0]
+    assert ds.wall_speed == pytest.approx(30.0 * ref.d) and ds.P == pytest.approx(5000, rel=0.1)
+    post = result["posterior"].to_dataset().stack(s=("chain", "draw"))
+    assert sim.truth["b"] == pytest.approx(float(post["b"].values[0, 7]))
+    # rate controlled at the reference slip: the first ring at slip * U (5% noise)
+    slip = ref.v[0] / ref.wall_speed
+    assert ds.v[0] == pytest.approx(slip * ds.wall_speed, rel=0.2)
