@@ -86,12 +86,15 @@ def main():
         realised = float(np.log(refit["posterior"][args.target].sel(particle=particle)).std())
         now = float(np.log(post[args.target].sel(particle=particle)).std())
         predicted = row[f"sd_predicted_{args.target}"]
+        at_draw = design(dt, [cand], target=(args.target,), draw_index=[args.draw])[0]
+        predicted_at_draw = at_draw[f"sd_predicted_{args.target}"]
         s = az.summary(refit, var_names=[args.target], kind="diagnostics")
         status = convergence(refit)
         print(
             f"{row['label']} (rank {row['rank']}): sd of log {args.target} now {now:.3f}, "
-            f"predicted {predicted:.3f}, realised {realised:.3f}, predicted / realised "
-            f"{predicted / realised:.2f}; refit {wall:.0f} s, R-hat max {s['r_hat'].max():.3f}, "
+            f"predicted {predicted:.3f} (averaged over 100 draws; {predicted_at_draw:.3f} at "
+            f"the simulated draw), realised {realised:.3f}, predicted / realised "
+            f"{predicted / realised:.2f} ({predicted_at_draw / realised:.2f} at the draw); refit {wall:.0f} s, R-hat max {s['r_hat'].max():.3f}, "
             f"bulk ESS min {s['ess_bulk'].min():.0f}, divergences "
             f"{int(refit['sample_stats']['diverging'].sum())}, "
             f"{'converged' if status['converged'] else 'NOT converged'}; "

@@ -146,6 +146,10 @@ def test_faster_walls_rank_higher_for_b_and_no_run_loses_information(result):
         sd = [s for _, s in sorted(series)]
         assert sd[-1] < sd[0]  # the fastest wall informs b most
     assert rows[0]["wall_speed_over_d"] == 100.0
+    for r in rows:  # the regime the fit's auto rule would give the run, per draw
+        assert 0.0 <= r["fit_local_fraction"] <= 1.0
+    slow = [r for r in rows if r["wall_speed_over_d"] <= 1.0]
+    assert all(r["fit_local_fraction"] == 0.0 for r in slow)
     json.dumps(rows)
 
 

@@ -32,6 +32,8 @@ What it assumes, and where it breaks:
 - Linearity over the run's own error bars: fine for log v with 5-10% errors, not for
   rings near the tracking floor, which are left out (a ring whose predicted speed is
   within 3x of the floor carries almost no information and is non-linear).
+- The measurements counted are log v, P, the wall stresses and phi(r) (which pins the
+  packing layer's r0, shared with the basal friction); photoelastic profiles are not.
 - The run informs only its own particle type: what it would teach the other types
   through the hierarchy's group effects is not counted (a lower bound for them).
 - The wall regime and the slip are the reference run's physics carried over; a run far
@@ -49,7 +51,7 @@ import xarray as xr
 
 from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
-from bayes_rheo.forward.observation import REGIME_B_SDS, ring_mask
+from bayes_rheo.forward.observation import REGIME_B_SDS, ring_mask, shear_rate_from_speed
 from bayes_rheo.io.candidates import Candidate, CandidateError
 from bayes_rheo.io.datasets import Dataset
 from bayes_rheo.io.results import stored_datasets
@@ -96,7 +98,7 @@ def _reference(post, ds: Dataset, idx) -> Reference:
     draws = {
         key: per_dataset(key)
         for key in ("tau0_over_P", "r0_over_d", "g_i_d_over_U", "g_o_d_over_U",
-                    "log_v_extra_sd", "v_floor")
+                    "log_v_extra_sd", "v_floor", "phi0")
     }  # fmt: skip
     m = ring_mask(ds)
     slip = float(ds.v[m][0] / ds.wall_speed)
@@ -246,7 +248,53 @@ def fisher(params, local, logv, jac, ref: Reference, spec):
         rows.append((row, ds.tau_o_se / ds.tau_o))
     for row, sd in rows:
         F += np.einsum("ni,nj->nij", row, row) / sd**2
+    F[:, i["r0"], i["r0"]] += _packing_information(ds, ref, r0)
     return F, above.sum(axis=1)
+
+
+def _packing_information(ds: Dataset, ref: Reference, r0) -> np.ndarray:
+    """Information on log r0 from the run's phi(r) profile (Eq. 8), per draw.
+
+    ``phi = phi_i + phi0 (1 - exp(-(r - R_i) / r0))``: phi_i and phi0 are the run's own
+    unknowns (flat priors here), marginalised by the Schur complement. Zero where the
+    cell does not measure phi.
+    """
+    if not ds.has("phi") or ref.draws.get("phi0") is None:
+        return np.zeros_like(r0)
+    se = ds.profiles["phi_se"].to_numpy(dtype=float)
+    keep = np.isfinite(ds.profiles["phi"].to_numpy(dtype=float)) & (se > 0)
+    x = (ds.r[keep] - ds.R_i)[None, :] / r0[:, None]
+    decay = np.exp(-x)
+    # d phi / d (log r0, phi_i, phi0)
+    J = np.stack([-ref.draws["phi0"][:, None] * decay * x, np.ones_like(x), 1.0 - decay], axis=-1)
+    w = 1.0 / se[keep] ** 2
+    F = np.einsum("nri,r,nrj->nij", J, w, J)
+    return F[:, 0, 0] - np.einsum(
+        "ni,nij,nj->n", F[:, 0, 1:], np.linalg.inv(F[:, 1:, 1:]), F[:, 1:, 0]
+    )
+
+
+def fit_regime_local(params, logv, ref: Reference, spec) -> np.ndarray:
+    """Whether the fit's ``auto`` rule would call the run's inner wall local, per draw.
+
+    :func:`bayes_rheo.forward.observation.inner_wall_regimes` on the predicted speeds:
+    ``b_needed = (mu_w - mu_s) / I_w`` from the two rings nearest the wall. Where this
+    says local but the run's wall is latent (its fluidity below the local one, a
+    transitional wall), the fit would take b from the wall assumption: a narrower and
+    biased b (BENCHMARKS.md), which the prediction here does not model.
+    """
+    ds = ref.ds
+    if spec.boundary.inner != "auto":
+        return np.full(params.shape[0], spec.boundary.inner == "local")
+    P, S0, mu_s = params[:, 0], params[:, 1], params[:, 4]
+    r = ds.r[ring_mask(ds)][:2]
+    v = np.exp(logv[:, :2])
+    gammadot = shear_rate_from_speed((v[:, 1] - v[:, 0]) / (r[1] - r[0]), v[:, 0], r[0])
+    mu_w = S0 / P
+    I_w = gammadot * ph.microscopic_time(ds.d, ds.rho, P)
+    b_needed = (mu_w - mu_s) / np.maximum(I_w, 1e-300)
+    b_max = spec.priors.b.median * float(np.exp(REGIME_B_SDS * spec.priors.b.sigma))
+    return (b_needed > 0) & (b_needed <= b_max)
 
 
 def _nuisance_prior_sd(spec, local: bool) -> np.ndarray:
@@ -270,6 +318,7 @@ def design(
     target: Sequence[str] = ("b",),
     n_draws: int = 100,
     seed: int = 0,
+    draw_index: Sequence[int] | None = None,
 ) -> list[dict]:
     """Rank candidate runs by the expected information they give about ``target``.
 
@@ -285,6 +334,9 @@ def design(
         Posterior draws the prediction is averaged over.
     seed : int
         Which draws.
+    draw_index : sequence of int, optional
+        These draws instead (flat indices over chains and draws): the prediction for
+        a run simulated from one draw, as the honest check compares.
 
     Returns
     -------
@@ -300,7 +352,7 @@ def design(
         raise CandidateError(f"target: expected some of {', '.join(PARAMETERS)}, got {bad}")
     spec = spec_of_result(dt.attrs)
     post = dt["posterior"]
-    idx = _draw_index(post, n_draws, seed)
+    idx = _draw_index(post, n_draws, seed) if draw_index is None else np.asarray(draw_index)
     with tempfile.TemporaryDirectory() as tmp:
         datasets = {ds.name: ds for ds in stored_datasets(dt, tmp)}
     b_max = spec.priors.b.median * float(np.exp(REGIME_B_SDS * spec.priors.b.sigma))
@@ -320,6 +372,7 @@ def design(
         U = cand.wall_speed if cand.speed_unit == "m/s" else cand.wall_speed * ref.ds.d
         params, local, logv, jac, solved = operating_point(theta, ref, spec, cand.P, U)
         F, rings = fisher(params, local, logv, jac, ref, spec)
+        fit_local = fit_regime_local(params, logv, ref, spec)
         cov_now = np.cov(np.log(_type_draws(dt, post, cand, None)).T)
         prior = np.zeros((len(COORDS), len(COORDS)))
         prior[:3, :3] = np.linalg.inv(cov_now)
@@ -342,6 +395,7 @@ def design(
             "cell_wall_speed_over_d": float(ref.ds.wall_speed / ref.ds.d),
             "eig": float(np.mean(eig)) if eig else None,
             "local_fraction": float(local[solved].mean()) if solved.any() else None,
+            "fit_local_fraction": float(fit_local[solved].mean()) if solved.any() else None,
             "rings_used": float(np.median(rings[solved])) if solved.any() else None,
             "draws_used": int(solved.sum()),
             "wall_ratio": float(np.median(params[solved, 1] / (theta[solved, 0] * cand.P)))
@@ -361,17 +415,19 @@ def design(
 
 def format_design(rows: list[dict], target: Sequence[str]) -> str:
     """Return the ranked table as text."""
-    hdr = f"{'rank':>4} {'candidate':<40} {'U/d [1/s]':>9} {'wall':>6} {'EIG':>6} " + " ".join(
-        f"{'sd log ' + p:>15}" for p in PARAMETERS
-    )
+    sd_head = " ".join(f"{'sd log ' + p:>15}" for p in PARAMETERS)
+    hdr = f"{'rank':>4} {'candidate':<40} {'U/d [1/s]':>9} {'wall':>5} {'fit':>5} {'EIG':>6} "
     lines = [
         f"expected information about log {', '.join(target)} (nats; linear-Gaussian "
         "approximation per posterior draw), and the predicted posterior sd of each log "
         "theta (now -> after the run)",
-        hdr,
+        hdr + sd_head,
     ]
+
+    def pct(x):
+        return "-" if x is None else f"{x:.0%}"
+
     for r in rows:
-        wall = "-" if r["local_fraction"] is None else f"{r['local_fraction']:.0%}"
         cells = [
             f"{r[f'sd_now_{p}']:.3f}->"
             + ("  -  " if r[f"sd_predicted_{p}"] is None else f"{r[f'sd_predicted_{p}']:.3f}")
@@ -379,11 +435,15 @@ def format_design(rows: list[dict], target: Sequence[str]) -> str:
         ]
         eig = "-" if r["eig"] is None else f"{r['eig']:.2f}"
         lines.append(
-            f"{r['rank']:>4} {r['label'][:40]:<40} {r['wall_speed_over_d']:>9.3g} {wall:>6} "
-            f"{eig:>6} " + " ".join(f"{c:>15}" for c in cells)
+            f"{r['rank']:>4} {r['label'][:40]:<40} {r['wall_speed_over_d']:>9.3g} "
+            f"{pct(r['local_fraction']):>5} {pct(r['fit_local_fraction']):>5} {eig:>6} "
+            + " ".join(f"{c:>15}" for c in cells)
         )
     lines.append(
         "wall: share of draws whose inner wall yields at its local fluidity (there the "
-        "speeds carry b)"
+        "speeds carry b); fit: share the default fit's auto rule would call local from the "
+        "run's speeds. Where fit exceeds wall, the wall is transitional (its fluidity below "
+        "the local one, but within the rule's reach): a fit would take b from the wall "
+        "assumption, narrower than predicted here and biased."
     )
     return "\n".join(lines)
