@@ -183,11 +183,22 @@ def _compare(args: argparse.Namespace) -> int:
             key = f"{key} ({path})"
         others[key] = other
     if args.refit:
+        from bayes_rheo.forward.observation import same_model_on
+        from bayes_rheo.io.spec import spec_of_result
+
+        fitted = spec_of_result(dt.attrs)
         with tempfile.TemporaryDirectory() as tmp:
             datasets = stored_datasets(dt, tmp)
             for name in COMPARISON_SPECS:
                 target = args.result.with_name(f"{args.result.stem}.{name}{args.result.suffix}")
                 spec = load_spec(MODELS / f"{name}.toml")
+                if same_model_on(datasets, fitted, spec):
+                    print(
+                        f"not refitting {name}: on these data it is the fitted model "
+                        "(the same inner-wall regime for every dataset)",
+                        file=sys.stderr,
+                    )
+                    continue
                 cached = load(target) if target.exists() else None
                 if cached is not None and is_fit_of(cached, datasets, spec):
                     others[name] = cached

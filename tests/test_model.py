@@ -227,3 +227,20 @@ def test_auto_inner_wall_tells_creeping_from_flowing_walls(tmp_path, bundled):
         T = ph.microscopic_time(ds.d, ds.rho, P[j])
         g_loc = ph.local_fluidity(S0[j] / P[j], mu_s=mu_s[k], b=b[k], T=T)
         assert g_i[j] == pytest.approx(float(g_loc), rel=1e-10)
+
+
+def test_a_boundary_spec_that_gives_every_wall_the_same_regime_is_the_same_model(
+    tmp_path, bundled
+):
+    from bayes_rheo.forward.observation import same_model_on
+
+    default, latent, local, paper = (
+        load_spec(n) for n in ("cooperative", "wall_latent", "wall_local", "paper")
+    )
+    # the bundled walls all creep: auto is the latent model there, not the local one
+    assert same_model_on(bundled, default, latent)
+    assert not same_model_on(bundled, default, local)
+    assert not same_model_on(bundled, default, paper)
+    _, flowing = _simulated(tmp_path / "flowing", "flowing")
+    assert same_model_on(flowing, default, local)
+    assert not same_model_on(flowing, default, latent)

@@ -436,3 +436,26 @@ def _slow_run(datasets, latent) -> list[Measurement]:
             [datasets[j].slow_mu_s for j in has_slow],
         )
     ]  # fmt: skip
+
+
+def same_model_on(datasets: Sequence[Dataset], a: ModelSpec, b: ModelSpec) -> bool:
+    """Whether two specs make the same model of ``datasets``.
+
+    True when they differ at most in name and in the inner boundary mode, and the modes
+    give every dataset's inner wall the same regime (:func:`inner_wall_regimes`): the
+    default ``auto`` on data whose walls all creep is ``wall_latent``, and on data whose
+    walls all flow, ``wall_local``.
+    """
+    ignore = {"name": True, "source": True, "boundary": {"inner"}}
+    if a.model_dump(exclude=ignore) != b.model_dump(exclude=ignore):
+        return False
+    if a.rheology != "cooperative":
+        return True
+
+    def regimes(spec):
+        mode = spec.boundary.inner
+        if mode in ("zero_flux", "fixed"):
+            return (mode,) * len(datasets)
+        return tuple(w.regime for w in inner_wall_regimes(datasets, spec))
+
+    return regimes(a) == regimes(b)
