@@ -189,3 +189,19 @@ def test_a_candidate_run_simulates_at_the_designed_operating_point(result, tmp_p
     # rate controlled at the reference slip: the first ring at slip * U (5% noise)
     slip = ref.v[0] / ref.wall_speed
     assert ds.v[0] == pytest.approx(slip * ds.wall_speed, rel=0.2)
+
+
+def test_a_new_type_needs_a_hierarchy_to_predict_from(result):
+    from bayes_rheo.io.candidates import Candidate
+
+    # two independently fitted types (no population, no effects): nothing to predict from
+    post = result["posterior"].to_dataset()
+    two = xr.concat(
+        [post[["mu_s", "A", "b"]], post[["mu_s", "A", "b"]].assign_coords(particle=["other"])],
+        dim="particle",
+    )
+    dt = result.copy()
+    dt["posterior"] = post.drop_vars(["mu_s", "A", "b", "particle"]).merge(two)
+    new = Candidate("new", None, {"pentagon": 1.0}, "acrylic", CELL, 5000.0, 1.0, "d/s", "c.toml")
+    with pytest.raises(CandidateError, match=r"c.toml: candidate 'new': a new shape x material"):
+        design(dt, [new])

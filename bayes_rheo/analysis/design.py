@@ -125,7 +125,14 @@ def _type_draws(dt, post, cand: Candidate, idx) -> np.ndarray:
     from bayes_rheo.analysis.compare import predict_new_type
 
     pred = predict_new_type(dt, cand.shape, cand.material)
-    return np.column_stack([_flat(pred[p], idx) for p in PARAMETERS])
+    missing = [p for p in PARAMETERS if p in post and p not in pred]
+    if missing:
+        raise CandidateError(
+            f"{cand.source}: candidate {cand.label!r}: a new shape x material needs a fit "
+            f"with a hierarchy on {', '.join(missing)} (this one has none to predict from)"
+        )
+    cols = [_flat(pred[p], idx) if p in pred else np.ones(idx.size) for p in PARAMETERS]
+    return np.column_stack(cols)
 
 
 def _layout(ds: Dataset, spec, n: int, rings: np.ndarray):
