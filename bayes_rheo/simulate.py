@@ -356,13 +356,10 @@ def candidate_run(dt, candidate, *, draw: int, seed: int = 0, name: str | None =
     idx = np.array([draw])
     with tempfile.TemporaryDirectory() as tmp:
         datasets = {ds.name: ds for ds in stored_datasets(dt, tmp)}
-    cell_name = candidate.cell or next(
-        n for n, ds in datasets.items() if ds.particle == candidate.particle
-    )
-    ds = datasets[cell_name]
-    ref = dz._reference(post, ds, idx)
-    theta = dz._type_draws(dt, post, candidate, idx)
-    U = candidate.wall_speed if candidate.speed_unit == "m/s" else candidate.wall_speed * ds.d
+    ds = datasets[dz.candidate_cell(candidate, datasets)]
+    ref = dz.reference_cell(post, ds, idx)
+    theta = dz.type_draws(dt, post, candidate, idx)
+    U = dz.wall_speed(candidate, ds)
     params, local, _, _, solved = dz.operating_point(theta, ref, spec, candidate.P, U)
     if not solved[0]:
         raise ValueError(
@@ -377,14 +374,7 @@ def candidate_run(dt, candidate, *, draw: int, seed: int = 0, name: str | None =
         "tau0_over_P": tau0 / P,
         "r0_over_d": r0 / ds.d,
     }
-    phi = (
-        {
-            k: float(dz._flat(post[k].sel({post[k].dims[-1]: ds.name}), idx)[0])
-            for k in ("phi_i", "phi0")
-        }
-        if "phi_i" in post and "phi0" in post
-        else {}
-    )
+    phi = {k: float(ref.draws[k][0]) for k in ("phi_i", "phi0") if ref.draws[k] is not None}
     common["phi0"] = phi.get("phi0", common["phi0"])
     particle = {
         "material": candidate.material or ds.material,

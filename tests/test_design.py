@@ -10,9 +10,9 @@ import xarray as xr
 
 from bayes_rheo.analysis.design import (
     COORDS,
-    _reference,
     design,
     operating_point,
+    reference_cell,
     sensitivities,
 )
 from bayes_rheo.cli import BUNDLED_DATA, main
@@ -95,7 +95,7 @@ def test_the_run_is_rate_controlled_and_its_sensitivities_match_finite_differenc
     post = result["posterior"]
     ds = load_datasets([BUNDLED_DATA / CELL])[0]
     idx = np.arange(0, 400, 20)
-    ref = dataclasses.replace(_reference(post, ds, idx), local_wall=local_wall)
+    ref = dataclasses.replace(reference_cell(post, ds, idx), local_wall=local_wall)
     theta = np.column_stack(
         [post[p].stack(s=("chain", "draw")).values[0, idx] for p in ("mu_s", "A", "b")]
     )
@@ -107,7 +107,7 @@ def test_the_run_is_rate_controlled_and_its_sensitivities_match_finite_differenc
     assert local.all() if local_wall else not local.any()
     J = sensitivities(params, local, jac)
     # finite differences of log v at the rings in log coordinates, with the wall rule
-    from bayes_rheo.analysis.design import _g_loc, _layout
+    from bayes_rheo.analysis.design import _layout
     from bayes_rheo.forward import physics as ph
 
     rings = ds.r[(ds.r > ds.R_i) & (ds.r < ds.R_o)]
@@ -116,7 +116,7 @@ def test_the_run_is_rate_controlled_and_its_sensitivities_match_finite_differenc
     def log_v(p):
         p = p.copy()
         T = ph.microscopic_time(ds.d, ds.rho, p[:, 0])
-        g_loc = _g_loc(p[:, 1], p[:, 0], p[:, 4], p[:, 6], T)
+        g_loc = ph.local_fluidity(p[:, 1] / p[:, 0], mu_s=p[:, 4], b=p[:, 6], T=T)
         p[:, 7] = np.where(local, g_loc, p[:, 7])
         return kernel.log_speed_batch(p, layout, offsets, r_eval)[0].reshape(len(idx), -1)
 

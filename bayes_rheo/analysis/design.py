@@ -51,7 +51,12 @@ import xarray as xr
 
 from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
-from bayes_rheo.forward.observation import REGIME_B_SDS, ring_mask, shear_rate_from_speed
+from bayes_rheo.forward.observation import (
+    regime_b_max,
+    ring_mask,
+    shear_rate_from_speed,
+    wall_b_needed,
+)
 from bayes_rheo.io.candidates import Candidate, CandidateError
 from bayes_rheo.io.datasets import Dataset
 from bayes_rheo.io.results import stored_datasets
@@ -83,29 +88,50 @@ def _draw_index(post: xr.Dataset, n_draws: int, seed: int):
     return np.sort(rng.choice(n, size=min(n_draws, n), replace=False))
 
 
-def _flat(da: xr.DataArray, idx) -> np.ndarray:
+def flat_draws(da: xr.DataArray, idx) -> np.ndarray:
+    """Return ``da`` at flat draw indices ``idx`` over (chain, draw), sample axis first."""
     return da.stack(sample=("chain", "draw")).transpose("sample", ...).values[idx]
 
 
-def _reference(post, ds: Dataset, idx) -> Reference:
+def reference_cell(post, ds: Dataset, idx) -> Reference:
+    """Return the cell of fitted dataset ``ds`` at posterior draws ``idx`` (flat indices)."""
+
     def per_dataset(name, dim="dataset"):
         if name not in post or ds.name not in post[name].coords[post[name].dims[-1]].values:
             return None
         da = post[name]
-        return _flat(da.sel({da.dims[-1]: ds.name}), idx)
+        return flat_draws(da.sel({da.dims[-1]: ds.name}), idx)
 
     local = "local_wall" in post.coords and ds.name in post.coords["local_wall"].values
     draws = {
         key: per_dataset(key)
         for key in ("tau0_over_P", "r0_over_d", "g_i_d_over_U", "g_o_d_over_U",
-                    "log_v_extra_sd", "v_floor", "phi0")
+                    "log_v_extra_sd", "v_floor", "phi_i", "phi0")
     }  # fmt: skip
     m = ring_mask(ds)
     slip = float(ds.v[m][0] / ds.wall_speed)
     return Reference(ds, draws, slip, local)
 
 
-def _type_draws(dt, post, cand: Candidate, idx) -> np.ndarray:
+def candidate_cell(cand: Candidate, datasets: dict[str, Dataset]) -> str:
+    """Return the fitted dataset a candidate runs in the cell of (the type's first by default)."""
+    cell = cand.cell or next(
+        (name for name, ds in datasets.items() if ds.particle == cand.particle), None
+    )
+    if cell not in datasets:
+        raise CandidateError(
+            f"{cand.source}: candidate {cand.label!r}: cell {cell!r} is not a dataset of "
+            f"the fit (datasets: {', '.join(datasets)})"
+        )
+    return cell
+
+
+def wall_speed(cand: Candidate, ds: Dataset) -> float:
+    """Return the candidate's inner-wall speed [m/s] (given in m/s or in d/s)."""
+    return cand.wall_speed if cand.speed_unit == "m/s" else cand.wall_speed * ds.d
+
+
+def type_draws(dt, post, cand: Candidate, idx) -> np.ndarray:
     """(n, 3) draws of (mu_s, A, b) of the candidate's type (every draw: ``idx=None``)."""
     if idx is None:
         idx = np.arange(post.sizes["chain"] * post.sizes["draw"])
@@ -118,7 +144,9 @@ def _type_draws(dt, post, cand: Candidate, idx) -> np.ndarray:
                 f"(types: {known}); give shape and material for a new one"
             )
         cols = [
-            _flat(post[p].sel(particle=cand.particle), idx) if p in post else np.ones(idx.size)
+            flat_draws(post[p].sel(particle=cand.particle), idx)
+            if p in post
+            else np.ones(idx.size)
             for p in PARAMETERS
         ]
         return np.column_stack(cols)
@@ -131,7 +159,7 @@ def _type_draws(dt, post, cand: Candidate, idx) -> np.ndarray:
             f"{cand.source}: candidate {cand.label!r}: a new shape x material needs a fit "
             f"with a hierarchy on {', '.join(missing)} (this one has none to predict from)"
         )
-    cols = [_flat(pred[p], idx) if p in pred else np.ones(idx.size) for p in PARAMETERS]
+    cols = [flat_draws(pred[p], idx) if p in pred else np.ones(idx.size) for p in PARAMETERS]
     return np.column_stack(cols)
 
 
@@ -144,11 +172,6 @@ def _layout(ds: Dataset, spec, n: int, rings: np.ndarray):
     layout = np.repeat(np.asarray(row)[None, :], n, axis=0)
     offsets = (np.arange(n + 1) * rings.size).astype(np.int64)
     return layout, offsets, np.tile(rings, n)
-
-
-def _g_loc(S0, P, mu_s, b, T):
-    mu_w = S0 / P
-    return np.maximum(mu_w - mu_s, 0.0) / (b * mu_w * T)
 
 
 def operating_point(theta, ref: Reference, spec, P: float, U: float, *, iterations: int = 45):
@@ -180,7 +203,7 @@ def operating_point(theta, ref: Reference, spec, P: float, U: float, *, iteratio
 
     def wall(S0):
         # a wall below yield keeps its own (latent) fluidity; a local one is floored
-        g_loc = _g_loc(S0, P, mu_s, b, T)
+        g_loc = ph.local_fluidity(S0 / P, mu_s=mu_s, b=b, T=T)
         local = (g_loc > 0) & (g_loc <= g_lat)
         g = np.where(local, g_loc, g_lat)
         return np.where(np.isfinite(g), g, floor), local
@@ -299,9 +322,8 @@ def fit_regime_local(params, logv, ref: Reference, spec) -> np.ndarray:
     gammadot = shear_rate_from_speed((v[:, 1] - v[:, 0]) / (r[1] - r[0]), v[:, 0], r[0])
     mu_w = S0 / P
     I_w = gammadot * ph.microscopic_time(ds.d, ds.rho, P)
-    b_needed = (mu_w - mu_s) / np.maximum(I_w, 1e-300)
-    b_max = spec.priors.b.median * float(np.exp(REGIME_B_SDS * spec.priors.b.sigma))
-    return (b_needed > 0) & (b_needed <= b_max)
+    b_needed = wall_b_needed(mu_w, mu_s, I_w)
+    return (b_needed > 0) & (b_needed <= regime_b_max(spec))
 
 
 def _nuisance_prior_sd(spec, local: bool) -> np.ndarray:
@@ -362,25 +384,17 @@ def design(
     idx = _draw_index(post, n_draws, seed) if draw_index is None else np.asarray(draw_index)
     with tempfile.TemporaryDirectory() as tmp:
         datasets = {ds.name: ds for ds in stored_datasets(dt, tmp)}
-    b_max = spec.priors.b.median * float(np.exp(REGIME_B_SDS * spec.priors.b.sigma))
     t_idx = [PARAMETERS.index(t) for t in target]
     rows = []
     for cand in candidates:
-        theta = _type_draws(dt, post, cand, idx)
-        cell = cand.cell or next(
-            (name for name, ds in datasets.items() if ds.particle == cand.particle), None
-        )
-        if cell not in datasets:
-            raise CandidateError(
-                f"{cand.source}: candidate {cand.label!r}: cell {cell!r} is not a dataset of "
-                f"the fit (datasets: {', '.join(datasets)})"
-            )
-        ref = _reference(post, datasets[cell], idx)
-        U = cand.wall_speed if cand.speed_unit == "m/s" else cand.wall_speed * ref.ds.d
+        theta = type_draws(dt, post, cand, idx)
+        cell = candidate_cell(cand, datasets)
+        ref = reference_cell(post, datasets[cell], idx)
+        U = wall_speed(cand, ref.ds)
         params, local, logv, jac, solved = operating_point(theta, ref, spec, cand.P, U)
         F, rings = fisher(params, local, logv, jac, ref, spec)
         fit_local = fit_regime_local(params, logv, ref, spec)
-        cov_now = np.cov(np.log(_type_draws(dt, post, cand, None)).T)
+        cov_now = np.cov(np.log(type_draws(dt, post, cand, None)).T)
         prior = np.zeros((len(COORDS), len(COORDS)))
         prior[:3, :3] = np.linalg.inv(cov_now)
         pred_var, eig = [], []
@@ -408,7 +422,7 @@ def design(
             "wall_ratio": float(np.median(params[solved, 1] / (theta[solved, 0] * cand.P)))
             if solved.any()
             else None,
-            "b_max": b_max,
+            "b_max": regime_b_max(spec),
         }
         var = np.mean(pred_var, axis=0) if pred_var else np.full(3, np.nan)
         for j, p in enumerate(PARAMETERS):

@@ -131,6 +131,20 @@ class WallRegime:
     reason: str
 
 
+def regime_b_max(spec: ModelSpec) -> float:
+    """Return the largest b an ``auto`` wall may need to be called local.
+
+    The b prior's ``median exp(REGIME_B_SDS sigma)``.
+    """
+    return spec.priors.b.median * float(np.exp(REGIME_B_SDS * spec.priors.b.sigma))
+
+
+def wall_b_needed(mu_w, mu_s, I_w):
+    """``(mu_w - mu_s) / I_w``: the b that puts a wall at its local fluidity (inf if I_w <= 0)."""
+    I_w = np.asarray(I_w, dtype=float)
+    return np.where(I_w > 0, (mu_w - mu_s) / np.where(I_w > 0, I_w, 1.0), np.inf)
+
+
 def inner_wall_regimes(datasets: Sequence[Dataset], spec: ModelSpec) -> tuple[WallRegime, ...]:
     """Per dataset, the inner wall of boundary mode ``auto``: ``local`` or ``latent``.
 
@@ -143,7 +157,7 @@ def inner_wall_regimes(datasets: Sequence[Dataset], spec: ModelSpec) -> tuple[Wa
     b. Without a wall stress there is nothing to decide from: ``latent``.
     """
     pri = spec.priors
-    b_max = pri.b.median * float(np.exp(REGIME_B_SDS * pri.b.sigma))
+    b_max = regime_b_max(spec)
     out = []
     for ds in datasets:
         if spec.boundary.inner != "auto":
@@ -157,7 +171,7 @@ def inner_wall_regimes(datasets: Sequence[Dataset], spec: ModelSpec) -> tuple[Wa
         mu_s = ds.slow_mu_s if ds.slow_mu_s is not None else pri.mu_s.median
         T = ph.microscopic_time(ds.d, ds.rho, ds.P)
         I_w = mu_w * wall_fluidity_from_data(ds, "inner") * T
-        b_needed = (mu_w - mu_s) / I_w if I_w > 0 else float("inf")
+        b_needed = float(wall_b_needed(mu_w, mu_s, I_w))
         if 0 < b_needed <= b_max:
             regime, why = "local", f"flows at its local fluidity (b = {b_needed:.2g} would do)"
         elif b_needed <= 0:
