@@ -1,7 +1,7 @@
 """Does the default fit converge whatever the seed? Fits of one simulated design, N seeds.
 
 Run: python3 -m uv run python benchmarks/robustness.py [--spec data/mixed.toml]
-     [--seeds 10] [--draws 1000] [--tune 1000] [--model cooperative]
+     [--seeds 10] [--first-seed 0] [--draws 1000] [--tune 1000] [--model cooperative]
 
 Simulates the datasets of a simulation spec (default: data/mixed.toml, a cell, grain
 size and pressures unlike the bundled data, each grain shape sheared once creeping
@@ -34,6 +34,7 @@ def main():
     parser.add_argument("--spec", default="data/mixed.toml")
     parser.add_argument("--model", default="cooperative")
     parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--draws", type=int, default=1000)
     parser.add_argument("--tune", type=int, default=1000)
     args = parser.parse_args()
@@ -49,7 +50,7 @@ def main():
         print(f"  {w.dataset}: inner wall {w.regime}, {w.reason}")
     truth = {ds.particle: ds.truth for ds in datasets if ds.truth}
     converged = 0
-    for seed in range(args.seeds):
+    for seed in range(args.first_seed, args.first_seed + args.seeds):
         t = time.perf_counter()
         dt = fit(
             datasets, spec, draws=args.draws, tune=args.tune, chains=4, seed=seed,

@@ -105,6 +105,9 @@ def test_summary_judges_nothing_from_an_unconverged_fit():
     assert "NOT CONVERGED" not in " ".join(notes)
     assert any("local fluidity" in n and "acrylic-circle-10kPa" in n for n in notes)
     assert any("latent fluidity" in n and "vi4-0.58kPa" in n for n in notes)
+    # the type whose b the local wall carries is named, with the assumption it rests on
+    (rests,) = [n for n in notes if "rests on" in n]
+    assert "b of acrylic-circle " in rests and "wall_latent" in rests and "vi4" not in rests
     assert sum("prior-dominated" in n for n in notes) == len(PARTICLES)
     # one chain's b apart from the other's: R-hat >> 1.01
     b = dt["posterior"]["b"].values

@@ -280,6 +280,17 @@ def inner_wall_notes(dt) -> list[str]:
         "note: inner walls at their local fluidity (they yield; their speeds carry b): "
         + ", ".join(local)
     ]
+    particle_of = {name: meta.get("particle") for name, meta in stored_metas(dt).items()}
+    types = sorted({particle_of[n] for n in local if particle_of.get(n)})
+    if types:
+        # The local wall is a model of the wall, not a measurement: a wall driven below its
+        # local fluidity (rate controlled near yield) fits as well with a larger b.
+        notes.append(
+            "note: b of " + ", ".join(types) + " rests on those walls being at their local "
+            "fluidity; a wall held below it (rate controlled, near yield) would give the same "
+            "speeds with a larger b. `bayes-rheo compare RESULT --refit` fits wall_latent, "
+            "which does not assume it"
+        )
     if latent:
         notes.append(
             "note: inner walls with a latent fluidity (creeping, or nothing to decide from; "
