@@ -31,6 +31,43 @@ def _validate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _profiles(args: argparse.Namespace) -> int:
+    import time
+
+    from bayes_rheo import tracks
+
+    cell = tracks.load_cell(args.cell)
+    t = time.perf_counter()
+    df = tracks.load_tracks(args.tracks)
+    linked = "particle" not in df.columns
+    print(
+        f"read {len(df)} positions in {df['frame'].nunique()} frames from {args.tracks} "
+        f"({time.perf_counter() - t:.1f} s)",
+        file=sys.stderr,
+    )
+    if linked:
+        t = time.perf_counter()
+        df = tracks.link(df, cell)
+        print(
+            f"linked into {df['particle'].nunique()} tracks with trackpy "
+            f"(search_range {cell.tracks.search_range:g} d, memory {cell.tracks.memory}; "
+            f"{time.perf_counter() - t:.1f} s)",
+            file=sys.stderr,
+        )
+    t = time.perf_counter()
+    prof = tracks.make_profiles(df, cell, linked=linked)
+    for message in prof.messages:
+        print(f"note: {message}", file=sys.stderr)
+    out = tracks.write_dataset(args.out, prof, cell, source=Path(args.tracks).name)
+    tr = prof.tracking
+    print(
+        f"wrote {out}: {len(prof.table)} rings of {tr['ring_width']:.3g} m, blocks of "
+        f"{tr['block_frames']} frames, positional noise {tr['positional_noise']:.2g} m, "
+        f"tracking floor {tr['floor']:.2g} m/s ({time.perf_counter() - t:.1f} s)"
+    )
+    return 0
+
+
 def _simulate(args: argparse.Namespace) -> int:
     from bayes_rheo import simulate
     from bayes_rheo.io.datasets import load_datasets
@@ -386,6 +423,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("validate", help="check datasets and report every problem")
     p.add_argument("paths", nargs="*", type=Path, help="dataset folders (default: bundled)")
     p.set_defaults(func=_validate)
+
+    p = sub.add_parser("profiles", help="a dataset folder from particle tracks (trackpy's table)")
+    p.add_argument("tracks", type=Path, help="positions per frame: frame, x, y[, particle]")
+    p.add_argument("--cell", type=Path, required=True, help="cell file (TOML)")
+    p.add_argument("--out", type=Path, required=True, help="the dataset folder to write")
+    p.set_defaults(func=_profiles)
 
     p = sub.add_parser("simulate", help="regenerate the bundled synthetic datasets")
     p.add_argument("--spec", type=Path, default=None, help="simulation spec (TOML)")

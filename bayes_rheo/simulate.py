@@ -23,6 +23,7 @@ from bayes_rheo.errors import OptionError
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.io._atomic import atomic_path
 from bayes_rheo.io.resources import shipped
+from bayes_rheo.io.toml_text import to_toml
 
 DEFAULT_SPEC = shipped("data") / "simulation.toml"
 
@@ -282,33 +283,6 @@ def simulate_all(spec: dict) -> dict[str, SimulatedDataset]:
             entry["name"], entry, particle, spec["cell"], spec["common"], rng
         )
     return out
-
-
-def _toml_value(value) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, int | float):
-        return repr(float(value))
-    raise TypeError(f"cannot write {value!r} to TOML")
-
-
-def to_toml(meta: dict) -> str:
-    """Write a ``meta.toml`` dictionary (scalars and nested tables) as TOML text."""
-    lines: list[str] = []
-
-    def table(prefix: str, content: dict) -> None:
-        scalars = {k: v for k, v in content.items() if not isinstance(v, dict)}
-        if prefix:
-            lines.append(f"\n[{prefix}]")
-        lines.extend(f"{k} = {_toml_value(v)}" for k, v in scalars.items())
-        for k, v in content.items():
-            if isinstance(v, dict):
-                table(f"{prefix}.{k}" if prefix else k, v)
-
-    table("", meta)
-    return "\n".join(lines).lstrip("\n") + "\n"
 
 
 def _atomic_write(path: Path, text: str) -> None:

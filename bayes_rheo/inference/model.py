@@ -403,7 +403,10 @@ def _dataset_parameters(datasets: Sequence[Dataset], spec: ModelSpec, mu_s, b) -
 def _nuisance(datasets: Sequence[Dataset], spec: ModelSpec) -> dict:
     """Return the measurement model's latent values: speed floor, extra scatter, phi."""
     extra = pm.HalfNormal("log_v_extra_sd", spec.likelihood.extra_log_sd, dims="dataset")
-    floor_ref = np.array([np.min(ds.v_se) for ds in datasets])
+    # centred on the tracking's own floor where the profile says it, else the smallest v_se
+    floor_ref = np.array(
+        [ds.tracking_floor if ds.tracking_floor else np.min(ds.v_se) for ds in datasets]
+    )
     floor = pm.Deterministic(
         "v_floor",
         floor_ref

@@ -156,6 +156,10 @@ class Dataset:
         Free-text provenance note.
     truth : dict
         Generating values of a synthetic dataset (free-form; empty otherwise).
+    tracking_floor : float or None
+        The smallest speed the particle tracking resolves [m/s] (``[tracking] floor``,
+        written by ``bayes-rheo profiles``); the likelihood's tracking floor is centred
+        on it, or on the smallest ``v_se`` where it is not given.
     path : Path
         The dataset folder.
     profiles : pandas.DataFrame
@@ -183,6 +187,7 @@ class Dataset:
     synthetic: bool
     note: str
     truth: dict[str, Any]
+    tracking_floor: float | None
     path: Path
     profiles: pd.DataFrame = field(repr=False)
     _sha256: str = field(repr=False)
@@ -266,6 +271,7 @@ _META_SCHEMA: dict[str, dict[str, _Key]] = {
         "stress": _Key(_TABLE),
         "slow_run": _Key(_TABLE, required=False),
         "provenance": _Key(_TABLE, required=False),
+        "tracking": _Key(_TABLE, required=False),
     },
     "cell": {
         "R_i": _Key(_NUMBER, unit="m"),
@@ -286,6 +292,17 @@ _META_SCHEMA: dict[str, dict[str, _Key]] = {
         "note": _Key(_STRING, required=False),
         "truth": _Key(_TABLE, required=False),
     },
+    # written by ``bayes-rheo profiles`` (bayes_rheo.tracks): how the profile was made
+    "tracking": {
+        "floor": _Key(_NUMBER, required=False, unit="m/s"),
+        "positional_noise": _Key(_NUMBER, required=False, unit="m"),
+        "frame_rate": _Key(_NUMBER, required=False, unit="1/s"),
+        "frames": _Key(_NUMBER, required=False),
+        "block_frames": _Key(_NUMBER, required=False),
+        "ring_width": _Key(_NUMBER, required=False, unit="m"),
+        "linked": _Key(_BOOLEAN, required=False),
+        "source": _Key(_STRING, required=False),
+    },
 }
 #: Optional keys that must be given together.
 _META_PAIRS = {"stress": (("tau_i", "tau_i_se"), ("tau_o", "tau_o_se"))}
@@ -302,6 +319,12 @@ _POSITIVE = (
     "stress.tau_o_se",
     "slow_run.mu_s",
     "slow_run.mu_s_se",
+    "tracking.floor",
+    "tracking.positional_noise",
+    "tracking.frame_rate",
+    "tracking.frames",
+    "tracking.block_frames",
+    "tracking.ring_width",
 )
 _NON_NEGATIVE = ("stress.tau_i", "stress.tau_o")
 _SHAPE_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_-]*")
@@ -508,6 +531,21 @@ def _check_meta(data: bytes, folder: Path, report: _Report) -> dict[str, Any]:
     _check_table(document, "", values, report)
     _check_meta_values(values, folder, report)
     return values
+
+
+def check_meta_document(document: dict[str, Any], file: Path) -> tuple[dict[str, Any], list]:
+    """Check a parsed meta.toml document that lives in another file (a tracks cell file).
+
+    The checks of ``meta.toml`` but the dataset-name-equals-folder rule, with every
+    problem naming ``file``. Returns the valid values by dotted key and the problems.
+    """
+    report = _Report(Path(file))
+    values: dict[str, Any] = {}
+    _check_table(document, "", values, report)
+    name = values.get("dataset")
+    # the folder check does not apply: the dataset folder is written from the name
+    _check_meta_values(values, Path(file).parent / str(name or ""), report)
+    return values, report.problems
 
 
 # --------------------------------------------------------------------------- profiles.csv
@@ -762,6 +800,7 @@ def _inspect(folder: Path) -> tuple[Dataset | None, list[Problem]]:
         synthetic=values.get("provenance.synthetic", False),
         note=values.get("provenance.note", ""),
         truth=values.get("provenance.truth", {}),
+        tracking_floor=values.get("tracking.floor"),
         path=folder,
         profiles=profiles,
         _sha256=_content_hash(meta_bytes, profiles_bytes),

@@ -1,0 +1,32 @@
+"""From particle tracks to a dataset: positions per frame to ring profiles of v, dv and phi.
+
+``bayes-rheo profiles TRACKS --cell CELL.toml --out DATASET_DIR`` (:mod:`.profile`), the
+cell file (:mod:`.cell`) and a track simulator for tests and examples (:mod:`.simulate`).
+"""
+
+from bayes_rheo.tracks.cell import Cell, TracksError, load_cell
+from bayes_rheo.tracks.profile import (
+    Profiles,
+    check_tracks,
+    fit_centre,
+    link,
+    load_tracks,
+    make_profiles,
+    write_dataset,
+)
+from bayes_rheo.tracks.simulate import SimulatedTracks, simulate_tracks
+
+__all__ = [
+    "Cell",
+    "Profiles",
+    "SimulatedTracks",
+    "TracksError",
+    "check_tracks",
+    "fit_centre",
+    "link",
+    "load_cell",
+    "load_tracks",
+    "make_profiles",
+    "simulate_tracks",
+    "write_dataset",
+]

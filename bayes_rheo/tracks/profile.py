@@ -1,0 +1,673 @@
+"""Particle positions per frame to a dataset's ring profiles (``bayes-rheo profiles``).
+
+The steps, each with the physics it rests on:
+
+1. **Read** a table of positions, ``frame, x, y`` and optionally ``particle`` (trackpy's
+   DataFrame, as CSV or Parquet). Without ``particle`` the positions are linked into
+   tracks by ``trackpy.link`` with a search radius of ``search_range`` grain diameters.
+2. **Centre**: given, or fitted (``centre = "fit"``) as the point about which every
+   track keeps its radius: grains in a Couette cell move on circles.
+3. **Displacements**: between consecutive detections of a grain (gaps up to
+   ``memory`` frames), the tangential speed ``u = r_mid dtheta / dt``, signed so that the
+   grains next to the inner wall move forward (the sense is measured and reported).
+4. **Rings** of ``ring_width`` grain diameters from R_i. Per ring: ``v`` the mean of
+   ``u`` over every grain-frame sample weighted by its duration (its absolute value:
+   the likelihood models the measured speed as ``|v + tracking noise|``), at the
+   radius where the ring's local exponential profile takes that mean; ``v_se`` from
+   **block averages** over time, each ring's blocks four integrated autocorrelation
+   times of its ring-mean series long (ArviZ's ESS; the longest is ``block_frames``),
+   with the positional noise counted once per track piece (it telescopes) and the
+   profile's curvature across the ring added; ``dv`` the spread of the one-frame
+   ``u`` about the local mean with the positional noise's share taken out; ``phi``
+   the grains' area over the ring's area in the field of view, counting a grain
+   through its missed frames.
+5. **Tracking floor**: the positional noise sigma from the radial displacements of the
+   slowest ring at lags 1 and 2 (``sigma^2 = (4 MSD_1 - MSD_2) / 6`` removes a steady
+   motion), and from it the speed a ring of grains at rest would show: its mean's
+   noise is ``sqrt(2 K) sigma f / N`` for N samples in K track pieces (the
+   displacements of one piece telescope). The floor is the median over the rings.
+
+Rings with fewer than ``min_samples`` samples or ``min_blocks`` time blocks are dropped
+with a message that says how many and why.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import tempfile
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from bayes_rheo.io.datasets import PROFILES, load_dataset
+from bayes_rheo.io.toml_text import to_toml
+from bayes_rheo.tracks.cell import Cell, TracksError
+
+REQUIRED = ("frame", "x", "y")
+#: Positions outside the annulus beyond this fraction mean a wrong centre or scale.
+OUTSIDE_MAX = 0.01
+#: A ring speed this many times the wall speed means pixels read as metres.
+FAST_FACTOR = 10.0
+#: Blocks are this many integrated autocorrelation times long.
+BLOCK_TAUS = 4.0
+
+
+@dataclass
+class Profiles:
+    """What :func:`make_profiles` found.
+
+    Attributes
+    ----------
+    table : pandas.DataFrame
+        ``r, v, v_se, dv, dv_se`` and, with ``grain_area``, ``phi, phi_se`` [SI].
+    tracking : dict
+        The meta.toml ``[tracking]`` table: floor, positional noise, frames, block length.
+    centre : tuple of float
+        The cell's centre in the tracks' units (given or fitted).
+    messages : list of str
+        What was dropped or decided, and why (printed by the CLI).
+    samples : pandas.DataFrame
+        The displacement samples (``r, u, ring, frame``), for figures and tests.
+    """
+
+    table: pd.DataFrame
+    tracking: dict
+    centre: tuple[float, float]
+    messages: list[str] = field(default_factory=list)
+    samples: pd.DataFrame | None = None
+
+
+# --------------------------------------------------------------------------- reading
+
+
+def load_tracks(path: Path | str) -> pd.DataFrame:
+    """Read a positions table (CSV, or Parquet for ``.parquet`` / ``.pq``) and check it.
+
+    Raises
+    ------
+    TracksError
+        Naming the file and the column or row: a missing column, NaN or non-numeric
+        values, non-integer frames, frames out of order, a grain seen twice in a frame.
+    """
+    path = Path(path)
+    try:
+        if path.suffix.lower() in (".parquet", ".pq"):
+            df = pd.read_parquet(path)
+        else:
+            df = pd.read_csv(path)
+    except FileNotFoundError:
+        raise TracksError(f"{path}: no such file") from None
+    except (OSError, ValueError, pd.errors.ParserError) as exc:
+        raise TracksError(f"{path}: cannot read as a table of positions: {exc}") from None
+    return check_tracks(df, str(path))
+
+
+def check_tracks(df: pd.DataFrame, source: str = "tracks") -> pd.DataFrame:
+    """Check a positions DataFrame; return ``frame, x, y[, particle]`` as numbers.
+
+    Rows are numbered as in a CSV file (the header is row 1).
+    """
+    missing = [c for c in REQUIRED if c not in df.columns]
+    if missing:
+        raise TracksError(
+            f"{source}: header: missing column(s) {', '.join(missing)}; expected frame, x, "
+            "y and optionally particle (trackpy's columns), found "
+            + ", ".join(map(str, df.columns))
+        )
+    columns = [*REQUIRED, *(["particle"] if "particle" in df.columns else [])]
+    out = pd.DataFrame(index=df.index)
+    problems = []
+    for c in columns:
+        values = pd.to_numeric(df[c], errors="coerce")
+        bad = np.flatnonzero(values.isna().to_numpy())
+        if bad.size:
+            rows = ", ".join(str(i + 2) for i in bad[:5]) + (" ..." if bad.size > 5 else "")
+            problems.append(
+                f"{source}: column {c}: {bad.size} empty, NaN or non-numeric value(s), "
+                f"row(s) {rows}; expected a number in every row"
+            )
+        out[c] = values
+    if problems:
+        raise TracksError("\n".join(problems))
+    for c in ("frame", "particle"):
+        if c in out and not np.all(out[c] == np.round(out[c])):
+            i = int(np.flatnonzero(out[c] != np.round(out[c]))[0])
+            raise TracksError(
+                f"{source}: row {i + 2}, column {c}: {out[c].iloc[i]!r} is not a whole "
+                "number; expected integer frame numbers and particle ids"
+            )
+    frame = out["frame"].to_numpy()
+    back = np.flatnonzero(np.diff(frame) < 0)
+    if back.size:
+        i = int(back[0]) + 1
+        raise TracksError(
+            f"{source}: row {i + 2}, column frame: frame {int(frame[i])} after frame "
+            f"{int(frame[i - 1])}: frames out of order; expected rows sorted by frame "
+            "(as trackpy writes them)"
+        )
+    out["frame"] = out["frame"].astype(np.int64)
+    if "particle" in out:
+        out["particle"] = out["particle"].astype(np.int64)
+        dup = out.duplicated(["frame", "particle"]).to_numpy()
+        if dup.any():
+            i = int(np.flatnonzero(dup)[0])
+            raise TracksError(
+                f"{source}: row {i + 2}: particle {out['particle'].iloc[i]} appears twice "
+                f"in frame {out['frame'].iloc[i]}; expected one position per grain and frame"
+            )
+    if len(out) == 0:
+        raise TracksError(f"{source}: no rows; expected positions per frame")
+    return out.reset_index(drop=True)
+
+
+def link(df: pd.DataFrame, cell: Cell) -> pd.DataFrame:
+    """Link positions without identities into tracks with ``trackpy.link``.
+
+    The search radius is ``search_range`` grain diameters; the inner wall's
+    displacement per frame must stay inside it, or the links would be guesses.
+    """
+    import trackpy
+
+    per_frame = cell.wall_speed / cell.tracks.frame_rate
+    radius = cell.tracks.search_range * cell.d
+    if per_frame > radius:
+        raise TracksError(
+            f"{cell.path}: tracks.frame_rate: the inner wall moves {per_frame / cell.d:.2g} "
+            f"grain diameters per frame, more than the linking radius search_range = "
+            f"{cell.tracks.search_range:g} d: the grains cannot be linked reliably; expected "
+            "tracks with a particle column, or a frame rate giving under "
+            f"{cell.tracks.search_range:g} d per frame"
+        )
+    trackpy.quiet()
+    with warnings.catch_warnings():
+        # trackpy 0.7 calls pandas APIs that pandas 3 deprecates; nothing for a user to do
+        warnings.filterwarnings("ignore", module=r"trackpy(\.|$)")
+        linked = _link(trackpy, df, radius / cell.metres_per_unit, cell.tracks.memory)
+    return linked.sort_values(["frame", "particle"]).reset_index(drop=True)
+
+
+def _link(trackpy, df, search_range, memory):
+    return trackpy.link(df[["frame", "x", "y"]].copy(), search_range=search_range, memory=memory)
+
+
+# --------------------------------------------------------------------------- centre
+
+
+def fit_centre(df: pd.DataFrame, start: tuple[float, float] | None = None) -> tuple[float, float]:
+    """Find the point about which every track keeps its radius (least squares, x, y units).
+
+    Uses the tracks with at least 10 detections; starts from the circle through all
+    positions (an algebraic fit), which is the centre when the field sees whole rings
+    and close to it for an arc.
+    """
+    from scipy.optimize import least_squares
+
+    counts = df["particle"].map(df["particle"].value_counts())
+    use = df[counts >= 10]
+    if use["particle"].nunique() < 3:
+        raise TracksError(
+            "tracks: centre = 'fit' needs at least 3 grains tracked over 10 frames or more"
+        )
+    x, y = use["x"].to_numpy(float), use["y"].to_numpy(float)
+    codes, _ = pd.factorize(use["particle"])
+    if start is None:
+        # Kasa fit: x^2 + y^2 = 2 a x + 2 b y + c
+        M = np.column_stack([2 * x, 2 * y, np.ones_like(x)])
+        a, b, _ = np.linalg.lstsq(M, x**2 + y**2, rcond=None)[0]
+        start = (a, b)
+    n = np.bincount(codes)
+
+    def residuals(c):
+        r = np.hypot(x - c[0], y - c[1])
+        mean = np.bincount(codes, r) / n
+        return r - mean[codes]
+
+    sol = least_squares(residuals, np.asarray(start, float), x_scale="jac")
+    return float(sol.x[0]), float(sol.x[1])
+
+
+# --------------------------------------------------------------------------- profiles
+
+
+def _visible_fraction(edges, field, centre, metres):
+    """Fraction of each ring's area inside the camera's field (rectangle, tracks' units)."""
+    if field is None:
+        return np.ones(len(edges) - 1)
+    x0, x1, y0, y1 = field
+    rng = np.random.default_rng(0)  # a fixed quadrature, not a random result
+    out = []
+    theta = np.linspace(0.0, 2 * np.pi, 1440, endpoint=False)
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        r = np.sqrt(rng.uniform(a * a, b * b, 16))[:, None]
+        px = centre[0] + r * np.cos(theta) / metres
+        py = centre[1] + r * np.sin(theta) / metres
+        out.append(float(np.mean((px >= x0) & (px <= x1) & (py >= y0) & (py <= y1))))
+    return np.array(out)
+
+
+def _tau_int(series: np.ndarray) -> float:
+    """Integrated autocorrelation time of a series [samples], from ArviZ's ESS."""
+    import arviz as az
+
+    if series.size < 20 or np.std(series) == 0:
+        return 1.0
+    ess = float(az.ess(series[None, :], method="mean"))
+    return max(1.0, series.size / ess) if np.isfinite(ess) and ess > 0 else float(series.size)
+
+
+def _block_mean_se(values, blocks, n_blocks_min, weights=None):
+    """Weighted mean of ``values`` and its standard error from block means.
+
+    The variance of a ratio estimator over blocks: ``B / (B - 1) sum n_b^2 (m_b - m)^2 / N^2``
+    with ``n_b`` the weight of block b and ``N`` the total.
+    """
+    ids, inv = np.unique(blocks, return_inverse=True)
+    w = np.ones(len(values)) if weights is None else np.asarray(weights, float)
+    n = np.bincount(inv, w)
+    s = np.bincount(inv, w * values)
+    N = n.sum()
+    mean = s.sum() / N
+    B = len(ids)
+    if B < n_blocks_min:
+        return mean, math.nan, B
+    m = s / n
+    var = B / (B - 1) * np.sum(n**2 * (m - mean) ** 2) / N**2
+    return mean, math.sqrt(var), B
+
+
+def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
+    """Ring profiles of v, dv and phi, and the tracking floor, from linked tracks.
+
+    ``df`` has ``frame, x, y, particle`` (identities given or from :func:`link`).
+    """
+    tr, prof = cell.tracks, cell.profile
+    metres = cell.metres_per_unit
+    fps = tr.frame_rate
+    messages = []
+    if tr.centre == "fit":
+        centre = fit_centre(df)
+        messages.append(f"centre fitted from the tracks: ({centre[0]:.6g}, {centre[1]:.6g})")
+    else:
+        centre = (float(tr.centre[0]), float(tr.centre[1]))
+    if tr.field is None:
+        # without a field of view the camera must see the whole annulus, centre included
+        xs, ys = df["x"].to_numpy(float), df["y"].to_numpy(float)
+        if not (xs.min() < centre[0] < xs.max() and ys.min() < centre[1] < ys.max()):
+            raise TracksError(
+                f"{cell.path}: tracks.centre: ({centre[0]:.6g}, {centre[1]:.6g}) lies "
+                f"outside the positions (x {xs.min():.6g} to {xs.max():.6g}, y "
+                f"{ys.min():.6g} to {ys.max():.6g}); expected the centre in the tracks' "
+                "units, or tracks.field set when the camera sees only part of the cell"
+            )
+    X = (df["x"].to_numpy(float) - centre[0]) * metres
+    Y = (df["y"].to_numpy(float) - centre[1]) * metres
+    r = np.hypot(X, Y)
+    outside = (r < cell.R_i) | (r > cell.R_o)
+    if outside.mean() > OUTSIDE_MAX:
+        raise TracksError(
+            f"{cell.path}: tracks.centre: {int(outside.sum())} of {len(r)} positions "
+            f"({outside.mean():.0%}) lie outside the annulus R_i = {cell.R_i:g} m to "
+            f"R_o = {cell.R_o:g} m about the centre ({centre[0]:.6g}, {centre[1]:.6g}); "
+            f"radii span {r.min():.3g} to {r.max():.3g} m: expected the centre and "
+            f"pixel_size ({tr.pixel_size}) to put every grain between the walls"
+        )
+    if outside.any():
+        messages.append(
+            f"dropped {int(outside.sum())} of {len(r)} positions outside the annulus "
+            f"(R_i to R_o about the centre; {outside.mean():.2%})"
+        )
+    keep = ~outside
+    d = pd.DataFrame(
+        {
+            "particle": df["particle"].to_numpy()[keep],
+            "frame": df["frame"].to_numpy()[keep],
+            "r": r[keep],
+            "theta": np.arctan2(Y, X)[keep],
+        }
+    ).sort_values(["particle", "frame"], kind="stable")
+    p = d["particle"].to_numpy()
+    f = d["frame"].to_numpy()
+    rr = d["r"].to_numpy()
+    th = d["theta"].to_numpy()
+    gap = np.diff(f)
+    pair = (p[1:] == p[:-1]) & (gap >= 1) & (gap <= tr.memory + 1)
+    i = np.flatnonzero(pair)
+    dt = gap[i] / fps
+    dtheta = np.angle(np.exp(1j * (th[i + 1] - th[i])))
+    r_mid = 0.5 * (rr[i] + rr[i + 1])
+    u = r_mid * dtheta / dt
+    w = prof.ring_width * cell.d
+    n_rings = int(np.floor((cell.R_o - cell.R_i) / w))
+    edges = cell.R_i + w * np.arange(n_rings + 1)
+    ring = np.floor((r_mid - cell.R_i) / w).astype(int)
+    ok = (ring >= 0) & (ring < n_rings)
+    # a new track piece starts wherever the previous sample is not its predecessor
+    piece = np.cumsum(np.r_[True, np.diff(i) != 1] | np.r_[True, np.diff(ring) != 0])
+    samples = pd.DataFrame(
+        {
+            "r": r_mid,
+            "u": u,
+            "ring": ring,
+            "frame": f[i],
+            "one_frame": gap[i] == 1,
+            "frames": gap[i],
+            "dr": rr[i + 1] - rr[i],
+            "piece": piece,
+        }
+    )[ok]
+    if samples.empty:
+        raise TracksError(
+            f"{cell.path}: no grain is seen in two frames within memory = {tr.memory}: "
+            "expected tracks (a particle column) or positions that trackpy can link"
+        )
+    if tr.field is None:
+        _check_whole_rings(d, edges, cell)
+    # sense of rotation: the grains next to the inner wall move forward
+    inner = samples[samples["ring"] == samples["ring"].min()]
+    sense = 1.0 if inner["u"].mean() >= 0 else -1.0
+    samples["u"] *= sense
+    messages.append(
+        "the inner wall turns "
+        + ("counter-clockwise" if sense > 0 else "clockwise")
+        + " in the x, y frame (the sense of the grains next to it)"
+    )
+    # unit check: nothing in the cell moves much faster than the wall
+    fastest = samples.groupby("ring")["u"].mean().abs().max()
+    if fastest > FAST_FACTOR * cell.wall_speed:
+        raise TracksError(
+            f"{cell.path}: tracks.pixel_size: grains move at up to {fastest:.3g} m/s, "
+            f"{fastest / cell.wall_speed:.0f} times the wall speed {cell.wall_speed:g} m/s: "
+            "are x and y pixels read as metres, or is frame_rate wrong? expected speeds "
+            "up to the wall speed"
+        )
+    # each ring's block length: four integrated autocorrelation times of its ring-mean
+    # series (ArviZ's ESS), so that block means are close to independent
+    frames = np.arange(f.min(), f.max() + 1)
+    n_frames = int(frames.size)
+    block_of = {}
+    for k, g in samples.groupby("ring"):
+        if len(g) < prof.min_samples:
+            continue
+        series = g.groupby("frame")["u"].mean().reindex(frames).dropna().to_numpy()
+        block_of[int(k)] = max(1, math.ceil(BLOCK_TAUS * _tau_int(series)))
+    samples["block"] = (samples["frame"] - f.min()) // samples["ring"].map(block_of).fillna(
+        n_frames
+    ).astype(int)
+    # positional noise from the slowest ring's radial displacements at lags 1 and 2
+    sigma = _positional_noise(d, samples, tr.memory)
+    # phi: a grain counts in every frame of its track, missed frames included
+    phi_of = None
+    if tr.grain_area is not None:
+        phi_of = _packing(d, edges, block_of, f.min(), cell, centre, metres)
+    rows, groups, kept, dropped = [], [], [], {"samples": 0, "blocks": 0}
+    floors = []
+    by_ring = dict(tuple(samples.groupby("ring")))
+    for k in range(n_rings):
+        g = by_ring.get(k)
+        if g is None or len(g) < prof.min_samples:
+            dropped["samples"] += 1
+            continue
+        if n_frames // block_of[k] < prof.min_blocks:
+            dropped["blocks"] += 1
+            continue
+        # each sample weighs its duration in frames: the mean is displacement over time,
+        # which telescopes along a track piece through missed frames
+        weight = g["frames"].to_numpy()
+        v, naive, _ = _block_mean_se(
+            g["u"].to_numpy(), g["block"].to_numpy(), prof.min_blocks, weight
+        )
+        if not np.isfinite(naive) or naive <= 0:
+            dropped["blocks"] += 1
+            continue
+        # The positional noise of a track piece telescopes: it enters the mean once per
+        # piece (variance 2 sigma^2 f^2 K / N^2, the ring's floor), but the block means
+        # see it once per piece and block. Take that excess out of the block variance.
+        n = float(weight.sum())
+        pieces = g["piece"].nunique()
+        segments = len(g.drop_duplicates(["piece", "block"]))
+        floor_k = math.sqrt(2.0 * pieces) * sigma * fps / n
+        excess = 2.0 * (sigma * fps) ** 2 * (segments - pieces) / n**2
+        v_se = math.sqrt(max(naive**2 - excess, 0.0) + floor_k**2)
+        floors.append(floor_k)
+        rows.append({"r": float(g["r"].mean()), "v": abs(v), "v_se": v_se, "ring": k})
+        kept.append(k)
+        groups.append(g)
+    # v changes across a ring: by e^(kappa dr), with kappa = d log v / dr from the
+    # neighbouring rings. The ring's r is where that local exponential equals the ring
+    # mean (not the samples' mean radius, which biases v by ~w^2 kappa^2 / 24), and dv is
+    # the spread about the local mean, not across the ring's shear.
+    kappa, curvature = _log_slope(rows)
+    for row, g, kap, curv in zip(rows, groups, kappa, curvature, strict=True):
+        rj = g["r"].to_numpy()
+        rbar = row["r"]
+        if kap != 0.0:
+            row["r"] = rbar + float(np.log(np.mean(np.exp(kap * (rj - rbar))))) / kap
+        # what the exponential leaves out, the curvature of log v across the ring
+        # (log of the ring mean moves by ~ curv var(r) / 2), goes into v_se
+        row["v_se"] = math.hypot(row["v_se"], row["v"] * 0.5 * abs(curv) * float(np.var(rj)))
+        one = g[g["one_frame"]]
+        local = np.exp(kap * (one["r"].to_numpy() - row["r"]))
+        row["dv"], row["dv_se"] = _fluctuation(one, row["v"], local, sigma * fps, prof.min_blocks)
+        if phi_of is not None:
+            row["phi"], row["phi_se"] = phi_of[row["ring"]]
+        del row["ring"]
+    if dropped["samples"]:
+        messages.append(
+            f"dropped {dropped['samples']} of {n_rings} rings with fewer than "
+            f"profile.min_samples = {prof.min_samples} grain-frame samples"
+        )
+    if dropped["blocks"]:
+        messages.append(
+            f"dropped {dropped['blocks']} of {n_rings} rings whose speeds stay correlated "
+            f"so long that the {n_frames} frames hold fewer than profile.min_blocks = "
+            f"{prof.min_blocks} independent blocks"
+        )
+    if len(rows) < 3:
+        raise TracksError(
+            f"{cell.path}: only {len(rows)} ring(s) have enough samples for a profile; "
+            "expected a longer record, more grains in the field or wider rings "
+            "(profile.ring_width)"
+        )
+    table = pd.DataFrame(rows)
+    if "phi" in table and table["phi"].isna().all():
+        table = table.drop(columns=["phi", "phi_se"])
+    floor = float(np.median(floors))
+    tracking = {
+        "floor": floor,
+        "positional_noise": sigma,
+        "frame_rate": fps,
+        "frames": n_frames,
+        "block_frames": max(block_of[k] for k in kept),
+        "ring_width": w,
+        "linked": linked,
+    }
+    return Profiles(table, tracking, centre, messages, samples)
+
+
+def _check_whole_rings(d: pd.DataFrame, edges, cell: Cell) -> None:
+    """Without a field of view, every ring must be seen all round (or phi would be wrong)."""
+    ring = np.floor((d["r"].to_numpy() - edges[0]) / (edges[1] - edges[0])).astype(int)
+    theta = d["theta"].to_numpy()
+    inside = ring[(ring >= 0) & (ring < len(edges) - 1)]
+    counts = np.bincount(inside, minlength=len(edges) - 1)
+    typical = np.median(counts[counts > 0])
+    for k in np.unique(inside):
+        t = np.sort(theta[ring == k])
+        grains = d["particle"].to_numpy()[ring == k]
+        m = np.unique(grains).size
+        # a ring at the edge of the grains' range (half a grain from a wall) is thinly
+        # filled, not unseen: only well-filled rings can tell
+        if m < 10 or t.size < max(cell.profile.min_samples, 0.25 * typical):
+            continue
+        gaps = np.diff(np.r_[t, t[0] + 2 * np.pi])
+        # m grains at rest at random angles leave a largest gap of ~ 2 pi ln(m) / m
+        if gaps.max() > max(np.deg2rad(45), 2 * 2 * np.pi * np.log(m) / m):
+            raise TracksError(
+                f"{cell.path}: tracks.field: the ring at r = {edges[k]:.4g} m is seen over "
+                f"only part of the circle (no grain in a {np.rad2deg(gaps.max()):.0f} degree "
+                "arc); expected tracks.field, the camera's field of view [x_min, x_max, "
+                "y_min, y_max], when the camera sees part of the cell"
+            )
+
+
+def _positional_noise(d: pd.DataFrame, samples: pd.DataFrame, memory: int) -> float:
+    """Positional noise [m] from radial displacements at lags 1 and 2 in the slowest ring."""
+    p = d["particle"].to_numpy()
+    f = d["frame"].to_numpy()
+    rr = d["r"].to_numpy()
+    lag = {}
+    for k in (1, 2):
+        same = (p[k:] == p[:-k]) & (f[k:] - f[:-k] == k)
+        j = np.flatnonzero(same)
+        lag[k] = pd.DataFrame({"dr2": (rr[j + k] - rr[j]) ** 2, "r": rr[j]})
+    speeds = samples.groupby("ring")["u"].mean().abs()
+    counts = samples.groupby("ring").size()
+    candidates = speeds[counts >= 200].sort_values()
+    if candidates.empty:
+        candidates = speeds.sort_values()
+    width = samples.groupby("ring")["r"].agg(["min", "max"])
+    for ring in candidates.index[:3]:
+        lo, hi = width.loc[ring, "min"], width.loc[ring, "max"]
+        m1 = lag[1][(lag[1]["r"] >= lo) & (lag[1]["r"] <= hi)]["dr2"]
+        m2 = lag[2][(lag[2]["r"] >= lo) & (lag[2]["r"] <= hi)]["dr2"]
+        if len(m1) > 50 and len(m2) > 50:
+            s2 = (4.0 * m1.mean() - m2.mean()) / 6.0
+            if s2 > 0:
+                return float(math.sqrt(s2))
+    m1 = lag[1]["dr2"]
+    return float(math.sqrt(max(m1.mean(), 0.0) / 2.0)) if len(m1) else 0.0
+
+
+def _log_slope(rows: list[dict]) -> tuple[list[float], list[float]]:
+    """Slope and curvature of log v in r at each ring, from its neighbours.
+
+    Both are 0 where v is at the tracking noise (or a neighbour is), and the
+    curvature where a ring has a neighbour on one side only.
+    """
+    r = np.array([row["r"] for row in rows])
+    lv = np.log([row["v"] for row in rows])
+    resolved = np.array([row["v"] > 3 * row["v_se"] for row in rows])
+    slope, curvature = [], []
+    for k in range(len(rows)):
+        lo, hi = max(k - 1, 0), min(k + 1, len(rows) - 1)
+        if hi == lo or not (resolved[lo] and resolved[hi] and resolved[k]):
+            slope.append(0.0)
+            curvature.append(0.0)
+            continue
+        slope.append(float((lv[hi] - lv[lo]) / (r[hi] - r[lo])))
+        if lo < k < hi:
+            left = (lv[k] - lv[lo]) / (r[k] - r[lo])
+            right = (lv[hi] - lv[k]) / (r[hi] - r[k])
+            curvature.append(float(2 * (right - left) / (r[hi] - r[lo])))
+        else:
+            curvature.append(0.0)
+    return slope, curvature
+
+
+def _fluctuation(
+    one: pd.DataFrame, v: float, local: np.ndarray, noise_speed: float, min_blocks: int
+):
+    """Velocity fluctuation about the local mean with the tracking noise removed, and its se.
+
+    ``local`` is each sample's mean speed relative to the ring's, ``e^(kappa (r_j - r))``.
+    A one-frame displacement carries noise of variance ``2 sigma^2 f^2`` in ``u``.
+    """
+    if len(one) < 20:
+        return math.nan, math.nan
+    u = one["u"].to_numpy() - v * local
+    v = 0.0
+    blocks = one["block"].to_numpy()
+    noise = 2.0 * noise_speed**2
+    var = float(np.mean((u - v) ** 2)) - noise
+    if var <= 0:
+        return math.nan, math.nan  # below the tracking noise: not resolved
+    _, se_var, _ = _block_mean_se((u - v) ** 2, blocks, min_blocks)
+    if not np.isfinite(se_var) or se_var <= 0:
+        return math.nan, math.nan
+    dv = math.sqrt(var)
+    return dv, se_var / (2.0 * dv)  # delta method: d sqrt(x) = dx / (2 sqrt(x))
+
+
+def _packing(d, edges, block_of, f0, cell, centre, metres):
+    """Phi and its se per ring: grain area over visible ring area, grains counted through gaps."""
+    p = d["particle"].to_numpy()
+    f = d["frame"].to_numpy()
+    rr = d["r"].to_numpy()
+    # a grain is present from each detection to the next one of its track (gap <= memory + 1)
+    nxt_same = np.r_[(p[1:] == p[:-1]) & (np.diff(f) <= cell.tracks.memory + 1), False]
+    span = np.where(nxt_same, np.r_[np.diff(f), 1], 1)
+    idx = np.repeat(np.arange(len(f)), span)
+    step = np.arange(len(idx)) - np.repeat(np.cumsum(span) - span, span)
+    frac = step / span[idx]
+    r_next = np.r_[rr[1:], rr[-1]]
+    r_at = rr[idx] + frac * (r_next[idx] - rr[idx])
+    frame_at = f[idx] + step
+    n_rings = len(edges) - 1
+    ring = np.floor((r_at - edges[0]) / (edges[1] - edges[0])).astype(int)
+    ok = (ring >= 0) & (ring < n_rings)
+    frames = np.arange(f.min(), f.max() + 1)
+    visible = _visible_fraction(edges, cell.tracks.field, centre, metres)
+    area = np.pi * (edges[1:] ** 2 - edges[:-1] ** 2) * visible
+    counts = np.zeros((n_rings, frames.size))
+    np.add.at(counts, (ring[ok], frame_at[ok] - f.min()), 1.0)
+    out = {}
+    for k in range(n_rings):
+        if k not in block_of:
+            continue
+        blocks = (frames - f0) // block_of[k]
+        if area[k] <= 0:
+            out[k] = (math.nan, math.nan)
+            continue
+        phi_t = counts[k] * cell.tracks.grain_area / area[k]
+        phi, se, _ = _block_mean_se(phi_t, blocks, 2)
+        if not (0 < phi < 1) or not np.isfinite(se) or se <= 0:
+            out[k] = (math.nan, math.nan)
+        else:
+            out[k] = (phi, se)
+    return out
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def write_dataset(out: Path | str, profiles: Profiles, cell: Cell, source: str = "") -> Path:
+    """Write the dataset folder atomically and validate it; return its path.
+
+    The folder is built beside ``out`` under a temporary name, checked with
+    :func:`bayes_rheo.io.datasets.load_dataset`, then renamed into place: an
+    interrupted or invalid run leaves nothing at ``out``. An existing ``out`` is an
+    error (nothing is overwritten).
+    """
+    out = Path(out)
+    name = cell.meta["dataset"]
+    if out.name != name:
+        raise TracksError(
+            f"--out {out}: the folder must be named after the dataset, dataset = {name!r} "
+            f"in {cell.path}; expected --out .../{name}"
+        )
+    if out.exists():
+        raise TracksError(
+            f"--out {out}: already exists; expected a new folder (nothing is overwritten)"
+        )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    meta = dict(cell.meta)
+    tracking = dict(profiles.tracking)
+    if source:
+        tracking["source"] = source
+    meta["tracking"] = tracking
+    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{name}."))
+    try:
+        folder = tmp / name
+        folder.mkdir()
+        (folder / "meta.toml").write_text(to_toml(meta))
+        profiles.table.to_csv(folder / PROFILES, index=False, float_format="%.6e")
+        load_dataset(folder)  # the format's own checks
+        os.replace(folder, out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return out

@@ -1,0 +1,157 @@
+"""Simulated particle tracks in an annular cell, for tests and examples.
+
+Grains sit in the annulus with a packing fraction phi(r) and are advected by a mean
+speed v(r) (from the forward model, or any function) with velocity fluctuations: an
+Ornstein-Uhlenbeck process of standard deviation dv(r) and correlation time
+``corr_frames`` frames, tangential and (a tenth as strong) radial, so that
+successive frames are correlated as a camera's are. The camera adds positional noise
+of ``noise_px`` pixels, loses a fraction ``missing`` of the detections at random, and
+sees only what lies inside its field of view, so grains enter and leave it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+
+@dataclass
+class SimulatedTracks:
+    """Positions per frame and what made them.
+
+    Attributes
+    ----------
+    tracks : pandas.DataFrame
+        ``frame, x, y, particle`` in pixels, sorted by frame (trackpy's layout).
+    v, dv, phi : callable
+        The mean speed [m/s], fluctuation [m/s] and packing fraction as functions of r [m].
+    sigma : float
+        Positional noise [m].
+    centre : tuple of float
+        The cell's centre [px].
+    grain_area : float
+        Area per grain [m^2] (a disk of diameter d).
+    radii : numpy.ndarray
+        True radius of every grain in every frame [m], shape (frames, grains).
+    """
+
+    tracks: pd.DataFrame
+    v: Callable
+    dv: Callable
+    phi: Callable
+    sigma: float
+    centre: tuple[float, float]
+    grain_area: float
+    radii: np.ndarray
+
+    def packing(self, edges: np.ndarray) -> np.ndarray:
+        """Return the realised packing fraction of rings with these edges [m], time-averaged."""
+        counts = np.array([np.histogram(r, edges)[0] for r in self.radii]).mean(axis=0)
+        return counts * self.grain_area / (np.pi * (edges[1:] ** 2 - edges[:-1] ** 2))
+
+
+def _as_function(value) -> Callable:
+    if callable(value):
+        return value
+    return lambda r, value=float(value): np.full_like(np.asarray(r, float), value)
+
+
+def simulate_tracks(
+    v: Callable,
+    *,
+    R_i: float,
+    R_o: float,
+    d: float,
+    dv: Callable | float = 0.0,
+    phi: Callable | float = 0.8,
+    frames: int = 1000,
+    frame_rate: float = 30.0,
+    pixel_size: float = 1e-4,
+    noise_px: float = 0.1,
+    centre: tuple[float, float] | None = None,
+    field: tuple[float, float, float, float] | None = None,
+    missing: float = 0.0,
+    corr_frames: float = 3.0,
+    max_grains: int | None = None,
+    seed: int = 0,
+) -> SimulatedTracks:
+    """Simulate tracked grains in an annular Couette cell (inner wall turning ccw).
+
+    Parameters
+    ----------
+    v : callable
+        Mean tangential speed v(r) [m/s].
+    R_i, R_o, d : float
+        Cell radii and grain diameter [m].
+    dv : callable or float
+        Velocity fluctuation (standard deviation) [m/s], of r or constant.
+    phi : callable or float
+        Packing fraction (area fraction of disks of diameter d), of r or constant.
+    frames, frame_rate : int, float
+        Length of the record and frames per second.
+    pixel_size, noise_px : float
+        Metres per pixel and the positional noise in pixels.
+    centre : (float, float), optional
+        The cell's centre in pixels (default: the middle of a square image of the cell).
+    field : (x_min, x_max, y_min, y_max), optional
+        The camera's field of view in pixels; positions outside it are not detected.
+    missing : float
+        Fraction of detections lost at random.
+    corr_frames : float
+        Correlation time of the velocity fluctuations [frames].
+    max_grains : int, optional
+        Keep at most this many grains (a thinner packing, for quick tests).
+    seed : int
+        Random seed.
+    """
+    rng = np.random.default_rng(seed)
+    v, dv, phi = _as_function(v), _as_function(dv), _as_function(phi)
+    if centre is None:
+        half = R_o / pixel_size * 1.02
+        centre = (half, half)
+    area = np.pi * d * d / 4
+    # grains per ring of width d/2 from phi(r)
+    edges = np.arange(R_i + d / 2, R_o - d / 2 + 1e-12, d / 2)
+    radii = []
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        mid = 0.5 * (a + b)
+        n = rng.poisson(float(phi(mid)) * np.pi * (b * b - a * a) / area)
+        radii.append(np.sqrt(rng.uniform(a * a, b * b, n)))
+    r0 = np.concatenate(radii)
+    if max_grains is not None and r0.size > max_grains:
+        r0 = rng.choice(r0, max_grains, replace=False)
+    n = r0.size
+    theta = rng.uniform(0, 2 * np.pi, n)
+    dt = 1.0 / frame_rate
+    rho = np.exp(-1.0 / corr_frames)
+    kick = np.sqrt(1 - rho * rho)
+    ut = dv(r0) * rng.standard_normal(n)
+    ur = 0.1 * dv(r0) * rng.standard_normal(n)
+    r = r0.copy()
+    radii = np.empty((frames, n))
+    xs = np.empty((frames, n))
+    ys = np.empty((frames, n))
+    for t in range(frames):
+        radii[t] = r
+        xs[t] = centre[0] + r * np.cos(theta) / pixel_size
+        ys[t] = centre[1] + r * np.sin(theta) / pixel_size
+        s = dv(r)
+        ut = rho * ut + kick * s * rng.standard_normal(n)
+        ur = rho * ur + kick * 0.1 * s * rng.standard_normal(n)
+        theta = theta + (v(r) + ut) / r * dt
+        r = np.clip(r + ur * dt, R_i + d / 2, R_o - d / 2)
+    frame = np.repeat(np.arange(frames), n)
+    particle = np.tile(np.arange(n), frames)
+    x = xs.ravel() + noise_px * rng.standard_normal(frame.size)
+    y = ys.ravel() + noise_px * rng.standard_normal(frame.size)
+    keep = rng.random(frame.size) >= missing
+    if field is not None:
+        x0, x1, y0, y1 = field
+        keep &= (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1)
+    df = pd.DataFrame(
+        {"frame": frame[keep], "x": x[keep], "y": y[keep], "particle": particle[keep]}
+    )
+    return SimulatedTracks(df, v, dv, phi, noise_px * pixel_size, centre, area, radii)

@@ -1,0 +1,260 @@
+"""Particle tracks to a dataset: round trips through the track simulator, and bad input."""
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from bayes_rheo.cli import main
+from bayes_rheo.forward import physics as ph
+from bayes_rheo.io.datasets import load_dataset
+from bayes_rheo.io.toml_text import to_toml
+from bayes_rheo.tracks import (
+    TracksError,
+    check_tracks,
+    fit_centre,
+    load_cell,
+    load_tracks,
+    make_profiles,
+    simulate_tracks,
+)
+
+# a small cell that flows at the inner wall and creeps beyond (the mixed design's cell)
+R_I, R_O, D, RHO, U = 0.05, 0.10, 0.004, 2500.0, 0.3
+FLOW = dict(P=2000.0, S0=546.0, tau0=60.0, r0=0.012, mu_s=0.21, A=0.5, b=0.9, g_i=57.3, g_o=0.0057)
+PIXEL = 5e-5
+GRID = np.linspace(R_I, R_O, 1500)
+# v(R_o) = 0 at the fixed wall: the log is taken above a floor far below the tracking's
+LOG_V = np.log(np.maximum(ph.speed_profile(GRID, R_i=R_I, R_o=R_O, d=D, rho=RHO, **FLOW), 1e-12))
+
+
+def speed(r):
+    return np.exp(np.interp(r, GRID, LOG_V))
+
+
+def fluctuation(r):
+    return 0.3 * speed(r) + 1e-6
+
+
+def meta(name="glass-from-tracks"):
+    return {
+        "dataset": name,
+        "particle": "glass-circle",
+        "material": "glass",
+        "d": D,
+        "rho": RHO,
+        "shape": {"circle": 1.0},
+        "cell": {"R_i": R_I, "R_o": R_O, "wall_speed": U},
+        "stress": {"P": 2000.0, "P_se": 40.0, "tau_i": 800.0, "tau_i_se": 40.0},
+    }
+
+
+def cell_file(tmp_path, sim, **tracks):
+    table = {"pixel_size": PIXEL, "frame_rate": 100.0, "grain_area": sim.grain_area} | tracks
+    lines = [to_toml(meta()), "[tracks]"]
+    for key, value in table.items():
+        if isinstance(value, tuple | list):
+            value = "[" + ", ".join(repr(float(x)) for x in value) + "]"
+        elif isinstance(value, str):
+            value = f'"{value}"'
+        lines.append(f"{key} = {value}")
+    if "centre" not in table:
+        lines.append(f"centre = [{sim.centre[0]!r}, {sim.centre[1]!r}]")
+    path = tmp_path / "cell.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def sims():
+    return [
+        simulate_tracks(
+            speed,
+            R_i=R_I,
+            R_o=R_O,
+            d=D,
+            dv=fluctuation,
+            phi=0.8,
+            frames=1500,
+            frame_rate=100.0,
+            pixel_size=PIXEL,
+            noise_px=0.1,
+            missing=0.02,
+            max_grains=700,
+            seed=seed,
+        )  # fmt: skip
+        for seed in range(3)
+    ]
+
+
+def test_tracks_give_back_the_speed_profile_within_its_errors(sims, tmp_path):
+    z = []
+    for sim in sims:
+        cell = load_cell(cell_file(tmp_path, sim))
+        prof = make_profiles(check_tracks(sim.tracks), cell, linked=False)
+        t = prof.table
+        z.append((t["v"] - speed(t["r"])) / t["v_se"])
+        assert prof.tracking["positional_noise"] == pytest.approx(sim.sigma, rel=0.2)
+    z = np.concatenate(z)
+    coverage = np.mean(np.abs(z) < 1.645)
+    print(f"90% coverage over {z.size} rings: {coverage:.3f}")
+    assert 0.8 <= coverage <= 0.97
+    # the profile spans the decades of a flow that creeps beyond the wall layer
+    assert t["v"].max() / t["v"].min() > 1e3
+
+
+def test_fluctuation_and_packing_within_their_errors(sims, tmp_path):
+    sim = sims[0]
+    cell = load_cell(cell_file(tmp_path, sim))
+    prof = make_profiles(check_tracks(sim.tracks), cell, linked=False)
+    t = prof.table.dropna(subset=["dv"])
+    rel = np.abs(t["dv"] / fluctuation(t["r"]) - 1)
+    assert np.median(rel) < 0.05, rel.to_numpy()
+    w = prof.tracking["ring_width"]
+    edges = R_I + w * np.arange(int(np.floor((R_O - R_I) / w)) + 1)
+    truth = sim.packing(edges)
+    ring = np.floor((prof.table["r"] - R_I) / w).astype(int)
+    phi = prof.table[["phi", "phi_se"]].assign(truth=truth[ring]).dropna()
+    z = (phi["phi"] - phi["truth"]) / np.hypot(phi["phi_se"], 0.01 * phi["truth"])
+    assert np.mean(np.abs(z) < 3) >= 0.9, phi
+
+
+def test_the_tracking_floor_is_the_speed_of_grains_at_rest(tmp_path):
+    sim = simulate_tracks(
+        lambda r: np.zeros_like(r), R_i=R_I, R_o=R_O, d=D, dv=0.0, phi=0.8, frames=400,
+        frame_rate=100.0, pixel_size=PIXEL, noise_px=0.2, seed=4,
+    )  # fmt: skip
+    # grains at rest: the inner wall's sense cannot be measured, the speeds are noise
+    cell = load_cell(cell_file(tmp_path, sim))
+    prof = make_profiles(check_tracks(sim.tracks), cell, linked=False)
+    rms = float(np.sqrt(np.mean(prof.table["v"] ** 2)))
+    floor = prof.tracking["floor"]
+    print(f"floor {floor:.3g} m/s, rms speed of grains at rest {rms:.3g} m/s")
+    assert 0.5 < floor / rms < 2.0
+    assert prof.tracking["positional_noise"] == pytest.approx(sim.sigma, rel=0.2)
+
+
+def test_the_centre_is_found_from_circular_tracks(sims):
+    sim = sims[0]
+    xc, yc = fit_centre(check_tracks(sim.tracks))
+    assert np.hypot(xc - sim.centre[0], yc - sim.centre[1]) < 1.0  # pixels: d / 80
+
+
+def test_profiles_cli_writes_a_valid_dataset_atomically(sims, tmp_path, capsys):
+    sim = sims[1]
+    tracks = tmp_path / "tracks.parquet"
+    sim.tracks.to_parquet(tracks)
+    cell = cell_file(tmp_path, sim, centre="fit")
+    out = tmp_path / "data" / "glass-from-tracks"
+    assert main(["profiles", str(tracks), "--cell", str(cell), "--out", str(out)]) == 0
+    ds = load_dataset(out)
+    assert ds.tracking_floor > 0 and ds.has("phi") and ds.has("dv")
+    assert "centre fitted" in capsys.readouterr().err
+    assert main(["validate", str(out)]) == 0
+    # nothing is overwritten, and a wrong folder name is refused
+    assert main(["profiles", str(tracks), "--cell", str(cell), "--out", str(out)]) == 1
+    assert "already exists" in capsys.readouterr().err
+    assert main(["profiles", str(tracks), "--cell", str(cell), "--out", str(tmp_path / "x")]) == 1
+    assert "named after the dataset" in capsys.readouterr().err
+    assert sorted(p.name for p in (tmp_path / "data").iterdir()) == ["glass-from-tracks"]
+
+
+def test_positions_without_identities_are_linked_by_trackpy(tmp_path):
+    sim = simulate_tracks(
+        speed, R_i=R_I, R_o=R_O, d=D, dv=fluctuation, frames=300, frame_rate=1000.0,
+        pixel_size=PIXEL, noise_px=0.1, max_grains=300, seed=5,
+    )  # fmt: skip
+    tracks = tmp_path / "positions.csv"
+    sim.tracks.drop(columns="particle").to_csv(tracks, index=False)
+    # the wall moves 0.075 d per frame at 1000 frames per second: linkable
+    cell = cell_file(tmp_path, sim, frame_rate=1000.0)
+    text = cell.read_text().replace("[profile]", "")
+    cell.write_text(text + "\n[profile]\nmin_samples = 50\nmin_blocks = 5\nring_width = 1.0\n")
+    out = tmp_path / "glass-from-tracks"
+    assert main(["profiles", str(tracks), "--cell", str(cell), "--out", str(out)]) == 0
+    ds = load_dataset(out)
+    np.testing.assert_allclose(np.log(ds.v[:5]), np.log(speed(ds.r[:5])), atol=0.1)
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def small_tracks():
+    return pd.DataFrame({"frame": [0, 0, 1, 1], "x": [1.0, 2.0, 1.1, 2.1], "y": [1.0] * 4})
+
+
+def test_missing_columns_and_nans_are_named(tmp_path):
+    path = tmp_path / "t.csv"
+    small_tracks().drop(columns="y").to_csv(path, index=False)
+    with pytest.raises(TracksError, match=r"t.csv: header: missing column\(s\) y"):
+        load_tracks(path)
+    bad = small_tracks()
+    bad.loc[2, "x"] = np.nan
+    bad.to_csv(path, index=False)
+    with pytest.raises(TracksError, match=r"column x: 1 empty, NaN .* row\(s\) 4"):
+        load_tracks(path)
+
+
+def test_frames_out_of_order_are_refused(tmp_path):
+    path = tmp_path / "t.csv"
+    small_tracks().iloc[[2, 3, 0, 1]].to_csv(path, index=False)
+    with pytest.raises(TracksError, match=r"row 4, column frame: frame 0 after frame 1"):
+        load_tracks(path)
+    dup = small_tracks().assign(particle=[1, 1, 1, 2])
+    with pytest.raises(TracksError, match=r"particle 1 appears twice in frame 0"):
+        check_tracks(dup)
+
+
+def test_a_wrong_centre_or_scale_is_named(sims, tmp_path):
+    sim = sims[0]
+    df = check_tracks(sim.tracks)
+    # a centre outside the positions
+    cell = load_cell(cell_file(tmp_path, sim, centre=[-5000.0, 10.0]))
+    with pytest.raises(TracksError, match=r"tracks.centre: .* lies outside the positions"):
+        make_profiles(df, cell, linked=False)
+    # a centre off by a few grains: positions outside the annulus, counted
+    off = (sim.centre[0] + 200.0, sim.centre[1])
+    cell = load_cell(cell_file(tmp_path, sim, centre=list(off)))
+    with pytest.raises(TracksError, match=r"positions \(\d+%\) lie outside the annulus"):
+        make_profiles(df, cell, linked=False)
+    # the frame rate of a different camera: grains far faster than the wall
+    cell = load_cell(cell_file(tmp_path, sim, frame_rate=10000.0))
+    with pytest.raises(TracksError, match=r"times the wall speed .* pixels read as metres"):
+        make_profiles(df, cell, linked=False)
+    # pixels given as metres: every grain far outside the cell
+    cell = load_cell(cell_file(tmp_path, sim, pixel_size="m"))
+    with pytest.raises(TracksError, match=r"outside the annulus .* pixel_size \(m\)"):
+        make_profiles(df, cell, linked=False)
+
+
+def test_a_camera_that_sees_part_of_the_cell_needs_its_field(sims, tmp_path):
+    sim = sims[0]
+    x_cut = sim.centre[0] - 300.0  # the camera misses a sector of every ring
+    part = sim.tracks[sim.tracks["x"] > x_cut].reset_index(drop=True)
+    df = check_tracks(part)
+    cell = load_cell(cell_file(tmp_path, sim))
+    with pytest.raises(TracksError, match=r"tracks.field: .* part of the circle"):
+        make_profiles(df, cell, linked=False)
+    image = 2 * sim.centre[0]
+    cell = load_cell(cell_file(tmp_path, sim, field=[x_cut, image, 0.0, image]))
+    prof = make_profiles(df, cell, linked=False)
+    w = prof.tracking["ring_width"]
+    edges = R_I + w * np.arange(int(np.floor((R_O - R_I) / w)) + 1)
+    ring = np.floor((prof.table["r"] - R_I) / w).astype(int)
+    truth = sim.packing(edges)[ring]
+    rel = (prof.table["phi"] / truth - 1).dropna()
+    # the field's share of each ring is taken out: phi of the whole ring, to a few %
+    assert np.median(np.abs(rel)) < 0.05, rel.to_numpy()
+
+
+def test_a_cell_file_reports_every_problem(tmp_path):
+    path = tmp_path / "cell.toml"
+    doc = meta()
+    doc["cell"]["R_o"] = 0.01
+    text = to_toml(doc) + '\n[tracks]\nframe_rate = -1.0\ncentre = "middle"\ncolour = 1.0\n'
+    path.write_text(text)
+    with pytest.raises(TracksError) as err:
+        load_cell(path)
+    message = str(err.value)
+    for part in ("tracks.pixel_size", "tracks.frame_rate", "tracks.centre", "tracks.colour",
+                 "cell.R_o"):  # fmt: skip
+        assert part in message, message
