@@ -27,13 +27,13 @@ field (``grid[0].P[1]: ...``).
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from bayes_rheo.errors import InputError
+from bayes_rheo.io.toml_text import pydantic_problems, read_toml
 
 
 class CandidateError(InputError, ValueError):
@@ -152,23 +152,11 @@ def load_candidates(path: Path | str) -> list[Candidate]:
         Listing every problem as ``file: entry.field: message``.
     """
     path = Path(path)
-    try:
-        data = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise CandidateError(f"{path}: cannot read: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise CandidateError(f"{path}: not valid TOML: {exc}") from None
+    data = read_toml(path, CandidateError)
     try:
         parsed = CandidateFile(**data)
     except ValidationError as exc:
-        lines = []
-        for err in exc.errors():
-            msg = "unknown key (a typo?)" if err["type"] == "extra_forbidden" else err["msg"]
-            where = ".".join(
-                f"[{p}]" if isinstance(p, int) else str(p) for p in err["loc"]
-            ).replace(".[", "[")
-            lines.append(f"{path}: {where or '(top level)'}: {msg.removeprefix('Value error, ')}")
-        raise CandidateError("\n".join(lines)) from None
+        raise CandidateError("\n".join(pydantic_problems(path, exc))) from None
     out = []
     for run in parsed.candidate:
         unit = "m/s" if run.wall_speed is not None else "d/s"

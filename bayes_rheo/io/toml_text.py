@@ -1,6 +1,31 @@
-"""meta.toml text from a dictionary (the dataset writers' one TOML writer)."""
+"""TOML in and out: meta.toml text from a dictionary, and input files read with one message."""
 
 from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+
+
+def read_toml(path: Path, error: type[Exception]) -> dict:
+    """Parse a TOML input file; raise ``error("file: why")`` if it cannot be read or parsed."""
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except OSError as exc:
+        raise error(f"{path}: cannot read: {exc.strerror}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{path}: not valid TOML: {exc}") from None
+
+
+def pydantic_problems(path: Path, exc, prefix: tuple = ()) -> list[str]:
+    """One ``file: where: message`` line per error of a pydantic ``ValidationError``."""
+    lines = []
+    for err in exc.errors():
+        msg = "unknown key (a typo?)" if err["type"] == "extra_forbidden" else err["msg"]
+        where = ".".join(
+            f"[{p}]" if isinstance(p, int) else str(p) for p in (*prefix, *err["loc"])
+        ).replace(".[", "[")
+        lines.append(f"{path}: {where or '(top level)'}: {msg.removeprefix('Value error, ')}")
+    return lines
 
 
 def _toml_value(value) -> str:

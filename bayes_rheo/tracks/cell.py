@@ -26,7 +26,6 @@ Every problem of the file is reported at once, each naming the file and the fiel
 
 from __future__ import annotations
 
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -35,6 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from bayes_rheo.errors import InputError
 from bayes_rheo.io.datasets import check_meta_document
+from bayes_rheo.io.toml_text import pydantic_problems, read_toml
 
 
 class TracksError(InputError, ValueError):
@@ -99,15 +99,6 @@ class Cell:
         return 1.0 if self.tracks.pixel_size == "m" else float(self.tracks.pixel_size)
 
 
-def _pydantic_lines(path: Path, table: str, exc: ValidationError) -> list[str]:
-    lines = []
-    for err in exc.errors():
-        msg = "unknown key (a typo?)" if err["type"] == "extra_forbidden" else err["msg"]
-        where = ".".join(str(p) for p in (table, *err["loc"]))
-        lines.append(f"{path}: {where}: {msg.removeprefix('Value error, ')}")
-    return lines
-
-
 def load_cell(path: Path | str) -> Cell:
     """Read and validate a cell file (see the module docstring for the format).
 
@@ -117,12 +108,7 @@ def load_cell(path: Path | str) -> Cell:
         Listing every problem as ``file: table.key: message``.
     """
     path = Path(path)
-    try:
-        document = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise TracksError(f"{path}: cannot read: {exc.strerror}") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise TracksError(f"{path}: not valid TOML: {exc}") from None
+    document = read_toml(path, TracksError)
     lines: list[str] = []
     tracks_doc = document.pop("tracks", None)
     profile_doc = document.pop("profile", {})
@@ -136,11 +122,11 @@ def load_cell(path: Path | str) -> Cell:
         try:
             tracks = TracksTable(**tracks_doc)
         except ValidationError as exc:
-            lines += _pydantic_lines(path, "tracks", exc)
+            lines += pydantic_problems(path, exc, ("tracks",))
     try:
         profile = ProfileTable(**profile_doc)
     except ValidationError as exc:
-        lines += _pydantic_lines(path, "profile", exc)
+        lines += pydantic_problems(path, exc, ("profile",))
     if "tracking" in document:
         lines.append(
             f"{path}: tracking: written by bayes-rheo profiles, not read from the cell file"
