@@ -1,4 +1,4 @@
-"""The notebook runs from the bundled data to the verdict (fast mode), and is stored stripped."""
+"""The notebooks run (fast mode) and are stored stripped: the tour and tracks to posterior."""
 
 import os
 from pathlib import Path
@@ -36,6 +36,11 @@ def test_notebook_executes_in_fast_mode(path, monkeypatch):
     assert not [o for o in outputs if o.output_type == "error"]
     text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
     assert "mode: fast" in text
-    assert "verdict" in text
     images = [o for o in outputs if "image/png" in o.get("data", {})]
-    assert len(images) >= 9  # the data and the eight figures of bayes_rheo.plots
+    if path.name == "tour.ipynb":
+        assert "verdict" in text
+        assert len(images) >= 9  # the data and the eight figures of bayes_rheo.plots
+    if path.name == "from_tracks.ipynb":
+        assert "[tracking]" not in text and "floor =" in text  # the profile's meta.toml
+        assert "within their 90% intervals" in text
+        assert len(images) >= 1  # the profile beside the v(r) it was made from

@@ -258,3 +258,37 @@ def test_a_cell_file_reports_every_problem(tmp_path):
     for part in ("tracks.pixel_size", "tracks.frame_rate", "tracks.centre", "tracks.colour",
                  "cell.R_o"):  # fmt: skip
         assert part in message, message
+
+
+@pytest.mark.slow
+def test_tracks_to_profiles_to_fit_recovers_mu_s_and_a(tmp_path):
+    import arviz as az
+
+    from bayes_rheo.inference.fit import fit
+    from bayes_rheo.io.spec import load_spec
+
+    sim = simulate_tracks(
+        speed, R_i=R_I, R_o=R_O, d=D, dv=fluctuation, phi=0.8, frames=3000,
+        frame_rate=100.0, pixel_size=PIXEL, noise_px=0.1, missing=0.02, seed=11,
+    )  # fmt: skip
+    tracks = tmp_path / "tracks.csv"
+    sim.tracks.to_csv(tracks, index=False)
+    doc = meta()
+    tau_o = float(ph.shear_stress(R_O, R_i=R_I, S0=FLOW["S0"], tau0=FLOW["tau0"], r0=FLOW["r0"]))
+    doc["stress"] |= {"tau_o": tau_o, "tau_o_se": 0.1 * tau_o, "tau_i": 546.0, "tau_i_se": 27.0}
+    doc["slow_run"] = {"mu_s": 0.21, "mu_s_se": 0.01}
+    cell = tmp_path / "cell.toml"
+    cell.write_text(
+        to_toml(doc) + f'\n[tracks]\npixel_size = {PIXEL}\nframe_rate = 100.0\ncentre = "fit"\n'
+        f"grain_area = {sim.grain_area}\n"
+    )
+    out = tmp_path / "glass-from-tracks"
+    assert main(["profiles", str(tracks), "--cell", str(cell), "--out", str(out)]) == 0
+    dt = fit(
+        [load_dataset(out)], load_spec(), seed=1, progress="quiet", posterior_predictive=False
+    )
+    table = az.summary(dt, var_names=["mu_s", "A", "b"], ci_kind="hdi", ci_prob=0.94)
+    print(table)
+    for name in ("mu_s", "A"):
+        lo, hi = table.loc[f"{name}[glass-circle]", ["hdi94_lb", "hdi94_ub"]]
+        assert lo <= FLOW[name] <= hi, (name, lo, FLOW[name], hi)

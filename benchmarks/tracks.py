@@ -1,0 +1,108 @@
+"""How long does a million positions take to become a profile? (issue target: < 20 s).
+
+Run: python3 -m uv run python benchmarks/tracks.py [--frames 2000] [--grains 500]
+     [--repeats 3] [--link-frames 200]
+
+Simulates ``--frames`` frames of ``--grains`` tracked grains in a small annular cell
+(bayes_rheo.tracks.simulate_tracks, a flowing wall layer and a creeping bulk), then
+times, as medians of ``--repeats`` runs: reading the CSV, the profile
+(bayes_rheo.tracks.make_profiles, identities given) and the whole
+``bayes-rheo profiles`` command. Linking (trackpy.link, positions without identities)
+is timed apart, on the first ``--link-frames`` frames, and scaled per million positions.
+"""
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bayes_rheo.cli import main as cli
+from bayes_rheo.forward import physics as ph
+from bayes_rheo.io.toml_text import to_toml
+from bayes_rheo.tracks import (
+    check_tracks,
+    link,
+    load_cell,
+    load_tracks,
+    make_profiles,
+    simulate_tracks,
+)
+
+R_I, R_O, D, RHO, U, PIXEL = 0.05, 0.10, 0.004, 2500.0, 0.3, 5e-5
+FLOW = dict(P=2000.0, S0=546.0, tau0=60.0, r0=0.012, mu_s=0.21, A=0.5, b=0.9, g_i=57.3, g_o=0.0057)
+
+
+def main():
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--frames", type=int, default=2000)
+    parser.add_argument("--grains", type=int, default=500)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--link-frames", type=int, default=200)
+    args = parser.parse_args()
+    grid = np.linspace(R_I, R_O, 1500)
+    log_v = np.log(
+        np.maximum(ph.speed_profile(grid, R_i=R_I, R_o=R_O, d=D, rho=RHO, **FLOW), 1e-12)
+    )
+
+    def speed(r):
+        return np.exp(np.interp(r, grid, log_v))
+
+    t = time.perf_counter()
+    sim = simulate_tracks(
+        speed, R_i=R_I, R_o=R_O, d=D, dv=lambda r: 0.3 * speed(r) + 1e-6, frames=args.frames,
+        frame_rate=1000.0, pixel_size=PIXEL, noise_px=0.1, missing=0.02,
+        max_grains=args.grains, seed=0,
+    )  # fmt: skip
+    n = len(sim.tracks)
+    print(
+        f"simulated {n} positions ({args.frames} frames x {args.grains} grains, 2% missed) "
+        f"in {time.perf_counter() - t:.1f} s"
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        tracks = tmp / "tracks.csv"
+        sim.tracks.to_csv(tracks, index=False)
+        meta = {
+            "dataset": "bench", "particle": "glass-circle", "material": "glass", "d": D,
+            "rho": RHO, "shape": {"circle": 1.0},
+            "cell": {"R_i": R_I, "R_o": R_O, "wall_speed": U},
+            "stress": {"P": 2000.0, "P_se": 40.0},
+        }  # fmt: skip
+        cell_path = tmp / "cell.toml"
+        cell_path.write_text(
+            to_toml(meta) + f"\n[tracks]\npixel_size = {PIXEL}\nframe_rate = 1000.0\n"
+            f"centre = [{sim.centre[0]}, {sim.centre[1]}]\ngrain_area = {sim.grain_area}\n"
+        )
+        cell = load_cell(cell_path)
+        read, prof, whole = [], [], []
+        for k in range(args.repeats):
+            t = time.perf_counter()
+            df = load_tracks(tracks)
+            read.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            make_profiles(df, cell, linked=False)
+            prof.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            assert cli(["profiles", str(tracks), "--cell", str(cell_path), "--out",
+                        str(tmp / f"run{k}" / "bench")]) == 0  # fmt: skip
+            whole.append(time.perf_counter() - t)
+        part = sim.tracks[sim.tracks["frame"] < args.link_frames].drop(columns="particle")
+        t = time.perf_counter()
+        link(check_tracks(part), cell)
+        t_link = time.perf_counter() - t
+    print(
+        f"read CSV: median {np.median(read):.1f} s; profile: median {np.median(prof):.1f} s; "
+        f"bayes-rheo profiles (read + profile + write): median {np.median(whole):.1f} s "
+        f"of {args.repeats}; per million positions {np.median(whole) / n * 1e6:.1f} s "
+        "(target < 20 s)"
+    )
+    print(
+        f"trackpy.link of {len(part)} positions: {t_link:.1f} s, "
+        f"{t_link / len(part) * 1e6:.0f} s per million positions"
+    )
+
+
+if __name__ == "__main__":
+    main()
