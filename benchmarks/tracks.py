@@ -9,6 +9,12 @@ times, as medians of ``--repeats`` runs: reading the CSV, the profile
 (bayes_rheo.tracks.make_profiles, identities given) and the whole
 ``bayes-rheo profiles`` command. Linking (trackpy.link, positions without identities)
 is timed apart, on the first ``--link-frames`` frames, and scaled per million positions.
+
+With ``--figure PATH`` it runs the round trip instead: 3000 frames at 100 frames per
+second of every grain of the cell (about 4 million positions) for ``--seeds`` seeds,
+prints the coverage of the 90% and 68% intervals of v over the rings against the v(r)
+the tracks were made from, the positional noise against its truth and the median
+errors of phi and delta_v, and draws the first seed's profile beside v(r).
 """
 
 import argparse
@@ -40,6 +46,8 @@ def main():
     parser.add_argument("--grains", type=int, default=500)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--link-frames", type=int, default=200)
+    parser.add_argument("--figure", type=Path, default=None)
+    parser.add_argument("--seeds", type=int, default=3)
     args = parser.parse_args()
     grid = np.linspace(R_I, R_O, 1500)
     log_v = np.log(
@@ -49,6 +57,8 @@ def main():
     def speed(r):
         return np.exp(np.interp(r, grid, log_v))
 
+    if args.figure is not None:
+        return roundtrip(speed, grid, args.figure, args.seeds)
     t = time.perf_counter()
     sim = simulate_tracks(
         speed, R_i=R_I, R_o=R_O, d=D, dv=lambda r: 0.3 * speed(r) + 1e-6, frames=args.frames,
@@ -101,6 +111,85 @@ def main():
     print(
         f"trackpy.link of {len(part)} positions: {t_link:.1f} s, "
         f"{t_link / len(part) * 1e6:.0f} s per million positions"
+    )
+
+
+def cell_for(sim, tmp, frame_rate, centre):
+    meta = {
+        "dataset": "bench", "particle": "glass-circle", "material": "glass", "d": D,
+        "rho": RHO, "shape": {"circle": 1.0},
+        "cell": {"R_i": R_I, "R_o": R_O, "wall_speed": U},
+        "stress": {"P": 2000.0, "P_se": 40.0},
+    }  # fmt: skip
+    path = tmp / "cell.toml"
+    path.write_text(
+        to_toml(meta) + f"\n[tracks]\npixel_size = {PIXEL}\nframe_rate = {frame_rate}\n"
+        f"centre = {centre}\ngrain_area = {sim.grain_area}\n"
+    )
+    return load_cell(path)
+
+
+def roundtrip(speed, grid, figure, seeds):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def dv(r):
+        return 0.3 * speed(r) + 1e-6
+
+    z_all = []
+    for seed in range(11, 11 + seeds):
+        sim = simulate_tracks(
+            speed, R_i=R_I, R_o=R_O, d=D, dv=dv, phi=0.8, frames=3000, frame_rate=100.0,
+            pixel_size=PIXEL, noise_px=0.1, missing=0.02, seed=seed,
+        )  # fmt: skip
+        with tempfile.TemporaryDirectory() as tmp:
+            cell = cell_for(sim, Path(tmp), 100.0, '"fit"')
+            prof = make_profiles(check_tracks(sim.tracks), cell, linked=False)
+        t = prof.table
+        z = (t["v"] - speed(t["r"])) / t["v_se"]
+        z_all.append(z.to_numpy())
+        w = prof.tracking["ring_width"]
+        edges = R_I + w * np.arange(int(np.floor((R_O - R_I) / w)) + 1)
+        ring = np.floor((t["r"] - R_I) / w).astype(int)
+        phi_err = np.nanmedian(np.abs(t["phi"] / sim.packing(edges)[ring] - 1))
+        dv_err = np.nanmedian(np.abs(t["dv"] / dv(t["r"]) - 1))
+        print(
+            f"seed {seed}: {len(sim.tracks)} positions, {len(t)} rings, 90% coverage "
+            f"{np.mean(np.abs(z) < 1.645):.3f}, 68% {np.mean(np.abs(z) < 1):.3f}; positional "
+            f"noise {prof.tracking['positional_noise']:.3g} m (truth {sim.sigma:.3g}); "
+            f"floor {prof.tracking['floor']:.2g} m/s; median |phi error| {phi_err:.2%}, "
+            f"|dv error| {dv_err:.2%}; block {prof.tracking['block_frames']} frames"
+        )
+        if seed == 11:
+            fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+            x = (t["r"] - R_I) / D
+            ax[0].errorbar(
+                x,
+                t["v"],
+                yerr=t["v_se"],
+                fmt="o",
+                ms=3,
+                label=f"bayes-rheo profiles ({len(sim.tracks) / 1e6:.1f}M positions)",
+            )
+            ax[0].plot(
+                (grid - R_I) / D, speed(grid), "k-", lw=1, label="v(r) the tracks were made from"
+            )
+            ax[0].axhline(prof.tracking["floor"], color="grey", ls=":", label="tracking floor")
+            ax[0].set(yscale="log", xlabel="(r - R_i) / d", ylabel="v [m/s]")
+            ax[0].legend(fontsize=7)
+            ax[1].axhline(0, color="k", lw=0.5)
+            ax[1].axhspan(-1.645, 1.645, color="C0", alpha=0.15, label="90% interval")
+            ax[1].plot(x, z, "o", ms=3)
+            ax[1].set(xlabel="(r - R_i) / d", ylabel="(v - v_true) / v_se")
+            ax[1].legend(fontsize=7)
+            fig.tight_layout()
+            fig.savefig(figure, dpi=110)
+    z = np.concatenate(z_all)
+    print(
+        f"all seeds: {z.size} rings, 90% coverage {np.mean(np.abs(z) < 1.645):.3f}, "
+        f"68% coverage {np.mean(np.abs(z) < 1):.3f}; figure {figure}"
     )
 
 

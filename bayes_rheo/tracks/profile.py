@@ -395,6 +395,11 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
             continue
         series = g.groupby("frame")["u"].mean().reindex(frames).dropna().to_numpy()
         block_of[int(k)] = max(1, math.ceil(BLOCK_TAUS * _tau_int(series)))
+    # where positional noise is a large part of u, its anticorrelation at lag 1 hides
+    # the fluctuations' correlation: no ring's blocks are shorter than the median ring's
+    if block_of:
+        typical = int(np.median(list(block_of.values())))
+        block_of = {k: max(b, typical) for k, b in block_of.items()}
     samples["block"] = (samples["frame"] - f.min()) // samples["ring"].map(block_of).fillna(
         n_frames
     ).astype(int)
@@ -446,10 +451,10 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         rj = g["r"].to_numpy()
         rbar = row["r"]
         if kap != 0.0:
-            row["r"] = rbar + float(np.log(np.mean(np.exp(kap * (rj - rbar))))) / kap
-        # what the exponential leaves out, the curvature of log v across the ring
-        # (log of the ring mean moves by ~ curv var(r) / 2), goes into v_se
-        row["v_se"] = math.hypot(row["v_se"], row["v"] * 0.5 * abs(curv) * float(np.var(rj)))
+            row["r"] = rbar + _mean_radius(rj - rbar, kap, curv)
+        # the local quadratic of log v is itself uncertain: a quarter of its curvature
+        # term, log of the ring mean moved by ~ curv var(r) / 2, goes into v_se
+        row["v_se"] = math.hypot(row["v_se"], row["v"] * 0.125 * abs(curv) * float(np.var(rj)))
         one = g[g["one_frame"]]
         local = np.exp(kap * (one["r"].to_numpy() - row["r"]))
         row["dv"], row["dv_se"] = _fluctuation(one, row["v"], local, sigma * fps, prof.min_blocks)
@@ -541,6 +546,23 @@ def _positional_noise(d: pd.DataFrame, samples: pd.DataFrame, memory: int) -> fl
                 return float(math.sqrt(s2))
     m1 = lag[1]["dr2"]
     return float(math.sqrt(max(m1.mean(), 0.0) / 2.0)) if len(m1) else 0.0
+
+
+def _mean_radius(x: np.ndarray, slope: float, curvature: float) -> float:
+    """Offset from the samples' mean radius at which the ring-mean speed is reached.
+
+    With ``log v = slope x + curvature x^2 / 2`` about the samples' mean radius, solve
+    ``slope y + curvature y^2 / 2 = log mean(v(x))`` for y, the root nearest zero
+    (exact for a locally quadratic log v; the exponential when curvature is 0).
+    """
+    target = float(np.log(np.mean(np.exp(slope * x + 0.5 * curvature * x * x))))
+    if curvature == 0.0:
+        return target / slope
+    disc = slope * slope + 2.0 * curvature * target
+    if disc < 0:
+        return target / slope
+    roots = (-slope + np.array([1.0, -1.0]) * math.sqrt(disc)) / curvature
+    return float(roots[np.argmin(np.abs(roots))])
 
 
 def _log_slope(rows: list[dict]) -> tuple[list[float], list[float]]:
