@@ -74,18 +74,8 @@ def main():
         tmp = Path(tmp)
         tracks = tmp / "tracks.csv"
         sim.tracks.to_csv(tracks, index=False)
-        meta = {
-            "dataset": "bench", "particle": "glass-circle", "material": "glass", "d": D,
-            "rho": RHO, "shape": {"circle": 1.0},
-            "cell": {"R_i": R_I, "R_o": R_O, "wall_speed": U},
-            "stress": {"P": 2000.0, "P_se": 40.0},
-        }  # fmt: skip
         cell_path = tmp / "cell.toml"
-        cell_path.write_text(
-            to_toml(meta) + f"\n[tracks]\npixel_size = {PIXEL}\nframe_rate = 1000.0\n"
-            f"centre = [{sim.centre[0]}, {sim.centre[1]}]\ngrain_area = {sim.grain_area}\n"
-        )
-        cell = load_cell(cell_path)
+        cell = cell_for(sim, tmp, 1000.0, f"[{sim.centre[0]}, {sim.centre[1]}]")
         read, prof, whole = [], [], []
         for k in range(args.repeats):
             t = time.perf_counter()
