@@ -68,6 +68,55 @@ def _profiles(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sbc(args: argparse.Namespace) -> int:
+    from bayes_rheo.batch import run, sbc
+    from bayes_rheo.io.datasets import load_datasets
+    from bayes_rheo.io.spec import DEFAULT_MODEL, load_spec
+
+    spec = str(args.model or DEFAULT_MODEL)
+    load_spec(spec)  # a bad spec is reported here, not on every worker
+    design = [str(ds.path) for ds in load_datasets(args.design or [BUNDLED_DATA])]
+    work = sbc.tasks(
+        spec, design, args.replications, draws=args.draws, tune=args.tune,
+        chains=args.chains, thin_to=args.thin_to, seed=args.seed,
+    )  # fmt: skip
+    where = (
+        "in this process"
+        if args.serial
+        else f"on {args.scheduler}"
+        if args.scheduler
+        else f"on a local cluster of {args.workers or 'one worker per core'}"
+    )
+    print(
+        f"sbc: {args.replications} replications of {spec} on {len(design)} dataset(s), "
+        f"{args.chains} chain(s) x ({args.tune} + {args.draws}) each, {where}; results in "
+        f"{args.out}",
+        file=sys.stderr,
+    )
+    report = run(
+        work, args.out, workers=args.workers, scheduler=args.scheduler, serial=args.serial,
+        progress=lambda line: print(line, file=sys.stderr, flush=True),
+    )  # fmt: skip
+    print(f"sbc: {report.line()}")
+    for key in report.failed:
+        print(f"  {key}: {report.records[key].get('error', 'lost')}", file=sys.stderr)
+    summary = sbc.summarize(args.out)
+    if summary["replications"]:
+        lo, hi = summary["band_99"]
+        print(
+            f"ranks of {summary['replications']} replications among {summary['thin_to']} "
+            f"draws, 10 bins, 99% binomial band [{lo:.0f}, {hi:.0f}]:"
+        )
+        for name, q in summary["quantities"].items():
+            flag = f"  {q['outside_band_99']} bin(s) outside" if q["outside_band_99"] else ""
+            print(
+                f"  {name:<28} {q['counts']}  chi2 p {q['chi2_p']:.3f}  KS p {q['ks_p']:.3f}"
+                + flag
+            )
+        print(f"report: {Path(args.out) / 'report.json'}, figure: {Path(args.out) / 'ranks.png'}")
+    return 1 if report.failed else 0
+
+
 def _simulate(args: argparse.Namespace) -> int:
     from bayes_rheo import simulate
     from bayes_rheo.io.datasets import load_datasets
@@ -429,6 +478,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cell", type=Path, required=True, help="cell file (TOML)")
     p.add_argument("--out", type=Path, required=True, help="the dataset folder to write")
     p.set_defaults(func=_profiles)
+
+    p = sub.add_parser(
+        "sbc", help="simulation-based calibration, resumable, on a local or existing Dask cluster"
+    )
+    p.add_argument("--model", default=None, help="model spec: a TOML file or a shipped name")
+    p.add_argument("--design", nargs="*", type=Path, help="dataset folders (default: bundled)")
+    p.add_argument("--replications", type=_positive_int, required=True)
+    p.add_argument("--out", type=Path, required=True, help="folder of the per-task results")
+    p.add_argument("--workers", type=_positive_int, default=None, help="default: core count")
+    p.add_argument("--scheduler", default=None, help="address of a running Dask scheduler")
+    p.add_argument("--serial", action="store_true", help="no cluster: one task after another")
+    p.add_argument("--draws", type=_positive_int, default=500)
+    p.add_argument("--tune", type=_positive_int, default=500)
+    p.add_argument("--chains", type=_positive_int, default=1, help="per task (one per core)")
+    p.add_argument("--thin-to", type=_positive_int, default=99)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=_sbc)
 
     p = sub.add_parser("simulate", help="regenerate the bundled synthetic datasets")
     p.add_argument("--spec", type=Path, default=None, help="simulation spec (TOML)")

@@ -265,6 +265,25 @@ def fit(
     return dt
 
 
+def compile_model(datasets: Sequence[Dataset], spec: ModelSpec):
+    """Build the model and compile it as :func:`fit` does; return ``(model, compiled)``.
+
+    For many fits of one design with other observations (``compiled.with_data``), as
+    simulation-based calibration does; sample with :func:`sample_compiled`.
+    """
+    return _compile(datasets, spec, Phases("quiet"))
+
+
+def sample_compiled(compiled, spec: ModelSpec, *, draws: int, tune: int, chains: int, seed: int):
+    """Sample a compiled model as :func:`fit` does (mode, Laplace starts, NUTS); no extras.
+
+    Returns nutpie's DataTree (posterior and sample_stats only).
+    """
+    quiet = Phases("quiet")
+    compiled, _, _ = _start_at_the_mode(compiled, quiet)
+    return _sample(compiled, spec, quiet, draws, tune, chains, seed, None, False)
+
+
 def _compile(datasets: Sequence[Dataset], spec: ModelSpec, phases: Phases):
     """Build the PyMC model and compile its log density with nutpie (numba)."""
     particles = sorted({ds.particle for ds in datasets})

@@ -20,7 +20,8 @@ The steps, each with the physics it rests on:
    profile's curvature across the ring added; ``dv`` the spread of the one-frame
    ``u`` about the local mean with the positional noise's share taken out; ``phi``
    the grains' area over the ring's area in the field of view, counting a grain
-   through its missed frames.
+   through its missed frames, its error the time blocks' and, in quadrature, the
+   ring's sampling of the packing (phi / sqrt(N) for N grains in view).
 5. **Tracking floor**: the positional noise sigma from the radial displacements of the
    slowest ring at lags 1 and 2 (``sigma^2 = (4 MSD_1 - MSD_2) / 6`` removes a steady
    motion), and from it the speed a ring of grains at rest would show: its mean's
@@ -649,8 +650,13 @@ def _packing(d, edges, block_of, f0, cell, centre, metres):
         phi, se, _ = _block_mean_se(phi_t, blocks, 2)
         if not (0 < phi < 1) or not np.isfinite(se) or se <= 0:
             out[k] = (math.nan, math.nan)
-        else:
-            out[k] = (phi, se)
+            continue
+        # The time average only measures this ring's grains; as a sample of the local
+        # packing (what a smooth phi(r) describes) a ring of N grains is uncertain by up
+        # to phi / sqrt(N) (Poisson, the loosest arrangement): where grains barely move,
+        # that is most of the error.
+        grains = float(np.mean(counts[k]))
+        out[k] = (phi, math.hypot(se, phi / math.sqrt(max(grains, 1.0))))
     return out
 
 

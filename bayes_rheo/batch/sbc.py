@@ -1,0 +1,179 @@
+"""Simulation-based calibration of any spec on any design, as batch tasks.
+
+Each replication draws every parameter and a full set of measurements from the model's
+own prior predictive (the design: the datasets' rings, standard errors and stress
+measurements), fits the model to those measurements the way ``bayes-rheo fit`` does
+(the mode, Laplace starts, nutpie NUTS), and records the rank of each true value among
+``thin_to`` thinned posterior draws: mu_s, A, b of every particle type and every group
+scale of the hierarchy. Calibrated inference gives uniform ranks (Talts et al. 2018).
+
+The model is built and compiled once per worker process (:func:`_compiled`, cached);
+a replication swaps only the observed data (nutpie's ``with_data``). The prior
+predictive is drawn with a fixed seed, so replication i is the same wherever and
+whenever it runs.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from pathlib import Path
+
+import numpy as np
+
+from bayes_rheo.batch.core import DONE, Task, read_record
+from bayes_rheo.io._atomic import atomic_path
+
+
+def tasks(
+    spec: str, design: list[str], replications: int, *, draws: int, tune: int, chains: int,
+    thin_to: int, seed: int,
+) -> list[Task]:  # fmt: skip
+    """One task per replication, its settings in its kwargs (and so in its record)."""
+    common = dict(
+        spec=str(spec), design=[str(p) for p in design], replications=replications,
+        draws=draws, tune=tune, chains=chains, thin_to=thin_to, seed=seed,
+    )  # fmt: skip
+    return [
+        Task(f"rep-{i:04d}", "bayes_rheo.batch.sbc:replicate", {**common, "index": i})
+        for i in range(replications)
+    ]
+
+
+@functools.lru_cache(maxsize=2)
+def _compiled(spec: str, design: tuple[str, ...]):
+    from bayes_rheo.inference.fit import compile_model
+    from bayes_rheo.io.datasets import load_datasets
+    from bayes_rheo.io.spec import load_spec
+
+    model_spec = load_spec(spec)
+    datasets = load_datasets(list(design))
+    model, compiled = compile_model(datasets, model_spec)
+    return model_spec, model, compiled
+
+
+@functools.lru_cache(maxsize=2)
+def _prior(spec: str, design: tuple[str, ...], replications: int, seed: int):
+    import pymc as pm
+
+    _, model, _ = _compiled(spec, design)
+    with model:
+        return pm.sample_prior_predictive(draws=replications, random_seed=seed)
+
+
+def ranked_quantities(prior, index: int) -> dict[str, float]:
+    """Return the true values of replication ``index``: mu_s, A, b per type, group scales."""
+    out = {}
+    post = prior["prior"]
+    for name in ("mu_s", "A", "b"):
+        if name in post:
+            for p in post[name].coords["particle"].values:
+                out[f"{name}[{p}]"] = float(post[name].sel(particle=p).values[0, index])
+    for name in post.data_vars:
+        if name.startswith("sigma_"):
+            out[name] = float(post[name].values[0, index])
+    return out
+
+
+def replicate(
+    spec: str, design: list[str], replications: int, index: int, draws: int, tune: int,
+    chains: int, thin_to: int, seed: int,
+) -> dict:  # fmt: skip
+    """Fit replication ``index`` and return the ranks of its true values (worker side)."""
+    from bayes_rheo.inference.fit import sample_compiled
+
+    design_key = tuple(design)
+    model_spec, model, compiled = _compiled(spec, design_key)
+    prior = _prior(spec, design_key, replications, seed)
+    pp = prior["prior_predictive"]
+    data = {
+        model.rvs_to_values[rv].name: pp[rv.name].values[0, index] for rv in model.observed_RVs
+    }
+    dt = sample_compiled(
+        compiled.with_data(**data), model_spec, draws=draws, tune=tune, chains=chains,
+        seed=seed * 100003 + index,
+    )  # fmt: skip
+    truth = ranked_quantities(prior, index)
+    post = dt["posterior"]
+    ranks = {}
+    for key, value in truth.items():
+        name, _, rest = key.partition("[")
+        da = post[name] if not rest else post[name].sel(particle=rest[:-1])
+        draws_all = np.asarray(da.values).ravel()
+        pick = np.linspace(0, draws_all.size - 1, thin_to).astype(int)
+        ranks[key] = int((draws_all[pick] < value).sum())
+    ss = dt["sample_stats"]
+    return {
+        "ranks": ranks,
+        "truth": truth,
+        "divergences": int(ss["diverging"].sum()),
+        "steps_per_draw": float(ss["n_steps"].mean()),
+    }
+
+
+def summarize(out: Path | str, *, bins: int = 10, figure: bool = True) -> dict:
+    """Rank histograms, chi-square and KS p-values, and the 99% binomial band check.
+
+    Reads every ``done`` record under ``out``; writes ``report.json`` (and
+    ``ranks.png``) there atomically.
+    """
+    from scipy import stats
+
+    out = Path(out)
+    records = [r for r in (read_record(out, p.stem) for p in sorted(out.glob("rep-*.json")))]
+    done = [r for r in records if r and r.get("status") == DONE]
+    if not done:
+        return {"replications": 0}
+    thin_to = done[0]["kwargs"]["thin_to"]
+    names = list(done[0]["result"]["ranks"])
+    n = len(done)
+    lo, hi = stats.binom.interval(0.99, n, 1 / bins)
+    report = {
+        "replications": n,
+        "failed": sum(1 for r in records if r and r.get("status") != DONE),
+        "thin_to": thin_to,
+        "band_99": [float(lo), float(hi)],
+        "divergences": sum(r["result"]["divergences"] for r in done),
+        "seconds_per_replication": float(np.median([r["seconds"] for r in done])),
+        "quantities": {},
+    }
+    for name in names:
+        ranks = np.array([r["result"]["ranks"][name] for r in done])
+        counts, _ = np.histogram(ranks, bins=bins, range=(0, thin_to + 1))
+        report["quantities"][name] = {
+            "counts": counts.tolist(),
+            "chi2_p": float(stats.chisquare(counts).pvalue),
+            "ks_p": float(stats.kstest((ranks + 0.5) / (thin_to + 1), "uniform").pvalue),
+            "outside_band_99": int(((counts < lo) | (counts > hi)).sum()),
+        }
+    with atomic_path(out / "report.json", suffix=".json") as tmp:
+        tmp.write_text(json.dumps(report, indent=1))
+    if figure:
+        _figure(out, report, bins, lo, hi)
+    return report
+
+
+def _figure(out: Path, report: dict, bins: int, lo: float, hi: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(report["quantities"])
+    cols = 4
+    rows = -(-len(names) // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 2.3 * rows), layout="constrained")
+    edges = np.linspace(0, report["thin_to"] + 1, bins + 1)
+    for ax, name in zip(np.ravel(axes), names, strict=False):
+        q = report["quantities"][name]
+        ax.axhspan(lo, hi, color="0.9")
+        ax.stairs(q["counts"], edges, fill=True, color="0.6")
+        ax.axhline(report["replications"] / bins, color="C3", ls="--", lw=0.8)
+        ax.set_title(f"{name}\nchi2 p {q['chi2_p']:.2f}, KS p {q['ks_p']:.2f}", fontsize=8)
+        ax.tick_params(labelsize=7)
+    for ax in np.ravel(axes)[len(names) :]:
+        ax.set_visible(False)
+    fig.suptitle(f"SBC ranks, {report['replications']} replications (grey: 99% band)")
+    with atomic_path(out / "ranks.png", suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=100)
+    plt.close(fig)
