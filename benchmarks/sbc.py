@@ -9,11 +9,11 @@ on the bundled acrylic-ellipse 10 kPa dataset (one particle type), with ``--hier
 on all eight bundled datasets under the default shape+material hierarchy. Rerunning the
 same command resumes: finished replications are skipped.
 
-``--scaling`` times ``--tasks`` small fits (one chain of 200 + 200 on the ellipse
-dataset) three ways in one run: a plain loop in this process, the batch layer on one
-worker, and on two; it prints the throughput of each, the two-to-one ratio, and the
-batch layer's per-task overhead against the loop (one worker against the loop, after
-each side's one-off compilation is taken out).
+``--scaling`` times ``--tasks`` fits (one chain of 1000 + 1000 on the ellipse dataset)
+three ways in one run: a plain loop in this process, the batch layer on one worker, and
+on two; it prints the throughput of each, the two-to-one ratio, and the batch layer's
+overhead against the loop (one worker, its cluster's start-up measured apart and taken
+out; both sides compile once).
 """
 
 import argparse
@@ -29,38 +29,37 @@ ELLIPSE = BUNDLED_DATA / "acrylic-ellipse-10kPa"
 
 
 def scaling(n_tasks: int) -> None:
-    settings = dict(draws=200, tune=200, chains=1, thin_to=99, seed=7)
+    from distributed import Client, LocalCluster
+
+    settings = dict(draws=1000, tune=1000, chains=1, thin_to=99, seed=7)
     work = sbc.tasks("cooperative", [str(ELLIPSE)], n_tasks, **settings)
     times = {}
+    t = time.perf_counter()
+    with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None) as c:
+        Client(c).close()
+    startup = time.perf_counter() - t
     with tempfile.TemporaryDirectory() as tmp:
-        # the loop: the same task function, in this process, compile included once
         t = time.perf_counter()
-        first = time.perf_counter()
-        for i, task in enumerate(work):
+        for task in work:  # the same task function in this process, compiled once
             sbc.replicate(**task.kwargs)
-            if i == 0:
-                first = time.perf_counter() - t
         times["loop"] = time.perf_counter() - t
-        loop_per_task = (times["loop"] - first) / max(n_tasks - 1, 1)
         for workers in (1, 2):
             t = time.perf_counter()
             report = run(work, Path(tmp) / f"w{workers}", workers=workers)
             times[workers] = time.perf_counter() - t
             assert not report.failed, report.failed
-            seconds = sorted(r["seconds"] for r in report.records.values())
-            if workers == 1:
-                # per task after the worker's first (which compiles), wall over tasks
-                per_task = (times[1] - seconds[-1]) / max(n_tasks - 1, 1)
-    print(f"{n_tasks} tasks (1 chain x (200 + 200), one ellipse dataset):")
+    print(f"{n_tasks} tasks (1 chain x (1000 + 1000), one ellipse dataset), one run:")
     print(f"  plain loop: {times['loop']:.0f} s ({n_tasks / times['loop'] * 3600:.0f} per hour)")
     for w in (1, 2):
         print(
             f"  batch, {w} worker(s): {times[w]:.0f} s ({n_tasks / times[w] * 3600:.0f} per hour)"
         )
     print(f"  throughput 2 workers / 1 worker: {times[1] / times[2]:.2f}")
+    overhead = times[1] - startup - times["loop"]
     print(
-        f"  per task after compilation: loop {loop_per_task:.1f} s, batch (1 worker) "
-        f"{per_task:.1f} s: overhead {per_task / loop_per_task - 1:+.1%} (target < 5%)"
+        f"  batch layer on 1 worker against the loop: {overhead:+.1f} s over {n_tasks} tasks "
+        f"({overhead / n_tasks:+.2f} s per task, {overhead / times['loop']:+.1%}; target < 5%), "
+        f"after the cluster's start-up of {startup:.1f} s"
     )
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import json
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -57,8 +58,14 @@ def _prior(spec: str, design: tuple[str, ...], replications: int, seed: int):
     import pymc as pm
 
     _, model, _ = _compiled(spec, design)
-    with model:
-        return pm.sample_prior_predictive(draws=replications, random_seed=seed)
+    logger = logging.getLogger("pymc")
+    level = logger.level
+    logger.setLevel(logging.WARNING)  # not a line per worker naming every variable
+    try:
+        with model:
+            return pm.sample_prior_predictive(draws=replications, random_seed=seed)
+    finally:
+        logger.setLevel(level)
 
 
 def ranked_quantities(prior, index: int) -> dict[str, float]:
