@@ -246,6 +246,42 @@ FIGURE_NAMES = (
 COMPARISON_SPECS = ("pooled", "shape", "material", "paper", "local", "wall_local", "wall_latent")
 
 
+def _refit_in_batch(args: argparse.Namespace, pending: dict) -> dict:
+    """Fit the pending comparison specs in parallel on the batch layer; load the results."""
+    from bayes_rheo.batch import Task, run
+    from bayes_rheo.errors import InputError
+    from bayes_rheo.io.results import load
+    from bayes_rheo.io.spec import MODELS
+
+    work = [
+        Task(
+            name,
+            "bayes_rheo.batch.refit:fit_spec",
+            dict(
+                result=str(args.result),
+                spec=str(MODELS / f"{name}.toml"),
+                target=str(target),
+                draws=args.draws,
+                tune=args.tune,
+                chains=args.chains,
+                seed=args.seed,
+            ),  # fmt: skip
+        )
+        for name, target in pending.items()
+    ]
+    records = args.result.with_name(f"{args.result.stem}.refits")
+    print(f"fitting {', '.join(pending)} in parallel (records in {records}) ...", file=sys.stderr)
+    report = run(
+        work, records, workers=args.workers, scheduler=args.scheduler,
+        progress=lambda line: print(line, file=sys.stderr, flush=True),
+    )  # fmt: skip
+    print(f"refits: {report.line()}", file=sys.stderr)
+    if report.failed:
+        errors = "; ".join(f"{k}: {report.records[k].get('error', 'lost')}" for k in report.failed)
+        raise InputError(f"--refit: {len(report.failed)} fit(s) failed: {errors}")
+    return {name: load(target) for name, target in pending.items()}
+
+
 def _compare(args: argparse.Namespace) -> int:
     import json
     import tempfile
@@ -273,6 +309,7 @@ def _compare(args: argparse.Namespace) -> int:
         from bayes_rheo.io.spec import spec_of_result
 
         fitted = spec_of_result(dt.attrs)
+        pending = {}
         with tempfile.TemporaryDirectory() as tmp:
             datasets = stored_datasets(dt, tmp)
             for name in COMPARISON_SPECS:
@@ -290,12 +327,17 @@ def _compare(args: argparse.Namespace) -> int:
                     others[name] = cached
                     print(f"reusing {target}", file=sys.stderr)
                     continue
-                print(f"fitting {name} ...", file=sys.stderr)
-                others[name] = _fit_with(
-                    args, datasets, spec, progress="phases", posterior_predictive=False
-                )
-                save(others[name], target)
-                print(f"wrote {target}", file=sys.stderr)
+                if args.serial:
+                    print(f"fitting {name} ...", file=sys.stderr)
+                    others[name] = _fit_with(
+                        args, datasets, spec, progress="phases", posterior_predictive=False
+                    )
+                    save(others[name], target)
+                    print(f"wrote {target}", file=sys.stderr)
+                else:
+                    pending[name] = target
+        if pending:
+            others.update(_refit_in_batch(args, pending))
     with tempfile.TemporaryDirectory() as tmp:
         rep = report(dt, others or None, datasets=stored_datasets(dt, tmp), force=args.force)
     if args.format == "json":
@@ -420,6 +462,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="fit " + ", ".join(COMPARISON_SPECS) + " to the result's data for LOO "
         "(saved beside RESULT and reused)",
     )
+    p.add_argument("--workers", type=_positive_int, default=None, help="refits: workers")
+    p.add_argument("--scheduler", default=None, help="refits: address of a Dask scheduler")
+    p.add_argument("--serial", action="store_true", help="refits one after another, here")
     p.add_argument("--draws", type=_positive_int, default=1000)
     p.add_argument("--tune", type=_positive_int, default=1000)
     p.add_argument("--chains", type=_positive_int, default=4)

@@ -330,12 +330,13 @@ def _sample(compiled, spec, phases, draws, tune, chains, seed, nuts, save_warmup
         f"{sampler['adaptation']} mass matrix, target_accept {sampler['target_accept']}"
     )
     callback = phases.sampler_callback()
+    cores = sampler.pop("cores", min(chains, os.cpu_count() or 1))
     return nutpie.sample(
         compiled,
         draws=draws,
         tune=tune,
         chains=chains,
-        cores=min(chains, os.cpu_count() or 1),
+        cores=cores,
         seed=seed,
         save_warmup=save_warmup,
         progress_bar=phases.bar,
