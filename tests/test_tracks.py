@@ -292,3 +292,18 @@ def test_tracks_to_profiles_to_fit_recovers_mu_s_and_a(tmp_path):
     for name in ("mu_s", "A"):
         lo, hi = table.loc[f"{name}[glass-circle]", ["hdi94_lb", "hdi94_ub"]]
         assert lo <= FLOW[name] <= hi, (name, lo, FLOW[name], hi)
+
+
+def test_the_dataset_format_checks_the_tracking_table(sims, tmp_path):
+    from bayes_rheo.io.datasets import DatasetError
+
+    sim = sims[2]
+    tracks = tmp_path / "tracks.csv"
+    sim.tracks.to_csv(tracks, index=False)
+    out = tmp_path / "glass-from-tracks"
+    assert main(["profiles", str(tracks), "--cell", str(cell_file(tmp_path, sim)), "--out",
+                 str(out)]) == 0  # fmt: skip
+    meta = out / "meta.toml"
+    meta.write_text(meta.read_text().replace("[tracking]\nfloor = ", "[tracking]\nfloor = -"))
+    with pytest.raises(DatasetError, match=r"tracking.floor: floor = -.* m/s is not positive"):
+        load_dataset(out)

@@ -9,7 +9,11 @@ A dataset is a folder named after the dataset, holding two files (SI units throu
     (``R_i``, ``R_o`` [m], ``wall_speed`` [m/s]), ``[stress]`` (``P``, ``P_se`` and the
     optional pairs ``tau_i``, ``tau_i_se`` and ``tau_o``, ``tau_o_se`` [Pa]), the optional
     ``[slow_run]`` (``mu_s``, ``mu_s_se``) and the optional ``[provenance]`` (``synthetic``,
-    ``note`` and, for synthetic data only, the free-form ``[provenance.truth]``).
+    ``note`` and, for synthetic data only, the free-form ``[provenance.truth]``), and the
+    optional ``[tracking]`` that ``bayes-rheo profiles`` writes (``floor`` [m/s], the
+    smallest speed the particle tracking resolves, which centres the likelihood's
+    tracking floor; ``positional_noise`` [m], ``frame_rate``, ``frames``,
+    ``block_frames``, ``ring_width`` [m], ``linked``, ``source``).
     Unknown keys are errors everywhere except inside ``[provenance.truth]``.
 ``profiles.csv``
     One row per ring, sorted by strictly increasing ``r``. Columns ``r`` [m], ``v`` [m/s]
