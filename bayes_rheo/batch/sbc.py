@@ -127,7 +127,7 @@ def summarize(out: Path | str, *, bins: int = 10, figure: bool = True) -> dict:
     from scipy import stats
 
     out = Path(out)
-    records = [r for r in (read_record(out, p.stem) for p in sorted(out.glob("rep-*.json")))]
+    records = [read_record(out, p.stem) for p in sorted(out.glob("rep-*.json"))]
     done = [r for r in records if r and r.get("status") == DONE]
     if not done:
         return {"replications": 0}

@@ -188,12 +188,12 @@ def link(df: pd.DataFrame, cell: Cell) -> pd.DataFrame:
     with warnings.catch_warnings():
         # trackpy 0.7 calls pandas APIs that pandas 3 deprecates; nothing for a user to do
         warnings.filterwarnings("ignore", module=r"trackpy(\.|$)")
-        linked = _link(trackpy, df, radius / cell.metres_per_unit, cell.tracks.memory)
+        linked = trackpy.link(
+            df[["frame", "x", "y"]].copy(),
+            search_range=radius / cell.metres_per_unit,
+            memory=cell.tracks.memory,
+        )
     return linked.sort_values(["frame", "particle"]).reset_index(drop=True)
-
-
-def _link(trackpy, df, search_range, memory):
-    return trackpy.link(df[["frame", "x", "y"]].copy(), search_range=search_range, memory=memory)
 
 
 # --------------------------------------------------------------------------- centre
@@ -405,7 +405,7 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         n_frames
     ).astype(int)
     # positional noise from the slowest ring's radial displacements at lags 1 and 2
-    sigma = _positional_noise(d, samples, tr.memory)
+    sigma = _positional_noise(d, samples)
     # phi: a grain counts in every frame of its track, missed frames included
     phi_of = None
     if tr.grain_area is not None:
@@ -521,7 +521,7 @@ def _check_whole_rings(d: pd.DataFrame, edges, cell: Cell) -> None:
             )
 
 
-def _positional_noise(d: pd.DataFrame, samples: pd.DataFrame, memory: int) -> float:
+def _positional_noise(d: pd.DataFrame, samples: pd.DataFrame) -> float:
     """Positional noise [m] from radial displacements at lags 1 and 2 in the slowest ring."""
     p = d["particle"].to_numpy()
     f = d["frame"].to_numpy()
