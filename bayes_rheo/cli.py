@@ -534,7 +534,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=_positive_int, default=None, help="default: core count")
     p.add_argument("--scheduler", default=None, help="address of a running Dask scheduler")
     p.add_argument("--serial", action="store_true", help="no cluster: one task after another")
-    p.add_argument("--draws", type=_positive_int, default=500)
+    p.add_argument("--draws", type=_positive_int, default=1000)
     p.add_argument("--tune", type=_positive_int, default=500)
     p.add_argument("--chains", type=_positive_int, default=1, help="per task (one per core)")
     p.add_argument("--thin-to", type=_positive_int, default=99)

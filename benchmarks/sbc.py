@@ -1,7 +1,7 @@
 """Simulation-based calibration and the batch layer's scaling (slow, opt-in).
 
 Run: python3 -m uv run python benchmarks/sbc.py [--hierarchy] [--reps 100] [--out DIR]
-     [--draws 500] [--tune 500] [--workers 2]
+     [--draws 1000] [--tune 500] [--workers 2]
      python3 -m uv run python benchmarks/sbc.py --scaling [--tasks 8]
 
 The calibration is a thin call of ``bayes-rheo sbc`` (bayes_rheo.batch.sbc): by default
@@ -67,7 +67,7 @@ def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--hierarchy", action="store_true")
     parser.add_argument("--reps", type=int, default=100)
-    parser.add_argument("--draws", type=int, default=500)
+    parser.add_argument("--draws", type=int, default=1000)
     parser.add_argument("--tune", type=int, default=500)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=None)

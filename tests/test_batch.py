@@ -2,6 +2,8 @@
 
 import json
 
+import arviz as az
+import numpy as np
 import pytest
 
 from bayes_rheo.batch import Task, run, sbc
@@ -59,5 +61,40 @@ def test_sbc_summary_counts_ranks(serial, tmp_path):
     assert report["replications"] == 4
     names = set(report["quantities"])
     assert {"mu_s[acrylic-ellipse]", "A[acrylic-ellipse]", "b[acrylic-ellipse]"} <= names
-    for q in report["quantities"].values():
+    for name, q in report["quantities"].items():
         assert sum(q["counts"]) == 4
+        assert 9 <= q["ranked_among_median"] <= 19, name
+
+
+def test_a_rerun_with_other_settings_is_refused(serial, tmp_path):
+    out = tmp_path / "sbc"
+    run(tiny_fits(1), out, serial=True)
+    other = sbc.tasks("cooperative", DESIGN, 1, **{**SETTINGS, "draws": 40})
+    with pytest.raises(ValueError, match=r"rep-0000\.json.*draws = 30 there, 40 now"):
+        run(other, out, serial=True)
+
+
+def test_ranks_among_draws_thinned_to_the_ess_are_uniform_where_raw_ones_are_not():
+    from scipy import signal, stats
+
+    rng = np.random.default_rng(3)
+    n_rep, n_draw, rho = 2000, 1000, 0.98  # bulk ESS about 10
+    # stationary AR(1) chains of a N(0, 1) posterior, and truths drawn from it
+    shocks = rng.normal(size=(n_rep, n_draw)) * np.sqrt(1 - rho**2)
+    shocks[:, 0] = rng.normal(size=n_rep)
+    chains = signal.lfilter([1.0], [1.0, -rho], shocks, axis=1)
+    truths = rng.normal(size=n_rep)
+
+    def pvalue(thin):
+        u = []
+        for chain, truth in zip(chains, truths, strict=True):
+            n = 99 if not thin else min(99, int(az.ess(chain[None, :], method="bulk")))
+            rank, among = sbc.thinned_rank(chain, truth, n)
+            u.append((rank + rng.uniform()) / (among + 1))
+        counts, _ = np.histogram(u, bins=10, range=(0, 1))
+        return stats.chisquare(counts).pvalue, counts
+
+    p_raw, raw = pvalue(thin=False)
+    p_thin, thinned = pvalue(thin=True)
+    assert p_raw < 1e-3 and raw[0] + raw[-1] > 0.23 * n_rep, raw  # clustered draws: U shape
+    assert p_thin > 0.01, thinned

@@ -75,6 +75,20 @@ def read_record(out: Path, key: str) -> dict | None:
         return None
 
 
+def _check_same_task(out: Path, task: Task, record: dict) -> None:
+    """Refuse to resume a result made by another call or with other settings."""
+    asked = json.loads(json.dumps(task.kwargs))  # as the record stores them
+    made = record.get("kwargs", {})
+    differ = sorted(k for k in asked.keys() | made.keys() if asked.get(k) != made.get(k))
+    if record.get("func") != task.func or differ:
+        what = ", ".join(f"{k} = {made.get(k)!r} there, {asked.get(k)!r} now" for k in differ)
+        raise ValueError(
+            f"{result_path(out, task.key)}: a finished result of other settings "
+            f"({what or f'func {record.get("func")!r}, now {task.func!r}'}); expected the same "
+            "command to resume it: use another output folder, or remove that one"
+        )
+
+
 def execute(task: Task, out: str) -> str:
     """Run one task and write its record atomically; return its status (worker side)."""
     t = time.perf_counter()
@@ -134,7 +148,11 @@ def run(
     resumed, todo = [], []
     for task in tasks:
         record = read_record(out, task.key)
-        (resumed if record and record.get("status") == DONE else todo).append(task)
+        if record and record.get("status") == DONE:
+            _check_same_task(out, task, record)
+            resumed.append(task)
+        else:
+            todo.append(task)
     resumed = [t.key for t in resumed]
     say = progress or (lambda line: None)
     if todo and serial:

@@ -4,8 +4,12 @@ Each replication draws every parameter and a full set of measurements from the m
 own prior predictive (the design: the datasets' rings, standard errors and stress
 measurements), fits the model to those measurements the way ``bayes-rheo fit`` does
 (the mode, Laplace starts, nutpie NUTS), and records the rank of each true value among
-``thin_to`` thinned posterior draws: mu_s, A, b of every particle type and every group
-scale of the hierarchy. Calibrated inference gives uniform ranks (Talts et al. 2018).
+evenly thinned posterior draws: mu_s, A, b of every particle type and every group scale
+of the hierarchy. The draws are thinned to ``thin_to`` or to the quantity's bulk
+effective sample size if that is smaller, so that the ranked draws are nearly
+independent (Talts et al. 2018, section 5.1); a rank among n draws becomes the
+randomised fraction (rank + U) / (n + 1), uniform on [0, 1] when inference is
+calibrated, whatever n each replication had.
 
 The model is built and compiled once per worker process (:func:`_compiled`, cached);
 a replication swaps only the observed data (nutpie's ``with_data``). The prior
@@ -18,8 +22,10 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import zlib
 from pathlib import Path
 
+import arviz as az
 import numpy as np
 
 from bayes_rheo.batch.core import DONE, Task, read_record
@@ -76,7 +82,7 @@ def ranked_quantities(prior, index: int) -> dict[str, float]:
         if name in post:
             for p in post[name].coords["particle"].values:
                 out[f"{name}[{p}]"] = float(post[name].sel(particle=p).values[0, index])
-    for name in post.data_vars:
+    for name in sorted(post.data_vars):
         if name.startswith("sigma_"):
             out[name] = float(post[name].values[0, index])
     return out
@@ -102,20 +108,38 @@ def replicate(
     )  # fmt: skip
     truth = ranked_quantities(prior, index)
     post = dt["posterior"]
-    ranks = {}
+    ranks, ranked, ess, pit = {}, {}, {}, {}
     for key, value in truth.items():
         name, _, rest = key.partition("[")
         da = post[name] if not rest else post[name].sel(particle=rest[:-1])
-        draws_all = np.asarray(da.values).ravel()
-        pick = np.linspace(0, draws_all.size - 1, thin_to).astype(int)
-        ranks[key] = int((draws_all[pick] < value).sum())
+        chains_draws = np.asarray(da.values).reshape(-1, da.sizes["draw"])
+        ess[key] = float(az.ess(chains_draws, method="bulk"))
+        rank, n = thinned_rank(chains_draws.ravel(), value, min(thin_to, int(ess[key])))
+        ranks[key], ranked[key] = rank, n
+        jitter = np.random.default_rng([seed, index, zlib.crc32(key.encode())]).uniform()
+        pit[key] = (rank + jitter) / (n + 1)
     ss = dt["sample_stats"]
     return {
         "ranks": ranks,
+        "ranked_among": ranked,
+        "ess_bulk": ess,
+        "pit": pit,
         "truth": truth,
         "divergences": int(ss["diverging"].sum()),
         "steps_per_draw": float(ss["n_steps"].mean()),
     }
+
+
+def thinned_rank(draws: np.ndarray, value: float, n: int) -> tuple[int, int]:
+    """Rank of ``value`` among ``n`` (at least 9) evenly spaced of ``draws``; and ``n``.
+
+    Thinning to about the effective sample size makes the ranked draws nearly
+    independent: correlated draws cluster, and the truth falls outside them too often
+    (a U-shaped histogram that is the sampler's, not the model's).
+    """
+    n = max(9, min(n, draws.size))
+    pick = np.linspace(0, draws.size - 1, n).round().astype(int)
+    return int((draws[pick] < value).sum()), n
 
 
 def summarize(out: Path | str, *, bins: int = 10, figure: bool = True) -> dict:
@@ -145,13 +169,19 @@ def summarize(out: Path | str, *, bins: int = 10, figure: bool = True) -> dict:
         "quantities": {},
     }
     for name in names:
-        ranks = np.array([r["result"]["ranks"][name] for r in done])
-        counts, _ = np.histogram(ranks, bins=bins, range=(0, thin_to + 1))
+        u = np.array([r["result"]["pit"][name] for r in done])
+        counts, _ = np.histogram(u, bins=bins, range=(0, 1))
+        among = np.array([r["result"]["ranked_among"][name] for r in done])
+        ess = np.array([r["result"]["ess_bulk"][name] for r in done])
         report["quantities"][name] = {
             "counts": counts.tolist(),
             "chi2_p": float(stats.chisquare(counts).pvalue),
-            "ks_p": float(stats.kstest((ranks + 0.5) / (thin_to + 1), "uniform").pvalue),
+            "ks_p": float(stats.kstest(u, "uniform").pvalue),
             "outside_band_99": int(((counts < lo) | (counts > hi)).sum()),
+            "ess_bulk_median": float(np.median(ess)),
+            "ess_bulk_min": float(np.min(ess)),
+            "ranked_among_median": float(np.median(among)),
+            "thinned_below": int((among < thin_to).sum()),
         }
     with atomic_path(out / "report.json", suffix=".json") as tmp:
         tmp.write_text(json.dumps(report, indent=1))
@@ -170,7 +200,7 @@ def _figure(out: Path, report: dict, bins: int, lo: float, hi: float) -> None:
     cols = 4
     rows = -(-len(names) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 2.3 * rows), layout="constrained")
-    edges = np.linspace(0, report["thin_to"] + 1, bins + 1)
+    edges = np.linspace(0, 1, bins + 1)
     for ax, name in zip(np.ravel(axes), names, strict=False):
         q = report["quantities"][name]
         ax.axhspan(lo, hi, color="0.9")
