@@ -104,14 +104,15 @@ def _sbc(args: argparse.Namespace) -> int:
     if summary["replications"]:
         lo, hi = summary["band_99"]
         print(
-            f"ranks of {summary['replications']} replications among {summary['thin_to']} "
-            f"draws, 10 bins, 99% binomial band [{lo:.0f}, {hi:.0f}]:"
+            f"ranks of {summary['replications']} replications among up to "
+            f"{summary['thin_to']} draws (fewer where the ESS is smaller), 10 bins, 99% "
+            f"binomial band [{lo:.0f}, {hi:.0f}]:"
         )
         for name, q in summary["quantities"].items():
             flag = f"  {q['outside_band_99']} bin(s) outside" if q["outside_band_99"] else ""
             print(
                 f"  {name:<28} {q['counts']}  chi2 p {q['chi2_p']:.3f}  KS p {q['ks_p']:.3f}"
-                + flag
+                f"  ESS median {q['ess_bulk_median']:.0f}" + flag
             )
         print(f"report: {Path(args.out) / 'report.json'}, figure: {Path(args.out) / 'ranks.png'}")
     return 1 if report.failed else 0

@@ -98,3 +98,23 @@ def test_ranks_among_draws_thinned_to_the_ess_are_uniform_where_raw_ones_are_not
     p_thin, thinned = pvalue(thin=True)
     assert p_raw < 1e-3 and raw[0] + raw[-1] > 0.23 * n_rep, raw  # clustered draws: U shape
     assert p_thin > 0.01, thinned
+
+
+def test_the_sbc_command_reports_resumes_and_refuses_other_settings(tmp_path, capsys):
+    from bayes_rheo.cli import main
+
+    out = tmp_path / "sbc"
+    args = ["sbc", "--design", *DESIGN, "--replications", "2", "--out", str(out), "--serial",
+            "--draws", "30", "--tune", "30", "--thin-to", "19", "--seed", "5"]  # fmt: skip
+    assert main(args) == 0
+    first = capsys.readouterr().out
+    assert "2 finished, 0 resumed" in first and "b[acrylic-ellipse]" in first
+    assert "ESS median" in first
+    assert (out / "report.json").exists() and (out / "ranks.png").exists()
+    assert main(args) == 0
+    assert "0 finished, 2 resumed" in capsys.readouterr().out
+    other = list(args)
+    other[other.index("--draws") + 1] = "40"
+    assert main(other) == 1
+    err = capsys.readouterr().err
+    assert "rep-0000.json" in err and "draws = 30 there, 40 now" in err

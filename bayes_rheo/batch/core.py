@@ -23,6 +23,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from bayes_rheo.errors import OptionError
 from bayes_rheo.io._atomic import atomic_path
 
 DONE, FAILED = "done", "failed"
@@ -82,7 +83,7 @@ def _check_same_task(out: Path, task: Task, record: dict) -> None:
     differ = sorted(k for k in asked.keys() | made.keys() if asked.get(k) != made.get(k))
     if record.get("func") != task.func or differ:
         what = ", ".join(f"{k} = {made.get(k)!r} there, {asked.get(k)!r} now" for k in differ)
-        raise ValueError(
+        raise OptionError(
             f"{result_path(out, task.key)}: a finished result of other settings "
             f"({what or f'func {record.get("func")!r}, now {task.func!r}'}); expected the same "
             "command to resume it: use another output folder, or remove that one"
