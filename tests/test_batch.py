@@ -1,6 +1,7 @@
 """The batch layer on a local Dask cluster: tiny fits, a killed worker, resume, failures."""
 
 import json
+import socket
 
 import arviz as az
 import numpy as np
@@ -25,7 +26,21 @@ def serial(tmp_path_factory):
     return {k: r["result"] for k, r in report.records.items()}
 
 
-def test_a_killed_worker_loses_nothing_and_results_equal_the_serial_run(serial, tmp_path):
+@pytest.fixture
+def dashboard_port_taken():
+    """Another Dask cluster's port 8787: a batch must not need it (nor warn about it)."""
+    with socket.socket() as sock:
+        try:
+            sock.bind(("127.0.0.1", 8787))
+            sock.listen()
+        except OSError:
+            pass  # taken already
+        yield
+
+
+def test_a_killed_worker_loses_nothing_and_results_equal_the_serial_run(
+    serial, tmp_path, dashboard_port_taken
+):
     work = tiny_fits()
     marker = tmp_path / "killed"
     # the second fit kills its worker the first time it starts

@@ -169,6 +169,9 @@ def run(
                 threads_per_worker=1,
                 processes=True,
                 dashboard_address=None,
+                # the scheduler's HTTP routes on a free port, not 8787: two batches on
+                # one machine (or a test beside a running batch) must not collide
+                scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"},
             )
         client = Client(scheduler or cluster)
         try:
