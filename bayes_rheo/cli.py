@@ -110,6 +110,8 @@ def _sbc(args: argparse.Namespace) -> int:
         )
         for name, q in summary["quantities"].items():
             flag = f"  {q['outside_band_99']} bin(s) outside" if q["outside_band_99"] else ""
+            if q["ess_below_9"]:
+                flag += f"  ESS < 9 in {q['ess_below_9']} replication(s)"
             print(
                 f"  {name:<28} {q['counts']}  chi2 p {q['chi2_p']:.3f}  KS p {q['ks_p']:.3f}"
                 f"  ESS median {q['ess_bulk_median']:.0f}" + flag

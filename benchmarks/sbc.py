@@ -1,7 +1,7 @@
 """Simulation-based calibration and the batch layer's scaling (slow, opt-in).
 
 Run: python3 -m uv run python benchmarks/sbc.py [--hierarchy] [--reps 100] [--out DIR]
-     [--draws 1000] [--tune 500] [--workers 2]
+     [--draws 1000] [--tune 500] [--workers 2]   (the recorded run: --draws 500)
      python3 -m uv run python benchmarks/sbc.py --scaling [--sizes 4 12] [--repeats 3]
 
 The calibration is a thin call of ``bayes-rheo sbc`` (bayes_rheo.batch.sbc): by default
@@ -14,7 +14,8 @@ loop in a fresh process (import, compile once, fit), and the batch layer on a fr
 local cluster of one worker, each at two batch sizes, and two workers at the larger.
 It prints the throughput of each, the two-to-one ratio, and splits each wall time into
 a one-off cost and a cost per task (a line through the two sizes): the batch layer's
-per-task overhead is the difference of the slopes.
+per-task overhead is the difference of the slopes. First, it times 1000 tasks that do
+nothing (``--repeats 0``: only these): the layer's own cost per task.
 """
 
 import argparse
@@ -25,8 +26,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+from distributed import LocalCluster
 
-from bayes_rheo.batch import run, sbc
+from bayes_rheo.batch import Task, run, sbc
 from bayes_rheo.cli import BUNDLED_DATA
 from bayes_rheo.cli import main as cli
 
@@ -52,6 +54,23 @@ def _fit_line(n: list[int], t: list[float]) -> tuple[float, float]:
     return float(fixed), float(per_task)
 
 
+def _layer_cost() -> float:
+    """Return the batch layer's own seconds per task (scheduling, round trip, record).
+
+    Measured with tasks that do nothing, on one running cluster of one worker.
+    """
+    empty = {}
+    with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None,
+                      scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"}) as c:  # fmt: skip
+        for n in (1, 1001):
+            with tempfile.TemporaryDirectory() as tmp:
+                work = [Task(f"t{i:04d}", "bayes_rheo.batch.checks:echo", {}) for i in range(n)]
+                t = time.perf_counter()
+                run(work, tmp, scheduler=c.scheduler_address)
+                empty[n] = time.perf_counter() - t
+    return (empty[1001] - empty[1]) / 1000
+
+
 def scaling(sizes: list[int], repeats: int) -> None:
     """Wall times of a fresh-process loop and of the batch layer, at two batch sizes.
 
@@ -59,6 +78,10 @@ def scaling(sizes: list[int], repeats: int) -> None:
     intercept is the one-off cost (imports, compile, and for the batch layer the
     cluster). The batch layer's overhead per task is the difference of the slopes.
     """
+    layer = _layer_cost()
+    print(f"tasks that do nothing, 1 worker: {layer * 1e3:.1f} ms per task", flush=True)
+    if not repeats:
+        return
     rows = []
     for rep in range(repeats):
         for n in sizes:
@@ -71,8 +94,11 @@ def scaling(sizes: list[int], repeats: int) -> None:
                     report = run(_work(n), tmp, workers=workers)
                     rows.append((f"{workers}w", n, time.perf_counter() - t))
                 assert not report.failed, report.failed
-            print(f"  repeat {rep + 1}: " + ", ".join(f"{k} x{m} {w:.1f} s" for k, m, w in rows
-                  if m == n), flush=True)  # fmt: skip
+            now = rows[-(3 if n == max(sizes) else 2) :]
+            print(
+                f"  repeat {rep + 1}: " + ", ".join(f"{k} x{m} {w:.1f} s" for k, m, w in now),
+                flush=True,
+            )
 
     def median(kind, n):
         return float(np.median([w for k, m, w in rows if k == kind and m == n]))
@@ -97,6 +123,10 @@ def scaling(sizes: list[int], repeats: int) -> None:
     print(
         f"  per-task overhead of the batch layer: {bt - lt:+.2f} s ({(bt - lt) / lt:+.1%}; "
         f"target < 5%); one-off overhead {bf - lf:+.1f} s (the cluster and the worker's start)"
+    )
+    print(
+        f"  the layer alone (tasks that do nothing): {layer * 1e3:.1f} ms per task, "
+        f"{layer / lt:.2%} of a {lt:.1f} s fit"
     )
 
 

@@ -1,4 +1,4 @@
-"""Tasks that exercise a cluster: a worker that dies mid-task, a task that fails.
+"""Tasks that exercise a cluster: a worker that dies mid-task, a task that fails, no work.
 
 ``bayes_rheo.batch.checks:die_once`` kills its worker process the first time it runs
 (a marker file says it has), then runs the task it wraps: the scheduler must rerun it on
@@ -25,3 +25,8 @@ def die_once(marker: str, func: str, kwargs: dict):
 def fail(message: str):
     """Raise, as a fit that breaks would."""
     raise RuntimeError(message)
+
+
+def echo(**kwargs):
+    """Return the settings and do nothing: the batch layer's own cost per task."""
+    return kwargs

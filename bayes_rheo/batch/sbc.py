@@ -182,6 +182,8 @@ def summarize(out: Path | str, *, bins: int = 10, figure: bool = True) -> dict:
             "ess_bulk_min": float(np.min(ess)),
             "ranked_among_median": float(np.median(among)),
             "thinned_below": int((among < thin_to).sum()),
+            # fewer than 9 effective draws: even the 9 ranked draws are correlated
+            "ess_below_9": int((ess < 9).sum()),
         }
     with atomic_path(out / "report.json", suffix=".json") as tmp:
         tmp.write_text(json.dumps(report, indent=1))
