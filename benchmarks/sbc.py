@@ -26,9 +26,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from distributed import LocalCluster
 
 from bayes_rheo.batch import Task, run, sbc
+from bayes_rheo.batch.core import local_cluster
 from bayes_rheo.cli import BUNDLED_DATA
 from bayes_rheo.cli import main as cli
 
@@ -60,8 +60,7 @@ def _layer_cost() -> float:
     Measured with tasks that do nothing, on one running cluster of one worker.
     """
     empty = {}
-    with LocalCluster(n_workers=1, threads_per_worker=1, dashboard_address=None,
-                      scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"}) as c:  # fmt: skip
+    with local_cluster(1) as c:
         for n in (1, 1001):
             with tempfile.TemporaryDirectory() as tmp:
                 work = [Task(f"t{i:04d}", "bayes_rheo.batch.checks:echo", {}) for i in range(n)]

@@ -108,6 +108,21 @@ def execute(task: Task, out: str) -> str:
     return record["status"]
 
 
+def local_cluster(workers: int | None = None):
+    """Start a local Dask cluster of single-threaded worker processes (default: one per core)."""
+    from distributed import LocalCluster
+
+    return LocalCluster(
+        n_workers=workers or os.cpu_count() or 1,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=None,
+        # the scheduler's HTTP routes on a free port, not 8787: two batches on one
+        # machine (or a test beside a running batch) must not collide
+        scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"},
+    )
+
+
 def run(
     tasks: Iterable[Task],
     out: Path | str,
@@ -160,19 +175,9 @@ def run(
         for task in todo:
             say(f"{task.key}: {execute(task, str(out))}")
     elif todo:
-        from distributed import Client, LocalCluster, as_completed
+        from distributed import Client, as_completed
 
-        cluster = None
-        if scheduler is None:
-            cluster = LocalCluster(
-                n_workers=workers or os.cpu_count() or 1,
-                threads_per_worker=1,
-                processes=True,
-                dashboard_address=None,
-                # the scheduler's HTTP routes on a free port, not 8787: two batches on
-                # one machine (or a test beside a running batch) must not collide
-                scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"},
-            )
+        cluster = None if scheduler else local_cluster(workers)
         client = Client(scheduler or cluster)
         try:
             futures = [
