@@ -251,28 +251,15 @@ COMPARISON_SPECS = ("pooled", "shape", "material", "paper", "local", "wall_local
 
 def _refit_in_batch(args: argparse.Namespace, pending: dict) -> dict:
     """Fit the pending comparison specs in parallel on the batch layer; load the results."""
-    from bayes_rheo.batch import Task, run
+    from bayes_rheo.batch import refit, run
     from bayes_rheo.errors import InputError
     from bayes_rheo.io.results import load
-    from bayes_rheo.io.spec import MODELS
 
-    work = [
-        Task(
-            name,
-            "bayes_rheo.batch.refit:fit_spec",
-            dict(
-                result=str(args.result),
-                spec=str(MODELS / f"{name}.toml"),
-                target=str(target),
-                draws=args.draws,
-                tune=args.tune,
-                chains=args.chains,
-                seed=args.seed,
-            ),  # fmt: skip
-        )
-        for name, target in pending.items()
-    ]
     records = args.result.with_name(f"{args.result.stem}.refits")
+    work = refit.tasks(
+        args.result, load(args.result).attrs["data_hash"], pending, records,
+        draws=args.draws, tune=args.tune, chains=args.chains, seed=args.seed,
+    )  # fmt: skip
     print(f"fitting {', '.join(pending)} in parallel (records in {records}) ...", file=sys.stderr)
     report = run(
         work, records, workers=args.workers, scheduler=args.scheduler,
@@ -282,7 +269,7 @@ def _refit_in_batch(args: argparse.Namespace, pending: dict) -> dict:
     if report.failed:
         errors = "; ".join(f"{k}: {report.records[k].get('error', 'lost')}" for k in report.failed)
         raise InputError(f"--refit: {len(report.failed)} fit(s) failed: {errors}")
-    return {name: load(target) for name, target in pending.items()}
+    return {name: load(target) for name, (target, _, _) in pending.items()}
 
 
 def _compare(args: argparse.Namespace) -> int:
@@ -338,7 +325,7 @@ def _compare(args: argparse.Namespace) -> int:
                     save(others[name], target)
                     print(f"wrote {target}", file=sys.stderr)
                 else:
-                    pending[name] = target
+                    pending[name] = (target, MODELS / f"{name}.toml", spec)
         if pending:
             others.update(_refit_in_batch(args, pending))
     with tempfile.TemporaryDirectory() as tmp:
@@ -573,6 +560,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         from bayes_rheo.simulate import DEFAULT_SPEC
 
         args.spec = DEFAULT_SPEC
+    from bayes_rheo.batch.core import Interrupted
     from bayes_rheo.errors import InputError
 
     try:
@@ -580,6 +568,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (InputError, FileNotFoundError) as exc:  # anything else is a bug: traceback
         print(f"bayes-rheo {args.command}: {exc}", file=sys.stderr)
         return 1
+    except Interrupted as exc:
+        print(
+            f"bayes-rheo {args.command}: interrupted; {exc.report.line()}; the same command "
+            "resumes (finished results are kept)",
+            file=sys.stderr,
+        )
+        return 130
 
 
 if __name__ == "__main__":

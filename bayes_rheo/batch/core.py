@@ -6,15 +6,23 @@ cluster of single-threaded worker processes by default, or an existing one by it
 scheduler address -- and each task's worker writes the result as soon as it finishes:
 ``DIR/<key>.json`` (atomically), holding the task's settings, its result or its error,
 and the time it took. Nothing is done twice: a rerun of the same tasks skips every key
-whose file says ``done``, and reruns failed ones. A worker that dies mid-task has its
-task rerun on another worker by the scheduler (up to ``retries`` times); a task that
-raises records the error and does not stop the others.
+whose file says ``done``, and reruns failed ones; a finished task's result lives in its
+file only, so a worker that dies later costs no finished work. A worker that dies
+mid-task has its task rerun on another worker by the scheduler (up to ``retries``
+times); a task that raises records the error and does not stop the others. Ctrl-C
+stops the batch with :class:`Interrupted`, saying what is done; the same call resumes.
+
+"The same tasks" means the same :attr:`Task.identity`: what the result depends on, by
+content (the data's and the spec's hashes, the settings), not by the paths that name
+them, so a folder of results is never resumed on data or a spec edited in place.
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
+import logging
 import os
 import socket
 import time
@@ -31,11 +39,30 @@ DONE, FAILED = "done", "failed"
 
 @dataclass(frozen=True)
 class Task:
-    """One call: ``func`` (``"module:function"``) with ``kwargs``, its result at ``key``."""
+    """One call: ``func`` (``"module:function"``) with ``kwargs``, its result at ``key``.
+
+    ``identity`` is what the result depends on, compared when a finished result is
+    resumed; by default ``func`` and ``kwargs``. A task whose kwargs name files (data,
+    a spec) gives their content hashes there instead of their paths.
+    """
 
     key: str
     func: str
     kwargs: dict = field(default_factory=dict)
+    identity: dict | None = None
+
+    def fingerprint(self) -> dict:
+        """Return the identity as a record stores it (JSON types)."""
+        ident = {"func": self.func, **self.kwargs} if self.identity is None else self.identity
+        return json.loads(json.dumps(ident))
+
+
+class Interrupted(KeyboardInterrupt):
+    """A batch stopped by Ctrl-C (or SIGINT); ``report`` says what is done."""
+
+    def __init__(self, report: BatchReport):
+        super().__init__(report.line())
+        self.report = report
 
 
 @dataclass
@@ -47,13 +74,17 @@ class BatchReport:
     failed: list[str]
     records: dict[str, dict]
     seconds: float
+    not_run: list[str] = field(default_factory=list)
 
     def line(self) -> str:
         """One line for the CLI."""
-        return (
+        line = (
             f"{len(self.finished)} finished, {len(self.resumed)} resumed (done before), "
-            f"{len(self.failed)} failed, in {self.seconds:.0f} s"
+            f"{len(self.failed)} failed"
         )
+        if self.not_run:
+            line += f", {len(self.not_run)} not run"
+        return f"{line}, in {self.seconds:.0f} s"
 
 
 def resolve(func: str) -> Callable:
@@ -77,23 +108,43 @@ def read_record(out: Path, key: str) -> dict | None:
 
 
 def _check_same_task(out: Path, task: Task, record: dict) -> None:
-    """Refuse to resume a result made by another call or with other settings."""
-    asked = json.loads(json.dumps(task.kwargs))  # as the record stores them
-    made = record.get("kwargs", {})
+    """Refuse to resume a result made by another call, other settings or other content."""
+    asked = task.fingerprint()
+    made = record.get("identity", {"func": record.get("func"), **record.get("kwargs", {})})
     differ = sorted(k for k in asked.keys() | made.keys() if asked.get(k) != made.get(k))
-    if record.get("func") != task.func or differ:
+    if differ:
         what = ", ".join(f"{k} = {made.get(k)!r} there, {asked.get(k)!r} now" for k in differ)
         raise OptionError(
-            f"{result_path(out, task.key)}: a finished result of other settings "
-            f"({what or f'func {record.get("func")!r}, now {task.func!r}'}); expected the same "
-            "command to resume it: use another output folder, or remove that one"
+            f"{result_path(out, task.key)}: a finished result of other settings or other "
+            f"data ({what}); expected the same command on the same files to resume it: use "
+            "another output folder, or remove that one"
         )
 
 
+def _finished(out: Path, task: Task) -> bool:
+    """Whether ``task`` has a ``done`` record under ``out`` (of the same identity)."""
+    record = read_record(out, task.key)
+    if record and record.get("status") == DONE:
+        _check_same_task(out, task, record)
+        return True
+    return False
+
+
 def execute(task: Task, out: str) -> str:
-    """Run one task and write its record atomically; return its status (worker side)."""
+    """Run one task and write its record atomically; return its status (worker side).
+
+    A task already ``done`` under ``out`` is not run again (the scheduler may resend a
+    task whose worker died after it had finished).
+    """
+    if _finished(Path(out), task):
+        return DONE
     t = time.perf_counter()
-    record = {"key": task.key, "func": task.func, "kwargs": task.kwargs}
+    record = {
+        "key": task.key,
+        "func": task.func,
+        "kwargs": task.kwargs,
+        "identity": task.fingerprint(),
+    }
     try:
         record["result"] = resolve(task.func)(**task.kwargs)
         record["status"] = DONE
@@ -108,19 +159,28 @@ def execute(task: Task, out: str) -> str:
     return record["status"]
 
 
+#: Worker processes are forked from a fork server: a worker that has compiled a model
+#: takes seconds to tear its interpreter down, longer than the nanny waits on close
+#: (4 s: "Worker process still alive ..., killing"); a forked process ends at once.
+WORKER_PROCESSES = {"distributed.worker.multiprocessing-method": "forkserver"}
+
+
 def local_cluster(workers: int | None = None):
     """Start a local Dask cluster of single-threaded worker processes (default: one per core)."""
+    import dask
     from distributed import LocalCluster
 
-    return LocalCluster(
-        n_workers=workers or os.cpu_count() or 1,
-        threads_per_worker=1,
-        processes=True,
-        dashboard_address=None,
-        # the scheduler's HTTP routes on a free port, not 8787: two batches on one
-        # machine (or a test beside a running batch) must not collide
-        scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"},
-    )
+    with dask.config.set(WORKER_PROCESSES):
+        return LocalCluster(
+            n_workers=workers or os.cpu_count() or 1,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            # the scheduler's HTTP routes on a free port, not 8787: two batches on one
+            # machine (or a test beside a running batch) must not collide
+            scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"},
+            preload=["bayes_rheo.batch.worker"],  # Ctrl-C is the batch's to handle
+        )
 
 
 def run(
@@ -161,40 +221,81 @@ def run(
     if len(set(keys)) != len(keys):
         raise ValueError("task keys must be unique")
     start = time.perf_counter()
-    resumed, todo = [], []
-    for task in tasks:
-        record = read_record(out, task.key)
-        if record and record.get("status") == DONE:
-            _check_same_task(out, task, record)
-            resumed.append(task)
-        else:
-            todo.append(task)
-    resumed = [t.key for t in resumed]
+    resumed = [t.key for t in tasks if _finished(out, t)]
+    todo = [t for t in tasks if t.key not in resumed]
     say = progress or (lambda line: None)
-    if todo and serial:
-        for task in todo:
-            say(f"{task.key}: {execute(task, str(out))}")
-    elif todo:
-        from distributed import Client, as_completed
+    try:
+        if todo and serial:
+            for task in todo:
+                say(f"{task.key}: {execute(task, str(out))}")
+        elif todo:
+            _run_on_cluster(todo, out, workers, scheduler, retries, say)
+    except KeyboardInterrupt:
+        raise Interrupted(_report(out, keys, todo, resumed, start, interrupted=True)) from None
+    return _report(out, keys, todo, resumed, start)
 
+
+def _run_on_cluster(todo, out, workers, scheduler, retries, say) -> None:
+    """Submit the tasks; drop each future as it completes (its result is in its file)."""
+    import dask
+    from distributed import Client, as_completed
+
+    with dask.config.set(WORKER_PROCESSES):  # a worker restarted after a death too
         cluster = None if scheduler else local_cluster(workers)
         client = Client(scheduler or cluster)
         try:
-            futures = [
+            # no future is kept once done: a finished task the client still held would be
+            # recomputed when its worker dies
+            pending = as_completed(
                 client.submit(execute, task, str(out), key=task.key, pure=False, retries=retries)
                 for task in todo
-            ]
-            for future in as_completed(futures):
+            )
+            for future in pending:
                 try:
                     status = future.result()
                 except Exception as exc:  # the worker died more often than retries allow
                     status = f"lost ({type(exc).__name__}: {exc})"
                 say(f"{future.key}: {status}")
+                future.release()
+        except KeyboardInterrupt:
+            say("interrupted: stopping the workers (finished results are kept)")
+            raise
         finally:
-            client.close()
+            _close(client, cluster)
+
+
+def _close(client, cluster) -> None:
+    """Close the client, and a local cluster's workers without waiting on a running task.
+
+    On Ctrl-C the workers are still fitting: what they hold is lost either way (a
+    finished task is in its file), so they are not waited for and their cancelled
+    tasks are not logged.
+    """
+    quiet = [logging.getLogger(name) for name in ("distributed", "tornado", "asyncio")]
+    levels = [log.level for log in quiet]
+    for log in quiet:
+        log.setLevel(logging.CRITICAL)
+    try:
+        with contextlib.suppress(Exception):
             if cluster is not None:
+                client.shutdown()  # the scheduler and the workers with it
+            else:
+                client.close()  # an existing cluster is not ours to stop
+        if cluster is not None:
+            with contextlib.suppress(Exception):
                 cluster.close()
-    records = {k: read_record(out, k) or {"status": "lost"} for k in keys}
+    finally:
+        for log, level in zip(quiet, levels, strict=True):
+            log.setLevel(level)
+
+
+def _report(out, keys, todo, resumed, start, *, interrupted: bool = False) -> BatchReport:
+    """Read what the result files say; a task without one was lost, or not run if stopped."""
+    found = {k: read_record(out, k) for k in keys}
+    not_run = [k for k in keys if found[k] is None] if interrupted else []
+    records = {k: r or {"status": "lost"} for k, r in found.items()}
     finished = [t.key for t in todo if records[t.key].get("status") == DONE]
-    failed = [k for k in keys if records[k].get("status") != DONE]
-    return BatchReport(finished, resumed, failed, records, time.perf_counter() - start)
+    failed = [k for k in keys if records[k].get("status") != DONE and k not in not_run]
+    return BatchReport(
+        finished, resumed, failed, records, time.perf_counter() - start, not_run=not_run
+    )

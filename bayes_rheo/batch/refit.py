@@ -5,6 +5,37 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
+from bayes_rheo.batch.core import Task, result_path
+
+FUNC = "bayes_rheo.batch.refit:fit_spec"
+
+
+def tasks(
+    result: Path, data_hash: str, pending: dict[str, tuple[Path, Path, object]], records: Path, *,
+    draws: int, tune: int, chains: int, seed: int,
+) -> list[Task]:  # fmt: skip
+    """One task per pending spec (``name: (target, spec file, ModelSpec)``).
+
+    A task's identity is the content of what it fits (the data's hash, the resolved
+    spec's hash) and the sampler settings. A spec is pending because its saved fit is
+    missing or is not of these data with this spec: an old record of it under
+    ``records`` describes a fit that is gone, and is removed.
+    """
+    settings = dict(draws=draws, tune=tune, chains=chains, seed=seed)
+    work = []
+    for name, (target, path, spec) in pending.items():
+        result_path(records, name).unlink(missing_ok=True)
+        identity = {"func": FUNC, "data_hash": data_hash, "spec_hash": spec.content_hash()}
+        work.append(
+            Task(
+                name,
+                FUNC,
+                {"result": str(result), "spec": str(path), "target": str(target), **settings},
+                identity={**identity, **settings},
+            )
+        )
+    return work
+
 
 def fit_spec(result: str, spec: str, target: str, draws: int, tune: int, chains: int, seed: int):
     """Fit ``spec`` to the datasets stored in ``result`` and save it at ``target`` (worker side).

@@ -29,6 +29,8 @@ import arviz as az
 import numpy as np
 
 from bayes_rheo.batch.core import DONE, Task, read_record
+from bayes_rheo.errors import InputError
+from bayes_rheo.io import results
 from bayes_rheo.io._atomic import atomic_path
 
 
@@ -36,39 +38,70 @@ def tasks(
     spec: str, design: list[str], replications: int, *, draws: int, tune: int, chains: int,
     thin_to: int, seed: int,
 ) -> list[Task]:  # fmt: skip
-    """One task per replication, its settings in its kwargs (and so in its record)."""
-    common = dict(
-        spec=str(spec), design=[str(p) for p in design], replications=replications,
-        draws=draws, tune=tune, chains=chains, thin_to=thin_to, seed=seed,
+    """One task per replication, its settings in its kwargs (and so in its record).
+
+    A replication's identity is its settings with the content hashes of the resolved
+    spec and of the design's data, not their paths: a folder of results made from other
+    data (an edited ``meta.toml``) or another spec is refused, and a design named by a
+    relative or an absolute path is the same design.
+    """
+    model_spec, datasets = _load(str(spec), tuple(str(p) for p in design))
+    fingerprint = {
+        "spec_hash": model_spec.content_hash(),
+        "data_hash": results.data_hash(datasets),
+    }
+    settings = dict(
+        replications=replications, draws=draws, tune=tune, chains=chains, thin_to=thin_to,
+        seed=seed,
     )  # fmt: skip
+    func = "bayes_rheo.batch.sbc:replicate"
+    where = dict(spec=str(spec), design=[str(ds.path.resolve()) for ds in datasets])
     return [
-        Task(f"rep-{i:04d}", "bayes_rheo.batch.sbc:replicate", {**common, "index": i})
+        Task(
+            f"rep-{i:04d}",
+            func,
+            {**where, **settings, "index": i, **fingerprint},
+            identity={"func": func, **settings, "index": i, **fingerprint},
+        )
         for i in range(replications)
     ]
 
 
-@functools.lru_cache(maxsize=2)
-def _compiled(spec: str, design: tuple[str, ...]):
-    from bayes_rheo.inference.fit import compile_model
+def _load(spec: str, design: tuple[str, ...]):
     from bayes_rheo.io.datasets import load_datasets
     from bayes_rheo.io.spec import load_spec
 
-    model_spec = load_spec(spec)
-    datasets = load_datasets(list(design))
+    return load_spec(spec), load_datasets(list(design))
+
+
+@functools.lru_cache(maxsize=2)
+def _compiled(spec: str, design: tuple[str, ...], spec_hash: str, expected_data: str):
+    from bayes_rheo.inference.fit import compile_model
+
+    model_spec, datasets = _load(spec, design)
+    found = {"spec_hash": model_spec.content_hash(), "data_hash": results.data_hash(datasets)}
+    expected = {"spec_hash": spec_hash, "data_hash": expected_data}
+    if found != expected:  # the files changed under a running batch
+        raise InputError(
+            f"{spec} on {', '.join(design)}: the spec or the data changed since the batch "
+            f"was set up ({found} now, {expected} then)"
+        )
     model, compiled = compile_model(datasets, model_spec)
     return model_spec, model, compiled
 
 
 @functools.lru_cache(maxsize=2)
-def _prior(spec: str, design: tuple[str, ...], replications: int, seed: int):
+def _prior(design_key: tuple, replications: int, seed: int):
     import pymc as pm
 
-    _, model, _ = _compiled(spec, design)
+    from bayes_rheo.inference.fit import exact_arithmetic
+
+    _, model, _ = _compiled(*design_key)
     logger = logging.getLogger("pymc")
     level = logger.level
     logger.setLevel(logging.WARNING)  # not a line per worker naming every variable
     try:
-        with model:
+        with model, exact_arithmetic():
             return pm.sample_prior_predictive(draws=replications, random_seed=seed)
     finally:
         logger.setLevel(level)
@@ -90,14 +123,14 @@ def ranked_quantities(prior, index: int) -> dict[str, float]:
 
 def replicate(
     spec: str, design: list[str], replications: int, index: int, draws: int, tune: int,
-    chains: int, thin_to: int, seed: int,
+    chains: int, thin_to: int, seed: int, spec_hash: str, data_hash: str,
 ) -> dict:  # fmt: skip
     """Fit replication ``index`` and return the ranks of its true values (worker side)."""
     from bayes_rheo.inference.fit import sample_compiled
 
-    design_key = tuple(design)
-    model_spec, model, compiled = _compiled(spec, design_key)
-    prior = _prior(spec, design_key, replications, seed)
+    design_key = (spec, tuple(design), spec_hash, data_hash)
+    model_spec, model, compiled = _compiled(*design_key)
+    prior = _prior(design_key, replications, seed)
     pp = prior["prior_predictive"]
     data = {
         model.rvs_to_values[rv].name: pp[rv.name].values[0, index] for rv in model.observed_RVs

@@ -10,6 +10,7 @@ from collections.abc import Sequence
 
 import numpy as np
 import nutpie
+import pytensor
 import xarray as xr
 from pymc.backends.arviz import patch_nutpie_idata
 from scipy.optimize import minimize
@@ -24,6 +25,26 @@ from bayes_rheo.io.spec import ModelSpec
 
 #: Deterministics left out of the stored posterior (recomputed on demand).
 UNSTORED = ("v_model",)
+
+
+def exact_arithmetic():
+    """Compile PyTensor graphs to numba without fast-math: the same draws from any cache.
+
+    PyTensor's numba backend compiles with LLVM fast-math flags by default
+    (``config.numba__fastmath``: reassociation, contraction, approximate functions), and
+    then the machine code of a freshly compiled function is not that of the same function
+    loaded from the on-disk cache: on one bundled dataset the gradient at the start point
+    differs in the last bit of 2 of its 19 components, and NUTS turns that into other
+    chains (other draws, the same distribution). Without fast-math both are IEEE
+    arithmetic in source order and agree to the bit (``tests/test_reproducible.py``). The
+    likelihood kernel, where the time goes, was compiled without fast-math already.
+
+    Returns
+    -------
+    context manager
+        ``pytensor.config.change_flags(numba__fastmath=False)``.
+    """
+    return pytensor.config.change_flags(numba__fastmath=False)
 
 
 def optimise_start(compiled, maxiter: int = 5000) -> tuple[np.ndarray, dict]:
@@ -210,8 +231,9 @@ def fit(
     draws, tune, chains : int
         NUTS settings (nutpie).
     seed : int
-        Random seed; runs with the same seed, data, spec and compiled-code cache state
-        give identical draws.
+        Random seed; runs with the same seed, data, spec and settings give identical
+        draws, whether the compiled code comes from the cache or is compiled afresh
+        (:func:`exact_arithmetic`).
     progress : {"progress", "phases", "quiet"} or Phases
         What to write on stderr: phase lines and the sampler's progress, phase lines
         only, or nothing (see :class:`bayes_rheo.inference.progress.Phases`).
@@ -298,9 +320,10 @@ def _compile(datasets: Sequence[Dataset], spec: ModelSpec, phases: Phases):
     phases.say("compiling the log density (numba; cached on disk after the first run)")
     # v_model is not stored (bayes_rheo.analysis.derived recomputes every field from the draws)
     keep = [v.name for v in model.free_RVs + model.deterministics if v.name not in UNSTORED]
-    compiled = nutpie.compile_pymc_model(
-        model, initial_points=initial_values(datasets, spec), jitter_rvs=set(), var_names=keep
-    )
+    with exact_arithmetic():
+        compiled = nutpie.compile_pymc_model(
+            model, initial_points=initial_values(datasets, spec), jitter_rvs=set(), var_names=keep
+        )
     return model, compiled
 
 

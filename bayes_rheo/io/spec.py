@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import tomllib
 from pathlib import Path
 from typing import Literal
@@ -151,6 +152,10 @@ class ModelSpec(_Strict):
     likelihood: Likelihood = Likelihood()
     priors: Priors
     source: str = ""
+
+    def content_hash(self) -> str:
+        """Return the hash of the resolved spec (its source text included) [hex]."""
+        return hashlib.sha256(self.model_dump_json().encode()).hexdigest()
 
     @model_validator(mode="after")
     def _group_scales_given(self):
