@@ -221,7 +221,12 @@ def _fit(args: argparse.Namespace) -> int:
         + ", ".join(ds.name for ds in datasets)
     )
     phases = Phases("quiet" if args.quiet else ("phases" if args.no_progress else "progress"))
-    dt = _fit_with(args, datasets, spec, progress=phases)
+    until = {}
+    if not args.fixed_draws:
+        from bayes_rheo.analysis.summary import enough_draws
+
+        until = {"until": enough_draws, "check_every": CHECK_EVERY}
+    dt = _fit_with(args, datasets, spec, progress=phases, **until)
     if not args.out.parent.exists():
         phases.say(f"creating the folder {args.out.parent}")
     phases.say(f"writing {args.out}")
@@ -243,6 +248,9 @@ FIGURE_NAMES = (
     "fluidity_function",
     "prior_posterior",
 )
+
+#: Draws per chain between two checks of whether ``fit`` can stop sampling.
+CHECK_EVERY = 100
 
 #: Specs fitted by ``compare --refit``: the hierarchy structures, the local rheology and
 #: the inner-wall boundary models.
@@ -422,7 +430,15 @@ def build_parser() -> argparse.ArgumentParser:
         "unpooled, pooled, shape, material, paper, local, wall_local, wall_latent)",
     )
     p.add_argument("--out", type=Path, default=Path("results/fit.nc"), help="result file")
-    p.add_argument("--draws", type=_positive_int, default=1000)
+    p.add_argument(
+        "--draws",
+        type=_positive_int,
+        default=3000,
+        help="draws per chain at most: sampling stops at the first check (every 100 draws) "
+        "where every mu_s, A, b and group scale has R-hat <= 1.01 and bulk and tail ESS >= "
+        "400 (default 3000)",
+    )
+    p.add_argument("--fixed-draws", action="store_true", help="draw exactly --draws per chain")
     p.add_argument("--tune", type=_positive_int, default=1000)
     p.add_argument("--chains", type=_positive_int, default=4)
     p.add_argument("--seed", type=int, default=0)

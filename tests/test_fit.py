@@ -101,3 +101,33 @@ def test_atomic_files_get_the_users_normal_permissions(tmp_path, umask, mode):
         os.umask(old)
     assert (tmp_path / "new" / "result.nc").stat().st_mode & 0o777 == mode
     assert [p.name for p in (tmp_path / "new").iterdir()] == ["result.nc"]
+
+
+def test_sampling_until_a_rule_holds_stops_at_a_check_and_equals_the_fixed_run():
+    from bayes_rheo.inference.fit import compile_model, sample_compiled
+
+    datasets = load_datasets([BUNDLED_DATA / "acrylic-ellipse-10kPa"])
+    spec = load_spec("cooperative")
+    _, compiled = compile_model(datasets, spec)
+    seen = []
+
+    def until(dt):  # holds from the third check on: a rule of the draws only
+        n = dt["posterior"].sizes["draw"]
+        seen.append(n)
+        return n >= 60, f"{n} draws"
+
+    settings = dict(tune=30, chains=2, seed=4)
+    stopped = sample_compiled(compiled, spec, draws=400, until=until, check_every=20, **settings)
+    fixed = sample_compiled(compiled, spec, draws=60, **settings)
+    assert seen == [20, 40, 60]
+    assert stopped["posterior"].sizes["draw"] == 60
+    assert stopped["sample_stats"].attrs["sampling_stopped"] == "converged"
+    assert stopped["sample_stats"].attrs["draws_per_chain"] == 60
+    for name in ("mu_s", "A", "b", "P"):
+        np.testing.assert_array_equal(stopped["posterior"][name], fixed["posterior"][name])
+    # a rule that never holds: the cap, said so
+    capped = sample_compiled(
+        compiled, spec, draws=50, until=lambda dt: (False, "no"), check_every=20, **settings
+    )
+    assert capped["posterior"].sizes["draw"] == 50
+    assert capped["sample_stats"].attrs["sampling_stopped"] == "cap"

@@ -115,3 +115,28 @@ def test_summary_judges_nothing_from_an_unconverged_fit():
     notes = judgements(dt, spec)
     assert notes[0].startswith("NOT CONVERGED") and "b[vi4] R-hat" in notes[0]
     assert not any("prior-dominated" in n or "informed" in n for n in notes)
+
+
+def test_enough_draws_needs_every_parameter_and_group_scale_converged():
+    from bayes_rheo.analysis.summary import enough_draws
+
+    rng = np.random.default_rng(1)
+
+    def result(draws, stuck=None):
+        post = {
+            name: (("chain", "draw", "particle"), rng.standard_normal((4, draws, 2)))
+            for name in ("mu_s", "A", "b")
+        }
+        sigma = rng.standard_normal((4, draws))
+        if stuck == "sigma":
+            sigma[0] += 3.0  # one chain elsewhere
+        post["sigma_shape_b"] = (("chain", "draw"), sigma)
+        ds = xr.Dataset(post, coords={"particle": ["p", "q"]})
+        return xr.DataTree.from_dict({"posterior": ds})
+
+    done, line = enough_draws(result(400))
+    assert done, line
+    done, line = enough_draws(result(400, stuck="sigma"))
+    assert not done and "R-hat" in line and "sigma_shape_b" in line
+    done, line = enough_draws(result(40))  # 160 independent draws: ESS below 400
+    assert not done and "bulk ESS" in line

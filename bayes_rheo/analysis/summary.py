@@ -118,6 +118,39 @@ def convergence(dt: xr.DataTree) -> dict:
     return {"converged": not reasons, "reasons": reasons}
 
 
+def enough_draws(dt: xr.DataTree) -> tuple[bool, str]:
+    """Whether sampling can stop: the rule ``bayes-rheo fit`` samples until.
+
+    Every particle type's mu_s, A, b and every group scale (``sigma_*``) has R-hat <=
+    ``R_HAT_MAX`` and bulk and tail ESS >= ``ESS_MIN``. Divergences are not part of it:
+    more draws do not remove them (:func:`convergence` judges them).
+
+    Returns
+    -------
+    (bool, str)
+        Whether every criterion holds, and one line saying how far each is (the worst
+        quantity of each).
+    """
+    post = dt["posterior"]
+    names = [p for p in PARAMETERS if p in post.data_vars]
+    names += sorted(str(v) for v in post.data_vars if str(v).startswith("sigma_"))
+    table = az.summary(dt, var_names=names, kind="diagnostics")
+    worst = {
+        "r_hat": table["r_hat"].idxmax(),
+        "ess_bulk": table["ess_bulk"].idxmin(),
+        "ess_tail": table["ess_tail"].idxmin(),
+    }
+    r_hat = table.loc[worst["r_hat"], "r_hat"]
+    bulk = table.loc[worst["ess_bulk"], "ess_bulk"]
+    tail = table.loc[worst["ess_tail"], "ess_tail"]
+    done = bool(r_hat <= R_HAT_MAX and bulk >= ESS_MIN and tail >= ESS_MIN)
+    line = (
+        f"R-hat {r_hat:.3f} ({worst['r_hat']}; <= {R_HAT_MAX}), bulk ESS {bulk:.0f} "
+        f"({worst['ess_bulk']}), tail ESS {tail:.0f} ({worst['ess_tail']}; both >= {ESS_MIN})"
+    )
+    return done, line
+
+
 def warnings_for(summary: dict) -> list[str]:
     """Plain-language warnings when R-hat, ESS or divergences fall short."""
     out = []

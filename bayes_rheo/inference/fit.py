@@ -6,7 +6,8 @@ import ctypes
 import dataclasses
 import os
 import time
-from collections.abc import Sequence
+import warnings
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import nutpie
@@ -214,6 +215,8 @@ def fit(
     posterior_predictive: bool = True,
     nuts: dict | None = None,
     save_warmup: bool = False,
+    until: Callable[[xr.DataTree], tuple[bool, str]] | None = None,
+    check_every: int = 100,
 ) -> xr.DataTree:
     """Sample the posterior of the model of ``datasets`` under ``spec``.
 
@@ -243,6 +246,15 @@ def fit(
         Sampler options overriding the spec's ``[sampler]`` (nutpie keywords).
     save_warmup : bool
         Keep the warm-up draws and their statistics (``warmup_*`` groups).
+    until : callable, optional
+        Sample until ``until(draws) -> (done, line)`` says done, ``draws`` then being
+        at most the number of draws per chain: the rule is checked on the first ``n``
+        draws of every chain, ``n = check_every, 2 check_every, ...``, and the result
+        holds the first ``n`` where it first holds (``draws`` if it never does; the
+        sample stats' attrs say which). Only draws count, never the clock, so the result
+        is the same on any machine (e.g. :func:`bayes_rheo.analysis.summary.enough_draws`).
+    check_every : int
+        Draws per chain between checks of ``until``.
 
     Returns
     -------
@@ -257,7 +269,9 @@ def fit(
     compiled_at = time.perf_counter()
     compiled, found, laplace = _start_at_the_mode(compiled, phases)
     sampling_from = time.perf_counter()
-    dt = _sample(compiled, spec, phases, draws, tune, chains, seed, nuts, save_warmup)
+    dt = _sample(
+        compiled, spec, phases, draws, tune, chains, seed, nuts, save_warmup, until, check_every
+    )
     sampled_at = time.perf_counter()
     patch_nutpie_idata(dt, model, sampling_time=sampled_at - sampling_from)
     ss = dt["sample_stats"]
@@ -296,14 +310,19 @@ def compile_model(datasets: Sequence[Dataset], spec: ModelSpec):
     return _compile(datasets, spec, Phases("quiet"))
 
 
-def sample_compiled(compiled, spec: ModelSpec, *, draws: int, tune: int, chains: int, seed: int):
+def sample_compiled(
+    compiled, spec: ModelSpec, *, draws: int, tune: int, chains: int, seed: int,
+    until=None, check_every: int = 100,
+):  # fmt: skip
     """Sample a compiled model as :func:`fit` does (mode, Laplace starts, NUTS); no extras.
 
     Returns nutpie's DataTree (posterior and sample_stats only).
     """
     quiet = Phases("quiet")
     compiled, _, _ = _start_at_the_mode(compiled, quiet)
-    return _sample(compiled, spec, quiet, draws, tune, chains, seed, None, False)
+    return _sample(
+        compiled, spec, quiet, draws, tune, chains, seed, None, False, until, check_every
+    )
 
 
 def _compile(datasets: Sequence[Dataset], spec: ModelSpec, phases: Phases):
@@ -341,7 +360,9 @@ def _start_at_the_mode(compiled, phases: Phases):
     return dataclasses.replace(compiled, initial_point_func=start_fn), found, laplace
 
 
-def _sample(compiled, spec, phases, draws, tune, chains, seed, nuts, save_warmup):
+def _sample(
+    compiled, spec, phases, draws, tune, chains, seed, nuts, save_warmup, until=None, every=100
+):
     """Run nutpie's NUTS with the spec's sampler settings (``nuts`` overrides them)."""
     sampler = {
         "target_accept": spec.sampler.target_accept,
@@ -349,23 +370,101 @@ def _sample(compiled, spec, phases, draws, tune, chains, seed, nuts, save_warmup
         **(nuts or {}),
     }
     phases.say(
-        f"sampling: {chains} chain(s) x ({tune} tuning + {draws} draws), "
-        f"{sampler['adaptation']} mass matrix, target_accept {sampler['target_accept']}"
+        f"sampling: {chains} chain(s) x ({tune} tuning + {'at most ' if until else ''}"
+        f"{draws} draws), {sampler['adaptation']} mass matrix, target_accept "
+        f"{sampler['target_accept']}"
+        + (f"; until converged, checked every {every} draws" if until else "")
     )
-    callback = phases.sampler_callback()
-    cores = sampler.pop("cores", min(chains, os.cpu_count() or 1))
-    return nutpie.sample(
-        compiled,
+    callback = phases.sampler_callback(lines=until is not None)
+    # nutpie runs `cores` chains at a time, each to its end: to stop every chain at the
+    # same draw they must run together (the same work, time-shared)
+    cores = sampler.pop("cores", chains if until else min(chains, os.cpu_count() or 1))
+    options = dict(
         draws=draws,
         tune=tune,
         chains=chains,
         cores=cores,
         seed=seed,
         save_warmup=save_warmup,
-        progress_bar=phases.bar,
+        progress_bar=phases.bar and until is None,
         **({"progress_callback": callback} if callback else {}),
         **sampler,
     )
+    if until is None or every >= draws:
+        return nutpie.sample(compiled, **options)
+    return _sample_until(compiled, options, until, every, phases)
+
+
+def _sample_until(compiled, options, until, every, phases) -> xr.DataTree:
+    """Sample until ``until`` holds on the first ``n`` draws of every chain (n = every, ...).
+
+    The chains' progress comes from nutpie's progress callback (cheap); the trace is
+    copied out only when every chain has passed the next check.
+    """
+    draws, tune = options["draws"], options["tune"]
+    finished = [0]
+    report = options.pop("progress_callback", None)
+
+    def track(chains) -> None:
+        finished[0] = min(c.finished_draws for c in chains)
+        if report is not None:
+            report(chains)
+
+    run = nutpie.sample(
+        compiled, blocking=False, progress_callback=track, progress_rate=200, **options
+    )
+    n, line = every, ""
+    try:
+        while n < draws:
+            time.sleep(0.2)
+            if finished[0] < tune + n:
+                continue
+            try:
+                with warnings.catch_warnings():  # early on there are fewer draws than chains
+                    warnings.filterwarnings("ignore", "Found chain dimension", UserWarning)
+                    trace = run.inspect()
+            except TimeoutError:  # the sampler's lock was busy: look again
+                continue
+            completed = _completed(trace)
+            while n < draws and completed >= n:
+                done, line = until(_first(trace, n))
+                phases.say(f"  {n} draws per chain: {line}" + ("" if done else "; sampling on"))
+                if done:
+                    return _stopped(_first(run.abort(), n), n, "converged", line)
+                n += every
+        trace = run.wait()
+    except BaseException:
+        run.cancel()
+        raise
+    done, line = until(trace)
+    phases.say(
+        f"  {draws} draws per chain: {line}"
+        + ("" if done else "; not converged at the cap (more draws, or a look at the model)")
+    )
+    return _stopped(trace, draws, "converged" if done else "cap", line)
+
+
+def _completed(trace: xr.DataTree) -> int:
+    """Draws every chain has finished (nutpie pads the others' with NaN)."""
+    post = trace["posterior"]
+    name = next(iter(post.data_vars))
+    first = post[name].isel({d: 0 for d in post[name].dims if d not in ("chain", "draw")})
+    return int(np.isfinite(first.values).sum(axis=1).min())
+
+
+def _first(trace: xr.DataTree, n: int) -> xr.DataTree:
+    """Return the trace cut to the first ``n`` draws of every chain (warm-up untouched)."""
+    out = trace.copy()
+    for group in ("posterior", "sample_stats"):
+        out[group] = trace[group].isel(draw=slice(0, n))
+    return out
+
+
+def _stopped(trace: xr.DataTree, n: int, why: str, line: str) -> xr.DataTree:
+    trace["sample_stats"].attrs.update(
+        {"draws_per_chain": int(n), "sampling_stopped": why, "stopping_rule": line}
+    )
+    return trace
 
 
 def _result_attrs(datasets: Sequence[Dataset], spec: ModelSpec, seed: int, wall: float) -> dict:

@@ -58,9 +58,13 @@ class Phases:
         """Whether nutpie should draw its own progress bar (a terminal, progress on)."""
         return self.verbosity == "progress" and _is_terminal(self.stream)
 
-    def sampler_callback(self):
-        """Return a nutpie ``progress_callback`` writing a line every ``interval`` s, or None."""
-        if self.verbosity != "progress" or self.bar:
+    def sampler_callback(self, lines: bool = False):
+        """Return a nutpie ``progress_callback`` writing a line every ``interval`` s, or None.
+
+        None where nutpie draws its own bar (a terminal) unless ``lines``: a run that
+        needs the callback for itself has no bar, and writes lines instead.
+        """
+        if self.verbosity != "progress" or (self.bar and not lines):
             return None
 
         def callback(chains) -> None:
