@@ -265,11 +265,11 @@ def _run_on_cluster(todo, out, workers, scheduler, retries, say) -> None:
 
 
 def _close(client, cluster) -> None:
-    """Close the client, and a local cluster's workers without waiting on a running task.
+    """Close the client, and a local cluster with its workers; log nothing while closing.
 
     On Ctrl-C the workers are still fitting: what they hold is lost either way (a
-    finished task is in its file), so they are not waited for and their cancelled
-    tasks are not logged.
+    finished task is in its file), and a busy worker is killed after the nanny's wait
+    (4 s); the warnings about its cancelled task and the kill are not shown.
     """
     quiet = [logging.getLogger(name) for name in ("distributed", "tornado", "asyncio")]
     levels = [log.level for log in quiet]
