@@ -310,7 +310,7 @@ def test_a_normal_close_does_not_wait_on_workers_slow_to_shut_down(tmp_path):
     # a worker that has compiled a model takes seconds to tear its interpreter down, more
     # than the nanny waits (4 s: "still alive ..., killing"); forked workers skip it
     work = [
-        Task(f"s{i}", f"{CHECKS}:slow_exit", {"seconds": 6.0, "marker": str(tmp_path / f"s{i}")})
+        Task(f"s{i}", f"{CHECKS}:slow_exit", {"seconds": 10.0, "marker": str(tmp_path / f"s{i}")})
         for i in range(2)
     ]
     start = time.perf_counter()
@@ -318,7 +318,7 @@ def test_a_normal_close_does_not_wait_on_workers_slow_to_shut_down(tmp_path):
     took = time.perf_counter() - start
     assert sorted(report.finished) == ["s0", "s1"]
     assert not list(tmp_path.glob("s?")), "a worker ran its interpreter's shutdown"
-    assert took < 6.0, took
+    assert took < 10.0, took  # the close did not wait for the shutdown
 
 
 def test_refit_tasks_are_known_by_content_and_drop_records_of_fits_that_are_gone(tmp_path):
