@@ -99,9 +99,7 @@ def convergence(dt: xr.DataTree) -> dict:
     dict
         ``{"converged": bool, "reasons": [str, ...]}``.
     """
-    post = dt["posterior"]
-    names = [p for p in PARAMETERS if p in post.data_vars]
-    table = az.summary(dt, var_names=names, kind="diagnostics")
+    table = _diagnostics(dt)
     reasons = []
     for label, row in table.iterrows():
         if not row["r_hat"] <= R_HAT_MAX:
@@ -118,6 +116,15 @@ def convergence(dt: xr.DataTree) -> dict:
     return {"converged": not reasons, "reasons": reasons}
 
 
+def _diagnostics(dt: xr.DataTree, group_scales: bool = False):
+    """R-hat and ESS of every mu_s, A, b (and group scale ``sigma_*``), one row each."""
+    post = dt["posterior"]
+    names = [p for p in PARAMETERS if p in post.data_vars]
+    if group_scales:
+        names += sorted(str(v) for v in post.data_vars if str(v).startswith("sigma_"))
+    return az.summary(dt, var_names=names, kind="diagnostics")
+
+
 def enough_draws(dt: xr.DataTree) -> tuple[bool, str]:
     """Whether sampling can stop: the rule ``bayes-rheo fit`` samples until.
 
@@ -131,10 +138,7 @@ def enough_draws(dt: xr.DataTree) -> tuple[bool, str]:
         Whether every criterion holds, and one line saying how far each is (the worst
         quantity of each).
     """
-    post = dt["posterior"]
-    names = [p for p in PARAMETERS if p in post.data_vars]
-    names += sorted(str(v) for v in post.data_vars if str(v).startswith("sigma_"))
-    table = az.summary(dt, var_names=names, kind="diagnostics")
+    table = _diagnostics(dt, group_scales=True)
     worst = {
         "r_hat": table["r_hat"].idxmax(),
         "ess_bulk": table["ess_bulk"].idxmin(),
