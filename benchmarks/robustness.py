@@ -1,15 +1,19 @@
 """Does the default fit converge whatever the seed? Fits of one simulated design, N seeds.
 
 Run: python3 -m uv run python benchmarks/robustness.py [--spec data/mixed.toml]
-     [--seeds 10] [--first-seed 0] [--draws 1000] [--tune 1000] [--model cooperative]
+     [--seeds 10] [--first-seed 0] [--draws 3000] [--tune 1000] [--fixed-draws]
+     [--model cooperative] [--datasets NAME ...]
 
 Simulates the datasets of a simulation spec (default: data/mixed.toml, a cell, grain
 size and pressures unlike the bundled data, each grain shape sheared once creeping
 and once flowing; data/flowing.toml is the flowing 2 x 2 scenario), fits
-them with the model spec once per sampler seed (4 chains), and prints per seed the
-wall time, leapfrog steps per draw, the worst R-hat and bulk ESS over every type's
-mu_s, A, b, the divergences, and whether the fit counts as converged: R-hat <= 1.01,
-bulk ESS >= 400 and divergences under 0.1% of the draws. Then how many converged.
+them with the model spec once per sampler seed (4 chains) as ``bayes-rheo fit`` does by
+default (sampling until every mu_s, A, b and group scale has R-hat <= 1.01 and bulk and
+tail ESS >= 400, checked every 100 draws, at most ``--draws`` per chain), and prints per
+seed the wall time, the draws per chain, leapfrog steps per draw, the worst R-hat and
+bulk ESS over every type's mu_s, A, b and the group scales, the divergences, and whether
+the fit counts as converged: the stopping rule met and divergences under 0.1% of the
+draws. Then how many converged. ``--datasets`` fits a subset of the simulated datasets.
 """
 
 import argparse
@@ -21,6 +25,7 @@ import arviz as az
 import numpy as np
 
 from bayes_rheo import simulate
+from bayes_rheo.analysis.summary import diagnostics, enough_draws
 from bayes_rheo.forward.observation import inner_wall_regimes
 from bayes_rheo.inference.fit import fit
 from bayes_rheo.io.datasets import load_datasets
@@ -35,16 +40,21 @@ def main():
     parser.add_argument("--model", default="cooperative")
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--first-seed", type=int, default=0)
-    parser.add_argument("--draws", type=int, default=1000)
+    parser.add_argument("--draws", type=int, default=3000)
     parser.add_argument("--tune", type=int, default=1000)
+    parser.add_argument("--fixed-draws", action="store_true")
+    parser.add_argument("--datasets", nargs="+")
     args = parser.parse_args()
     folder = Path(tempfile.mkdtemp())
     for name, sim in simulate.simulate_all(simulate.load_spec(args.spec)).items():
         simulate.write_dataset(folder / name, sim)
-    datasets = load_datasets(sorted(folder.iterdir()))
+    datasets = load_datasets(
+        sorted(p for p in folder.iterdir() if not args.datasets or p.name in args.datasets)
+    )
     spec = load_spec(args.model)
     print(
-        f"{len(datasets)} datasets from {args.spec}; model {spec.name}; 4 x ({args.tune} + {args.draws})"
+        f"{len(datasets)} datasets from {args.spec}; model {spec.name}; 4 x ({args.tune} + "
+        f"{'' if args.fixed_draws else 'at most '}{args.draws})"
     )
     for w in inner_wall_regimes(datasets, spec):
         print(f"  {w.dataset}: inner wall {w.regime}, {w.reason}")
@@ -55,6 +65,7 @@ def main():
         dt = fit(
             datasets, spec, draws=args.draws, tune=args.tune, chains=4, seed=seed,
             progress="quiet", posterior_predictive=False,
+            **({} if args.fixed_draws else {"until": enough_draws, "check_every": 100}),
         )  # fmt: skip
         wall = time.perf_counter() - t
         names = [n for n in ("mu_s", "A", "b") if n in dt["posterior"]]
@@ -67,15 +78,15 @@ def main():
         ]
         ss = dt["sample_stats"]
         div = np.asarray(ss["diverging"])
-        ok = (
-            s["r_hat"].max() <= 1.01
-            and s["ess_bulk"].min() >= 400
-            and div.mean() < DIVERGENCES_MAX
-        )
+        rule, _ = enough_draws(dt)
+        ok = rule and div.mean() < DIVERGENCES_MAX
+        d = diagnostics(dt, group_scales=True)
         converged += ok
         print(
-            f"seed {seed}: wall {wall:.0f} s, {float(ss['n_steps'].mean()):.0f} steps per draw, "
-            f"R-hat max {s['r_hat'].max():.3f}, bulk ESS min {s['ess_bulk'].min():.0f}, "
+            f"seed {seed}: wall {wall:.0f} s, {div.shape[1]} draws per chain, "
+            f"{float(ss['n_steps'].mean()):.0f} steps per draw, "
+            f"R-hat max {d['r_hat'].max():.3f} ({d['r_hat'].idxmax()}), bulk ESS min "
+            f"{d['ess_bulk'].min():.0f} ({d['ess_bulk'].idxmin()}), "
             f"divergences {int(div.sum())}: {'converged' if ok else 'NOT converged'}; "
             f"truth outside the 94% HDI: {', '.join(outside) or 'none'}"
         )

@@ -27,7 +27,14 @@ from bayes_rheo.analysis.compare import (
 )
 from bayes_rheo.analysis.derived import posterior_fields
 from bayes_rheo.cli import BUNDLED_DATA
-from bayes_rheo.inference.model import _group_design, build_model, initial_values
+from bayes_rheo.inference.fit import with_group_scales
+from bayes_rheo.inference.model import (
+    _effect_scale,
+    _group_design,
+    build_model,
+    initial_values,
+    zero_sum_basis,
+)
 from bayes_rheo.io.datasets import load_datasets
 from bayes_rheo.io.spec import load_spec
 
@@ -188,9 +195,11 @@ def test_dataset_log_likelihood_sums_every_measurement_of_a_dataset():
 @pytest.fixture(scope="module")
 def hierarchical_prior():
     datasets = load_datasets([BUNDLED_DATA / "vi3-7.5kPa", BUNDLED_DATA / "acrylic-circle-10kPa"])
-    model = build_model(datasets, load_spec())
+    spec = load_spec()
+    model = build_model(datasets, spec)
     with model:
-        return model, pm.sample_prior_predictive(draws=50, random_seed=5)
+        prior = pm.sample_prior_predictive(draws=50, random_seed=5)
+    return model, with_group_scales(prior, spec, 5, group="prior")
 
 
 def test_hierarchy_combines_shape_composition_and_material(hierarchical_prior):
@@ -217,13 +226,19 @@ def test_start_reproduces_slow_run_mu_s_with_zero_sum_effects():
     spec = load_spec()
     start = initial_values(datasets, spec)
     design = _group_design(datasets, sorted({ds.particle for ds in datasets}))
+    # the effects in the sampler's coordinates (unit Student-t over a zero-sum basis)
+    c = _effect_scale(spec, "mu_s")
+    effect = {
+        group: c * zero_sum_basis(len(levels)) @ start[f"mu_s_{group}_t"]
+        for group, levels in (("shape", design.shapes), ("material", design.materials))
+    }
     for group in ("shape", "material"):
-        assert abs(start[f"mu_s_{group}_effect"].sum()) < 1e-12
+        assert abs(effect[group].sum()) < 1e-12
     log_mu_s = (
         np.log(spec.priors.mu_s.median)
         + spec.priors.mu_s.sigma * start["mu_s_alpha_z"]
-        + design.weights @ start["mu_s_shape_effect"]
-        + start["mu_s_material_effect"][design.material]
+        + design.weights @ effect["shape"]
+        + effect["material"][design.material]
     )
     slow = {}
     for ds in datasets:

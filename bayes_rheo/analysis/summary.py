@@ -9,7 +9,7 @@ import numpy as np
 import xarray as xr
 
 from bayes_rheo.io.results import sampling_time, stored_metas
-from bayes_rheo.io.spec import PARAMETERS
+from bayes_rheo.io.spec import PARAMETERS, variance_prior
 
 HDI_PROB = 0.94
 #: Thresholds below which a plain warning is printed.
@@ -99,7 +99,7 @@ def convergence(dt: xr.DataTree) -> dict:
     dict
         ``{"converged": bool, "reasons": [str, ...]}``.
     """
-    table = _diagnostics(dt)
+    table = diagnostics(dt)
     reasons = []
     for label, row in table.iterrows():
         if not row["r_hat"] <= R_HAT_MAX:
@@ -116,7 +116,7 @@ def convergence(dt: xr.DataTree) -> dict:
     return {"converged": not reasons, "reasons": reasons}
 
 
-def _diagnostics(dt: xr.DataTree, group_scales: bool = False):
+def diagnostics(dt: xr.DataTree, group_scales: bool = False):
     """R-hat and ESS of every mu_s, A, b (and group scale ``sigma_*``), one row each."""
     post = dt["posterior"]
     names = [p for p in PARAMETERS if p in post.data_vars]
@@ -138,7 +138,7 @@ def enough_draws(dt: xr.DataTree) -> tuple[bool, str]:
         Whether every criterion holds, and one line saying how far each is (the worst
         quantity of each).
     """
-    table = _diagnostics(dt, group_scales=True)
+    table = diagnostics(dt, group_scales=True)
     worst = {
         "r_hat": table["r_hat"].idxmax(),
         "ess_bulk": table["ess_bulk"].idxmin(),
@@ -181,8 +181,8 @@ def prior_sd_ratios(dt: xr.DataTree, spec) -> dict[tuple[str, str], float]:
 
     The prior sd is that of the marginal prior of ``log theta`` for the type: the
     lognormal prior's ``sigma`` and, where the hierarchy adds shape or material effects
-    (``pm.ZeroSumNormal`` over the levels in the data, scale ``sigma_g ~
-    HalfNormal(s)``, so ``E[sigma_g^2] = s^2``), the effects' variance
+    (zero-sum over the levels in the data, scale ``sigma_g`` with ``E[sigma_g^2] =
+    s^2`` whether integrated or sampled), the effects' variance
     ``s^2 w^T (I - J / n) w`` for the type's weights ``w`` over the ``n`` levels (its
     shape composition; a one-hot material). A ratio near 1 means the data did not
     narrow the prior; above ``PRIOR_DOMINATED`` (0.5) the parameter is called
@@ -219,7 +219,8 @@ def prior_draws(dt: xr.DataTree, draws: int = 2000, seed: int = 0) -> xr.Dataset
     The hierarchy of :func:`bayes_rheo.inference.model.build_model`, drawn in numpy:
     ``log theta = log median + sigma z + w . e_shape + e_material``, each group's
     effects ``sigma_g`` times a zero-sum normal over the levels in the data
-    (``sigma_g ~ HalfNormal(scale)``; zero for a group with one level), or independent
+    (``sigma_g^2 ~ InvGamma(a, beta)`` for integrated scales, ``sigma_g ~
+    HalfNormal(scale)`` for sampled ones; zero for a group with one level), or independent
     lognormals per type when the parameter has no hierarchy.
 
     Returns
@@ -263,7 +264,11 @@ def prior_draws(dt: xr.DataTree, draws: int = 2000, seed: int = 0) -> xr.Dataset
                 n = len(levels[group])
                 if group not in structure or n == 1:
                     continue
-                sigma = np.abs(scale * rng.standard_normal((draws, 1)))
+                if spec.hierarchy.scales == "integrated":
+                    a, beta = variance_prior(scale)
+                    sigma = np.sqrt(beta / rng.standard_gamma(a, (draws, 1)))
+                else:
+                    sigma = np.abs(scale * rng.standard_normal((draws, 1)))
                 z = rng.standard_normal((draws, n))
                 effects = sigma * (z - z.mean(axis=1, keepdims=True))  # pm.ZeroSumNormal
                 log_theta += effects @ design[group].T

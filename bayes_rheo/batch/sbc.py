@@ -94,17 +94,20 @@ def _compiled(spec: str, design: tuple[str, ...], spec_hash: str, expected_data:
 def _prior(design_key: tuple, replications: int, seed: int):
     import pymc as pm
 
-    from bayes_rheo.inference.fit import exact_arithmetic
+    from bayes_rheo.inference.fit import exact_arithmetic, with_group_scales
 
-    _, model, _ = _compiled(*design_key)
+    spec, model, _ = _compiled(*design_key)
     logger = logging.getLogger("pymc")
     level = logger.level
     logger.setLevel(logging.WARNING)  # not a line per worker naming every variable
     try:
         with model, exact_arithmetic():
-            return pm.sample_prior_predictive(draws=replications, random_seed=seed)
+            prior = pm.sample_prior_predictive(draws=replications, random_seed=seed)
     finally:
         logger.setLevel(level)
+    # integrated group scales: the true scale of each replication from its conditional
+    # given the true effects, so (scale, effects, data) is a draw of the joint prior
+    return with_group_scales(prior, spec, seed, group="prior")
 
 
 def ranked_quantities(prior, index: int) -> dict[str, float]:

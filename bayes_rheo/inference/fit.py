@@ -18,7 +18,7 @@ from scipy.optimize import minimize
 
 from bayes_rheo import __version__
 from bayes_rheo.forward.observation import inner_wall_regimes, measurements, posterior_log_speed
-from bayes_rheo.inference.model import build_model, initial_values
+from bayes_rheo.inference.model import build_model, group_scale_draws, initial_values
 from bayes_rheo.inference.progress import Phases
 from bayes_rheo.io.datasets import Dataset
 from bayes_rheo.io.results import ResultAttrs, data_hash, datasets_group
@@ -391,8 +391,22 @@ def _sample(
         **sampler,
     )
     if until is None or every >= draws:
-        return nutpie.sample(compiled, **options)
-    return _sample_until(compiled, options, until, every, phases)
+        return with_group_scales(nutpie.sample(compiled, **options), spec, seed)
+
+    def rule(trace):
+        return until(with_group_scales(trace, spec, seed))
+
+    return with_group_scales(_sample_until(compiled, options, rule, every, phases), spec, seed)
+
+
+def with_group_scales(
+    trace: xr.DataTree, spec: ModelSpec, seed: int, group: str = "posterior"
+) -> xr.DataTree:
+    """Add each draw's group scales (integrated out in the sampler) to ``trace[group]``."""
+    scales = group_scale_draws(trace[group].to_dataset(), spec, seed)
+    if scales:
+        trace[group] = trace[group].assign(scales)
+    return trace
 
 
 def _sample_until(compiled, options, until, every, phases) -> xr.DataTree:

@@ -14,12 +14,14 @@ functions of those.
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import pymc as pm
 import pytensor.tensor as pt
+import xarray as xr
 
 from bayes_rheo.errors import OptionError
 from bayes_rheo.forward import kernel
@@ -36,7 +38,7 @@ from bayes_rheo.forward.observation import (
 from bayes_rheo.inference.graph import flow_graph
 from bayes_rheo.inference.ops import log_speed_batch_op
 from bayes_rheo.io.datasets import Dataset, DatasetError, Problem, data_error
-from bayes_rheo.io.spec import ModelSpec
+from bayes_rheo.io.spec import PARAMETERS, ModelSpec, variance_prior
 
 
 def _lognormal(name, prior, dims=None):
@@ -104,7 +106,8 @@ def initial_values(datasets: Sequence[Dataset], spec: ModelSpec) -> dict[str, np
         return start
     alpha = np.mean(mu_s_z) * pri.mu_s.sigma
     structure = spec.hierarchy.mu_s
-    if "mu_s" in spec.hierarchy.centred and structure != "pooled":
+    integrated = spec.hierarchy.scales == "integrated"
+    if (integrated or "mu_s" in spec.hierarchy.centred) and structure != "pooled":
         # alpha and zero-sum effects reproducing the per-type values by least squares
         # (the composition weights sum to 1, so centring the shape effects moves their
         # mean into alpha without changing any type's value)
@@ -112,18 +115,23 @@ def initial_values(datasets: Sequence[Dataset], spec: ModelSpec) -> dict[str, np
         columns, blocks = [np.ones((len(particles), 1))], [("alpha", 1)]
         if "shape" in structure:
             columns.append(design.weights)
-            blocks.append(("mu_s_shape_effect", len(design.shapes)))
+            blocks.append(("shape", len(design.shapes)))
         if "material" in structure:
             columns.append(np.eye(len(design.materials))[design.material])
-            blocks.append(("mu_s_material_effect", len(design.materials)))
+            blocks.append(("material", len(design.materials)))
         coef = np.linalg.lstsq(np.hstack(columns), pri.mu_s.sigma * mu_s_z, rcond=None)[0]
         alpha = coef[0]
         coef = coef[1:]
-        for label, n in blocks[1:]:
+        for group, n in blocks[1:]:
             effect, coef = coef[:n], coef[n:]
             alpha += effect.mean()
-            if n > 1:
-                start[label] = effect - effect.mean()
+            if n == 1:
+                continue
+            if integrated:  # the standardised Student-t coordinates of the effects
+                c = _effect_scale(spec, "mu_s")
+                start[f"mu_s_{group}_t"] = zero_sum_basis(n).T @ (effect - effect.mean()) / c
+            else:
+                start[f"mu_s_{group}_effect"] = effect - effect.mean()
     start["mu_s_alpha_z"] = np.array(alpha / pri.mu_s.sigma)
     return start
 
@@ -164,18 +172,37 @@ def _group_design(datasets: Sequence[Dataset], particles: list[str]) -> GroupDes
     return GroupDesign(shapes, materials, weights, material)
 
 
+def zero_sum_basis(n: int) -> np.ndarray:
+    """Orthonormal basis of the zero-sum vectors of length ``n``, shape (n, n - 1)."""
+    from scipy.linalg import helmert
+
+    return helmert(n).T
+
+
+def _effect_scale(spec: ModelSpec, name: str) -> float:
+    """Scale of the effects' marginal Student-t, ``sqrt(beta / a)`` (integrated scales)."""
+    a, beta = variance_prior(getattr(spec.priors.group_scale, name))
+    return float(np.sqrt(beta / a))
+
+
 def _particle_parameter(name: str, spec: ModelSpec, design: GroupDesign):
     """Return a rheology parameter per particle type, with the spec's hierarchy (log scale).
 
     ``log theta[k] = alpha + w[k] . e_shape + e_material[m[k]]``, the effects of each
-    group summing to zero over its levels (``pm.ZeroSumNormal``), so ``alpha`` is the
-    mean over levels and has the spec's prior of the parameter. Effects free to shift
-    against ``alpha`` would add two directions per parameter that only the priors
-    bound: at the optimum of the eight bundled datasets they made the posterior
-    correlation matrix's smallest eigenvalue 3e-5. Effects are ``sigma z``
-    (non-centred) or drawn with scale ``sigma`` (centred, for the parameters in
-    ``hierarchy.centred``). A group with one level in the data has no contrast to
-    learn: its effect is zero.
+    group summing to zero over its levels, so ``alpha`` is the mean over levels and has
+    the spec's prior of the parameter. Effects free to shift against ``alpha`` would add
+    two directions per parameter that only the priors bound: at the optimum of the eight
+    bundled datasets they made the posterior correlation matrix's smallest eigenvalue
+    3e-5. A group with one level in the data has no contrast to learn: its effect is zero.
+
+    Integrated scales (the default): given the group scale, the n effects are
+    ``sigma H u`` with ``H`` an orthonormal basis of the zero-sum vectors and ``u ~
+    N(0, I_(n-1))`` (``pm.ZeroSumNormal``); with ``sigma^2 ~ InvGamma(a, beta)`` the
+    scale integrates out in closed form, ``u ~ MvStudentT(2a, 0, beta / a I)``. It is
+    sampled as ``c t`` (``t`` the unit Student-t ``{name}_{group}_t``, ``c = sqrt(beta /
+    a)``), and :func:`group_scale_draws` restores ``sigma`` after sampling. Sampled
+    scales: ``sigma ~ HalfNormal(s)`` with the effects ``sigma z`` (non-centred) or drawn
+    with scale ``sigma`` (centred, for the parameters in ``hierarchy.centred``).
     """
     prior = getattr(spec.priors, name)
     structure = getattr(spec.hierarchy, name)
@@ -185,14 +212,29 @@ def _particle_parameter(name: str, spec: ModelSpec, design: GroupDesign):
     pm.Deterministic(f"{name}_population", pt.exp(alpha))  # the intercept, for new types
     log_theta = alpha + pt.zeros(design.weights.shape[0])
     scale = getattr(spec.priors.group_scale, name) if spec.priors.group_scale else None
+    integrated = spec.hierarchy.scales == "integrated"
     centred = name in spec.hierarchy.centred
     effects = {}
     for group, levels in (("shape", design.shapes), ("material", design.materials)):
         if group not in structure:
             continue
-        sigma = pm.HalfNormal(f"sigma_{group}_{name}", scale)
         label = f"{name}_{group}_effect"
-        if len(levels) == 1:
+        n = len(levels)
+        if integrated:
+            if n == 1:
+                effects[group] = pm.Deterministic(label, pt.zeros(1), dims=group)
+                continue
+            a, _ = variance_prior(scale)
+            pm.modelcontext(None).add_coord(f"{group}_contrast", range(n - 1))
+            t = pm.MvStudentT(
+                f"{name}_{group}_t", nu=2 * a, mu=np.zeros(n - 1), scale=np.eye(n - 1),
+                dims=f"{group}_contrast",
+            )  # fmt: skip
+            c = _effect_scale(spec, name)
+            effects[group] = pm.Deterministic(label, c * pt.dot(zero_sum_basis(n), t), dims=group)
+            continue
+        sigma = pm.HalfNormal(f"sigma_{group}_{name}", scale)
+        if n == 1:
             effects[group] = pm.Deterministic(label, pt.zeros(1), dims=group)
         elif centred:
             effects[group] = pm.ZeroSumNormal(label, sigma=sigma, dims=group)
@@ -204,6 +246,60 @@ def _particle_parameter(name: str, spec: ModelSpec, design: GroupDesign):
     if "material" in effects:
         log_theta = log_theta + effects["material"][design.material]
     return pm.Deterministic(name, pt.exp(log_theta), dims="particle")
+
+
+def group_scale_draws(draws: xr.Dataset, spec: ModelSpec, seed: int) -> dict[str, xr.DataArray]:
+    """Each draw's group scales from their exact conditionals (integrated scales).
+
+    Given a group's n effects (``u = H^T e / c``-coordinates, ``||H^T e||^2 = ||e||^2``),
+    ``sigma^2 | e ~ InvGamma(a + (n - 1) / 2, beta + ||e||^2 / 2)``; a group with one
+    level has no effect to learn from and its scale is a prior draw. The Gamma variates
+    come from one stream per scale and chain, drawn along the draws, so the first n draws
+    of a longer run get the same scales as a run of n draws.
+
+    Parameters
+    ----------
+    draws : xarray.Dataset
+        Posterior (or prior) draws with dims (chain, draw) holding the
+        ``{name}_{group}_effect`` variables.
+    spec : ModelSpec
+        The spec the draws are of.
+    seed : int
+        Seed of the streams.
+
+    Returns
+    -------
+    dict
+        ``sigma_{group}_{name}`` on dims (chain, draw) for every grouped parameter; empty
+        for sampled scales (they are in the draws already).
+    """
+    if spec.hierarchy.scales != "integrated":
+        return {}
+    out = {}
+    for name in PARAMETERS:
+        structure = getattr(spec.hierarchy, name)
+        for group in ("shape", "material"):
+            label = f"{name}_{group}_effect"
+            if group not in structure or label not in draws:
+                continue
+            a, beta = variance_prior(getattr(spec.priors.group_scale, name))
+            effect = draws[label]
+            n = effect.sizes[group]
+            sq = (effect**2).sum(group).transpose("chain", "draw").values
+            shape = a + (n - 1) / 2
+            key = f"sigma_{group}_{name}"
+            g = np.stack(
+                [
+                    np.random.default_rng([seed, zlib.crc32(key.encode()), c]).standard_gamma(
+                        shape, size=sq.shape[1]
+                    )
+                    for c in range(sq.shape[0])
+                ]
+            )
+            sigma = np.sqrt((beta + sq / 2) / g)
+            coords = {d: effect.coords[d] for d in ("chain", "draw")}
+            out[key] = xr.DataArray(sigma, dims=("chain", "draw"), coords=coords)
+    return out
 
 
 def model_log_speed(datasets: Sequence[Dataset], spec: ModelSpec, params, *, forward="kernel"):

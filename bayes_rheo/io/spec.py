@@ -51,7 +51,12 @@ class UniformPrior(_Strict):
 
 
 class GroupScales(_Strict):
-    """Half-normal scales of the shape and material effects on log mu_s, log A, log b."""
+    """Scales s of the shape and material effects on log mu_s, log A, log b.
+
+    Each group's scale sigma_g has ``E[sigma_g^2] = s^2``: half-normal with scale s
+    (``hierarchy.scales = "sampled"``) or ``sigma_g^2 ~ InvGamma(5/2, 3/2 s^2)``
+    (``"integrated"``, :func:`variance_prior`).
+    """
 
     mu_s: float = Field(gt=0)
     A: float = Field(gt=0)
@@ -126,9 +131,15 @@ class Hierarchy(_Strict):
     mu_s: Structure = "none"
     A: Structure = "none"
     b: Structure = "none"
-    #: Parameters whose group effects are sampled centred (effect ~ N(0, sigma)) rather
-    #: than non-centred (sigma * z): right when the data pin every effect down, where
-    #: the non-centred product makes a curved ridge.
+    #: ``integrated``: each group variance has an inverse-gamma prior and is integrated
+    #: out, the zero-sum effects of the group then being multivariate Student-t (no
+    #: funnel, no sigma x z ridge), and every posterior draw's group scale drawn after
+    #: sampling from its exact conditional given the effects. ``sampled``: half-normal
+    #: group scales sampled with the effects (``centred`` or sigma x z).
+    scales: Literal["integrated", "sampled"] = "integrated"
+    #: With sampled scales, parameters whose group effects are sampled centred (effect ~
+    #: N(0, sigma)) rather than non-centred (sigma * z): right when the data pin every
+    #: effect down, where the non-centred product makes a curved ridge.
     centred: list[Literal["mu_s", "A", "b"]] = []
 
     def grouped(self) -> bool:
@@ -138,6 +149,17 @@ class Hierarchy(_Strict):
 
 #: The rheological parameters inferred per particle type (every module's one list).
 PARAMETERS = ("mu_s", "A", "b")
+
+#: Shape a of the inverse-gamma prior of a group variance (``hierarchy.scales =
+#: "integrated"``). With ``beta = (a - 1) s^2`` an effect's marginal prior (Student-t,
+#: 2a = 5 degrees of freedom) has the variance and the kurtosis (9) of the half-normal
+#: scale mixture ``sigma_g ~ HalfNormal(s)`` it replaces.
+VARIANCE_SHAPE = 2.5
+
+
+def variance_prior(s: float) -> tuple[float, float]:
+    """Shape and scale ``(a, beta)`` of ``sigma_g^2 ~ InvGamma(a, beta)`` for group scale s."""
+    return VARIANCE_SHAPE, (VARIANCE_SHAPE - 1.0) * s**2
 
 
 class ModelSpec(_Strict):
@@ -162,6 +184,11 @@ class ModelSpec(_Strict):
         if self.hierarchy.grouped() and self.priors.group_scale is None:
             raise ValueError(
                 "a hierarchy with shape or material effects needs [priors.group_scale]"
+            )
+        if self.hierarchy.scales == "integrated" and self.hierarchy.centred:
+            raise ValueError(
+                "hierarchy.centred applies to sampled group scales only (hierarchy.scales = "
+                '"sampled"); integrated scales leave no sigma x z product to centre'
             )
         if self.boundary.inner in ("local", "auto") and self.priors.wall_inertial_number is None:
             raise ValueError(
