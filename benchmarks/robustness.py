@@ -7,7 +7,9 @@ Run: python3 -m uv run python benchmarks/robustness.py [--spec data/mixed.toml]
 Simulates the datasets of a simulation spec (default: data/mixed.toml, a cell, grain
 size and pressures unlike the bundled data, each grain shape sheared once creeping
 and once flowing; data/flowing.toml is the flowing 2 x 2 scenario), fits
-them with the model spec once per sampler seed (4 chains) as ``bayes-rheo fit`` does by
+them (a new noise realisation per seed with ``--realisations``, which also counts the
+94% intervals of b that miss their truth) with the model spec once per sampler seed
+(4 chains) as ``bayes-rheo fit`` does by
 default (sampling until every mu_s, A, b and group scale has R-hat <= 1.01 and bulk and
 tail ESS >= 400, checked every 100 draws, at most ``--draws`` per chain), and prints per
 seed the wall time, the draws per chain, leapfrog steps per draw, the worst R-hat and
@@ -25,6 +27,7 @@ import arviz as az
 import numpy as np
 
 from bayes_rheo import simulate
+from bayes_rheo.analysis.compare import verdict
 from bayes_rheo.analysis.summary import diagnostics, enough_draws
 from bayes_rheo.forward.observation import inner_wall_regimes
 from bayes_rheo.inference.fit import fit
@@ -44,23 +47,36 @@ def main():
     parser.add_argument("--tune", type=int, default=1000)
     parser.add_argument("--fixed-draws", action="store_true")
     parser.add_argument("--datasets", nargs="+")
+    parser.add_argument(
+        "--realisations", action="store_true", help="simulate the data anew for every seed"
+    )
     args = parser.parse_args()
-    folder = Path(tempfile.mkdtemp())
-    for name, sim in simulate.simulate_all(simulate.load_spec(args.spec)).items():
-        simulate.write_dataset(folder / name, sim)
-    datasets = load_datasets(
-        sorted(p for p in folder.iterdir() if not args.datasets or p.name in args.datasets)
-    )
     spec = load_spec(args.model)
+    sim_spec = simulate.load_spec(args.spec)
     print(
-        f"{len(datasets)} datasets from {args.spec}; model {spec.name}; 4 x ({args.tune} + "
+        f"{args.spec}; model {spec.name}; 4 x ({args.tune} + "
         f"{'' if args.fixed_draws else 'at most '}{args.draws})"
+        + ("; a new noise realisation per seed" if args.realisations else "")
     )
+
+    def simulated(offset):
+        folder = Path(tempfile.mkdtemp())
+        realisation = {**sim_spec, "seed": sim_spec["seed"] + offset}
+        for name, sim in simulate.simulate_all(realisation).items():
+            simulate.write_dataset(folder / name, sim)
+        return load_datasets(
+            sorted(p for p in folder.iterdir() if not args.datasets or p.name in args.datasets)
+        )
+
+    datasets = simulated(0)
     for w in inner_wall_regimes(datasets, spec):
         print(f"  {w.dataset}: inner wall {w.regime}, {w.reason}")
     truth = {ds.particle: ds.truth for ds in datasets if ds.truth}
     converged = 0
+    misses = intervals = 0
     for seed in range(args.first_seed, args.first_seed + args.seeds):
+        if args.realisations:
+            datasets = simulated(seed)
         t = time.perf_counter()
         dt = fit(
             datasets, spec, draws=args.draws, tune=args.tune, chains=4, seed=seed,
@@ -88,9 +104,13 @@ def main():
             f"R-hat max {d['r_hat'].max():.3f} ({d['r_hat'].idxmax()}), bulk ESS min "
             f"{d['ess_bulk'].min():.0f} ({d['ess_bulk'].idxmin()}), "
             f"divergences {int(div.sum())}: {'converged' if ok else 'NOT converged'}; "
-            f"truth outside the 94% HDI: {', '.join(outside) or 'none'}"
+            f"truth outside the 94% HDI: {', '.join(outside) or 'none'}; verdict "
+            + (", ".join(f"{k} {v['verdict']}" for k, v in verdict(dt).items()) or "none")
         )
+        misses += sum(o.startswith("b[") for o in outside)
+        intervals += sum(f"b[{p}]" in s.index for p in truth)
     print(f"converged: {converged} of {args.seeds}")
+    print(f"94% HDIs of b missing their truth: {misses} of {intervals}")
 
 
 if __name__ == "__main__":
