@@ -11,7 +11,7 @@ bulk ESS per 1000 gradient evaluations (warm-up included; the minimum over every
 type's mu_s, A, b), wall time, the worst R-hat over mu_s, A, b and the group scales,
 the smallest tail ESS, divergences. Levers: ``sampled``, half-normal group scales in the
 sampler with mu_s and A centred (the model until 2026-12-17); ``integrated``, the group
-variances integrated out (the default spec).
+variances integrated out (the default spec); ``acceptX``, integrated at target_accept X.
 """
 
 import argparse
@@ -43,6 +43,9 @@ def lever(spec, name):
             update={"scales": "sampled", "centred": ["mu_s", "A"]}
         )
         return spec.model_copy(update={"hierarchy": hierarchy})
+    if name.startswith("accept"):  # integrated scales at another target_accept
+        sampler = spec.sampler.model_copy(update={"target_accept": float(name[6:])})
+        return lever(spec, "integrated").model_copy(update={"sampler": sampler})
     raise SystemExit(f"unknown lever {name!r}")
 
 
