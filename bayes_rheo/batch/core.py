@@ -24,7 +24,9 @@ import importlib
 import json
 import logging
 import os
+import signal
 import socket
+import threading
 import time
 import traceback
 from collections.abc import Callable, Iterable
@@ -238,7 +240,7 @@ def run(
 def _run_on_cluster(todo, out, workers, scheduler, retries, say) -> None:
     """Submit the tasks; drop each future as it completes (its result is in its file)."""
     import dask
-    from distributed import Client, as_completed
+    from distributed import Client, wait
 
     with dask.config.set(WORKER_PROCESSES):  # a worker restarted after a death too
         cluster = None if scheduler else local_cluster(workers)
@@ -246,22 +248,50 @@ def _run_on_cluster(todo, out, workers, scheduler, retries, say) -> None:
         try:
             # no future is kept once done: a finished task the client still held would be
             # recomputed when its worker dies
-            pending = as_completed(
+            pending = {
                 client.submit(execute, task, str(out), key=task.key, pure=False, retries=retries)
                 for task in todo
-            )
-            for future in pending:
-                try:
-                    status = future.result()
-                except Exception as exc:  # the worker died more often than retries allow
-                    status = f"lost ({type(exc).__name__}: {exc})"
-                say(f"{future.key}: {status}")
-                future.release()
+            }
+            with _ctrl_c_noted() as stop:
+                while pending:
+                    if stop.is_set():
+                        raise KeyboardInterrupt
+                    try:
+                        done, pending = wait(pending, timeout=0.5, return_when="FIRST_COMPLETED")
+                    except TimeoutError:
+                        continue
+                    for future in done:
+                        try:
+                            status = future.result()
+                        except Exception as exc:  # the worker died more often than retries allow
+                            status = f"lost ({type(exc).__name__}: {exc})"
+                        say(f"{future.key}: {status}")
+                        future.release()
         except KeyboardInterrupt:
             say("interrupted: stopping the workers (finished results are kept)")
             raise
         finally:
             _close(client, cluster)
+
+
+@contextlib.contextmanager
+def _ctrl_c_noted():
+    """Note Ctrl-C in an event the waiting loop checks, instead of raising where it lands.
+
+    A KeyboardInterrupt raised inside a finaliser or a callback of the client is printed
+    and dropped ("Exception ignored in ..."), and the batch would wait on its workers for
+    ever; the loop raises it itself at its next look (every 0.5 s). Outside the main
+    thread signals cannot be caught, and nothing changes.
+    """
+    stop = threading.Event()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: stop.set())
+    try:
+        yield stop
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _close(client, cluster) -> None:
