@@ -220,10 +220,11 @@ def _particle_parameter(name: str, spec: ModelSpec, design: GroupDesign):
             continue
         label = f"{name}_{group}_effect"
         n = len(levels)
-        if integrated:
-            if n == 1:
-                effects[group] = pm.Deterministic(label, pt.zeros(1), dims=group)
-                continue
+        if not integrated:
+            sigma = pm.HalfNormal(f"sigma_{group}_{name}", scale)
+        if n == 1:
+            effects[group] = pm.Deterministic(label, pt.zeros(1), dims=group)
+        elif integrated:
             a, _ = variance_prior(scale)
             pm.modelcontext(None).add_coord(f"{group}_contrast", range(n - 1))
             t = pm.MvStudentT(
@@ -232,10 +233,6 @@ def _particle_parameter(name: str, spec: ModelSpec, design: GroupDesign):
             )  # fmt: skip
             c = _effect_scale(spec, name)
             effects[group] = pm.Deterministic(label, c * pt.dot(zero_sum_basis(n), t), dims=group)
-            continue
-        sigma = pm.HalfNormal(f"sigma_{group}_{name}", scale)
-        if n == 1:
-            effects[group] = pm.Deterministic(label, pt.zeros(1), dims=group)
         elif centred:
             effects[group] = pm.ZeroSumNormal(label, sigma=sigma, dims=group)
         else:
