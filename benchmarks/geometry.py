@@ -1,7 +1,7 @@
 """What each geometry lever buys, on the three reference posteriors.
 
 Run: python3 -m uv run python benchmarks/geometry.py [--levers sampled integrated]
-     [--posteriors bundled flowing mixed] [--draws 1000] [--tune 1000]
+     [--posteriors bundled flowing mixed] [--draws 1000] [--tune 1000] [--until]
 
 The reference posteriors: the eight bundled datasets (sampler seed 1), the flowing
 2 x 2 scenario of ``data/flowing.toml`` (seed 3) and the creeping-and-flowing design of
@@ -11,7 +11,12 @@ bulk ESS per 1000 gradient evaluations (warm-up included; the minimum over every
 type's mu_s, A, b), wall time, the worst R-hat over mu_s, A, b and the group scales,
 the smallest tail ESS, divergences. Levers: ``sampled``, half-normal group scales in the
 sampler with mu_s and A centred (the model until 2026-12-17); ``integrated``, the group
-variances integrated out (the default spec); ``acceptX``, integrated at target_accept X.
+variances integrated out (the default spec); ``acceptX``, integrated at target_accept X;
+``depthN``, trees of at most 2^N - 1 leapfrog steps (nutpie's default N = 10); ``tuneN``,
+the default spec with N tuning draws per chain. With ``--until`` each fit runs as
+``bayes-rheo fit`` does by default (until every mu_s, A, b and group scale has R-hat <= 1.01
+and bulk and tail ESS >= 400, checked every 100 draws; ``--draws`` is then the cap), and the
+table adds the draws per chain at the stop and the gradients spent in the warm-up.
 """
 
 import argparse
@@ -23,6 +28,7 @@ import arviz as az
 import numpy as np
 
 from bayes_rheo import simulate
+from bayes_rheo.analysis.summary import enough_draws
 from bayes_rheo.inference.fit import fit
 from bayes_rheo.io.datasets import load_datasets
 from bayes_rheo.io.resources import shipped
@@ -43,10 +49,20 @@ def lever(spec, name):
             update={"scales": "sampled", "centred": ["mu_s", "A"]}
         )
         return spec.model_copy(update={"hierarchy": hierarchy})
+    if name.startswith("depth"):  # integrated scales, trees of at most 2^N - 1 steps
+        sampler = spec.sampler.model_copy(update={"maxdepth": int(name[5:])})
+        return lever(spec, "integrated").model_copy(update={"sampler": sampler})
+    if name.startswith("tune"):  # the default spec; the tuning length is set by tune_of
+        return lever(spec, "integrated")
     if name.startswith("accept"):  # integrated scales at another target_accept
         sampler = spec.sampler.model_copy(update={"target_accept": float(name[6:])})
         return lever(spec, "integrated").model_copy(update={"sampler": sampler})
     raise SystemExit(f"unknown lever {name!r}")
+
+
+def tune_of(name, tune):
+    """Tuning draws per chain for a lever (``tuneN``: N; otherwise ``tune``)."""
+    return int(name[4:]) if name.startswith("tune") else tune
 
 
 def posterior_data(name, folder):
@@ -58,15 +74,21 @@ def posterior_data(name, folder):
     return load_datasets(sorted(out.iterdir()))
 
 
-def measure(datasets, spec, seed, draws, tune):
+def measure(datasets, spec, seed, draws, tune, until=False):
     t = time.perf_counter()
     dt = fit(
         datasets, spec, draws=draws, tune=tune, chains=4, seed=seed, progress="quiet",
         posterior_predictive=False, save_warmup=True,
+        **({"until": enough_draws, "check_every": 100} if until else {}),
     )  # fmt: skip
-    wall = time.perf_counter() - t
+    return statistics(dt, time.perf_counter() - t)
+
+
+def statistics(dt, wall):
+    """The table's figures of one fit (saved with its warm-up), ``wall`` its seconds."""
     post, ss = dt["posterior"], dt["sample_stats"]
-    gradients = float(ss["n_steps"].sum() + dt["warmup_sample_stats"]["n_steps"].sum())
+    warm = float(dt["warmup_sample_stats"]["n_steps"].sum())
+    gradients = float(ss["n_steps"].sum()) + warm
     names = [n for n in ("mu_s", "A", "b") if n in post]
     scales = sorted(str(v) for v in post.data_vars if str(v).startswith("sigma_"))
     s = az.summary(dt, var_names=names + scales, kind="diagnostics")
@@ -81,7 +103,9 @@ def measure(datasets, spec, seed, draws, tune):
         "rhat_of": str(s["r_hat"].idxmax()),
         "divergences": int(np.asarray(ss["diverging"]).sum()),
         "wall": wall,
-        "sampling": float(post.attrs["sampling_time"]),
+        "sampling": float(post.attrs.get("sampling_time", np.nan)),
+        "draws": int(post.sizes["draw"]),
+        "warm_share": warm / gradients,
     }
 
 
@@ -91,23 +115,29 @@ def main():
     parser.add_argument("--posteriors", nargs="+", default=list(SEEDS))
     parser.add_argument("--draws", type=int, default=1000)
     parser.add_argument("--tune", type=int, default=1000)
+    parser.add_argument("--until", action="store_true", help="sample as `bayes-rheo fit` does")
     args = parser.parse_args()
     base = load_spec()
     folder = Path(tempfile.mkdtemp())
     print(
         "| posterior | lever | steps per draw | bulk ESS per 1000 gradients | wall [s] "
-        "(sampling) | R-hat max | bulk ESS min (rheology) | tail ESS min | divergences |"
+        "(sampling) | R-hat max | bulk ESS min (rheology) | tail ESS min | divergences | "
+        "draws per chain | warm-up share of gradients |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for name in args.posteriors:
         datasets = posterior_data(name, folder)
         for which in args.levers:
-            m = measure(datasets, lever(base, which), SEEDS[name], args.draws, args.tune)
+            m = measure(
+                datasets, lever(base, which), SEEDS[name], args.draws,
+                tune_of(which, args.tune), args.until,
+            )  # fmt: skip
             print(
                 f"| {name} (seed {SEEDS[name]}) | {which} | {m['steps']:.0f} | "
                 f"{m['ess_per_1000']:.2f} | {m['wall']:.0f} ({m['sampling']:.0f}) | "
                 f"{m['rhat']:.3f} ({m['rhat_of']}) | {m['ess_bulk']:.0f} ({m['worst']}) | "
-                f"{m['ess_tail']:.0f} | {m['divergences']} |",
+                f"{m['ess_tail']:.0f} | {m['divergences']} | {m['draws']} | "
+                f"{m['warm_share']:.2f} |",
                 flush=True,
             )
 
