@@ -439,7 +439,9 @@ def build_parser() -> argparse.ArgumentParser:
         "400 (default 3000)",
     )
     p.add_argument("--fixed-draws", action="store_true", help="draw exactly --draws per chain")
-    p.add_argument("--tune", type=_positive_int, default=1000)
+    p.add_argument(
+        "--tune", type=_positive_int, default=400, help="warm-up draws per chain (default 400)"
+    )
     p.add_argument("--chains", type=_positive_int, default=4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(

@@ -208,7 +208,7 @@ def fit(
     spec: ModelSpec,
     *,
     draws: int = 1000,
-    tune: int = 1000,
+    tune: int = 400,
     chains: int = 4,
     seed: int = 0,
     progress: str | Phases = "progress",
@@ -367,12 +367,13 @@ def _sample(
     sampler = {
         "target_accept": spec.sampler.target_accept,
         "adaptation": spec.sampler.adaptation,
+        "maxdepth": spec.sampler.maxdepth,
         **(nuts or {}),
     }
     phases.say(
         f"sampling: {chains} chain(s) x ({tune} tuning + {'at most ' if until else ''}"
         f"{draws} draws), {sampler['adaptation']} mass matrix, target_accept "
-        f"{sampler['target_accept']}"
+        f"{sampler['target_accept']}, tree depth at most {sampler['maxdepth']}"
         + (f"; until converged, checked every {every} draws" if until else "")
     )
     callback = phases.sampler_callback(lines=until is not None)

@@ -108,6 +108,7 @@ class Sampler(_Strict):
 
     adaptation: Literal["diag", "draw_diag", "low_rank"] = "low_rank"
     target_accept: float = Field(default=0.9, gt=0.5, lt=1.0)
+    maxdepth: int = Field(default=10, ge=4, le=12)  # tree depth at most: 2^maxdepth - 1 steps
 
 
 class Likelihood(_Strict):
