@@ -179,7 +179,7 @@ def main():
             dt = nutpie.sample(
                 cj, draws=args.draws, tune=args.tune, chains=4, cores=2, seed=seed,
                 save_warmup=True, progress_bar=False, adaptation=adaptation,
-                target_accept=spec.sampler.target_accept,
+                target_accept=spec.sampler.target_accept, maxdepth=spec.sampler.maxdepth,
             )  # fmt: skip
             m = statistics(F.with_group_scales(dt, spec, seed), time.perf_counter() - t)
             print(f"| {name} | JAX, {adaptation} | {row(m)}", flush=True)
