@@ -138,9 +138,9 @@ def test_the_specs_tree_depth_caps_the_sampler():
 
     datasets = load_datasets([BUNDLED_DATA / "acrylic-ellipse-10kPa"])
     spec = load_spec("cooperative")
-    shallow = spec.model_copy(update={"sampler": spec.sampler.model_copy(update={"maxdepth": 3})})
+    shallow = spec.model_copy(update={"sampler": spec.sampler.model_copy(update={"maxdepth": 4})})
     _, compiled = compile_model(datasets, shallow)
     dt = sample_compiled(compiled, shallow, draws=20, tune=20, chains=1, seed=2)
     depth = dt["sample_stats"]["depth"].to_numpy()
-    assert depth.max() == 3 and dt["sample_stats"]["maxdepth_reached"].to_numpy().any()
-    assert dt["sample_stats"]["n_steps"].to_numpy().max() <= 2**3 - 1
+    assert depth.max() == 4 and dt["sample_stats"]["maxdepth_reached"].to_numpy().any()
+    assert dt["sample_stats"]["n_steps"].to_numpy().max() <= 2**4 - 1
