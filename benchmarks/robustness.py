@@ -1,8 +1,8 @@
 """Does the default fit converge whatever the seed? Fits of one simulated design, N seeds.
 
 Run: python3 -m uv run python benchmarks/robustness.py [--spec data/mixed.toml]
-     [--seeds 10] [--first-seed 0] [--draws 3000] [--tune 1000] [--fixed-draws]
-     [--model cooperative] [--datasets NAME ...]
+     [--seeds 10] [--first-seed 0] [--draws 3000] [--tune 400] [--fixed-draws]
+     [--model cooperative] [--datasets NAME ...] [--nuts KEY=VALUE ...]
 
 Simulates the datasets of a simulation spec (default: data/mixed.toml, a cell, grain
 size and pressures unlike the bundled data, each grain shape sheared once creeping
@@ -15,7 +15,8 @@ tail ESS >= 400, checked every 100 draws, at most ``--draws`` per chain), and pr
 seed the wall time, the draws per chain, leapfrog steps per draw, the worst R-hat and
 bulk ESS over every type's mu_s, A, b and the group scales, the divergences, and whether
 the fit counts as converged: the stopping rule met and divergences under 0.1% of the
-draws. Then how many converged. ``--datasets`` fits a subset of the simulated datasets.
+draws. Then how many converged. ``--datasets`` fits a subset of the simulated datasets;
+``--nuts`` passes nutpie settings over the spec's (e.g. ``step_size_window=0.3``).
 """
 
 import argparse
@@ -44,19 +45,22 @@ def main():
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--draws", type=int, default=3000)
-    parser.add_argument("--tune", type=int, default=1000)
+    parser.add_argument("--tune", type=int, default=400, help="as `bayes-rheo fit`")
     parser.add_argument("--fixed-draws", action="store_true")
     parser.add_argument("--datasets", nargs="+")
+    parser.add_argument("--nuts", nargs="+", default=[], metavar="KEY=VALUE")
     parser.add_argument(
         "--realisations", action="store_true", help="simulate the data anew for every seed"
     )
     args = parser.parse_args()
+    nuts = {k: _number(v) for k, v in (item.split("=", 1) for item in args.nuts)}
     spec = load_spec(args.model)
     sim_spec = simulate.load_spec(args.spec)
     print(
         f"{args.spec}; model {spec.name}; 4 x ({args.tune} + "
         f"{'' if args.fixed_draws else 'at most '}{args.draws})"
         + ("; a new noise realisation per seed" if args.realisations else "")
+        + "".join(f"; {k} = {v:g}" for k, v in nuts.items())
     )
 
     def simulated(offset):
@@ -80,7 +84,7 @@ def main():
         t = time.perf_counter()
         dt = fit(
             datasets, spec, draws=args.draws, tune=args.tune, chains=4, seed=seed,
-            progress="quiet", posterior_predictive=False,
+            progress="quiet", posterior_predictive=False, nuts=nuts or None,
             **({} if args.fixed_draws else {"until": enough_draws, "check_every": 100}),
         )  # fmt: skip
         wall = time.perf_counter() - t
@@ -111,6 +115,10 @@ def main():
         intervals += sum(f"b[{p}]" in s.index for p in truth)
     print(f"converged: {converged} of {args.seeds}")
     print(f"94% HDIs of b missing their truth: {misses} of {intervals}")
+
+
+def _number(text: str) -> int | float:
+    return int(text) if text.lstrip("-").isdigit() else float(text)
 
 
 if __name__ == "__main__":
