@@ -310,10 +310,13 @@ def candidate_run(dt, candidate, *, draw: int, seed: int = 0, name: str | None =
 
     The run :func:`bayes_rheo.analysis.design.design` predicts, made real: the type's
     (mu_s, A, b) and the reference cell's basal friction, packing layer and wall
-    fluidities from draw ``draw`` (flat index over chains and draws), the wall stress
-    solved for the reference slip (rate control) or, where the design finds the wall at
-    its local fluidity, stress controlled at the solved stress with ``g_i = g_loc(R_i)``
-    (the same operating point), and the measurement noise of ``data/simulation.toml``.
+    fluidities from draw ``draw`` (flat index over chains and draws), the operating
+    point the design finds the cell reaches (:func:`bayes_rheo.analysis.design.operating_point`:
+    of a rate-controlled run's operating points, the one continuous with the reference
+    run), and the measurement noise of ``data/simulation.toml``. A latent wall is
+    simulated rate controlled (its point is the only one near the reached stress on its
+    branch); a wall at its local fluidity stress controlled at the reached stress with
+    ``g_i = g_loc(R_i)`` (the same point, without a second root to land on).
 
     Returns
     -------
@@ -334,12 +337,13 @@ def candidate_run(dt, candidate, *, draw: int, seed: int = 0, name: str | None =
     ref = dz.reference_cell(post, ds, idx)
     theta = dz.type_draws(dt, post, candidate, idx)
     U = dz.wall_speed(candidate, ds)
-    params, local, _, _, solved = dz.operating_point(theta, ref, spec, candidate.P, U)
-    if not solved[0]:
+    op = dz.operating_point(theta, ref, spec, candidate.P, U, wall_ratio=candidate.wall_ratio)
+    if not op.solved[0]:
         raise ValueError(
-            f"candidate {candidate.label!r}: no rate-controlled solution at draw {draw}"
+            f"candidate {candidate.label!r}: no operating point at draw {draw} (the design "
+            "found none for this draw either)"
         )
-    P, S0, tau0, r0, mu_s, A, b, g_i, g_o = params[0]
+    P, S0, tau0, r0, mu_s, A, b, g_i, g_o = op.params[0]
     common = dict(load_spec()["common"])
     common |= {
         "slip": ref.slip,
@@ -368,7 +372,7 @@ def candidate_run(dt, candidate, *, draw: int, seed: int = 0, name: str | None =
         "P_se": ds.P_se / ds.P * candidate.P,
         "S0_paper": 0.0,
     }
-    if local[0]:
+    if op.local[0]:
         entry["wall_ratio"] = float(S0 / (mu_s * P))
     cell = {"R_i": ds.R_i, "R_o": ds.R_o, "wall_speed": U}
     label = name or f"candidate-{ds.particle}-{candidate.P / 1000:g}kPa-{U / ds.d:g}dps"

@@ -100,7 +100,8 @@ def test_the_run_is_rate_controlled_and_its_sensitivities_match_finite_differenc
         [post[p].stack(s=("chain", "draw")).values[0, idx] for p in ("mu_s", "A", "b")]
     )
     U = U_over_d * ds.d
-    params, local, logv, jac, solved = operating_point(theta, ref, spec, 5000.0, U)
+    op = operating_point(theta, ref, spec, 5000.0, U)
+    params, local, logv, jac, solved = op.params, op.local, op.logv, op.jac, op.solved
     assert solved.all()
     np.testing.assert_allclose(logv[:, 0], np.log(ref.slip * U), atol=1e-3)
     # a wall whose reference yields sits at its local fluidity; a creeping one does not
@@ -131,6 +132,76 @@ def test_the_run_is_rate_controlled_and_its_sensitivities_match_finite_differenc
         np.testing.assert_allclose(J[:, :, k], fd, atol=1e-4 * scale + 1e-7, err_msg=coord)
 
 
+def test_every_operating_point_is_found_and_the_cell_reaches_the_continuous_one(result):
+    from bayes_rheo.analysis.design import (
+        RATIO_SCAN,
+        _first_ring_misfit,
+        _run,
+        continuation_path,
+        operating_points,
+    )
+
+    spec = load_spec()
+    post = result["posterior"]
+    ds = load_datasets([BUNDLED_DATA / CELL])[0]
+    idx = np.arange(0, 400, 40)
+    theta = np.column_stack(
+        [post[p].stack(s=("chain", "draw")).values[0, idx] for p in ("mu_s", "A", "b")]
+    )
+    # a fluid creeping wall: the reference run sits below yield, and at a fast wall a
+    # yielded point (the wall at its local fluidity) exists beside the creeping one
+    ref = reference_cell(post, ds, idx)
+    ref = dataclasses.replace(
+        ref, slip=0.5, draws=ref.draws | {"g_i_d_over_U": np.full(idx.size, 2.0), "S0": None}
+    )
+    U = 30.0 * ds.d
+    run = _run(theta, ref, 5000.0, U)
+    pts = operating_points(run, ref, spec)
+    assert (pts.count == 2).all() and pts.stable[:, :2].all()
+    # each is a root, and a dense scan finds no other: the sign changes of the misfit on
+    # 2000 ratios, less the drop where the wall yields (no root: the misfit jumps)
+    for k in range(idx.size):
+        rows = np.full(2, k)
+        assert np.abs(_first_ring_misfit(run, ref, spec, rows, pts.ratio[k, :2])).max() < 1e-3
+        dense = np.geomspace(RATIO_SCAN[0], RATIO_SCAN[-1], 2000)
+        f = _first_ring_misfit(run, ref, spec, np.full(dense.size, k), dense)
+        up = np.flatnonzero((f[:-1] < 0) & (f[1:] > 0))
+        assert up.size == 2
+        assert ((dense[up] <= pts.ratio[k, :2]) & (pts.ratio[k, :2] <= dense[up + 1])).all()
+    below = pts.ratio[:, 0] < 1.0
+    assert below.all() and not pts.local[:, 0].any() and pts.local[:, 1].all()
+    # the cell reaches the creeping point: continuous with the reference run as the
+    # wall speed rises (below yield the latent wall's flow scales with U / d)
+    op = operating_point(theta, ref, spec, 5000.0, U)
+    assert op.solved.all() and not op.local.any() and op.other_local.all()
+    np.testing.assert_allclose(op.params[:, 1] / (theta[:, 0] * 5000.0), pts.ratio[:, 0])
+    assert (op.stable_points == 2).all()
+    # stress controlled: one point, the wall at its local fluidity
+    op = operating_point(theta, ref, spec, 5000.0, U, wall_ratio=1.3)
+    assert op.solved.all() and op.local.all() and (op.points == 1).all()
+    np.testing.assert_allclose(op.params[:, 1], 1.3 * theta[:, 0] * 5000.0)
+    path = continuation_path(10000.0, 0.011, 2500.0, 0.9)
+    assert path[-1] == (2500.0, 0.9)
+    steps = np.log(np.array([(10000.0, 0.011), *path]))
+    assert np.abs(np.diff(steps, axis=0)).max() <= np.log(2.0) + 1e-12
+    assert continuation_path(5000.0, 0.01, 5000.0, 0.01) == [(5000.0, 0.01)]
+
+
+def test_the_fit_rule_call_probability_matches_its_monte_carlo():
+    from bayes_rheo.forward.observation import local_call_probability, wall_b_needed
+
+    rng = np.random.default_rng(4)
+    mu_w, mu_s, I_w, b_max = 0.27, 0.25, 0.004, 8.0
+    for mu_w_se, mu_s_se in ((0.01, 0.01), (0.002, 0.0)):
+        p = float(local_call_probability(mu_w, mu_w_se, mu_s, mu_s_se, I_w, b_max))
+        n = 200_000
+        need = wall_b_needed(
+            mu_w + mu_w_se * rng.standard_normal(n), mu_s + mu_s_se * rng.standard_normal(n), I_w
+        )
+        mc = np.mean((need > 0) & (need <= b_max))
+        assert abs(p - mc) < 4 * np.sqrt(mc * (1 - mc) / n) + 1e-4, (p, mc)
+
+
 def test_faster_walls_rank_higher_for_b_and_no_run_loses_information(result):
     cands = [c for c in load_candidates(MODELS / "candidates.toml") if c.particle]
     rows = design(result, cands, target=("b",), n_draws=30)
@@ -146,10 +217,17 @@ def test_faster_walls_rank_higher_for_b_and_no_run_loses_information(result):
         sd = [s for _, s in sorted(series)]
         assert sd[-1] < sd[0]  # the fastest wall informs b most
     assert rows[0]["wall_speed_over_d"] == 100.0
-    for r in rows:  # the regime the fit's auto rule would give the run, per draw
+    for r in rows:  # the probability that the fit's auto rule calls the wall local
         assert 0.0 <= r["fit_local_fraction"] <= 1.0
-    slow = [r for r in rows if r["wall_speed_over_d"] <= 1.0]
-    assert all(r["fit_local_fraction"] == 0.0 for r in slow)
+    # with the errors of the wall stress (5%) and of the slow run's mu_s the call is
+    # uncertain near yield; it rises with the wall speed, to certain at 100 d/s
+    by_P = {}
+    for r in rows:
+        by_P.setdefault(r["P"], []).append((r["wall_speed_over_d"], r["fit_local_fraction"]))
+    for series in by_P.values():
+        calls = [c for _, c in sorted(series)]
+        assert np.all(np.diff(calls) >= 0) and calls[0] < 0.05 and calls[-1] > 0.99
+    assert all(r["local_fraction"] == 0.0 and r["bistable_fraction"] == 0.0 for r in rows)
     json.dumps(rows)
 
 

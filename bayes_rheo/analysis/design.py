@@ -45,6 +45,7 @@ from __future__ import annotations
 import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import partial
 
 import numpy as np
 import xarray as xr
@@ -52,10 +53,10 @@ import xarray as xr
 from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.forward.observation import (
+    local_call_probability,
     regime_b_max,
     ring_mask,
     shear_rate_from_speed,
-    wall_b_needed,
 )
 from bayes_rheo.io.candidates import Candidate, CandidateError
 from bayes_rheo.io.datasets import Dataset
@@ -70,6 +71,14 @@ FLOOR_MARGIN = 3.0
 TAU0_LOG_SD = 1.0
 #: Fluidity of a local wall below yield [U / d] (the reference wall was local).
 LOCAL_WALL_FLOOR = 1e-6
+#: Wall stress ratios S0 / (mu_s P) searched for a rate-controlled run's operating points.
+RATIO_SCAN = np.geomspace(0.05, 6.0, 48)
+#: Bisection steps per operating point (each halves a scan interval on a log scale).
+BISECTIONS = 24
+#: |log v(first ring) - log(slip U)| of an operating point.
+ROOT_TOLERANCE = 1e-3
+#: Continuation from the reference run: at most this factor in P or U per step.
+CONTINUATION_STEP = 2.0
 
 
 @dataclass(frozen=True)
@@ -106,7 +115,7 @@ def reference_cell(post, ds: Dataset, idx) -> Reference:
     draws = {
         key: per_dataset(key)
         for key in ("tau0_over_P", "r0_over_d", "g_i_d_over_U", "g_o_d_over_U",
-                    "log_v_extra_sd", "v_floor", "phi_i", "phi0")
+                    "log_v_extra_sd", "v_floor", "phi_i", "phi0", "S0")
     }  # fmt: skip
     m = ring_mask(ds)
     slip = float(ds.v[m][0] / ds.wall_speed)
@@ -127,7 +136,9 @@ def candidate_cell(cand: Candidate, datasets: dict[str, Dataset]) -> str:
 
 
 def wall_speed(cand: Candidate, ds: Dataset) -> float:
-    """Return the candidate's inner-wall speed [m/s] (given in m/s or in d/s)."""
+    """Return the candidate's inner-wall speed [m/s] (m/s or d/s; none given: the cell's)."""
+    if cand.wall_speed is None:
+        return ds.wall_speed
     return cand.wall_speed if cand.speed_unit == "m/s" else cand.wall_speed * ds.d
 
 
@@ -174,58 +185,245 @@ def _layout(ds: Dataset, spec, n: int, rings: np.ndarray):
     return layout, offsets, np.tile(rings, n)
 
 
-def operating_point(theta, ref: Reference, spec, P: float, U: float, *, iterations: int = 45):
-    """Solve each draw's wall stress for a rate-controlled run at pressure P, wall speed U.
+@dataclass(frozen=True)
+class _Run:
+    """A candidate run's kernel inputs per draw, its wall stress still to be found."""
 
-    Returns the kernel's parameter rows (n, 9), whether each wall sits at its local
-    fluidity, the log v and Jacobian at the reference rings, and which draws solved.
-    """
+    params: np.ndarray  # (n, 9): S0 and g_i are set per wall stress
+    g_lat: np.ndarray  # the latent wall fluidity per draw [1/s]; inf where the wall is local
+    T: float  # microscopic time at P [s]
+    floor: float  # fluidity of a local wall below yield [1/s]
+    target: float  # log of the first ring's imposed speed
+
+
+def _run(theta, ref: Reference, P: float, U: float) -> _Run:
     ds = ref.ds
     n = theta.shape[0]
-    rings = ds.r[ring_mask(ds)]
-    layout, offsets, r_eval = _layout(ds, spec, n, rings)
-    T = ph.microscopic_time(ds.d, ds.rho, P)
-    mu_s, A, b = theta.T
     params = np.zeros((n, kernel.NPAR))
     params[:, 0] = P
     params[:, 2] = ref.draws["tau0_over_P"] * P
     params[:, 3] = ref.draws["r0_over_d"] * ds.d
     params[:, 4:7] = theta
+    params[:, 8] = ref.draws["g_o_d_over_U"] * U / ds.d
     g_lat = (
         np.full(n, np.inf)
         if ref.local_wall or ref.draws["g_i_d_over_U"] is None
         else ref.draws["g_i_d_over_U"] * U / ds.d
     )
-    params[:, 8] = ref.draws["g_o_d_over_U"] * U / ds.d
-    target = np.log(ref.slip * U)
-    # bisection on the wall stress ratio (monotone: more stress, faster first ring)
-    floor = LOCAL_WALL_FLOOR * U / ds.d
+    T = float(ph.microscopic_time(ds.d, ds.rho, P))
+    return _Run(params, g_lat, T, LOCAL_WALL_FLOOR * U / ds.d, float(np.log(ref.slip * U)))
 
-    def wall(S0):
-        # a wall below yield keeps its own (latent) fluidity; a local one is floored
-        g_loc = ph.local_fluidity(S0 / P, mu_s=mu_s, b=b, T=T)
-        local = (g_loc > 0) & (g_loc <= g_lat)
-        g = np.where(local, g_loc, g_lat)
-        return np.where(np.isfinite(g), g, floor), local
 
-    lo, hi = np.full(n, 0.5), np.full(n, 4.0)
-    for _ in range(iterations):
-        ratio = 0.5 * (lo + hi)
-        params[:, 1] = ratio * mu_s * P
-        params[:, 7] = wall(params[:, 1])[0]
-        logv, _ = kernel.log_speed_batch(params, layout, offsets, r_eval)
-        first = logv[offsets[:-1]]
-        fast = ~np.isfinite(first) | (first > target)
-        hi = np.where(fast, ratio, hi)
-        lo = np.where(fast, lo, ratio)
-    params[:, 1] = 0.5 * (lo + hi) * mu_s * P
-    params[:, 7], local = wall(params[:, 1])
-    logv, jac = kernel.log_speed_batch(params, layout, offsets, r_eval)
-    logv = logv.reshape(n, rings.size)
-    jac = jac.reshape(n, rings.size, kernel.NPAR)
-    first = logv[:, 0]
-    solved = np.isfinite(logv).all(axis=1) & (np.abs(first - target) < 1e-3) & (params[:, 7] > 0)
-    return params, local, logv, jac, solved
+def _with_wall(run: _Run, rows, ratio, *, local_only: bool = False):
+    """Kernel rows of draws ``rows`` at wall stress ratios ``ratio``, and whether each is local.
+
+    The wall law: a wall below yield keeps its latent fluidity; above yield it sits at
+    its local fluidity g_loc(R_i) where that is below the latent one (the wall yields and
+    the grains at it shear as the local rheology asks), else at the latent one. A wall
+    whose reference was local sits at g_loc, floored below yield.
+    """
+    p = run.params[rows].copy()
+    p[:, 1] = ratio * p[:, 4] * p[:, 0]
+    g_loc = ph.local_fluidity(p[:, 1] / p[:, 0], mu_s=p[:, 4], b=p[:, 6], T=run.T)
+    g_lat = np.inf if local_only else run.g_lat[rows]
+    local = (g_loc > 0) & (g_loc <= g_lat)
+    g = np.where(local, g_loc, g_lat)
+    p[:, 7] = np.where(np.isfinite(g) & (g > 0), g, run.floor)
+    return p, local
+
+
+def _first_ring_misfit(run: _Run, ref: Reference, spec, rows, ratio):
+    """``log v(first ring) - log(slip U)`` of draws ``rows`` at wall stress ratios ``ratio``."""
+    ds = ref.ds
+    p, _ = _with_wall(run, rows, ratio)
+    first = ds.r[ring_mask(ds)][:1]
+    layout, offsets, r_eval = _layout(ds, spec, len(rows), first)
+    logv, _ = kernel.log_speed_batch(p, layout, offsets, r_eval)
+    return logv - run.target
+
+
+@dataclass(frozen=True)
+class OperatingPoints:
+    """Every operating point of a rate-controlled run, per draw (NaN-padded columns).
+
+    ``ratio`` is the wall stress ratio ``S0 / (mu_s P)`` where the first ring moves at
+    the imposed speed; ``stable`` where the first ring speeds up with the wall stress
+    (a driven wall settles there; where it slows down, a small excess of stress runs
+    away); ``local`` where the wall sits at its local fluidity.
+    """
+
+    ratio: np.ndarray
+    stable: np.ndarray
+    local: np.ndarray
+
+    @property
+    def count(self) -> np.ndarray:
+        """Operating points per draw."""
+        return np.isfinite(self.ratio).sum(axis=1)
+
+
+def operating_points(run: _Run, ref: Reference, spec, *, refine: bool = True) -> OperatingPoints:
+    """All operating points on :data:`RATIO_SCAN` (every sign change, then bisection).
+
+    The speed condition is not monotone in the wall stress where a creeping wall yields
+    (its fluidity drops from the latent value to g_loc ~ 0 at yield and the first ring
+    slows down): there are then two stable points, a creeping and a yielded one, and an
+    unstable one between. A sign change across that drop is not an operating point and is
+    dropped (the misfit does not vanish there). Without ``refine`` only the stable points'
+    scan intervals are returned (their geometric midpoints), for the continuation.
+    """
+    n = run.params.shape[0]
+    grid = RATIO_SCAN
+    K = grid.size
+    rows = np.repeat(np.arange(n), K)
+    f = _first_ring_misfit(run, ref, spec, rows, np.tile(grid, n)).reshape(n, K)
+    known = ~np.isnan(f)
+    pos = f > 0
+    change = known[:, 1:] & known[:, :-1] & (pos[:, 1:] != pos[:, :-1])
+    draw, k = np.nonzero(change)
+    rising = ~pos[draw, k]
+    if not refine:
+        draw, k, rising = draw[rising], k[rising], rising[rising]
+    lo, hi = grid[k], grid[k + 1]
+    if refine and draw.size:
+        for _ in range(BISECTIONS):
+            mid = np.sqrt(lo * hi)
+            fast = _first_ring_misfit(run, ref, spec, draw, mid) > 0
+            go_down = fast == rising  # the root lies below mid
+            hi = np.where(go_down, mid, hi)
+            lo = np.where(go_down, lo, mid)
+    root = np.sqrt(lo * hi)
+    keep = np.ones(draw.size, dtype=bool)
+    local = np.zeros(draw.size, dtype=bool)
+    if refine and draw.size:
+        keep = np.abs(_first_ring_misfit(run, ref, spec, draw, root)) < ROOT_TOLERANCE
+        local = _with_wall(run, draw, root)[1]
+    draw, root, rising, local = draw[keep], root[keep], rising[keep], local[keep]
+    M = max(1, int(np.bincount(draw, minlength=n).max(initial=0)))
+    out = np.full((n, M), np.nan)
+    stable = np.zeros((n, M), dtype=bool)
+    loc = np.zeros((n, M), dtype=bool)
+    col = np.zeros(draw.size, dtype=int)
+    for j in range(1, draw.size):  # draws are sorted: number the points of each draw
+        col[j] = col[j - 1] + 1 if draw[j] == draw[j - 1] else 0
+    out[draw, col], stable[draw, col], loc[draw, col] = root, rising, local
+    return OperatingPoints(out, stable, loc)
+
+
+def _nearest(points: np.ndarray, usable: np.ndarray, ratio: np.ndarray) -> np.ndarray:
+    """Per draw, the usable point nearest ``ratio`` on a log scale (NaN if none)."""
+    dist = np.where(usable, np.abs(np.log(points / ratio[:, None])), np.inf)
+    j = np.argmin(dist, axis=1)
+    pick = points[np.arange(points.shape[0]), j]
+    return np.where(np.isfinite(dist.min(axis=1)), pick, np.nan)
+
+
+def continuation_path(P_ref, U_ref, P, U):
+    """Return the (P, U) steps from the reference run to a candidate: P first, then U.
+
+    Each step changes P or U by at most :data:`CONTINUATION_STEP`; the candidate is last.
+    """
+
+    def steps(a, b):
+        k = int(np.ceil(abs(np.log(b / a)) / np.log(CONTINUATION_STEP) - 1e-9))
+        return np.geomspace(a, b, k + 1)[1:] if k else np.array([])
+
+    path = [(p, U_ref) for p in steps(P_ref, P)] + [(P, u) for u in steps(U_ref, U)]
+    return path if path else [(P, U)]
+
+
+@dataclass(frozen=True)
+class OperatingPoint:
+    """The operating point a candidate reaches, per draw, and what the choice rests on."""
+
+    params: np.ndarray  # (n, 9) kernel rows at the reached point
+    local: np.ndarray  # the wall sits at its local fluidity
+    logv: np.ndarray  # (n, rings) at the reference rings
+    jac: np.ndarray  # (n, rings, 9)
+    solved: np.ndarray
+    points: np.ndarray  # operating points per draw (stable and unstable)
+    stable_points: np.ndarray  # stable ones
+    other_local: np.ndarray  # a stable point in the other wall regime exists
+    other: tuple | None = None  # (params, local, logv, jac, solved) there, where it exists
+
+
+def operating_point(
+    theta, ref: Reference, spec, P: float, U: float, *, wall_ratio: float | None = None
+) -> OperatingPoint:
+    """Return the operating point per draw of a run at pressure P and wall speed U.
+
+    Rate controlled (``wall_ratio`` None): the wall stress at which the first ring moves
+    at the reference run's observed fraction of the wall speed. Every operating point is
+    found (:func:`operating_points`); where a draw has more than one stable point, the
+    cell reaches the one it is carried to continuously from the reference run's own
+    state as the pressure and then the wall speed are moved from the reference's to the
+    candidate's (:func:`continuation_path`): a creeping wall stays on its branch until
+    that branch ends and the flow jumps to the yielded one, as a lab raising the wall
+    speed sees. Stress controlled (``wall_ratio = S0 / (mu_s P)`` given, > 1): one point,
+    the wall yielded at its local fluidity.
+    """
+    ds = ref.ds
+    n = theta.shape[0]
+    rings = ds.r[ring_mask(ds)]
+    if wall_ratio is not None:
+        run = _run(theta, ref, P, U)
+        reached = np.full(n, float(wall_ratio))
+        params, local = _with_wall(run, np.arange(n), wall_ratio, local_only=True)
+        ones = np.ones(n, dtype=int)
+        points = OperatingPoints(np.full((n, 1), wall_ratio), ones[:, None] > 0, local[:, None])
+        counts, stable_counts = ones, ones
+    else:
+        ratio = _reference_ratio(theta, ref)
+        for P_k, U_k in continuation_path(ds.P, ds.wall_speed, P, U)[:-1]:
+            run_k = _run(theta, ref, P_k, U_k)
+            pts = operating_points(run_k, ref, spec, refine=False)
+            nxt = _nearest(pts.ratio, pts.stable, ratio)
+            ratio = np.where(np.isfinite(nxt), nxt, ratio)
+        run = _run(theta, ref, P, U)
+        points = operating_points(run, ref, spec)
+        reached = _nearest(points.ratio, points.stable, ratio)
+        unstable_only = ~np.isfinite(reached)
+        reached[unstable_only] = _nearest(points.ratio, np.isfinite(points.ratio), ratio)[
+            unstable_only
+        ]
+        found = np.isfinite(reached)
+        params, local = _with_wall(run, np.arange(n), np.where(found, reached, 1.0))
+        counts, stable_counts = points.count, (points.stable & np.isfinite(points.ratio)).sum(1)
+    in_other = points.stable & (points.local != local[:, None]) & np.isfinite(points.ratio)
+    other = in_other.any(1)
+
+    def at(params):
+        layout, offsets, r_eval = _layout(ds, spec, n, rings)
+        logv, jac = kernel.log_speed_batch(params, layout, offsets, r_eval)
+        logv = logv.reshape(n, rings.size)
+        jac = jac.reshape(n, rings.size, kernel.NPAR)
+        solved = np.isfinite(logv).all(axis=1) & (params[:, 7] > 0)
+        if wall_ratio is None:
+            solved &= np.abs(logv[:, 0] - run.target) < ROOT_TOLERANCE
+        return logv, jac, solved
+
+    logv, jac, solved = at(params)
+    elsewhere = None
+    if other.any():  # the other regime's stable point nearest the reached one
+        alt = _nearest(points.ratio, in_other, np.where(np.isfinite(reached), reached, 1.0))
+        alt_params, alt_local = _with_wall(run, np.arange(n), np.where(other, alt, 1.0))
+        alt_logv, alt_jac, alt_solved = at(alt_params)
+        elsewhere = (alt_params, alt_local, alt_logv, alt_jac, alt_solved & other)
+    return OperatingPoint(
+        params, local, logv, jac, solved, counts, stable_counts, other, elsewhere
+    )
+
+
+def _reference_ratio(theta, ref: Reference) -> np.ndarray:
+    """Return the reference run's wall stress ratio per draw, in the candidate's mu_s P."""
+    ds = ref.ds
+    if ref.draws.get("S0") is not None:
+        S0 = ref.draws["S0"]
+    elif ds.tau_i is not None:
+        S0 = np.full(theta.shape[0], ds.tau_i)
+    else:
+        return np.ones(theta.shape[0])
+    return S0 / (theta[:, 0] * ds.P)
 
 
 def sensitivities(params, local, jac) -> np.ndarray:
@@ -304,26 +502,38 @@ def _packing_information(ds: Dataset, ref: Reference, r0) -> np.ndarray:
     )
 
 
-def fit_regime_local(params, logv, ref: Reference, spec) -> np.ndarray:
-    """Whether the fit's ``auto`` rule would call the run's inner wall local, per draw.
+def fit_regime_local(params, logv, ref: Reference, spec, *, same_type: bool) -> np.ndarray:
+    """Probability per draw that the fit's ``auto`` rule calls the run's inner wall local.
 
-    :func:`bayes_rheo.forward.observation.inner_wall_regimes` on the predicted speeds:
-    ``b_needed = (mu_w - mu_s) / I_w`` from the two rings nearest the wall. Where this
-    says local but the run's wall is latent (its fluidity below the local one, a
-    transitional wall), the fit would take b from the wall assumption: a narrower and
-    biased b (BENCHMARKS.md), which the prediction here does not model.
+    The rule (:func:`bayes_rheo.forward.observation.inner_wall_regimes`) reads the
+    measured wall stress ratio, the slow run's mu_s and the shear rate of the two rings
+    nearest the wall. Here: the predicted wall stress and speeds, the measurement errors
+    of the wall stress (the reference cell's relative error) and of the slow run (the
+    type's own slow run where the candidate is a fitted type, which the fit reads
+    again; else the reference's error about the draw's mu_s), by
+    :func:`bayes_rheo.forward.observation.local_call_probability`. Where the rule calls
+    a wall local that is latent (a transitional wall) the fit takes b from the wall
+    assumption: a narrower and biased b, which the prediction here does not model.
     """
     ds = ref.ds
+    n = params.shape[0]
     if spec.boundary.inner != "auto":
-        return np.full(params.shape[0], spec.boundary.inner == "local")
+        return np.full(n, 1.0 if spec.boundary.inner == "local" else 0.0)
+    if ds.tau_i is None:
+        return np.zeros(n)
     P, S0, mu_s = params[:, 0], params[:, 1], params[:, 4]
     r = ds.r[ring_mask(ds)][:2]
     v = np.exp(logv[:, :2])
     gammadot = shear_rate_from_speed((v[:, 1] - v[:, 0]) / (r[1] - r[0]), v[:, 0], r[0])
     mu_w = S0 / P
     I_w = gammadot * ph.microscopic_time(ds.d, ds.rho, P)
-    b_needed = wall_b_needed(mu_w, mu_s, I_w)
-    return (b_needed > 0) & (b_needed <= regime_b_max(spec))
+    mu_s_se = ds.slow_mu_s_se if ds.slow_mu_s_se is not None else 0.0
+    if same_type and ds.slow_mu_s is not None:
+        slow, slow_se = np.full(n, ds.slow_mu_s), 0.0
+    else:
+        slow, slow_se = mu_s, mu_s_se
+    mu_w_se = mu_w * (ds.tau_i_se / ds.tau_i)
+    return local_call_probability(mu_w, mu_w_se, slow, slow_se, I_w, regime_b_max(spec))
 
 
 def _nuisance_prior_sd(spec, local: bool) -> np.ndarray:
@@ -338,6 +548,38 @@ def _nuisance_prior_sd(spec, local: bool) -> np.ndarray:
             pri.g_o_d_over_U.sigma,
         ]
     )
+
+
+def _predicted(point, ref, spec, cov_now, t_idx):
+    """Predicted posterior variances of log (mu_s, A, b) and the EIG per draw at ``point``.
+
+    ``point`` is ``(params, local, logv, jac, solved)``; NaN at unsolved draws.
+    """
+    params, local, logv, jac, solved = point
+    F = fisher(params, local, logv, jac, ref, spec)[0]
+    prior = np.zeros((len(COORDS), len(COORDS)))
+    prior[:3, :3] = np.linalg.inv(cov_now)
+    n = params.shape[0]
+    pred_var, eig = np.full((n, 3), np.nan), np.full(n, np.nan)
+    now_t = cov_now[np.ix_(t_idx, t_idx)]
+    for k in np.flatnonzero(solved):
+        lam = prior.copy()
+        lam[3:, 3:] += np.diag(_nuisance_prior_sd(spec, bool(local[k])) ** -2.0)
+        cov = np.linalg.inv(lam + F[k])[:3, :3]
+        pred_var[k] = np.diag(cov)
+        new_t = cov[np.ix_(t_idx, t_idx)]
+        eig[k] = 0.5 * (np.linalg.slogdet(now_t)[1] - np.linalg.slogdet(new_t)[1])
+    return pred_var, eig
+
+
+def _share(solved, mask):
+    return float(mask[solved].mean()) if solved.any() else None
+
+
+def _sd_among(solved, var, mask):
+    """Return the predicted sd among the solved draws in ``mask`` (one regime), or None."""
+    m = solved & mask
+    return float(np.sqrt(np.mean(var[m]))) if m.any() else None
 
 
 def design(
@@ -372,9 +614,20 @@ def design(
     list of dict
         One row per candidate, best first: ``label``, ``particle``, ``cell``, ``P``,
         ``wall_speed`` [m/s], ``wall_speed_over_d`` [1/s], ``eig`` [nats], for each of
-        mu_s, A, b ``sd_now`` and ``sd_predicted`` (of log theta), ``local_fraction``
-        (draws whose wall yields at its local fluidity), ``rings_used`` (median rings
-        above the floor), ``draws_used``, ``rank``.
+        mu_s, A, b ``sd_now`` and ``sd_predicted`` (of log theta: the root mean of the
+        draws' predicted variances, a mixture over the draws' wall regimes), ``control``
+        (``rate`` or ``stress``), ``local_fraction`` (draws whose wall, at the operating
+        point the cell reaches, yields at its local fluidity), ``fit_local_fraction``
+        (the probability that the fit's ``auto`` rule calls it local),
+        ``operating_points`` (median per draw, stable and unstable),
+        ``bistable_fraction`` (draws with two stable points), ``other_regime_fraction``
+        (draws with a stable point in the other wall regime: a cell that jumps there,
+        by a disturbance or another history, gives the other run),
+        ``sd_predicted_<target>_local`` and ``_latent`` (the predicted sd of the first
+        target among the draws in each regime), ``sd_predicted_<target>_other`` (at the
+        other regime's stable point, among the draws that have one: the run a cell
+        brought there would give), ``rings_used`` (median rings above the
+        floor), ``draws_used``, ``rank``.
     """
     bad = [t for t in target if t not in PARAMETERS]
     if bad:
@@ -391,43 +644,54 @@ def design(
         cell = candidate_cell(cand, datasets)
         ref = reference_cell(post, datasets[cell], idx)
         U = wall_speed(cand, ref.ds)
-        params, local, logv, jac, solved = operating_point(theta, ref, spec, cand.P, U)
-        F, rings = fisher(params, local, logv, jac, ref, spec)
-        fit_local = fit_regime_local(params, logv, ref, spec)
+        op = operating_point(theta, ref, spec, cand.P, U, wall_ratio=cand.wall_ratio)
+        params, local, solved = op.params, op.local, op.solved
+        rings = fisher(params, local, op.logv, op.jac, ref, spec)[1]
+        same_type = cand.particle is not None and cand.particle == ref.ds.particle
+        fit_local = fit_regime_local(params, op.logv, ref, spec, same_type=same_type)
         cov_now = np.cov(np.log(type_draws(dt, post, cand, None)).T)
-        prior = np.zeros((len(COORDS), len(COORDS)))
-        prior[:3, :3] = np.linalg.inv(cov_now)
-        pred_var, eig = [], []
-        for k in np.flatnonzero(solved):
-            lam = prior.copy()
-            lam[3:, 3:] += np.diag(_nuisance_prior_sd(spec, bool(local[k])) ** -2.0)
-            cov = np.linalg.inv(lam + F[k])[:3, :3]
-            pred_var.append(np.diag(cov))
-            now_t = cov_now[np.ix_(t_idx, t_idx)]
-            new_t = cov[np.ix_(t_idx, t_idx)]
-            eig.append(0.5 * (np.linalg.slogdet(now_t)[1] - np.linalg.slogdet(new_t)[1]))
+        pred_var, eig = _predicted(
+            (params, local, op.logv, op.jac, solved), ref, spec, cov_now, t_idx
+        )
+        if op.other is not None:
+            other_var = _predicted(op.other, ref, spec, cov_now, t_idx)[0][:, t_idx[0]]
+            other_solved = op.other[4]
+            sd_other = float(np.sqrt(np.mean(other_var[other_solved])))
+        else:
+            sd_other = None
+        any_solved = bool(solved.any())
+        share = partial(_share, solved)
+        sd_in = partial(_sd_among, solved, pred_var[:, t_idx[0]])
+
         row = {
             "label": cand.label,
             "particle": cand.particle or f"{cand.material} " + "+".join(cand.shape),
             "cell": cell,
             "P": cand.P,
+            "control": "rate" if cand.wall_ratio is None else "stress",
             "wall_speed": float(U),
             "wall_speed_over_d": float(U / ref.ds.d),
             "cell_wall_speed_over_d": float(ref.ds.wall_speed / ref.ds.d),
-            "eig": float(np.mean(eig)) if eig else None,
-            "local_fraction": float(local[solved].mean()) if solved.any() else None,
-            "fit_local_fraction": float(fit_local[solved].mean()) if solved.any() else None,
-            "rings_used": float(np.median(rings[solved])) if solved.any() else None,
+            "eig": float(np.mean(eig[solved])) if any_solved else None,
+            "local_fraction": share(local),
+            "fit_local_fraction": float(fit_local[solved].mean()) if any_solved else None,
+            "operating_points": float(np.median(op.points[solved])) if any_solved else None,
+            "bistable_fraction": share(op.stable_points > 1),
+            "other_regime_fraction": share(op.other_local),
+            f"sd_predicted_{target[0]}_local": sd_in(local),
+            f"sd_predicted_{target[0]}_latent": sd_in(~local),
+            f"sd_predicted_{target[0]}_other": sd_other,
+            "rings_used": float(np.median(rings[solved])) if any_solved else None,
             "draws_used": int(solved.sum()),
             "wall_ratio": float(np.median(params[solved, 1] / (theta[solved, 0] * cand.P)))
-            if solved.any()
+            if any_solved
             else None,
             "b_max": regime_b_max(spec),
         }
-        var = np.mean(pred_var, axis=0) if pred_var else np.full(3, np.nan)
+        var = np.mean(pred_var[solved], axis=0) if any_solved else np.full(3, np.nan)
         for j, p in enumerate(PARAMETERS):
             row[f"sd_now_{p}"] = float(np.sqrt(cov_now[j, j]))
-            row[f"sd_predicted_{p}"] = float(np.sqrt(var[j])) if pred_var else None
+            row[f"sd_predicted_{p}"] = float(np.sqrt(var[j])) if any_solved else None
         rows.append(row)
     order = sorted(range(len(rows)), key=lambda k: -(rows[k]["eig"] or -np.inf))
     ranked = [rows[k] | {"rank": r + 1} for r, k in enumerate(order)]
@@ -437,11 +701,14 @@ def design(
 def format_design(rows: list[dict], target: Sequence[str]) -> str:
     """Return the ranked table as text."""
     sd_head = " ".join(f"{'sd log ' + p:>15}" for p in PARAMETERS)
-    hdr = f"{'rank':>4} {'candidate':<40} {'U/d [1/s]':>9} {'wall':>5} {'fit':>5} {'EIG':>6} "
+    hdr = (
+        f"{'rank':>4} {'candidate':<40} {'U/d [1/s]':>9} {'pts':>4} {'2 st':>5} {'wall':>5} "
+        f"{'fit':>5} {'EIG':>6} {'other':>6} "
+    )
     lines = [
         f"expected information about log {', '.join(target)} (nats; linear-Gaussian "
         "approximation per posterior draw), and the predicted posterior sd of each log "
-        "theta (now -> after the run)",
+        "theta (now -> after the run; a mixture over the draws' wall regimes)",
         hdr + sd_head,
     ]
 
@@ -455,16 +722,27 @@ def format_design(rows: list[dict], target: Sequence[str]) -> str:
             for p in PARAMETERS
         ]
         eig = "-" if r["eig"] is None else f"{r['eig']:.2f}"
+        pts = "-" if r["operating_points"] is None else f"{r['operating_points']:g}"
+        pts = "S" if r["control"] == "stress" else pts
+        other = r.get(f"sd_predicted_{target[0]}_other")
+        other = "-" if other is None else f"{other:.3f}"
         lines.append(
-            f"{r['rank']:>4} {r['label'][:40]:<40} {r['wall_speed_over_d']:>9.3g} "
-            f"{pct(r['local_fraction']):>5} {pct(r['fit_local_fraction']):>5} {eig:>6} "
+            f"{r['rank']:>4} {r['label'][:40]:<40} {r['wall_speed_over_d']:>9.3g} {pts:>4} "
+            f"{pct(r['bistable_fraction']):>5} {pct(r['local_fraction']):>5} "
+            f"{pct(r['fit_local_fraction']):>5} {eig:>6} {other:>6} "
             + " ".join(f"{c:>15}" for c in cells)
         )
     lines.append(
-        "wall: share of draws whose inner wall yields at its local fluidity (there the "
-        "speeds carry b); fit: share the default fit's auto rule would call local from the "
-        "run's speeds. Where fit exceeds wall, the wall is transitional (its fluidity below "
-        "the local one, but within the rule's reach): a fit would take b from the wall "
-        "assumption, narrower than predicted here and biased."
+        "pts: operating points of the rate-controlled run per draw (median; S: stress "
+        "controlled, one); 2 st: draws with two stable points (a creeping and a yielded "
+        "wall), of which the cell reaches the one continuous with the fitted run as P and "
+        "then the wall speed are moved to the candidate's; wall: share of draws whose wall, "
+        "there, yields at its local fluidity (the speeds then carry b); fit: the "
+        "probability that the fit's auto rule calls it local from the run's measured wall "
+        f"stress, slow-run mu_s and speeds; other: the predicted sd of log {target[0]} at the "
+        "other regime's stable point, where a draw has one (a cell brought there, e.g. "
+        "started under stress control, gives that run). Where fit exceeds wall, the wall is "
+        "transitional: a fit would take b from the wall assumption, narrower than "
+        "predicted here and biased."
     )
     return "\n".join(lines)

@@ -21,6 +21,7 @@ from types import ModuleType
 
 import numpy as np
 import xarray as xr
+from scipy.special import ndtr
 
 from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
@@ -143,6 +144,23 @@ def wall_b_needed(mu_w, mu_s, I_w):
     """``(mu_w - mu_s) / I_w``: the b that puts a wall at its local fluidity (inf if I_w <= 0)."""
     I_w = np.asarray(I_w, dtype=float)
     return np.where(I_w > 0, (mu_w - mu_s) / np.where(I_w > 0, I_w, 1.0), np.inf)
+
+
+def local_call_probability(mu_w, mu_w_se, mu_s, mu_s_se, I_w, b_max):
+    """Probability that :func:`inner_wall_regimes` calls a wall local, given its truth.
+
+    The rule calls a wall local when ``0 < (mu_w - mu_s) / I_w <= b_max`` from the
+    measured wall stress ratio and the slow run's mu_s; with Gaussian errors of sd
+    ``mu_w_se`` and ``mu_s_se`` on those two (the error of ``I_w``, from the two rings
+    next to the wall, is left out) the probability is that of
+    ``0 < mu_w - mu_s <= b_max I_w`` for a Gaussian difference. What the design
+    predicts for a run's fit, and the rule's own uncertainty for a measured wall.
+    """
+    mean = np.asarray(mu_w, dtype=float) - mu_s
+    sd = np.sqrt(np.asarray(mu_w_se, dtype=float) ** 2 + np.asarray(mu_s_se, dtype=float) ** 2)
+    sd = np.maximum(sd, 1e-12)
+    upper = b_max * np.maximum(np.asarray(I_w, dtype=float), 0.0)
+    return np.clip(ndtr((upper - mean) / sd) - ndtr(-mean / sd), 0.0, 1.0)
 
 
 def inner_wall_regimes(datasets: Sequence[Dataset], spec: ModelSpec) -> tuple[WallRegime, ...]:

@@ -21,6 +21,16 @@ combination of their lists of ``P`` and wall speeds::
     P = 7500.0
     wall_speed = 0.011                   # m/s
 
+    [[candidate]]                        # stress controlled: the wall stress is set
+    particle = "acrylic-circle"
+    P = 5000.0
+    wall_ratio = 1.3                     # S0 / (mu_s P) > 1: the wall yields
+    wall_speed_over_d = 1.3              # optional: the cell's wall speed by default
+
+A rate-controlled run can have more than one operating point (a creeping and a yielded
+wall); :func:`bayes_rheo.analysis.design.operating_point` finds them all. A
+stress-controlled run has one, its wall at its local fluidity.
+
 Every problem in the file is reported at once, each naming the file and the entry's
 field (``grid[0].P[1]: ...``).
 """
@@ -77,14 +87,23 @@ def _speeds_given(obj, plural: bool):
 
 
 class CandidateRun(_Run):
-    """A ``[[candidate]]`` entry: one run."""
+    """A ``[[candidate]]`` entry: one run (stress controlled with ``wall_ratio``)."""
 
     P: float = Field(gt=0)
     wall_speed: float | None = Field(default=None, gt=0)
     wall_speed_over_d: float | None = Field(default=None, gt=0)
+    wall_ratio: float | None = Field(
+        default=None,
+        gt=1,
+        description="S0 / (mu_s P) of a stress-controlled run; > 1, a wall that yields "
+        "(a creeping run is rate controlled: give its wall speed)",
+    )
 
     @model_validator(mode="after")
     def _speed(self):
+        no_speed = self.wall_speed is None and self.wall_speed_over_d is None
+        if self.wall_ratio is not None and no_speed:
+            return self  # the cell's wall speed
         return _speeds_given(self, plural=False)
 
 
@@ -131,15 +150,18 @@ class Candidate:
     material: str | None
     cell: str | None
     P: float
-    wall_speed: float
+    wall_speed: float | None  # None: the cell's (a stress-controlled run)
     speed_unit: str
     source: str = ""  # the candidate file, for error messages
+    wall_ratio: float | None = None  # S0 / (mu_s P) of a stress-controlled run
 
 
 def _label(run, P, speed, unit) -> str:
     who = run.particle or f"{run.material} " + "+".join(
         f"{w:g} {s}" if w != 1 else s for s, w in run.shape.items()
     )
+    if speed is None:
+        return run.label or f"{who}, {P / 1000:g} kPa, wall stress {run.wall_ratio:g} mu_s P"
     return run.label or f"{who}, {P / 1000:g} kPa, {speed:g} {unit}"
 
 
@@ -164,7 +186,7 @@ def load_candidates(path: Path | str) -> list[Candidate]:
         out.append(
             Candidate(
                 _label(run, run.P, speed, unit), run.particle, run.shape, run.material,
-                run.cell, run.P, speed, unit, str(path),
+                run.cell, run.P, speed, unit, str(path), run.wall_ratio,
             )
         )  # fmt: skip
     for grid in parsed.grid:
