@@ -88,7 +88,7 @@ class Reference:
     ds: Dataset
     draws: dict  # per draw: tau0_over_P, r0_over_d, g_i_d_over_U (or None), g_o_d_over_U, ...
     slip: float  # observed v(first ring) / wall speed
-    local_wall: bool
+    local_wall: np.ndarray | bool  # per draw: the reference wall at its local fluidity
 
 
 def _draw_index(post: xr.Dataset, n_draws: int, seed: int):
@@ -112,11 +112,16 @@ def reference_cell(post, ds: Dataset, idx) -> Reference:
         return flat_draws(da.sel({da.dims[-1]: ds.name}), idx)
 
     local = "local_wall" in post.coords and ds.name in post.coords["local_wall"].values
+    if "wall_local" in post and ds.name in post["wall_local"].coords["either_wall"].values:
+        # a wall that may yield: each draw's regime (drawn after sampling)
+        local = flat_draws(post["wall_local"].sel(either_wall=ds.name), idx).astype(bool)
     draws = {
         key: per_dataset(key)
         for key in ("tau0_over_P", "r0_over_d", "g_i_d_over_U", "g_o_d_over_U",
                     "log_v_extra_sd", "v_floor", "phi_i", "phi0", "S0")
     }  # fmt: skip
+    if draws["g_i_d_over_U"] is None and "g_i" in post:  # a latent draw of such a wall
+        draws["g_i_d_over_U"] = per_dataset("g_i") / (ds.wall_speed / ds.d)
     m = ring_mask(ds)
     slip = float(ds.v[m][0] / ds.wall_speed)
     return Reference(ds, draws, slip, local)
@@ -207,9 +212,10 @@ def _run(theta, ref: Reference, P: float, U: float) -> _Run:
     params[:, 8] = ref.draws["g_o_d_over_U"] * U / ds.d
     g_lat = (
         np.full(n, np.inf)
-        if ref.local_wall or ref.draws["g_i_d_over_U"] is None
+        if ref.draws["g_i_d_over_U"] is None
         else ref.draws["g_i_d_over_U"] * U / ds.d
     )
+    g_lat = np.where(ref.local_wall, np.inf, g_lat)
     T = float(ph.microscopic_time(ds.d, ds.rho, P))
     return _Run(params, g_lat, T, LOCAL_WALL_FLOOR * U / ds.d, float(np.log(ref.slip * U)))
 
@@ -502,16 +508,16 @@ def _packing_information(ds: Dataset, ref: Reference, r0) -> np.ndarray:
     )
 
 
-def fit_regime_local(params, logv, ref: Reference, spec, *, same_type: bool) -> np.ndarray:
+def fit_regime_local(params, logv, ref: Reference, spec) -> np.ndarray:
     """Probability per draw that the fit's ``auto`` rule calls the run's inner wall local.
 
     The rule (:func:`bayes_rheo.forward.observation.inner_wall_regimes`) reads the
     measured wall stress ratio, the slow run's mu_s and the shear rate of the two rings
-    nearest the wall. Here: the predicted wall stress and speeds, the measurement errors
-    of the wall stress (the reference cell's relative error) and of the slow run (the
-    type's own slow run where the candidate is a fitted type, which the fit reads
-    again; else the reference's error about the draw's mu_s), by
-    :func:`bayes_rheo.forward.observation.local_call_probability`. Where the rule calls
+    nearest the wall. Here: the predicted wall stress and speeds, and the measurement
+    errors of the wall stress (the reference cell's relative error) and of the run's own
+    slow run about the draw's mu_s (the reference's error), by
+    :func:`bayes_rheo.forward.observation.local_call_probability`, as
+    :func:`bayes_rheo.simulate.candidate_run` makes the run. Where the rule calls
     a wall local that is latent (a transitional wall) the fit takes b from the wall
     assumption: a narrower and biased b, which the prediction here does not model.
     """
@@ -527,13 +533,9 @@ def fit_regime_local(params, logv, ref: Reference, spec, *, same_type: bool) -> 
     gammadot = shear_rate_from_speed((v[:, 1] - v[:, 0]) / (r[1] - r[0]), v[:, 0], r[0])
     mu_w = S0 / P
     I_w = gammadot * ph.microscopic_time(ds.d, ds.rho, P)
-    mu_s_se = ds.slow_mu_s_se if ds.slow_mu_s_se is not None else 0.0
-    if same_type and ds.slow_mu_s is not None:
-        slow, slow_se = np.full(n, ds.slow_mu_s), 0.0
-    else:
-        slow, slow_se = mu_s, mu_s_se
+    slow_se = ds.slow_mu_s_se or 0.02  # as the simulated run draws its slow run
     mu_w_se = mu_w * (ds.tau_i_se / ds.tau_i)
-    return local_call_probability(mu_w, mu_w_se, slow, slow_se, I_w, regime_b_max(spec))
+    return local_call_probability(mu_w, mu_w_se, mu_s, slow_se, I_w, regime_b_max(spec))
 
 
 def _nuisance_prior_sd(spec, local: bool) -> np.ndarray:
@@ -647,12 +649,23 @@ def design(
         op = operating_point(theta, ref, spec, cand.P, U, wall_ratio=cand.wall_ratio)
         params, local, solved = op.params, op.local, op.solved
         rings = fisher(params, local, op.logv, op.jac, ref, spec)[1]
-        same_type = cand.particle is not None and cand.particle == ref.ds.particle
-        fit_local = fit_regime_local(params, op.logv, ref, spec, same_type=same_type)
+        fit_local = fit_regime_local(params, op.logv, ref, spec)
         cov_now = np.cov(np.log(type_draws(dt, post, cand, None)).T)
         pred_var, eig = _predicted(
             (params, local, op.logv, op.jac, solved), ref, spec, cov_now, t_idx
         )
+        if local.any():
+            # a wall at its local fluidity that the fit's rule calls latent (its measured
+            # stress and shear rate asking a b beyond the prior's reach) is fitted with a
+            # latent fluidity of its own, b leaving it: the prediction mixes the two fits
+            # by the rule's call probability
+            treat = np.zeros_like(local)
+            var_lat, eig_lat = _predicted(
+                (params, treat, op.logv, op.jac, solved), ref, spec, cov_now, t_idx
+            )
+            w = np.where(local, fit_local, 0.0)
+            pred_var = w[:, None] * pred_var + (1.0 - w[:, None]) * var_lat
+            eig = w * eig + (1.0 - w) * eig_lat
         if op.other is not None:
             other_var = _predicted(op.other, ref, spec, cov_now, t_idx)[0][:, t_idx[0]]
             other_solved = op.other[4]
