@@ -39,8 +39,13 @@ from bayes_rheo.io.spec import PARAMETERS  # noqa: E402
 FUNC = "design_regimes:refit_with_run"
 
 
-def refit_with_run(result: str, candidate: dict, draw: int, seed: int) -> dict:
-    """Make ``candidate`` real from posterior draw ``draw`` and refit (worker side)."""
+def refit_with_run(
+    result: str, candidate: dict, draw: int, seed: int, model: str | None = None
+) -> dict:
+    """Make ``candidate`` real from posterior draw ``draw`` and refit (worker side).
+
+    The refit's spec is ``model`` (a spec name or file), by default the result's.
+    """
     import arviz as az
 
     from bayes_rheo import simulate
@@ -50,10 +55,10 @@ def refit_with_run(result: str, candidate: dict, draw: int, seed: int) -> dict:
     from bayes_rheo.inference.fit import fit
     from bayes_rheo.io.datasets import load_datasets
     from bayes_rheo.io.results import stored_datasets
-    from bayes_rheo.io.spec import spec_of_result
+    from bayes_rheo.io.spec import load_spec, spec_of_result
 
     dt = load(result)
-    spec = spec_of_result(dt.attrs)
+    spec = spec_of_result(dt.attrs) if model is None else load_spec(model)
     cand = Candidate(**candidate)
     sim = simulate.candidate_run(dt, cand, draw=draw, seed=seed, name="candidate")
     t = sim.truth
@@ -82,10 +87,14 @@ def refit_with_run(result: str, candidate: dict, draw: int, seed: int) -> dict:
         "converged": bool(convergence(refit)["converged"]),
         "divergences": int(refit["sample_stats"]["diverging"].sum()),
         "draws_per_chain": int(post.sizes["draw"]),
+        "p_local": float(post["wall_local_probability"].sel(either_wall="candidate").mean())
+        if "wall_local_probability" in post
+        and "candidate" in post["wall_local_probability"].coords["either_wall"].values
+        else None,
     }
     for p in PARAMETERS:
         x = post[p].sel(particle=particle)
-        lo, hi = (float(v) for v in az.hdi(x, prob=0.94).to_array().values.ravel())
+        lo, hi = (float(v) for v in np.asarray(az.hdi(x, prob=0.94)).ravel())
         out[p] = {
             "realised_sd_log": float(np.log(x).std()),
             "truth": float(t[p]),
@@ -120,12 +129,16 @@ def main():
     parser.add_argument("--realisations", type=int, default=3)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--model", default=None, help="the refits' spec (default: the result's)")
+    parser.add_argument(
+        "--roles", nargs="+", default=["top", "middle", "repeat"], help="which candidates"
+    )
     args = parser.parse_args()
     dt = load(args.result)
     cands = {c.label: c for c in load_candidates(args.candidates)}
     rows = design(dt, list(cands.values()), target=("b",))
     print(format_design(rows, ("b",)))
-    chosen = pick(rows, args.repeat)
+    chosen = {role: row for role, row in pick(rows, args.repeat).items() if role in args.roles}
     n = dt["posterior"].sizes["chain"] * dt["posterior"].sizes["draw"]
     draws = np.random.default_rng(args.seed).choice(n, size=args.realisations, replace=False)
     tasks = []
@@ -133,7 +146,7 @@ def main():
         cand = dataclasses.asdict(cands[row["label"]])
         for k, draw in enumerate(draws):
             kwargs = {"result": str(args.result.resolve()), "candidate": cand,
-                      "draw": int(draw), "seed": args.seed + k}  # fmt: skip
+                      "draw": int(draw), "seed": args.seed + k, "model": args.model}  # fmt: skip
             tasks.append(Task(f"{role}-{k}", FUNC, kwargs))
     # the workers import this file's task function
     os.environ["PYTHONPATH"] = os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")])
@@ -141,9 +154,10 @@ def main():
     report = run(tasks, args.out, workers=args.workers, progress=print)
     print(report)
     lines = ["| candidate | rank | control, wall (design) | parameter | predicted (100 draws) | "
-             "predicted at the draw | realised | predicted / realised | truth in 94% HDI | "
+             "predicted at the draw | realised | predicted / realised | truth -> posterior mean | "
+             "truth in 94% HDI | "
              "run's wall: truth / refit's call | refit |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for role, row in chosen.items():
         cand = cands[row["label"]]
         records = [read_record(args.out, f"{role}-{k}") for k in range(len(draws))]
@@ -153,9 +167,17 @@ def main():
         at = [design(dt, [cand], target=("b",), draw_index=[r["draw"]])[0] for r in done]
         wall = "local" if row["local_fraction"] and row["local_fraction"] > 0.5 else "latent"
         truth_wall = "/".join(
-            "local" if r["truth_local"] else f"latent ({r['truth_wall_ratio']:.2f})" for r in done
+            "local"
+            if r["truth_local"]
+            else f"latent (g_i/g_loc {r['truth_g_i_over_g_loc']:.2g})"
+            if r["truth_g_i_over_g_loc"] is not None
+            else "latent (below yield)"
+            for r in done
         )
-        calls = "/".join(r["called"] for r in done)
+        calls = "/".join(
+            r["called"] + (f" P(local) {r['p_local']:.2f}" if r.get("p_local") is not None else "")
+            for r in done
+        )
         refit = "/".join(
             f"{'ok' if r['converged'] else 'NOT converged'} {r['divergences']} div" for r in done
         )
@@ -169,7 +191,9 @@ def main():
                 f"{row[f'sd_predicted_{p}']:.3f} | "
                 + ", ".join(f"{x:.3f}" for x in at_draw) + " | "
                 + ", ".join(f"{x:.3f}" for x in realised) + " | "
-                + ", ".join(f"{x:.2f}" for x in ratio) + f" | {inside} of {len(done)} | "
+                + ", ".join(f"{x:.2f}" for x in ratio) + " | "
+                + ", ".join(f"{r[p]['truth']:.3g} -> {r[p]['mean']:.3g}" for r in done)
+                + f" | {inside} of {len(done)} | "
                 f"{truth_wall} / {calls} | {refit} |"
             )  # fmt: skip
     print("\n".join(lines))

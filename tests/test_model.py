@@ -3,6 +3,7 @@
 import numpy as np
 import pymc as pm
 import pytest
+import xarray as xr
 
 from bayes_rheo.cli import BUNDLED_DATA, main
 from bayes_rheo.forward import physics as ph
@@ -212,6 +213,10 @@ def test_auto_inner_wall_tells_creeping_from_flowing_walls(tmp_path, bundled):
     fast = {e["name"] for e in sim["dataset"] if "wall_ratio" in e}
     for w in inner_wall_regimes(mixed, spec):
         assert (w.regime == "local") == (w.dataset in fast), w
+    # with the regime's prior (models/wall_mixture.toml) a flowing wall is weighed
+    mixture = load_spec("wall_mixture")
+    for w in inner_wall_regimes(mixed, mixture):
+        assert (w.regime == "either") == (w.dataset in fast), w
     # a mixed design: the model samples each wall in its own coordinates
     m = build_model(mixed, spec)
     assert list(m.coords["local_wall"]) == sorted(fast)
@@ -244,3 +249,90 @@ def test_a_boundary_spec_that_gives_every_wall_the_same_regime_is_the_same_model
     _, flowing = _simulated(tmp_path / "flowing", "flowing")
     assert same_model_on(flowing, default, local)
     assert not same_model_on(flowing, default, latent)
+    # the mixture weighs local against latent: neither model alone where walls flow,
+    # the default where they all creep
+    mixture = load_spec("wall_mixture")
+    assert not same_model_on(flowing, mixture, local)
+    assert same_model_on(bundled, mixture, latent)
+
+
+def test_a_wall_that_may_yield_is_a_mixture_of_its_two_regimes(tmp_path):
+    from scipy.special import logit
+
+    from bayes_rheo.forward.observation import WALL_DEPENDENT
+    from bayes_rheo.inference.fit import add_observation_groups
+    from bayes_rheo.inference.model import wall_regime_draws
+
+    _, flowing = _simulated(tmp_path / "flowing", "flowing")
+    pair = [ds for ds in flowing if ds.particle == "nylon-pentagon"]
+    spec = load_spec("wall_mixture")
+    m = build_model(pair, spec)
+    assert list(m.coords["either_wall"]) == [ds.name for ds in pair]
+    point = m.initial_point()
+    point["wall_offset"] = np.array([0.08, -0.05])
+    point["wall_inertial_number_z"] = np.array([0.3, -0.2])
+    names = ["v_floor", "log_v_extra_sd", "P", "S0", "tau0", "r0", "phi0", "phi_i", "mu_s",
+             "A", "b", "g_i", "g_o", "S0_latent", "g_i_latent", "wall_local_log_odds"]  # fmt: skip
+    outs = m.replace_rvs_by_values([m[n] for n in names] + [m.potentials[0]])
+    fn = m.compile_fn(outs, inputs=m.value_vars, point_fn=True, on_unused_input="ignore")
+    *values, potential = fn(point)
+    values = dict(zip(names, (np.asarray(v) for v in values), strict=True))
+
+    def log_lik(S0, g_i):
+        # the post-processing's numpy likelihood, summed per dataset over what the wall sets
+        per_type = ("particle",)
+        dims = {"mu_s": per_type, "A": per_type, "b": per_type,
+                "wall_local_log_odds": ("either_wall",)}  # fmt: skip
+        data = {
+            n: (("chain", "draw", *dims.get(n, ("dataset",))), v[None, None])
+            for n, v in values.items()
+            if n not in ("S0_latent", "g_i_latent")
+        }
+        data["S0"], data["g_i"] = (("chain", "draw", "dataset"), S0[None, None]), (
+            ("chain", "draw", "dataset"), g_i[None, None])  # fmt: skip
+        coords = {"dataset": [ds.name for ds in pair], "particle": ["nylon-pentagon"]}
+        dt = xr.DataTree.from_dict({"posterior": xr.Dataset(data, coords=coords)})
+        add_observation_groups(dt, pair, spec, posterior_predictive=False)
+        ll = dt["log_likelihood"].to_dataset()
+        out = np.zeros(len(pair))
+        for name in WALL_DEPENDENT:
+            if name not in ll:
+                continue
+            da = ll[name]
+            for j, ds in enumerate(pair):
+                own = [str(x).split("/")[0] == ds.name for x in da[da.dims[-1]].values]
+                out[j] += float(da.values[0, 0, own].sum())
+        return out
+
+    gap = log_lik(values["S0_latent"], values["g_i_latent"]) - log_lik(values["S0"], values["g_i"])
+    pi = spec.priors.wall_offset.local_probability
+    np.testing.assert_allclose(values["wall_local_log_odds"], logit(pi) - gap, rtol=1e-8)
+    expected = np.logaddexp(np.log(pi), np.log1p(-pi) + gap).sum()
+    assert float(potential) == pytest.approx(expected, rel=1e-8)
+    # at delta = 0 the two regimes are one wall: the mixture adds nothing
+    point["wall_offset"] = np.zeros(2)
+    assert float(fn(point)[-1]) == pytest.approx(0.0, abs=1e-9)
+    # each draw's regime from its conditional: seeded, prefix-stable, idempotent
+    rng = np.random.default_rng(0)
+    odds = rng.normal(0.0, 2.0, (2, 400, 2))
+    draws = xr.Dataset(
+        {
+            "wall_local_log_odds": (("chain", "draw", "either_wall"), odds),
+            "S0": (("chain", "draw", "dataset"), np.ones((2, 400, 2))),
+            "S0_latent": (("chain", "draw", "either_wall"), np.full((2, 400, 2), 2.0)),
+        },
+        coords={
+            "either_wall": list(m.coords["either_wall"]),
+            "dataset": list(m.coords["either_wall"]),
+        },
+    )
+    out = wall_regime_draws(draws, seed=3)
+    local = out["wall_local"].values
+    assert set(np.unique(local)) == {0, 1}
+    np.testing.assert_array_equal(out["S0"].values, np.where(local == 1, 1.0, 2.0))
+    short = wall_regime_draws(draws.isel(draw=slice(0, 100)), seed=3)
+    np.testing.assert_array_equal(short["wall_local"].values, local[:, :100])
+    again = wall_regime_draws(draws.assign(S0=out["S0"]), seed=3)
+    np.testing.assert_array_equal(again["S0"].values, out["S0"].values)
+    p = 1 / (1 + np.exp(-odds))
+    assert abs(local.mean() - p.mean()) < 4 * np.sqrt(p.mean() * (1 - p.mean()) / local.size)

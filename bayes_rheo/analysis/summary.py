@@ -37,7 +37,8 @@ def summarize(dt: xr.DataTree, hdi_prob: float = HDI_PROB) -> dict:
     dict
         ``{"parameters": [...], "diagnostics": {...}}``; when the result carries its
         model spec, each parameter row also has ``prior_sd_ratio`` and
-        ``prior_dominated`` (:func:`prior_sd_ratios`).
+        ``prior_dominated`` (:func:`prior_sd_ratios`); where inner walls may yield,
+        ``inner_walls``: each one's posterior probability of being local, ``p_local``.
     """
     post = dt["posterior"]
     names = [p for p in PARAMETERS if p in post.data_vars]
@@ -70,7 +71,7 @@ def summarize(dt: xr.DataTree, hdi_prob: float = HDI_PROB) -> dict:
             row["prior_sd_ratio"] = ratio
             row["prior_dominated"] = bool(ratio > PRIOR_DOMINATED)
     stats = dt["sample_stats"]
-    return {
+    out = {
         "parameters": rows,
         "diagnostics": {
             "chains": int(post.sizes["chain"]),
@@ -79,6 +80,13 @@ def summarize(dt: xr.DataTree, hdi_prob: float = HDI_PROB) -> dict:
             "sampling_time_s": _float(sampling_time(dt)),
         },
     }
+    if "wall_local_probability" in post:
+        p = post["wall_local_probability"].mean(("chain", "draw"))
+        out["inner_walls"] = [
+            {"dataset": str(name), "p_local": float(p.sel(either_wall=name))}
+            for name in p.coords["either_wall"].values
+        ]
+    return out
 
 
 #: Divergent transitions, as a fraction of the draws, above which a fit is not trusted
@@ -304,41 +312,81 @@ def identifiability(dt, spec) -> list[str]:
     return notes
 
 
+#: A wall's posterior probability of a regime at which the data are said to decide it.
+REGIME_DECIDED = 0.9
+
+
 def inner_wall_notes(dt) -> list[str]:
     """Which datasets' inner walls sat at their local fluidity (and so carry b).
 
-    Read from the result's wall coordinates (``local_wall``, ``latent_wall``: the model's
-    boundary mode ``auto`` or ``local``); empty for other boundary modes.
+    Read from the result's wall coordinates (``local_wall``, ``latent_wall``,
+    ``either_wall``: the model's boundary mode ``auto`` or ``local``); empty for other
+    boundary modes. A wall that may yield (``either_wall``) gets its posterior
+    probability of being local and b's posterior mean in each of its regimes.
     """
     post = dt["posterior"]
 
     def labels(dim):
         return [str(x) for x in post.coords[dim].values] if dim in post.coords else []
 
-    local, latent = labels("local_wall"), labels("latent_wall")
-    if not local:
-        return []
-    notes = [
-        "note: inner walls at their local fluidity (they yield; their speeds carry b): "
-        + ", ".join(local)
-    ]
+    either = labels("either_wall")
+    local = [n for n in labels("local_wall") if n not in either]
+    latent = labels("latent_wall")
+    notes = []
     particle_of = {name: meta.get("particle") for name, meta in stored_metas(dt).items()}
-    types = sorted({particle_of[n] for n in local if particle_of.get(n)})
-    if types:
-        # The local wall is a model of the wall, not a measurement: a wall driven below its
-        # local fluidity (rate controlled near yield) fits as well with a larger b.
+    if local:
         notes.append(
-            "note: b of " + ", ".join(types) + " rests on those walls being at their local "
-            "fluidity; a wall held below it (rate controlled, near yield) would give the same "
-            "speeds with a larger b. `bayes-rheo compare RESULT --refit` fits wall_latent, "
-            "which does not assume it"
+            "note: inner walls at their local fluidity (they yield; their speeds carry b): "
+            + ", ".join(local)
         )
+        types = sorted({particle_of[n] for n in local if particle_of.get(n)})
+        if types:
+            # The local wall is a model of the wall, not a measurement: a wall driven below
+            # its local fluidity (rate controlled near yield) fits as well with a larger b.
+            notes.append(
+                "note: b of " + ", ".join(types) + " rests on those walls being at their "
+                "local fluidity; a wall held below it (rate controlled, near yield) would give "
+                "the same speeds with a larger b. `bayes-rheo compare RESULT --refit` fits "
+                "wall_latent, which does not assume it"
+            )
+    if either and "wall_local_probability" in post:
+        notes.append(_regime_note(post, either, particle_of))
     if latent:
         notes.append(
             "note: inner walls with a latent fluidity (creeping, or nothing to decide from; "
             "b does not enter them): " + ", ".join(latent)
         )
     return notes
+
+
+def _regime_note(post, either: list[str], particle_of: dict) -> str:
+    """Each wall that may yield: P(local), what the data say, and b in each regime."""
+    p = post["wall_local_probability"].mean(("chain", "draw"))
+    parts = []
+    for name in either:
+        prob = float(p.sel(either_wall=name))
+        if prob >= REGIME_DECIDED:
+            word = "local"
+        elif prob <= 1 - REGIME_DECIDED:
+            word = "latent (transitional or creeping)"
+        else:
+            word = "undecided"
+        text = f"{name} P(local) = {prob:.2f}, {word}"
+        particle = particle_of.get(name)
+        if particle and "wall_local" in post and "b" in post:
+            b = post["b"].sel(particle=particle).values.ravel()
+            at = post["wall_local"].sel(either_wall=name).values.ravel() == 1
+            if 0.05 <= at.mean() <= 0.95:
+                text += (
+                    f" (b of {particle}: {b[at].mean():.3g} where it is local, "
+                    f"{b[~at].mean():.3g} where latent)"
+                )
+        parts.append(text)
+    return (
+        "note: inner walls that may yield, each local (its speeds carry b) or latent "
+        "(sheared less than the local rheology asks: b does not enter it) as the fit "
+        "weighs them: " + "; ".join(parts)
+    )
 
 
 def judgements(dt, spec) -> list[str]:

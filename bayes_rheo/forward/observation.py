@@ -124,12 +124,19 @@ class WallRegime:
     local fluidity, from the measured wall stress ratio ``mu_w = tau_i / P``, the slow
     run's ``mu_s`` (the prior median without one) and the wall's inertial number
     ``I_w = mu_w g T`` from the speed data of the two rings nearest the wall.
+    ``regime`` is ``local`` or ``latent`` where the spec or the data decide, ``either``
+    where the fit weighs the two (an ``auto`` wall a b the prior allows would put local).
     """
 
     dataset: str
-    regime: str  # "local" or "latent"
+    regime: str  # "local", "latent" or "either"
     b_needed: float | None
     reason: str
+
+    @property
+    def may_be_local(self) -> bool:
+        """Whether the model gives this wall a local regime (alone or in the mixture)."""
+        return self.regime in ("local", "either")
 
 
 def regime_b_max(spec: ModelSpec) -> float:
@@ -164,15 +171,21 @@ def local_call_probability(mu_w, mu_w_se, mu_s, mu_s_se, I_w, b_max):
 
 
 def inner_wall_regimes(datasets: Sequence[Dataset], spec: ModelSpec) -> tuple[WallRegime, ...]:
-    """Per dataset, the inner wall of boundary mode ``auto``: ``local`` or ``latent``.
+    """Per dataset, the inner wall of boundary mode ``auto``: ``latent``, ``local`` or ``either``.
 
-    A wall is ``local`` (it yields and sits at its local fluidity g_loc(R_i), which then
-    carries b) when a b the prior allows, at most ``median exp(REGIME_B_SDS sigma)``,
-    makes the measured wall stress and shear rate agree with the local rheology. A
-    rate-controlled creeping wall is held far below its local fluidity (the grains
+    A rate-controlled creeping wall is held far below its local fluidity (the grains
     cannot shear faster than the wall drives them; it would need b of tens to
-    hundreds) or below yield: ``latent``, a fluidity of its own that does not involve
-    b. Without a wall stress there is nothing to decide from: ``latent``.
+    hundreds, beyond ``median exp(REGIME_B_SDS sigma)`` of the b prior) or below yield:
+    ``latent``, a fluidity of its own that does not involve b. Without a wall stress
+    there is nothing to decide from: ``latent``. A wall whose measured stress and
+    shear rate a b the prior allows would put at its local fluidity is ``local`` (the
+    rule's call) or, where the spec gives the regime's prior ``[priors.wall_offset]``
+    (``models/wall_mixture.toml``), ``either``: it may yield and sit at g_loc(R_i)
+    (then it carries b) or be transitional, sheared less than the local rheology asks
+    of its stress, which one run cannot tell from a local wall with a larger b (the rule
+    calls such walls local; BENCHMARKS.md measures what that costs); the fit weighs both
+    regimes
+    (:func:`bayes_rheo.inference.model.build_model`), the type's other runs deciding.
     """
     pri = spec.priors
     b_max = regime_b_max(spec)
@@ -190,8 +203,12 @@ def inner_wall_regimes(datasets: Sequence[Dataset], spec: ModelSpec) -> tuple[Wa
         T = ph.microscopic_time(ds.d, ds.rho, ds.P)
         I_w = mu_w * wall_fluidity_from_data(ds, "inner") * T
         b_needed = float(wall_b_needed(mu_w, mu_s, I_w))
-        if 0 < b_needed <= b_max:
+        if 0 < b_needed <= b_max and pri.wall_offset is None:
+            # without the regime's prior (the default spec) such a wall is taken local
             regime, why = "local", f"flows at its local fluidity (b = {b_needed:.2g} would do)"
+        elif 0 < b_needed <= b_max:
+            regime = "either"
+            why = f"local (b = {b_needed:.2g} would do) or transitional: the fit weighs both"
         elif b_needed <= 0:
             regime, why = "latent", f"below yield (mu_w / mu_s = {mu_w / mu_s:.3f})"
         else:
@@ -286,6 +303,10 @@ def posterior_log_speed(post: xr.Dataset, datasets: Sequence[Dataset], spec: Mod
     for i in range(flat.shape[0]):
         out[i] = kernel.log_speed_batch(flat[i], layout, offsets, r_eval)[0]
     return out.reshape(*params.shape[:2], r_eval.size)
+
+
+#: Measurements that depend on the inner wall's regime (its stress and fluidity).
+WALL_DEPENDENT = ("log_v", "tau_i_obs", "tau_o_obs", "tau_r_obs")
 
 
 @dataclass(frozen=True)
@@ -476,18 +497,22 @@ def same_model_on(datasets: Sequence[Dataset], a: ModelSpec, b: ModelSpec) -> bo
     True when they differ at most in name and in the inner boundary mode, and the modes
     give every dataset's inner wall the same regime (:func:`inner_wall_regimes`): the
     default ``auto`` on data whose walls all creep is ``wall_latent``, and on data whose
-    walls all flow, ``wall_local``.
+    walls all flow, ``wall_local``. The prior of a wall's regime (``wall_offset``) counts
+    only where a wall may yield (``either``).
     """
+
+    def regimes(spec):
+        mode = spec.boundary.inner
+        if mode in ("zero_flux", "fixed") or spec.rheology != "cooperative":
+            return (mode,) * len(datasets)
+        return tuple(w.regime for w in inner_wall_regimes(datasets, spec))
+
+    ra, rb = regimes(a), regimes(b)
     ignore = {"name": True, "source": True, "boundary": {"inner"}}
+    if "either" not in ra + rb:  # the regime's prior enters no wall
+        ignore["priors"] = {"wall_offset"}
     if a.model_dump(exclude=ignore) != b.model_dump(exclude=ignore):
         return False
     if a.rheology != "cooperative":
         return True
-
-    def regimes(spec):
-        mode = spec.boundary.inner
-        if mode in ("zero_flux", "fixed"):
-            return (mode,) * len(datasets)
-        return tuple(w.regime for w in inner_wall_regimes(datasets, spec))
-
-    return regimes(a) == regimes(b)
+    return ra == rb

@@ -18,7 +18,12 @@ from scipy.optimize import minimize
 
 from bayes_rheo import __version__
 from bayes_rheo.forward.observation import inner_wall_regimes, measurements, posterior_log_speed
-from bayes_rheo.inference.model import build_model, group_scale_draws, initial_values
+from bayes_rheo.inference.model import (
+    build_model,
+    group_scale_draws,
+    initial_values,
+    wall_regime_draws,
+)
 from bayes_rheo.inference.progress import Phases
 from bayes_rheo.io.datasets import Dataset
 from bayes_rheo.io.results import ResultAttrs, data_hash, datasets_group
@@ -403,10 +408,15 @@ def _sample(
 def with_group_scales(
     trace: xr.DataTree, spec: ModelSpec, seed: int, group: str = "posterior"
 ) -> xr.DataTree:
-    """Add each draw's group scales (integrated out in the sampler) to ``trace[group]``."""
-    scales = group_scale_draws(trace[group].to_dataset(), spec, seed)
-    if scales:
-        trace[group] = trace[group].assign(scales)
+    """Add each draw's group scales and wall regimes (integrated out in the sampler).
+
+    :func:`bayes_rheo.inference.model.group_scale_draws` and
+    :func:`bayes_rheo.inference.model.wall_regime_draws`, into ``trace[group]``.
+    """
+    draws = trace[group].to_dataset()
+    extra = group_scale_draws(draws, spec, seed) | wall_regime_draws(draws, seed)
+    if extra:
+        trace[group] = trace[group].assign(extra)
     return trace
 
 

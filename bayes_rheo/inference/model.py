@@ -22,11 +22,13 @@ import numpy as np
 import pymc as pm
 import pytensor.tensor as pt
 import xarray as xr
+from scipy.special import expit
 
 from bayes_rheo.errors import OptionError
 from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.forward.observation import (
+    WALL_DEPENDENT,
     inner_wall_regimes,
     kernel_inputs,
     measurements,
@@ -84,7 +86,7 @@ def initial_values(datasets: Sequence[Dataset], spec: ModelSpec) -> dict[str, np
         ratio.append(np.clip(tau_i / (mu_s[ds.particle] * ds.P), 0.8, 1.6))
     mu_s_z = np.log(np.array([mu_s[p] for p in particles]) / pri.mu_s.median) / pri.mu_s.sigma
     ratio = np.array(ratio)
-    local = np.array([w.regime == "local" for w in inner_wall_regimes(datasets, spec)])
+    local = np.array([w.may_be_local for w in inner_wall_regimes(datasets, spec)])
     local &= spec.rheology == "cooperative"
     start = {}
     if (~local).any():
@@ -299,6 +301,48 @@ def group_scale_draws(draws: xr.Dataset, spec: ModelSpec, seed: int) -> dict[str
     return out
 
 
+#: Per-dataset values that differ between the two regimes of a wall that may yield.
+WALL_REGIME_VARIABLES = ("wall_ratio", "S0", "g_i")
+
+
+def wall_regime_draws(draws: xr.Dataset, seed: int) -> dict[str, xr.DataArray]:
+    """Each draw's regime of the walls that may yield, from its exact conditional.
+
+    The fit marginalises the regime (:func:`_mix_wall_regimes`); given a draw's
+    parameters it is local with probability ``expit(wall_local_log_odds)``
+    (``wall_local_probability``). ``wall_local`` (1: the wall at its local fluidity) is
+    drawn from it, one uniform stream per chain along the draws (a longer run starts
+    with the same regimes), and ``wall_ratio``, ``S0`` and ``g_i`` of those walls become
+    the drawn regime's: every draw has one wall, which the post-processing, the summary
+    and the design read. The same draws give the same result when applied again.
+    Empty where no wall may yield.
+    """
+    if "wall_local_log_odds" not in draws:
+        return {}
+    odds = draws["wall_local_log_odds"].transpose("chain", "draw", "either_wall")
+    p = xr.apply_ufunc(expit, odds)
+    u = np.stack(
+        [
+            np.random.default_rng([seed, zlib.crc32(b"wall_local"), c]).random(p.shape[1:])
+            for c in range(p.shape[0])
+        ]
+    )
+    local = p.copy(data=(u < p.values).astype(np.int8))
+    out = {"wall_local": local, "wall_local_probability": p}
+    names = list(odds.coords["either_wall"].values)
+    as_dataset = local.rename(either_wall="dataset")
+    for name in WALL_REGIME_VARIABLES:
+        if name not in draws:
+            continue
+        value = draws[name].transpose("chain", "draw", "dataset").copy()
+        latent = draws[f"{name}_latent"].rename(either_wall="dataset")
+        value.loc[{"dataset": names}] = xr.where(
+            as_dataset == 1, value.sel(dataset=names), latent
+        ).transpose("chain", "draw", "dataset")
+        out[name] = value
+    return out
+
+
 def model_log_speed(datasets: Sequence[Dataset], spec: ModelSpec, params, *, forward="kernel"):
     """Symbolic ``log v`` at every ring (the ``ring`` dim) from a (D, 9) parameter matrix.
 
@@ -371,6 +415,7 @@ def build_model(
         }
         k = np.array([particles.index(ds.particle) for ds in datasets])
         cell = _dataset_parameters(datasets, spec, rheology["mu_s"][k], rheology["b"][k])
+        alternative = cell.pop("latent_regime", None)
         columns = {
             **cell,
             "mu_s": rheology["mu_s"][k],
@@ -378,15 +423,28 @@ def build_model(
             "b": rheology["b"][k],
         }  # A is unused by the local rheology
         params = pt.stack([pt.as_tensor(columns[name]) for name in kernel.PARAMS], axis=1)
-        log_v_at = model_log_speed(datasets, spec, params, forward=forward)
+        solved = list(datasets)
+        if alternative is not None:  # the latent regime's rows, in the same kernel call
+            idx, S0_lat, g_i_lat = alternative
+            alt = {name: pt.as_tensor(columns[name])[idx] for name in kernel.PARAMS}
+            alt |= {"S0": S0_lat, "g_i": g_i_lat}
+            params = pt.concatenate(
+                [params, pt.stack([alt[name] for name in kernel.PARAMS], axis=1)]
+            )
+            solved += [datasets[j] for j in idx]
+        log_v_all = model_log_speed(solved, spec, params, forward=forward)
+        n_rings = len(ring_labels)
+        log_v_at = log_v_all if alternative is None else log_v_all[:n_rings]
         pm.Deterministic("v_model", pt.exp(log_v_at), dims="ring")
+        nuisance = _nuisance(datasets, spec)
         latent = {
             "log_v_at": log_v_at,
             "mu_s": rheology["mu_s"],
             **{key: cell[key] for key in ("P", "S0", "tau0", "r0")},
-            **_nuisance(datasets, spec),
+            **nuisance,
         }
-        for obs in measurements(datasets, latent, xp=pt):
+        blocks = measurements(datasets, latent, xp=pt)
+        for obs in blocks:
             if obs.dim not in model.coords:
                 model.add_coords({obs.dim: obs.labels})
             pm.Normal(
@@ -396,7 +454,57 @@ def build_model(
                 observed=pm.Data(obs.data_name, obs.observed, dims=obs.dim),
                 dims=obs.dim,
             )
+        if alternative is not None:
+            idx, S0_lat, _ = alternative
+            latent_alt = {
+                "log_v_at": log_v_all[n_rings:],
+                "mu_s": rheology["mu_s"],
+                **{key: cell[key][idx] for key in ("P", "tau0", "r0")},
+                "S0": S0_lat,
+                **{key: value[idx] for key, value in nuisance.items()},
+            }
+            sub = [datasets[j] for j in idx]
+            _mix_wall_regimes(sub, blocks, measurements(sub, latent_alt, xp=pt), spec)
     return model
+
+
+def _normal_logp(x, mu, sigma):
+    z = (x - mu) / sigma
+    return -0.5 * z * z - pt.log(sigma) - 0.5 * np.log(2.0 * np.pi)
+
+
+def _mix_wall_regimes(sub, local_blocks, latent_blocks, spec: ModelSpec) -> None:
+    """Marginalise the regime of the walls that may yield (datasets ``sub``).
+
+    The observed variables hold every dataset's measurements under the local regime;
+    the potential ``inner_wall_regime`` turns each such dataset's wall-dependent part
+    (:data:`bayes_rheo.forward.observation.WALL_DEPENDENT`) into the mixture
+    ``log(pi L_local + (1 - pi) L_latent)``: it adds
+    ``log(pi + (1 - pi) exp(log L_latent - log L_local))`` per wall. The posterior
+    log-odds that each wall is local given the draw's parameters is kept
+    (``wall_local_log_odds``), from which :func:`wall_regime_draws` draws the regime.
+    """
+    names = [ds.name for ds in sub]
+    pi = spec.priors.wall_offset.local_probability
+    by_name = {obs.name: obs for obs in local_blocks}
+    diff = pt.zeros(len(sub))
+    for obs in latent_blocks:
+        if obs.name not in WALL_DEPENDENT:
+            continue
+        local = by_name[obs.name]
+        place = {label: i for i, label in enumerate(local.labels)}
+        rows = np.array([place[label] for label in obs.labels])
+        owner = np.array([names.index(label.split("/")[0]) for label in obs.labels])
+        per_wall = (np.arange(len(sub))[:, None] == owner[None, :]).astype(float)
+        gap = _normal_logp(obs.observed, obs.mu, obs.sigma) - _normal_logp(
+            local.observed[rows], local.mu[rows], local.sigma[rows]
+        )
+        diff = diff + pt.dot(per_wall, gap)
+    # a failed local solve is rejected by the observed variables; keep the sum finite
+    diff = pt.minimum(diff, 1e30)
+    log_odds = np.log(pi) - np.log1p(-pi) - diff
+    pm.Deterministic("wall_local_log_odds", log_odds, dims="either_wall")
+    pm.Potential("inner_wall_regime", pt.logaddexp(np.log(pi), np.log1p(-pi) + diff).sum())
 
 
 def _check_datasets(datasets: Sequence[Dataset]) -> None:
@@ -444,10 +552,15 @@ def _dataset_parameters(datasets: Sequence[Dataset], spec: ModelSpec, mu_s, b) -
     P = pm.Deterministic(
         "P", P_obs * pt.exp(pri.P.sigma * pm.Normal("P_z", 0, 1, dims="dataset")), dims="dataset"
     )
-    local = np.array([w.regime == "local" for w in inner_wall_regimes(datasets, spec)])
-    local &= spec.rheology == "cooperative"
+    regimes = inner_wall_regimes(datasets, spec)
+    local = np.array([w.may_be_local for w in regimes]) & (spec.rheology == "cooperative")
+    either = np.array([w.regime == "either" for w in regimes]) & local
     names = np.array([ds.name for ds in datasets])
-    walls = {"latent_wall": names[~local], "local_wall": names[local]}
+    walls = {
+        "latent_wall": names[~local],
+        "local_wall": names[local],
+        "either_wall": names[either],
+    }
     pm.modelcontext(None).add_coords({dim: v for dim, v in walls.items() if len(v)})
     wall_ratio = pt.zeros(len(datasets))
     if (~local).any():
@@ -461,6 +574,8 @@ def _dataset_parameters(datasets: Sequence[Dataset], spec: ModelSpec, mu_s, b) -
         wall_ratio = pt.set_subtensor(wall_ratio[idx], 1.0 + b[idx] * I_w / mu_s[idx])
     wall_ratio = pm.Deterministic("wall_ratio", wall_ratio, dims="dataset")
     out = {"P": P, "S0": pm.Deterministic("S0", wall_ratio * mu_s * P, dims="dataset")}
+    if either.any():
+        out["latent_regime"] = _latent_regime(datasets, spec, either, local, P, mu_s, b, I_w)
     out["tau0"] = pm.Deterministic(
         "tau0", P * pm.HalfNormal("tau0_over_P", pri.tau0_over_P.scale, dims="dataset"),
         dims="dataset",
@@ -491,6 +606,25 @@ def _dataset_parameters(datasets: Sequence[Dataset], spec: ModelSpec, mu_s, b) -
     else:
         out["g_o"] = np.array([unsampled_wall_fluidity(ds, spec, "g_o") for ds in datasets])
     return out
+
+
+def _latent_regime(datasets, spec, either, local, P, mu_s, b, I_w) -> tuple:
+    """Return the latent regime of the walls that may yield (``either``): index, S0, g_i.
+
+    ``mu_w = mu_s exp(delta) + b I_w`` with the wall's own inertial number ``I_w`` (the
+    local regime's, ``delta = 0``) and ``delta ~ Normal(0, sd)`` (``wall_offset``):
+    both regimes share ``I_w``, which the speeds next to the wall pin in either, and
+    they meet at ``delta = 0``, so the sampler moves between them continuously.
+    """
+    idx = np.flatnonzero(either)
+    at = np.searchsorted(np.flatnonzero(local), idx)  # their places among the local walls
+    delta = pm.Normal("wall_offset", 0.0, spec.priors.wall_offset.sd, dims="either_wall")
+    ratio = pt.exp(delta) + b[idx] * I_w[at] / mu_s[idx]
+    ratio = pm.Deterministic("wall_ratio_latent", ratio, dims="either_wall")
+    S0 = pm.Deterministic("S0_latent", ratio * mu_s[idx] * P[idx], dims="either_wall")
+    T = np.array([datasets[k].d * np.sqrt(datasets[k].rho) for k in idx]) / pt.sqrt(P[idx])
+    g_i = pm.Deterministic("g_i_latent", I_w[at] / (ratio * mu_s[idx] * T), dims="either_wall")
+    return idx, S0, g_i
 
 
 def _nuisance(datasets: Sequence[Dataset], spec: ModelSpec) -> dict:

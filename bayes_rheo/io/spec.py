@@ -50,6 +50,21 @@ class UniformPrior(_Strict):
     why: str = Field(min_length=1)
 
 
+class WallOffsetPrior(_Strict):
+    """An ``auto`` inner wall that may yield: its regime's prior and a latent wall's offset.
+
+    Such a wall (one whose measured stress and shear rate a b the prior allows would put
+    at its local fluidity) has ``mu_w = mu_s + b I_w`` if local, with prior probability
+    ``local_probability``, else ``mu_w = mu_s exp(delta) + b I_w``, ``delta ~ Normal(0,
+    sd)``: a transitional or creeping wall whose stress is off the local rheology's. The
+    regime is marginalised in the fit and drawn per posterior draw after sampling.
+    """
+
+    sd: float = Field(gt=0)
+    local_probability: float = Field(gt=0, lt=1)
+    why: str = Field(min_length=1)
+
+
 class GroupScales(_Strict):
     """Scales s of the shape and material effects on log mu_s, log A, log b.
 
@@ -83,6 +98,9 @@ class Priors(_Strict):
     g_o_d_over_U: LogNormalPrior
     #: inertial number of an inner wall at its local fluidity (inner "local" or "auto")
     wall_inertial_number: LogNormalPrior | None = None
+    #: inner "auto": the regime of a wall that may yield (:class:`WallOffsetPrior`);
+    #: without it such a wall is taken local (the results of specs before it)
+    wall_offset: WallOffsetPrior | None = None
     phi_i: UniformPrior
     phi0: RelativePrior
 
@@ -91,8 +109,8 @@ class Boundary(_Strict):
     """Boundary-fluidity mode at each wall."""
 
     #: inner wall only: ``local``, the wall at its local fluidity g_loc(R_i) (it carries
-    #: b); ``auto``, local or latent per dataset from its data
-    #: (:func:`bayes_rheo.forward.observation.inner_wall_regimes`)
+    #: b); ``auto``, per dataset latent where its data exclude a local wall, else local or
+    #: latent as the fit weighs them (:func:`bayes_rheo.forward.observation.inner_wall_regimes`)
     inner: Literal["latent", "local", "auto", "zero_flux", "fixed"] = "latent"
     outer: Literal["latent", "zero_flux", "fixed"] = "latent"
 
@@ -195,6 +213,7 @@ class ModelSpec(_Strict):
             raise ValueError(
                 f'boundary.inner = "{self.boundary.inner}" needs [priors.wall_inertial_number]'
             )
+
         return self
 
 
