@@ -85,6 +85,13 @@ def test_a_bad_candidate_file_names_every_field(tmp_path):
     bad.write_text("[[candidate]]\nparticle = 'x'\nP = 5000.0\n")
     with pytest.raises(CandidateError, match=r"candidate\[0\]: give one of wall_speed"):
         load_candidates(bad)
+    # stress controlled: a wall stress that yields the wall, the cell's speed by default
+    bad.write_text("[[candidate]]\nparticle = 'x'\nP = 5000.0\nwall_ratio = 0.9\n")
+    with pytest.raises(CandidateError, match=r"candidate\[0\]\.wall_ratio: .*greater than 1"):
+        load_candidates(bad)
+    bad.write_text("[[candidate]]\nparticle = 'x'\nP = 5000.0\nwall_ratio = 1.3\n")
+    (cand,) = load_candidates(bad)
+    assert cand.wall_ratio == 1.3 and cand.wall_speed is None and "wall stress 1.3" in cand.label
 
 
 @pytest.mark.parametrize(("U_over_d", "local_wall"), [(1.0, False), (30.0, True)])

@@ -6,10 +6,15 @@ posterior draws, the run is predicted in the reference cell: the particle type's
 prediction), the cell's basal friction, packing layer and wall fluidities from the
 same draw of the reference dataset (scaled by P, d and U / d), and the wall stress
 solved so that the first ring moves at the reference run's observed fraction of the
-wall speed (rate control, as the simulator does it). A creeping wall keeps the
-reference wall's fluidity per U / d; where that would exceed the local fluidity at
-the solved wall stress, the wall yields and sits at g_loc(R_i) (the default model's
-local wall), so b enters.
+wall speed (rate control, as the simulator does it; or given, for a stress-controlled
+candidate). A creeping wall keeps the reference wall's fluidity per U / d; where that
+would exceed the local fluidity at the wall stress, the wall yields and sits at
+g_loc(R_i) (the default model's local wall), so b enters. That law makes the first
+ring slow down where a creeping wall yields, so a rate-controlled run can have two
+stable operating points, a creeping and a yielded one: every one is found
+(:func:`operating_points`), and the cell reaches the one continuous with the fitted
+run as P and then U move to the candidate's (:func:`operating_point`); the other
+regime's point is reported beside it.
 
 The information is the linear-Gaussian (Laplace) approximation per draw: the Fisher
 information ``F = J^T W J`` of the run's measurements (log v at the reference rings
