@@ -8,8 +8,13 @@ processes start when the session does (``conftest.py``), on the core the rest of
 suite leaves idle.
 """
 
+import os
+import platform
+import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 from bayes_rheo.cli import BUNDLED_DATA
 
@@ -26,3 +31,24 @@ def test_a_seeded_fit_is_the_same_with_cold_and_warm_caches(fresh_process_fits):
     assert any((cache / "pytensor").rglob("*.nbi")), "the cold run filled no PyTensor cache"
     assert cold == warm, "a fresh compile and a cached load gave other draws"
     assert here == cold, "this process gave other draws than a fresh one"
+
+
+def test_openblas_kernels_are_pinned_where_numpy_comes_after_bayes_rheo():
+    # OpenBLAS's kernels differ by CPU, and with them the mode and the chains' starts:
+    # bayes_rheo pins the AVX2 set on every x86-64 machine that has it
+    pytest.importorskip("threadpoolctl")
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        pytest.skip("x86-64 only")
+    with open("/proc/cpuinfo") as f:
+        if "avx2" not in f.read().split():
+            pytest.skip("no AVX2")
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_CORETYPE"}
+    code = (
+        "import bayes_rheo, numpy\n"
+        "from threadpoolctl import threadpool_info\n"
+        "print(sorted({i.get('architecture') for i in threadpool_info()"
+        " if i['internal_api'] == 'openblas'}))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "['Haswell']"
