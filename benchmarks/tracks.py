@@ -14,7 +14,9 @@ With ``--figure PATH`` it runs the round trip instead: 3000 frames at 100 frames
 second of every grain of the cell (about 4 million positions) for ``--seeds`` seeds,
 prints the coverage of the 90% and 68% intervals of v over the rings against the v(r)
 the tracks were made from, the positional noise against its truth and the median
-errors of phi and delta_v, and draws the first seed's profile beside v(r).
+errors of phi and delta_v, and draws the first seed's profile beside v(r);
+``--corr-frames`` and ``--shared`` set the fluctuations' correlation time and the
+fraction of their variance a layer of grains shares.
 """
 
 import argparse
@@ -33,6 +35,7 @@ from bayes_rheo.tracks import (
     load_cell,
     load_tracks,
     make_profiles,
+    ring_edges,
     simulate_tracks,
 )
 
@@ -48,6 +51,18 @@ def main():
     parser.add_argument("--link-frames", type=int, default=200)
     parser.add_argument("--figure", type=Path, default=None)
     parser.add_argument("--seeds", type=int, default=3)
+    parser.add_argument(
+        "--corr-frames",
+        type=float,
+        default=3.0,
+        help="round trip: correlation time of the fluctuations [frames]",
+    )
+    parser.add_argument(
+        "--shared",
+        type=float,
+        default=0.0,
+        help="round trip: fraction of the fluctuation variance a layer shares",
+    )
     args = parser.parse_args()
     grid = np.linspace(R_I, R_O, 1500)
     log_v = np.log(
@@ -58,7 +73,7 @@ def main():
         return np.exp(np.interp(r, grid, log_v))
 
     if args.figure is not None:
-        return roundtrip(speed, grid, args.figure, args.seeds)
+        return roundtrip(speed, grid, args.figure, args.seeds, args.corr_frames, args.shared)
     t = time.perf_counter()
     sim = simulate_tracks(
         speed, R_i=R_I, R_o=R_O, d=D, dv=lambda r: 0.3 * speed(r) + 1e-6, frames=args.frames,
@@ -119,7 +134,7 @@ def cell_for(sim, tmp, frame_rate, centre):
     return load_cell(path)
 
 
-def roundtrip(speed, grid, figure, seeds):
+def roundtrip(speed, grid, figure, seeds, corr_frames=3.0, shared=0.0):
     import matplotlib
 
     matplotlib.use("Agg")
@@ -132,7 +147,8 @@ def roundtrip(speed, grid, figure, seeds):
     for seed in range(11, 11 + seeds):
         sim = simulate_tracks(
             speed, R_i=R_I, R_o=R_O, d=D, dv=dv, phi=0.8, frames=3000, frame_rate=100.0,
-            pixel_size=PIXEL, noise_px=0.1, missing=0.02, seed=seed,
+            pixel_size=PIXEL, noise_px=0.1, missing=0.02, seed=seed, corr_frames=corr_frames,
+            shared=shared,
         )  # fmt: skip
         with tempfile.TemporaryDirectory() as tmp:
             cell = cell_for(sim, Path(tmp), 100.0, '"fit"')
@@ -140,9 +156,9 @@ def roundtrip(speed, grid, figure, seeds):
         t = prof.table
         z = (t["v"] - speed(t["r"])) / t["v_se"]
         z_all.append(z.to_numpy())
-        w = prof.tracking["ring_width"]
-        edges = R_I + w * np.arange(int(np.floor((R_O - R_I) / w)) + 1)
-        ring = np.floor((t["r"] - R_I) / w).astype(int)
+        w, start = prof.tracking["ring_width"], prof.tracking["ring_start"]
+        edges = ring_edges(R_I, R_O, D, w / D)
+        ring = np.floor((t["r"] - start) / w).astype(int)
         phi_err = np.nanmedian(np.abs(t["phi"] / sim.packing(edges)[ring] - 1))
         dv_err = np.nanmedian(np.abs(t["dv"] / dv(t["r"]) - 1))
         print(

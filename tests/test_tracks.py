@@ -15,6 +15,7 @@ from bayes_rheo.tracks import (
     load_cell,
     load_tracks,
     make_profiles,
+    ring_edges,
     simulate_tracks,
 )
 
@@ -102,6 +103,43 @@ def test_tracks_give_back_the_speed_profile_within_its_errors(sims, tmp_path):
     assert t["v"].max() / t["v"].min() > 1e3
 
 
+def test_a_layered_packing_keeps_every_layer_in_one_ring(tmp_path):
+    from types import SimpleNamespace
+
+    # grains in layers a diameter apart from the wall (centres at R_i + d/2 + k d), each
+    # at its layer's speed: every layer would sit on an edge of rings from R_i
+    rng = np.random.default_rng(5)
+    layers = R_I + D / 2 + D * np.arange(6)
+    per = (2 * np.pi * layers / D * 0.9).astype(int)
+    r0 = np.repeat(layers, per)
+    theta0 = np.concatenate([np.linspace(0, 2 * np.pi, n, endpoint=False) for n in per])
+    frames = np.arange(300)
+    theta = theta0[None, :] + speed(r0)[None, :] / r0[None, :] * frames[:, None] / 100.0
+    centre = (R_O / PIXEL * 1.02,) * 2
+    noise = 0.1 * rng.standard_normal((2, *theta.shape))
+    df = pd.DataFrame({
+        "frame": np.repeat(frames, r0.size),
+        "x": (centre[0] + r0 * np.cos(theta) / PIXEL + noise[0]).ravel(),
+        "y": (centre[1] + r0 * np.sin(theta) / PIXEL + noise[1]).ravel(),
+        "particle": np.tile(np.arange(r0.size), frames.size),
+    })  # fmt: skip
+    sim = SimpleNamespace(centre=centre, grain_area=np.pi * D * D / 4)
+    prof = make_profiles(check_tracks(df), load_cell(cell_file(tmp_path, sim)), linked=False)
+    r = prof.table["r"].to_numpy()
+    # one ring per layer, at the layer's radius
+    assert r.size == layers.size, r
+    np.testing.assert_allclose(r, layers, atol=D / 50)
+    assert np.all(np.abs(prof.table["v"] / speed(layers) - 1) < 0.01)
+    w, start = prof.tracking["ring_width"], prof.tracking["ring_start"]
+    assert abs((layers[0] - start) / w % 1.0 - 0.5) < 1e-9
+    for width in (0.5, 1.0, 1.5, 3.0):
+        edges = ring_edges(R_I, R_O, D, width)
+        assert edges[0] >= R_I and edges[-1] <= R_O + 1e-12
+        k = np.searchsorted(edges, layers[0]) - 1
+        inside = edges[k] + D / 8 <= layers[0] <= edges[k + 1] - D / 8
+        assert inside or edges[0] == R_I
+
+
 def test_fluctuation_and_packing_within_their_errors(sims, tmp_path):
     sim = sims[0]
     cell = load_cell(cell_file(tmp_path, sim))
@@ -109,10 +147,11 @@ def test_fluctuation_and_packing_within_their_errors(sims, tmp_path):
     t = prof.table.dropna(subset=["dv"])
     rel = np.abs(t["dv"] / fluctuation(t["r"]) - 1)
     assert np.median(rel) < 0.05, rel.to_numpy()
-    w = prof.tracking["ring_width"]
-    edges = R_I + w * np.arange(int(np.floor((R_O - R_I) / w)) + 1)
+    w, start = prof.tracking["ring_width"], prof.tracking["ring_start"]
+    edges = ring_edges(R_I, R_O, D, w / D)
+    assert edges[0] == pytest.approx(start)
     truth = sim.packing(edges)
-    ring = np.floor((prof.table["r"] - R_I) / w).astype(int)
+    ring = np.floor((prof.table["r"] - start) / w).astype(int)
     phi = prof.table[["phi", "phi_se"]].assign(truth=truth[ring]).dropna()
     z = (phi["phi"] - phi["truth"]) / np.hypot(phi["phi_se"], 0.01 * phi["truth"])
     assert np.mean(np.abs(z) < 3) >= 0.9, phi
@@ -237,9 +276,10 @@ def test_a_camera_that_sees_part_of_the_cell_needs_its_field(sims, tmp_path):
     image = 2 * sim.centre[0]
     cell = load_cell(cell_file(tmp_path, sim, field=[x_cut, image, 0.0, image]))
     prof = make_profiles(df, cell, linked=False)
-    w = prof.tracking["ring_width"]
-    edges = R_I + w * np.arange(int(np.floor((R_O - R_I) / w)) + 1)
-    ring = np.floor((prof.table["r"] - R_I) / w).astype(int)
+    w, start = prof.tracking["ring_width"], prof.tracking["ring_start"]
+    edges = ring_edges(R_I, R_O, D, w / D)
+    assert edges[0] == pytest.approx(start)
+    ring = np.floor((prof.table["r"] - start) / w).astype(int)
     truth = sim.packing(edges)[ring]
     rel = (prof.table["phi"] / truth - 1).dropna()
     # the field's share of each ring is taken out: phi of the whole ring, to a few %

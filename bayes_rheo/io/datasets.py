@@ -13,7 +13,8 @@ A dataset is a folder named after the dataset, holding two files (SI units throu
     optional ``[tracking]`` that ``bayes-rheo profiles`` writes (``floor`` [m/s], the
     smallest speed the particle tracking resolves, which centres the likelihood's
     tracking floor; ``positional_noise`` [m], ``frame_rate``, ``frames``,
-    ``block_frames``, ``ring_width`` [m], ``linked``, ``source``).
+    ``block_frames``, ``ring_width`` [m], ``ring_start`` [m] (the first ring's inner
+    edge), ``linked``, ``source``).
     Unknown keys are errors everywhere except inside ``[provenance.truth]``.
 ``profiles.csv``
     One row per ring, sorted by strictly increasing ``r``. Columns ``r`` [m], ``v`` [m/s]
@@ -304,6 +305,7 @@ _META_SCHEMA: dict[str, dict[str, _Key]] = {
         "frames": _Key(_NUMBER, required=False),
         "block_frames": _Key(_NUMBER, required=False),
         "ring_width": _Key(_NUMBER, required=False, unit="m"),
+        "ring_start": _Key(_NUMBER, required=False, unit="m"),
         "linked": _Key(_BOOLEAN, required=False),
         "source": _Key(_STRING, required=False),
     },

@@ -12,6 +12,7 @@ from bayes_rheo.tracks.profile import (
     link,
     load_tracks,
     make_profiles,
+    ring_edges,
     write_dataset,
 )
 from bayes_rheo.tracks.simulate import SimulatedTracks, simulate_tracks
@@ -27,6 +28,7 @@ __all__ = [
     "load_cell",
     "load_tracks",
     "make_profiles",
+    "ring_edges",
     "simulate_tracks",
     "write_dataset",
 ]

@@ -10,18 +10,19 @@ The steps, each with the physics it rests on:
 3. **Displacements**: between consecutive detections of a grain (gaps up to
    ``memory`` frames), the tangential speed ``u = r_mid dtheta / dt``, signed so that the
    grains next to the inner wall move forward (the sense is measured and reported).
-4. **Rings** of ``ring_width`` grain diameters from R_i. Per ring: ``v`` the mean of
-   ``u`` over every grain-frame sample weighted by its duration (its absolute value:
-   the likelihood models the measured speed as ``|v + tracking noise|``), at the
-   radius where the ring's local exponential profile takes that mean; ``v_se`` from
-   **block averages** over time, each ring's blocks four integrated autocorrelation
-   times of its ring-mean series long (ArviZ's ESS; the longest is ``block_frames``),
-   with the positional noise counted once per track piece (it telescopes) and the
-   profile's curvature across the ring added; ``dv`` the spread of the one-frame
-   ``u`` about the local mean with the positional noise's share taken out; ``phi``
-   the grains' area over the ring's area in the field of view, counting a grain
-   through its missed frames, its error the time blocks' and, in quadrature, the
-   ring's sampling of the packing (phi / sqrt(N) for N grains in view).
+4. **Rings** of ``ring_width`` grain diameters, the first centred on the layer of grains
+   touching the inner wall (centres at R_i + d/2), so that no edge splits it. Per ring:
+   ``v`` the mean of ``u`` over every grain-frame sample weighted by its duration (its
+   absolute value: the likelihood models the measured speed as ``|v + tracking
+   noise|``), at the radius where the ring's local exponential profile takes that mean;
+   ``v_se`` from **block averages** over time, each ring's blocks four integrated
+   autocorrelation times of its ring-mean series long (ArviZ's ESS; the longest is
+   ``block_frames``), with the positional noise counted once per track piece (it
+   telescopes) and the profile's curvature across the ring added; ``dv`` the spread of
+   the one-frame ``u`` about the local mean with the positional noise's share taken out;
+   ``phi`` the grains' area over the ring's area in the field of view, counting a grain
+   through its missed frames, its error the time blocks' and, in quadrature, the ring's
+   sampling of the packing (phi / sqrt(N) for N grains in view).
 5. **Tracking floor**: the positional noise sigma from the radial displacements of the
    slowest ring at lags 1 and 2 (``sigma^2 = (4 MSD_1 - MSD_2) / 6`` removes a steady
    motion), and from it the speed a ring of grains at rest would show: its mean's
@@ -343,9 +344,9 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     r_mid = 0.5 * (rr[i] + rr[i + 1])
     u = r_mid * dtheta / dt
     w = prof.ring_width * cell.d
-    n_rings = int(np.floor((cell.R_o - cell.R_i) / w))
-    edges = cell.R_i + w * np.arange(n_rings + 1)
-    ring = np.floor((r_mid - cell.R_i) / w).astype(int)
+    edges = ring_edges(cell.R_i, cell.R_o, cell.d, prof.ring_width)
+    n_rings = len(edges) - 1
+    ring = np.floor((r_mid - edges[0]) / w).astype(int)
     ok = (ring >= 0) & (ring < n_rings)
     # a new track piece starts wherever the previous sample is not its predecessor
     piece = np.cumsum(np.r_[True, np.diff(i) != 1] | np.r_[True, np.diff(ring) != 0])
@@ -490,9 +491,25 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         "frames": n_frames,
         "block_frames": max(block_of[k] for k in kept),
         "ring_width": w,
+        "ring_start": float(edges[0]),
         "linked": linked,
     }
     return Profiles(table, tracking, centre, messages, samples)
+
+
+def ring_edges(R_i: float, R_o: float, d: float, ring_width: float) -> np.ndarray:
+    """Edges [m] of rings ``ring_width`` grain diameters wide, the wall layer in the first.
+
+    The grains touching the inner wall have their centres at ``R_i + d/2``: rings
+    from ``R_i`` would put an edge there (at the default half-diameter width) and split
+    that layer, the fastest and most informative one, in two. The first ring is centred
+    on it instead (it starts at ``R_i + d/2 - w/2``, no closer than ``R_i``), and the
+    rings follow at width ``w`` while they fit inside ``R_o``.
+    """
+    w = ring_width * d
+    start = max(R_i, R_i + 0.5 * d - 0.5 * w)
+    n = int(np.floor((R_o - start) / w + 1e-9))
+    return start + w * np.arange(n + 1)
 
 
 def _check_whole_rings(d: pd.DataFrame, edges, cell: Cell) -> None:

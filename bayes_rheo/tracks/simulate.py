@@ -4,7 +4,9 @@ Grains sit in the annulus with a packing fraction phi(r) and are advected by a m
 speed v(r) (from the forward model, or any function) with velocity fluctuations: an
 Ornstein-Uhlenbeck process of standard deviation dv(r) and correlation time
 ``corr_frames`` frames, tangential and (a tenth as strong) radial, so that
-successive frames are correlated as a camera's are. The camera adds positional noise
+successive frames are correlated as a camera's are; a fraction ``shared`` of the
+tangential fluctuation's variance is common to the grains of a layer (a band one grain
+wide), as neighbours in a packing move together. The camera adds positional noise
 of ``noise_px`` pixels, loses a fraction ``missing`` of the detections at random, and
 sees only what lies inside its field of view, so grains enter and leave it.
 """
@@ -75,6 +77,7 @@ def simulate_tracks(
     field: tuple[float, float, float, float] | None = None,
     missing: float = 0.0,
     corr_frames: float = 3.0,
+    shared: float = 0.0,
     max_grains: int | None = None,
     seed: int = 0,
 ) -> SimulatedTracks:
@@ -102,11 +105,16 @@ def simulate_tracks(
         Fraction of detections lost at random.
     corr_frames : float
         Correlation time of the velocity fluctuations [frames].
+    shared : float
+        Fraction (0 to 1) of the tangential fluctuation's variance shared by the grains
+        of a layer one grain wide (the layer a grain is in at each frame).
     max_grains : int, optional
         Keep at most this many grains (a thinner packing, for quick tests).
     seed : int
         Random seed.
     """
+    if not 0.0 <= shared <= 1.0:
+        raise ValueError(f"shared: expected a fraction from 0 to 1, got {shared}")
     rng = np.random.default_rng(seed)
     v, dv, phi = _as_function(v), _as_function(dv), _as_function(phi)
     if centre is None:
@@ -130,6 +138,11 @@ def simulate_tracks(
     kick = np.sqrt(1 - rho * rho)
     ut = dv(r0) * rng.standard_normal(n)
     ur = 0.1 * dv(r0) * rng.standard_normal(n)
+    n_layers = int(np.ceil((R_o - R_i) / d))
+    # each layer's shared part, unit variance (drawn only where asked: the same seed
+    # gives the same independent fluctuations as before)
+    common = rng.standard_normal(n_layers) if shared else np.zeros(n_layers)
+    own, share = np.sqrt(1.0 - shared), np.sqrt(shared)
     r = r0.copy()
     radii = np.empty((frames, n))
     xs = np.empty((frames, n))
@@ -140,8 +153,13 @@ def simulate_tracks(
         ys[t] = centre[1] + r * np.sin(theta) / pixel_size
         s = dv(r)
         ut = rho * ut + kick * s * rng.standard_normal(n)
+        u_t = ut
+        if shared:
+            common = rho * common + kick * rng.standard_normal(n_layers)
+            layer = np.minimum(((r - R_i) / d).astype(int), n_layers - 1)
+            u_t = own * ut + share * s * common[layer]
         ur = rho * ur + kick * 0.1 * s * rng.standard_normal(n)
-        theta = theta + (v(r) + ut) / r * dt
+        theta = theta + (v(r) + u_t) / r * dt
         r = np.clip(r + ur * dt, R_i + d / 2, R_o - d / 2)
     frame = np.repeat(np.arange(frames), n)
     particle = np.tile(np.arange(n), frames)
