@@ -1,5 +1,7 @@
 """Particle tracks to a dataset: round trips through the track simulator, and bad input."""
 
+import re
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -259,10 +261,14 @@ def test_a_wrong_centre_or_scale_is_named(sims, tmp_path):
     cell = load_cell(cell_file(tmp_path, sim, frame_rate=10000.0))
     with pytest.raises(TracksError, match=r"times the wall speed .* pixels read as metres"):
         make_profiles(df, cell, linked=False)
-    # pixels given as metres: every grain far outside the cell
-    cell = load_cell(cell_file(tmp_path, sim, pixel_size="m"))
-    with pytest.raises(TracksError, match=r"outside the annulus .* pixel_size \(m\)"):
-        make_profiles(df, cell, linked=False)
+    # pixels given as metres, or a pixel size 10x off: the scale is named, not the centre
+    for given, ask in (("m", "are the positions in pixels"), (10 * PIXEL, "is pixel_size")):
+        cell = load_cell(cell_file(tmp_path, sim, pixel_size=given))
+        with pytest.raises(TracksError, match=r"tracks.pixel_size: ") as err:
+            make_profiles(df, cell, linked=False)
+        assert ask in str(err.value)
+        low, high = re.search(r"(\S+) to (\S+) m per pixel would fit", str(err.value)).groups()
+        assert float(low) <= PIXEL <= float(high)
 
 
 def test_a_camera_that_sees_part_of_the_cell_needs_its_field(sims, tmp_path):

@@ -311,13 +311,7 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     r = np.hypot(X, Y)
     outside = (r < cell.R_i) | (r > cell.R_o)
     if outside.mean() > OUTSIDE_MAX:
-        raise TracksError(
-            f"{cell.path}: tracks.centre: {int(outside.sum())} of {len(r)} positions "
-            f"({outside.mean():.0%}) lie outside the annulus R_i = {cell.R_i:g} m to "
-            f"R_o = {cell.R_o:g} m about the centre ({centre[0]:.6g}, {centre[1]:.6g}); "
-            f"radii span {r.min():.3g} to {r.max():.3g} m: expected the centre and "
-            f"pixel_size ({tr.pixel_size}) to put every grain between the walls"
-        )
+        raise TracksError(_outside_message(cell, r, outside, centre))
     if outside.any():
         messages.append(
             f"dropped {int(outside.sum())} of {len(r)} positions outside the annulus "
@@ -495,6 +489,42 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         "linked": linked,
     }
     return Profiles(table, tracking, centre, messages, samples)
+
+
+def _outside_message(cell: Cell, r: np.ndarray, outside: np.ndarray, centre) -> str:
+    """Say why grains lie outside the annulus: the scale, if rescaling puts them inside.
+
+    A pixel size off by a factor (or pixels read as metres, ``pixel_size = "m"``) moves
+    every radius by that factor about the centre: if one factor puts all but
+    ``OUTSIDE_MAX`` of the positions between the walls, the scale is named and the
+    pixel size that would do given; otherwise the centre is.
+    """
+    tr = cell.tracks
+    where = (
+        f"{int(outside.sum())} of {len(r)} positions ({outside.mean():.0%}) lie outside "
+        f"the annulus R_i = {cell.R_i:g} m to R_o = {cell.R_o:g} m about the centre "
+        f"({centre[0]:.6g}, {centre[1]:.6g}); radii span {r.min():.3g} to {r.max():.3g} m"
+    )
+    lo, hi = np.quantile(r, [OUTSIDE_MAX / 2, 1 - OUTSIDE_MAX / 2])
+    if hi > 0 and lo > 0 and hi / lo <= cell.R_o / cell.R_i:
+        # the factors that put the spread inside [R_i, R_o]
+        k_lo, k_hi = cell.R_i / lo, cell.R_o / hi
+        if not (k_lo <= 1.25 and k_hi >= 0.8):
+            m = cell.metres_per_unit
+            fits = f"{m * k_lo:.3g} to {m * k_hi:.3g} m per pixel"
+            return (
+                f"{cell.path}: tracks.pixel_size: {where}. Scaled by {k_lo:.3g} to "
+                f"{k_hi:.3g} they would all lie between the walls: "
+                + (
+                    f'are the positions in pixels? pixel_size is "m"; {fits} would fit'
+                    if tr.pixel_size == "m"
+                    else f"is pixel_size ({tr.pixel_size} m per unit) off? {fits} would fit"
+                )
+            )
+    return (
+        f"{cell.path}: tracks.centre: {where}: expected the centre and pixel_size "
+        f"({tr.pixel_size}) to put every grain between the walls"
+    )
 
 
 def ring_edges(R_i: float, R_o: float, d: float, ring_width: float) -> np.ndarray:
