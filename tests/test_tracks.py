@@ -257,6 +257,11 @@ def test_a_wrong_centre_or_scale_is_named(sims, tmp_path):
     cell = load_cell(cell_file(tmp_path, sim, centre=list(off)))
     with pytest.raises(TracksError, match=r"positions \(\d+%\) lie outside the annulus"):
         make_profiles(df, cell, linked=False)
+    # a centre off by a quarter grain: the tracks say where they circle
+    off = (sim.centre[0] + 20.0, sim.centre[1])
+    cell = load_cell(cell_file(tmp_path, sim, centre=list(off)))
+    with pytest.raises(TracksError, match=r"tracks.centre: the tracks circle about \(204[01]"):
+        make_profiles(df, cell, linked=False)
     # the frame rate of a different camera: grains far faster than the wall
     cell = load_cell(cell_file(tmp_path, sim, frame_rate=10000.0))
     with pytest.raises(TracksError, match=r"times the wall speed .* pixels read as metres"):
@@ -290,6 +295,18 @@ def test_a_camera_that_sees_part_of_the_cell_needs_its_field(sims, tmp_path):
     rel = (prof.table["phi"] / truth - 1).dropna()
     # the field's share of each ring is taken out: phi of the whole ring, to a few %
     assert np.median(np.abs(rel)) < 0.05, rel.to_numpy()
+
+
+def test_sparse_grains_at_rest_are_not_taken_for_a_field_limit(tmp_path):
+    # a dozen grains per ring at random angles leave wide empty arcs by chance, and
+    # grains at rest fit any centre: neither is refused
+    for seed in range(10):
+        sim = simulate_tracks(
+            lambda r: np.zeros_like(r), R_i=R_I, R_o=R_O, d=D, dv=0.0, phi=0.8, frames=60,
+            frame_rate=100.0, pixel_size=PIXEL, noise_px=0.2, max_grains=300, seed=seed,
+        )  # fmt: skip
+        make_profiles(check_tracks(sim.tracks), load_cell(cell_file(tmp_path, sim)),
+                      linked=False)  # fmt: skip
 
 
 def test_a_cell_file_reports_every_problem(tmp_path):

@@ -312,6 +312,8 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     outside = (r < cell.R_i) | (r > cell.R_o)
     if outside.mean() > OUTSIDE_MAX:
         raise TracksError(_outside_message(cell, r, outside, centre))
+    if tr.centre != "fit":
+        _check_centre(df, centre, cell)
     if outside.any():
         messages.append(
             f"dropped {int(outside.sum())} of {len(r)} positions outside the annulus "
@@ -543,7 +545,13 @@ def ring_edges(R_i: float, R_o: float, d: float, ring_width: float) -> np.ndarra
 
 
 def _check_whole_rings(d: pd.DataFrame, edges, cell: Cell) -> None:
-    """Without a field of view, every ring must be seen all round (or phi would be wrong)."""
+    """Without a field of view, every ring must be seen all round (or phi would be wrong).
+
+    A ring of m grains at random angles has its largest empty arc beyond g with
+    probability about ``m (1 - g / 2 pi)^(m - 1)``; a ring is said to be seen in part
+    only where that is below ``ARC_FALSE_ALARM``, so sparse rings of grains at rest are
+    not taken for a field limit.
+    """
     ring = np.floor((d["r"].to_numpy() - edges[0]) / (edges[1] - edges[0])).astype(int)
     theta = d["theta"].to_numpy()
     inside = ring[(ring >= 0) & (ring < len(edges) - 1)]
@@ -558,14 +566,73 @@ def _check_whole_rings(d: pd.DataFrame, edges, cell: Cell) -> None:
         if m < 10 or t.size < max(cell.profile.min_samples, 0.25 * typical):
             continue
         gaps = np.diff(np.r_[t, t[0] + 2 * np.pi])
-        # m grains at rest at random angles leave a largest gap of ~ 2 pi ln(m) / m
-        if gaps.max() > max(np.deg2rad(45), 2 * 2 * np.pi * np.log(m) / m):
+        chance = 2 * np.pi * (1 - (ARC_FALSE_ALARM / m) ** (1 / (m - 1)))
+        if gaps.max() > max(np.deg2rad(45), chance):
             raise TracksError(
                 f"{cell.path}: tracks.field: the ring at r = {edges[k]:.4g} m is seen over "
                 f"only part of the circle (no grain in a {np.rad2deg(gaps.max()):.0f} degree "
                 "arc); expected tracks.field, the camera's field of view [x_min, x_max, "
                 "y_min, y_max], when the camera sees part of the cell"
             )
+
+
+#: Chance that a ring seen all round shows an empty arc as wide as the check's.
+ARC_FALSE_ALARM = 1e-4
+#: A given centre this many grain diameters from the tracks' own is named wrong.
+CENTRE_TOLERANCE_D = 0.1
+#: The given centre is checked on the tracks of this many grains.
+CENTRE_CHECK_GRAINS = 500
+#: Misfit increase (in units of the noise variance; chi-square, 2 dof) the tracks
+#: must show at the given centre before it is refused.
+CENTRE_CHI2 = 50.0
+
+
+def _radius_misfit(df: pd.DataFrame, c) -> tuple[float, int]:
+    """Sum of squared deviations of each track's radii about ``c`` from its mean, and dof."""
+    counts = df["particle"].map(df["particle"].value_counts())
+    use = df[counts >= 10]
+    codes, _ = pd.factorize(use["particle"])
+    r = np.hypot(use["x"].to_numpy(float) - c[0], use["y"].to_numpy(float) - c[1])
+    n = np.bincount(codes)
+    mean = np.bincount(codes, r) / n
+    return float(np.sum((r - mean[codes]) ** 2)), int(r.size - n.size - 2)
+
+
+def _check_centre(df: pd.DataFrame, centre, cell: Cell) -> None:
+    """Raise if the tracks circle about a point other than the given centre.
+
+    A centre off by ``e`` moves every grain's radius by up to ``e`` over its orbit,
+    smearing the rings (and emptying arcs of those near a wall): beyond
+    ``CENTRE_TOLERANCE_D`` grain diameters the given centre is refused, with the one
+    the tracks of ``CENTRE_CHECK_GRAINS`` grains that travel a grain diameter or more
+    circle about (grains at rest say nothing and leave the given centre standing).
+    """
+    # only tracks that travel a grain diameter or more say where they circle
+    g = df.groupby("particle")
+    span = np.hypot(g["x"].max() - g["x"].min(), g["y"].max() - g["y"].min())
+    moving = span.index[span.to_numpy() * cell.metres_per_unit >= cell.d]
+    if moving.size < 10:
+        return
+    ids = np.sort(moving.to_numpy())[:CENTRE_CHECK_GRAINS]
+    part = df[df["particle"].isin(ids)]
+    try:
+        fitted = fit_centre(part, start=centre)
+    except TracksError:
+        return
+    off = math.hypot(fitted[0] - centre[0], fitted[1] - centre[1])
+    # the tracks must decide: the given centre's misfit beyond the fitted one's by far
+    # more than the positional noise explains (grains at rest fit any centre)
+    rss_fit, dof = _radius_misfit(part, fitted)
+    rss_given, _ = _radius_misfit(part, centre)
+    decided = (rss_given - rss_fit) > CENTRE_CHI2 * rss_fit / max(dof, 1)
+    if decided and off * cell.metres_per_unit > CENTRE_TOLERANCE_D * cell.d:
+        raise TracksError(
+            f"{cell.path}: tracks.centre: the tracks circle about ({fitted[0]:.6g}, "
+            f"{fitted[1]:.6g}), {off:.3g} units ({off * cell.metres_per_unit / cell.d:.2g} "
+            f"grain diameters) from the given ({centre[0]:.6g}, {centre[1]:.6g}), which "
+            "would smear every ring by as much; expected the centre of the cell in the "
+            'tracks\' units, or centre = "fit"'
+        )
 
 
 def _positional_noise(d: pd.DataFrame, samples: pd.DataFrame) -> float:
@@ -616,26 +683,34 @@ def _mean_radius(x: np.ndarray, slope: float, curvature: float) -> float:
 def _log_slope(rows: list[dict]) -> tuple[list[float], list[float]]:
     """Slope and curvature of log v in r at each ring, from its neighbours.
 
-    Both are 0 where v is at the tracking noise (or a neighbour is), and the
-    curvature where a ring has a neighbour on one side only.
+    The parabola through the ring and its two neighbours; at the first and the last
+    ring, through it and the next two inward (a secant there gives the slope half a
+    ring inward, and near a wall, where log v bends most, that biases the ring's
+    radius). Both are 0 where v is at the tracking noise (or a neighbour is), and the
+    curvature where fewer than three rings are resolved.
     """
     r = np.array([row["r"] for row in rows])
     lv = np.log([row["v"] for row in rows])
     resolved = np.array([row["v"] > 3 * row["v_se"] for row in rows])
+    n = len(rows)
     slope, curvature = [], []
-    for k in range(len(rows)):
-        lo, hi = max(k - 1, 0), min(k + 1, len(rows) - 1)
-        if hi == lo or not (resolved[lo] and resolved[hi] and resolved[k]):
+    for k in range(n):
+        if n >= 3:
+            lo = min(max(k - 1, 0), n - 3)
+            near = [lo, lo + 1, lo + 2]
+        else:
+            near = [0, n - 1]
+        if len(set(near)) < 2 or not resolved[near].all():
             slope.append(0.0)
             curvature.append(0.0)
             continue
-        slope.append(float((lv[hi] - lv[lo]) / (r[hi] - r[lo])))
-        if lo < k < hi:
-            left = (lv[k] - lv[lo]) / (r[k] - r[lo])
-            right = (lv[hi] - lv[k]) / (r[hi] - r[k])
-            curvature.append(float(2 * (right - left) / (r[hi] - r[lo])))
-        else:
+        if len(near) == 2:
+            slope.append(float((lv[near[1]] - lv[near[0]]) / (r[near[1]] - r[near[0]])))
             curvature.append(0.0)
+            continue
+        c2, c1, _ = np.polyfit(r[near] - r[k], lv[near], 2)
+        slope.append(float(c1))
+        curvature.append(float(2 * c2))
     return slope, curvature
 
 
