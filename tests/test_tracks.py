@@ -18,6 +18,7 @@ from bayes_rheo.tracks import (
     load_tracks,
     make_profiles,
     ring_edges,
+    ring_overlap,
     simulate_tracks,
 )
 
@@ -132,6 +133,13 @@ def test_a_layered_packing_keeps_every_layer_in_one_ring(tmp_path):
     assert r.size == layers.size, r
     np.testing.assert_allclose(r, layers, atol=D / 50)
     assert np.all(np.abs(prof.table["v"] / speed(layers) - 1) < 0.01)
+    # phi: every layer's grains share their area with the rings beside theirs (counting
+    # centres gave phi > 1 and dropped it silently)
+    w = prof.tracking["ring_width"]
+    inner = np.arcsin(0.5) + 0.5 * np.sqrt(0.75)  # a disk's share within d/4 of its centre
+    expected = per * (2 * inner / np.pi) * sim.grain_area / (2 * np.pi * layers * w)
+    np.testing.assert_allclose(prof.table["phi"], expected, rtol=0.02)
+    assert not any(m.startswith("phi left out") for m in prof.messages)
     w, start = prof.tracking["ring_width"], prof.tracking["ring_start"]
     assert abs((layers[0] - start) / w % 1.0 - 0.5) < 1e-9
     for width in (0.5, 1.0, 1.5, 3.0):
@@ -295,6 +303,26 @@ def test_a_camera_that_sees_part_of_the_cell_needs_its_field(sims, tmp_path):
     rel = (prof.table["phi"] / truth - 1).dropna()
     # the field's share of each ring is taken out: phi of the whole ring, to a few %
     assert np.median(np.abs(rel)) < 0.05, rel.to_numpy()
+
+
+def test_a_grains_area_is_shared_among_the_rings_it_overlaps():
+    edges = ring_edges(R_I, R_O, D, 0.5)
+    area = np.pi * D * D / 4
+    rng = np.random.default_rng(2)
+    r = rng.uniform(R_I + D, R_O - D, 6)
+    ring, share = ring_overlap(r, edges, area)
+    np.testing.assert_allclose(share.sum(axis=1), 1.0, atol=1e-12)
+    # against points drawn in the disk, radii measured in the annulus
+    u = rng.random((2, 400_000))
+    for j, rj in enumerate(r):
+        x = rj + D / 2 * np.sqrt(u[0]) * np.cos(2 * np.pi * u[1])
+        y = D / 2 * np.sqrt(u[0]) * np.sin(2 * np.pi * u[1])
+        k = np.floor((np.hypot(x, y) - edges[0]) / (edges[1] - edges[0])).astype(int)
+        counts = np.bincount(k - ring[j, 0], minlength=ring.shape[1]) / u.shape[1]
+        np.testing.assert_allclose(share[j], counts[: ring.shape[1]], atol=0.004)
+    # a ring half a grain wide about a layer of centres holds 0.609 of each grain
+    one = ring_overlap([edges[0] + D / 4], edges, area)[1]
+    assert one.max() == pytest.approx((np.arcsin(0.5) + 0.5 * np.sqrt(0.75)) * 2 / np.pi)
 
 
 def test_sparse_grains_at_rest_are_not_taken_for_a_field_limit(tmp_path):

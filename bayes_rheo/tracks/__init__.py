@@ -13,6 +13,7 @@ from bayes_rheo.tracks.profile import (
     load_tracks,
     make_profiles,
     ring_edges,
+    ring_overlap,
     write_dataset,
 )
 from bayes_rheo.tracks.simulate import SimulatedTracks, simulate_tracks
@@ -29,6 +30,7 @@ __all__ = [
     "load_tracks",
     "make_profiles",
     "ring_edges",
+    "ring_overlap",
     "simulate_tracks",
     "write_dataset",
 ]

@@ -20,8 +20,9 @@ The steps, each with the physics it rests on:
    ``block_frames``), with the positional noise counted once per track piece (it
    telescopes) and the profile's curvature across the ring added; ``dv`` the spread of
    the one-frame ``u`` about the local mean with the positional noise's share taken out;
-   ``phi`` the grains' area over the ring's area in the field of view, counting a grain
-   through its missed frames, its error the time blocks' and, in quadrature, the ring's
+   ``phi`` the grains' area over the ring's area in the field of view, each grain's
+   area (a disk) shared among the rings it overlaps, counting a grain through its
+   missed frames, its error the time blocks' and, in quadrature, the ring's
    sampling of the packing (phi / sqrt(N) for N grains in view).
 5. **Tracking floor**: the positional noise sigma from the radial displacements of the
    slowest ring at lags 1 and 2 (``sigma^2 = (4 MSD_1 - MSD_2) / 6`` removes a steady
@@ -445,6 +446,7 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     # mean (not the samples' mean radius, which biases v by ~w^2 kappa^2 / 24), and dv is
     # the spread about the local mean, not across the ring's shear.
     kappa, curvature = _log_slope(rows)
+    no_phi = []
     for row, g, kap, curv in zip(rows, groups, kappa, curvature, strict=True):
         rj = g["r"].to_numpy()
         rbar = row["r"]
@@ -457,12 +459,18 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         local = np.exp(kap * (one["r"].to_numpy() - row["r"]))
         row["dv"], row["dv_se"] = _fluctuation(one, row["v"], local, sigma * fps, prof.min_blocks)
         if phi_of is not None:
-            row["phi"], row["phi_se"] = phi_of[row["ring"]]
+            row["phi"], row["phi_se"], why = phi_of[row["ring"]]
+            if why:
+                no_phi.append(f"r = {row['r']:.4g} m ({why})")
         del row["ring"]
     if dropped["samples"]:
         messages.append(
             f"dropped {dropped['samples']} of {n_rings} rings with fewer than "
             f"profile.min_samples = {prof.min_samples} grain-frame samples"
+        )
+    if no_phi:
+        messages.append(
+            f"phi left out in {len(no_phi)} of {len(rows)} rings: " + ", ".join(no_phi)
         )
     if dropped["blocks"]:
         messages.append(
@@ -753,33 +761,69 @@ def _packing(d, edges, block_of, f0, cell, centre, metres):
     r_at = rr[idx] + frac * (r_next[idx] - rr[idx])
     frame_at = f[idx] + step
     n_rings = len(edges) - 1
-    ring = np.floor((r_at - edges[0]) / (edges[1] - edges[0])).astype(int)
-    ok = (ring >= 0) & (ring < n_rings)
     frames = np.arange(f.min(), f.max() + 1)
     visible = _visible_fraction(edges, cell.tracks.field, centre, metres)
     area = np.pi * (edges[1:] ** 2 - edges[:-1] ** 2) * visible
+    # each grain's area shared among the rings it overlaps (a disk of its area): a ring
+    # half a grain wide holds a whole layer's centres, and counting centres would give
+    # phi > 1 there and ~0 between layers
+    ring, share = ring_overlap(r_at, edges, cell.tracks.grain_area)
     counts = np.zeros((n_rings, frames.size))
-    np.add.at(counts, (ring[ok], frame_at[ok] - f.min()), 1.0)
+    for j in range(ring.shape[1]):
+        hit = share[:, j] > 0
+        np.add.at(counts, (ring[hit, j], frame_at[hit] - f.min()), share[hit, j])
     out = {}
     for k in range(n_rings):
         if k not in block_of:
             continue
         blocks = (frames - f0) // block_of[k]
         if area[k] <= 0:
-            out[k] = (math.nan, math.nan)
+            out[k] = (math.nan, math.nan, "not in the field of view")
             continue
         phi_t = counts[k] * cell.tracks.grain_area / area[k]
         phi, se, _ = _block_mean_se(phi_t, blocks, 2)
         if not (0 < phi < 1) or not np.isfinite(se) or se <= 0:
-            out[k] = (math.nan, math.nan)
+            out[k] = (math.nan, math.nan, f"phi = {phi:.3g}" if np.isfinite(phi) else "no grains")
             continue
         # The time average only measures this ring's grains; as a sample of the local
         # packing (what a smooth phi(r) describes) a ring of N grains is uncertain by up
         # to phi / sqrt(N) (Poisson, the loosest arrangement): where grains barely move,
         # that is most of the error.
         grains = float(np.mean(counts[k]))
-        out[k] = (phi, math.hypot(se, phi / math.sqrt(max(grains, 1.0))))
+        out[k] = (phi, math.hypot(se, phi / math.sqrt(max(grains, 1.0))), "")
     return out
+
+
+def ring_overlap(r, edges: np.ndarray, grain_area: float) -> tuple[np.ndarray, np.ndarray]:
+    """Fraction of each grain's area inside the rings it overlaps.
+
+    The grain as a disk of its area centred at radius ``r``, the rings as straight
+    strips (the cell's radius is many grains): the part of a disk of radius ``a``
+    between ``y0`` and ``y1`` from its centre is ``S(y1) - S(y0)``, with ``S(y) =
+    (asin(y/a) + (y/a) sqrt(1 - (y/a)^2)) / pi`` clipped to ``[-a, a]``.
+
+    Returns
+    -------
+    ring, fraction : ndarray, shape (len(r), 2 m + 1)
+        The rings about each grain's own (indices may fall outside the rings, with
+        fraction 0) and the fraction of its area in each; a grain's fractions sum to its
+        share inside the rings.
+    """
+    r = np.asarray(r, float)
+    a = math.sqrt(grain_area / math.pi)
+    w = edges[1] - edges[0]
+    m = int(math.ceil(a / w)) + 1
+    own = np.floor((r - edges[0]) / w).astype(int)
+    ring = own[:, None] + np.arange(-m, m + 1)[None, :]
+    inside = (ring >= 0) & (ring < len(edges) - 1)
+    k = np.clip(ring, 0, len(edges) - 2)
+
+    def S(edge):
+        y = np.clip((edge - r[:, None]) / a, -1.0, 1.0)
+        return (np.arcsin(y) + y * np.sqrt(1.0 - y * y)) / np.pi
+
+    fraction = np.where(inside, S(edges[k + 1]) - S(edges[k]), 0.0)
+    return ring, fraction
 
 
 # --------------------------------------------------------------------------- writing

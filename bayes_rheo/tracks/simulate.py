@@ -50,9 +50,18 @@ class SimulatedTracks:
     radii: np.ndarray
 
     def packing(self, edges: np.ndarray) -> np.ndarray:
-        """Return the realised packing fraction of rings with these edges [m], time-averaged."""
-        counts = np.array([np.histogram(r, edges)[0] for r in self.radii]).mean(axis=0)
-        return counts * self.grain_area / (np.pi * (edges[1:] ** 2 - edges[:-1] ** 2))
+        """Return the realised packing fraction of rings with these edges [m], time-averaged.
+
+        Each grain's area shared among the rings it overlaps
+        (:func:`bayes_rheo.tracks.profile.ring_overlap`), at its true radius in every frame.
+        """
+        from bayes_rheo.tracks.profile import ring_overlap
+
+        ring, share = ring_overlap(self.radii.ravel(), edges, self.grain_area)
+        n = len(edges) - 1
+        ok = (ring >= 0) & (ring < n)
+        area = np.bincount(ring[ok], share[ok], minlength=n) * self.grain_area
+        return area / len(self.radii) / (np.pi * (edges[1:] ** 2 - edges[:-1] ** 2))
 
 
 def _as_function(value) -> Callable:
