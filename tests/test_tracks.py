@@ -177,8 +177,13 @@ def test_the_tracking_floor_is_the_speed_of_grains_at_rest(tmp_path):
     prof = make_profiles(check_tracks(sim.tracks), cell, linked=False)
     rms = float(np.sqrt(np.mean(prof.table["v"] ** 2)))
     floor = prof.tracking["floor"]
-    print(f"floor {floor:.3g} m/s, rms speed of grains at rest {rms:.3g} m/s")
-    assert 0.5 < floor / rms < 2.0
+    # N grains at rest over T frames: sqrt(2 / N) sigma f / T, the noise telescoping
+    # along each grain's whole record (grains near a ring edge must not switch rings)
+    n = np.histogram(sim.radii[0], ring_edges(R_I, R_O, D, prof.tracking["ring_width"] / D))[0]
+    implied = float(np.median(np.sqrt(2 / n[n > 0]) * sim.sigma * 100.0 / 400))
+    print(f"floor {floor:.3g} m/s, implied {implied:.3g}, rms speed at rest {rms:.3g} m/s")
+    assert 0.8 < floor / implied < 1.25
+    assert 0.7 < floor / rms < 1.4
     assert prof.tracking["positional_noise"] == pytest.approx(sim.sigma, rel=0.2)
 
 

@@ -343,7 +343,11 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     w = prof.ring_width * cell.d
     edges = ring_edges(cell.R_i, cell.R_o, cell.d, prof.ring_width)
     n_rings = len(edges) - 1
-    ring = np.floor((r_mid - edges[0]) / w).astype(int)
+    # the ring of a sample from its grain's radius averaged over a few frames: positional
+    # noise would move a grain near an edge back and forth between two rings, cutting its
+    # track into pieces whose noise no longer telescopes
+    r_smooth = _track_mean(rr, p, RING_SMOOTHING_FRAMES)
+    ring = np.floor((0.5 * (r_smooth[i] + r_smooth[i + 1]) - edges[0]) / w).astype(int)
     ok = (ring >= 0) & (ring < n_rings)
     # a new track piece starts wherever the previous sample is not its predecessor
     piece = np.cumsum(np.r_[True, np.diff(i) != 1] | np.r_[True, np.diff(ring) != 0])
@@ -535,6 +539,26 @@ def _outside_message(cell: Cell, r: np.ndarray, outside: np.ndarray, centre) -> 
         f"{cell.path}: tracks.centre: {where}: expected the centre and pixel_size "
         f"({tr.pixel_size}) to put every grain between the walls"
     )
+
+
+#: A sample's ring is read from its grain's radius averaged over this many frames each side.
+RING_SMOOTHING_FRAMES = 5
+
+
+def _track_mean(x: np.ndarray, track: np.ndarray, half: int) -> np.ndarray:
+    """Centred moving mean of ``x`` over ``2 half + 1`` detections within each track.
+
+    ``x`` is sorted by track (then frame); the window is cut at each track's ends.
+    """
+    n = len(x)
+    pos = np.arange(n)
+    new = np.r_[True, track[1:] != track[:-1]]
+    start = np.maximum.accumulate(np.where(new, pos, 0))
+    end = np.r_[np.flatnonzero(new)[1:], n][np.cumsum(new) - 1] - 1
+    lo = np.maximum(pos - half, start)
+    hi = np.minimum(pos + half, end)
+    c = np.r_[0.0, np.cumsum(x)]
+    return (c[hi + 1] - c[lo]) / (hi - lo + 1)
 
 
 def ring_edges(R_i: float, R_o: float, d: float, ring_width: float) -> np.ndarray:
