@@ -330,6 +330,28 @@ def test_a_grains_area_is_shared_among_the_rings_it_overlaps():
     assert one.max() == pytest.approx((np.arcsin(0.5) + 0.5 * np.sqrt(0.75)) * 2 / np.pi)
 
 
+def test_the_fluctuations_correlation_time_is_seen_through_the_positional_noise():
+    from bayes_rheo.tracks.profile import _tau_signal
+
+    # a ring's mean speed per frame: fluctuations correlated over tau_int = 10 frames and
+    # a positional noise whose displacements telescope (-s^2/n at lag 1), its variance
+    # twice the fluctuations' in the ring mean
+    rng = np.random.default_rng(7)
+    T, n, rho = 20_000, 40, np.exp(-1 / 5)
+    signal = np.zeros(T)
+    for t in range(1, T):
+        signal[t] = rho * signal[t - 1] + np.sqrt(1 - rho**2) * rng.standard_normal()
+    s = np.sqrt(n)  # per-sample noise speed
+    e = rng.standard_normal((T + 1, n)) * s
+    means = signal + (e[1:] - e[:-1]).mean(axis=1)
+    tau = _tau_signal(means, np.full(T, n), s)
+    assert tau == pytest.approx((1 + rho) / (1 - rho), rel=0.25)
+    # read without the noise's share, the series looks all but uncorrelated
+    assert _tau_signal(means, np.full(T, n), 0.0) < 0.5 * tau
+    # noise alone: unmeasurable, left to the rings that can tell
+    assert np.isnan(_tau_signal((e[1:] - e[:-1]).mean(axis=1), np.full(T, n), s))
+
+
 def test_sparse_grains_at_rest_are_not_taken_for_a_field_limit(tmp_path):
     # a dozen grains per ring at random angles leave wide empty arcs by chance, and
     # grains at rest fit any centre: neither is refused

@@ -12,18 +12,21 @@ The steps, each with the physics it rests on:
    grains next to the inner wall move forward (the sense is measured and reported).
 4. **Rings** of ``ring_width`` grain diameters, the first centred on the layer of grains
    touching the inner wall (centres at R_i + d/2), so that no edge splits it. Per ring:
-   ``v`` the mean of ``u`` over every grain-frame sample weighted by its duration (its
-   absolute value: the likelihood models the measured speed as ``|v + tracking
-   noise|``), at the radius where the ring's local exponential profile takes that mean;
-   ``v_se`` from **block averages** over time, each ring's blocks four integrated
-   autocorrelation times of its ring-mean series long (ArviZ's ESS; the longest is
-   ``block_frames``), with the positional noise counted once per track piece (it
-   telescopes) and the profile's curvature across the ring added; ``dv`` the spread of
-   the one-frame ``u`` about the local mean with the positional noise's share taken out;
-   ``phi`` the grains' area over the ring's area in the field of view, each grain's
-   area (a disk) shared among the rings it overlaps, counting a grain through its
-   missed frames, its error the time blocks' and, in quadrature, the ring's
-   sampling of the packing (phi / sqrt(N) for N grains in view).
+   a sample's ring is read from its grain's radius averaged over 11 frames (positional
+   noise does not move grains between rings); ``v`` the mean of ``u`` over every
+   grain-frame sample weighted by its duration (its absolute value: the likelihood
+   models the measured speed as ``|v + tracking noise|``), at the radius where the
+   ring's local exponential profile takes that mean; ``v_se`` from **block averages**
+   over time, each ring's blocks four integrated autocorrelation times of its ring-mean
+   series long (the positional noise's share of its autocovariance taken out, Geyer's
+   initial positive sequence; where the noise hides the fluctuations, the median ring's;
+   the longest is ``block_frames``), with the positional noise counted once per track
+   piece (it telescopes) and the profile's curvature across the ring added; ``dv`` the
+   spread of the one-frame ``u`` about the local mean with the positional noise's share
+   taken out; ``phi`` the grains' area over the ring's area in the field of view, each
+   grain's area (a disk) shared among the rings it overlaps, counting a grain through
+   its missed frames, its error the time blocks' and, in quadrature, the ring's sampling
+   of the packing (phi / sqrt(N) for N grains in view).
 5. **Tracking floor**: the positional noise sigma from the radial displacements of the
    slowest ring at lags 1 and 2 (``sigma^2 = (4 MSD_1 - MSD_2) / 6`` removes a steady
    motion), and from it the speed a ring of grains at rest would show: its mean's
@@ -253,14 +256,36 @@ def _visible_fraction(edges, field, centre, metres):
     return np.array(out)
 
 
-def _tau_int(series: np.ndarray) -> float:
-    """Integrated autocorrelation time of a series [samples], from ArviZ's ESS."""
-    import arviz as az
+def _tau_signal(means: np.ndarray, counts: np.ndarray, noise_speed: float) -> float:
+    """Integrated autocorrelation time [frames] of a ring's speed fluctuations.
 
-    if series.size < 20 or np.std(series) == 0:
+    ``means`` is the ring's mean ``u`` per frame (``counts`` samples each). Positional
+    noise adds ``2 s^2 / n`` to each frame's variance and ``-s^2 / n`` to the
+    covariance at lag 1 (``s = sigma f``, the displacement noise telescopes); it is taken
+    out of the autocovariance before Geyer's initial positive sequence sums it, so a
+    noise-dominated series no longer looks uncorrelated. NaN where the fluctuations are
+    less than a tenth of the series' variance (the noise hides them).
+    """
+    x = np.asarray(means, float)
+    if x.size < 20 or np.std(x) == 0:
         return 1.0
-    ess = float(az.ess(series[None, :], method="mean"))
-    return max(1.0, series.size / ess) if np.isfinite(ess) and ess > 0 else float(series.size)
+    x = x - x.mean()
+    n = x.size
+    spec = np.fft.rfft(x, 2 * n)
+    acov = np.fft.irfft(spec * np.conj(spec))[:n] / n
+    noise = noise_speed**2 * float(np.mean(1.0 / np.asarray(counts, float)))
+    acov[0] -= 2.0 * noise
+    acov[1] += noise
+    if acov[0] <= 0.1 * (acov[0] + 2.0 * noise):
+        return math.nan
+    rho = acov / acov[0]
+    tau = -1.0
+    for m in range(n // 2):
+        pair = rho[2 * m] + rho[2 * m + 1]
+        if pair <= 0:
+            break
+        tau += 2.0 * pair
+    return max(1.0, tau)
 
 
 def _block_mean_se(values, blocks, n_blocks_min, weights=None):
@@ -389,25 +414,28 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
             "up to the wall speed"
         )
     # each ring's block length: four integrated autocorrelation times of its ring-mean
-    # series (ArviZ's ESS), so that block means are close to independent
+    # series, the positional noise's share taken out, so that block means are close to
+    # independent
     frames = np.arange(f.min(), f.max() + 1)
     n_frames = int(frames.size)
     block_of = {}
+    # positional noise from the slowest ring's radial displacements at lags 1 and 2
+    sigma = _positional_noise(d, samples)
     for k, g in samples.groupby("ring"):
         if len(g) < prof.min_samples:
             continue
-        series = g.groupby("frame")["u"].mean().reindex(frames).dropna().to_numpy()
-        block_of[int(k)] = max(1, math.ceil(BLOCK_TAUS * _tau_int(series)))
-    # where positional noise is a large part of u, its anticorrelation at lag 1 hides
-    # the fluctuations' correlation: no ring's blocks are shorter than the median ring's
+        per_frame = g.groupby("frame")["u"].agg(["mean", "size"])
+        tau = _tau_signal(per_frame["mean"].to_numpy(), per_frame["size"].to_numpy(), sigma * fps)
+        block_of[int(k)] = max(1, math.ceil(BLOCK_TAUS * tau)) if np.isfinite(tau) else 0
+    # a ring whose fluctuations the positional noise hides takes the median measured
+    # ring's correlation, and no ring's blocks are shorter than that
+    measured = [b for b in block_of.values() if b > 0]
     if block_of:
-        typical = int(np.median(list(block_of.values())))
+        typical = int(np.median(measured)) if measured else 1
         block_of = {k: max(b, typical) for k, b in block_of.items()}
     samples["block"] = (samples["frame"] - f.min()) // samples["ring"].map(block_of).fillna(
         n_frames
     ).astype(int)
-    # positional noise from the slowest ring's radial displacements at lags 1 and 2
-    sigma = _positional_noise(d, samples)
     # phi: a grain counts in every frame of its track, missed frames included
     phi_of = None
     if tr.grain_area is not None:
