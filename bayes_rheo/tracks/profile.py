@@ -420,7 +420,7 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     n_frames = int(frames.size)
     block_of = {}
     # positional noise from the slowest ring's radial displacements at lags 1 and 2
-    sigma = _positional_noise(d, samples)
+    sigma, sigma2_se = _positional_noise(d, samples)
     for k, g in samples.groupby("ring"):
         if len(g) < prof.min_samples:
             continue
@@ -478,7 +478,7 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     # mean (not the samples' mean radius, which biases v by ~w^2 kappa^2 / 24), and dv is
     # the spread about the local mean, not across the ring's shear.
     kappa, curvature = _log_slope(rows)
-    no_phi = []
+    no_phi, no_dv = [], []
     for row, g, kap, curv in zip(rows, groups, kappa, curvature, strict=True):
         rj = g["r"].to_numpy()
         rbar = row["r"]
@@ -489,7 +489,11 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         row["v_se"] = math.hypot(row["v_se"], row["v"] * 0.125 * abs(curv) * float(np.var(rj)))
         one = g[g["one_frame"]]
         local = np.exp(kap * (one["r"].to_numpy() - row["r"]))
-        row["dv"], row["dv_se"] = _fluctuation(one, row["v"], local, sigma * fps, prof.min_blocks)
+        row["dv"], row["dv_se"] = _fluctuation(
+            one, row["v"], local, sigma * fps, 2.0 * fps**2 * sigma2_se, prof.min_blocks
+        )
+        if not np.isfinite(row["dv"]):
+            no_dv.append(f"{row['r']:.4g}")
         if phi_of is not None:
             row["phi"], row["phi_se"], why = phi_of[row["ring"]]
             if why:
@@ -499,6 +503,12 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         messages.append(
             f"dropped {dropped['samples']} of {n_rings} rings with fewer than "
             f"profile.min_samples = {prof.min_samples} grain-frame samples"
+        )
+    if no_dv:
+        messages.append(
+            f"delta_v left out in {len(no_dv)} of {len(rows)} rings (r = {', '.join(no_dv)} m): "
+            "their fluctuation variance is not resolved from the positional noise's share "
+            "(less than twice its standard error, which carries the noise estimate's own)"
         )
     if no_phi:
         messages.append(
@@ -695,8 +705,14 @@ def _check_centre(df: pd.DataFrame, centre, cell: Cell) -> None:
         )
 
 
-def _positional_noise(d: pd.DataFrame, samples: pd.DataFrame) -> float:
-    """Positional noise [m] from radial displacements at lags 1 and 2 in the slowest ring."""
+def _positional_noise(d: pd.DataFrame, samples: pd.DataFrame) -> tuple[float, float]:
+    """Positional noise [m] from radial displacements at lags 1 and 2 in the slowest ring.
+
+    Returns sigma and the standard error of sigma^2: ``(4 MSD_1 - MSD_2) / 6`` with each
+    mean's error from its squares' spread, inflated by 1.5 for the overlap of successive
+    displacements (two Gaussian displacements sharing one position correlate their
+    squares by 1/4).
+    """
     p = d["particle"].to_numpy()
     f = d["frame"].to_numpy()
     rr = d["r"].to_numpy()
@@ -718,9 +734,14 @@ def _positional_noise(d: pd.DataFrame, samples: pd.DataFrame) -> float:
         if len(m1) > 50 and len(m2) > 50:
             s2 = (4.0 * m1.mean() - m2.mean()) / 6.0
             if s2 > 0:
-                return float(math.sqrt(s2))
+                se = math.sqrt(1.5 * (16 * m1.var() / len(m1) + m2.var() / len(m2))) / 6.0
+                return float(math.sqrt(s2)), float(se)
     m1 = lag[1]["dr2"]
-    return float(math.sqrt(max(m1.mean(), 0.0) / 2.0)) if len(m1) else 0.0
+    if not len(m1):
+        return 0.0, 0.0
+    return float(math.sqrt(max(m1.mean(), 0.0) / 2.0)), float(
+        math.sqrt(1.5 * m1.var() / len(m1)) / 2.0
+    )
 
 
 def _mean_radius(x: np.ndarray, slope: float, curvature: float) -> float:
@@ -775,25 +796,33 @@ def _log_slope(rows: list[dict]) -> tuple[list[float], list[float]]:
 
 
 def _fluctuation(
-    one: pd.DataFrame, v: float, local: np.ndarray, noise_speed: float, min_blocks: int
+    one: pd.DataFrame,
+    v: float,
+    local: np.ndarray,
+    noise_speed: float,
+    noise_var_se: float,
+    min_blocks: int,
 ):
     """Velocity fluctuation about the local mean with the tracking noise removed, and its se.
 
     ``local`` is each sample's mean speed relative to the ring's, ``e^(kappa (r_j - r))``.
-    A one-frame displacement carries noise of variance ``2 sigma^2 f^2`` in ``u``.
+    A one-frame displacement carries noise of variance ``2 sigma^2 f^2`` in ``u``, known
+    to ``noise_var_se``; where grains creep that share can be thousands of times the
+    fluctuations' variance, and its error then dominates the fluctuation's: it is carried
+    into the se, and a fluctuation variance below twice its se is not resolved (NaN).
     """
     if len(one) < 20:
         return math.nan, math.nan
     u = one["u"].to_numpy() - v * local
-    v = 0.0
     blocks = one["block"].to_numpy()
     noise = 2.0 * noise_speed**2
-    var = float(np.mean((u - v) ** 2)) - noise
-    if var <= 0:
-        return math.nan, math.nan  # below the tracking noise: not resolved
-    _, se_var, _ = _block_mean_se((u - v) ** 2, blocks, min_blocks)
+    var = float(np.mean(u**2)) - noise
+    _, se_var, _ = _block_mean_se(u**2, blocks, min_blocks)
     if not np.isfinite(se_var) or se_var <= 0:
         return math.nan, math.nan
+    se_var = math.hypot(se_var, noise_var_se)
+    if var <= 2.0 * se_var:
+        return math.nan, math.nan  # not resolved from the tracking noise
     dv = math.sqrt(var)
     return dv, se_var / (2.0 * dv)  # delta method: d sqrt(x) = dx / (2 sqrt(x))
 
