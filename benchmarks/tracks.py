@@ -15,8 +15,14 @@ second of every grain of the cell (about 4 million positions) for ``--seeds`` se
 prints the coverage of the 90% and 68% intervals of v over the rings against the v(r)
 the tracks were made from, the positional noise against its truth and the median
 errors of phi and delta_v, and draws the first seed's profile beside v(r);
-``--corr-frames`` and ``--shared`` set the fluctuations' correlation time and the
-fraction of their variance a layer of grains shares.
+``--corr-frames``, ``--shared``, ``--layered`` and ``--noise-px`` set the fluctuations'
+correlation time, the fraction of their variance a layer of grains shares, a layered
+packing and the positional noise. ``--table`` prints the 68% and 90% coverage of v, the
+90% coverage of delta_v where reported and the floor against what the noise implies,
+for random and layered packings over correlation times and noise (1500 frames, or
+100 correlation times, ``--seeds`` seeds each). ``--fit DIR`` profiles one record (10-frame correlation, half
+shared) with ``bayes-rheo profiles`` and fits it with ``bayes-rheo fit``, then says
+whether mu_s, A and b lie inside their 94% HDIs.
 """
 
 import argparse
@@ -63,6 +69,16 @@ def main():
         default=0.0,
         help="round trip: fraction of the fluctuation variance a layer shares",
     )
+    parser.add_argument("--layered", action="store_true", help="round trip: grains in layers")
+    parser.add_argument("--noise-px", type=float, default=0.1, help="round trip: noise [px]")
+    parser.add_argument(
+        "--table", action="store_true",
+        help="coverage by correlation time, sharing, packing and noise (1500 frames)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--fit", type=Path, default=None,
+        help="profile one tracked record into DIR and fit it (mu_s, A, b against the truth)",
+    )  # fmt: skip
     args = parser.parse_args()
     grid = np.linspace(R_I, R_O, 1500)
     log_v = np.log(
@@ -73,7 +89,14 @@ def main():
         return np.exp(np.interp(r, grid, log_v))
 
     if args.figure is not None:
-        return roundtrip(speed, grid, args.figure, args.seeds, args.corr_frames, args.shared)
+        return roundtrip(
+            speed, grid, args.figure, args.seeds, args.corr_frames, args.shared, args.layered,
+            args.noise_px,
+        )  # fmt: skip
+    if args.table:
+        return table(speed, grid, args.seeds)
+    if args.fit is not None:
+        return fit_tracked(speed, args.fit)
     t = time.perf_counter()
     sim = simulate_tracks(
         speed, R_i=R_I, R_o=R_O, d=D, dv=lambda r: 0.3 * speed(r) + 1e-6, frames=args.frames,
@@ -119,7 +142,7 @@ def main():
     )
 
 
-def cell_for(sim, tmp, frame_rate, centre):
+def cell_for(sim, tmp, frame_rate, centre, noise=None):
     meta = {
         "dataset": "bench", "particle": "glass-circle", "material": "glass", "d": D,
         "rho": RHO, "shape": {"circle": 1.0},
@@ -130,11 +153,14 @@ def cell_for(sim, tmp, frame_rate, centre):
     path.write_text(
         to_toml(meta) + f"\n[tracks]\npixel_size = {PIXEL}\nframe_rate = {frame_rate}\n"
         f"centre = {centre}\ngrain_area = {sim.grain_area}\n"
+        + (f"positional_noise = {noise}\n" if noise is not None else "")
     )
     return load_cell(path)
 
 
-def roundtrip(speed, grid, figure, seeds, corr_frames=3.0, shared=0.0):
+def roundtrip(speed, grid, figure, seeds, corr_frames=3.0, shared=0.0, layered=False,
+              noise_px=0.1, frames=3000, quiet=False, given=False):  # fmt: skip
+    """Profiles of ``seeds`` simulated records against the v(r) they were made from."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -143,32 +169,41 @@ def roundtrip(speed, grid, figure, seeds, corr_frames=3.0, shared=0.0):
     def dv(r):
         return 0.3 * speed(r) + 1e-6
 
-    z_all = []
+    z_all, zdv_all, floors = [], [], []
     for seed in range(11, 11 + seeds):
         sim = simulate_tracks(
-            speed, R_i=R_I, R_o=R_O, d=D, dv=dv, phi=0.8, frames=3000, frame_rate=100.0,
-            pixel_size=PIXEL, noise_px=0.1, missing=0.02, seed=seed, corr_frames=corr_frames,
-            shared=shared,
+            speed, R_i=R_I, R_o=R_O, d=D, dv=dv, phi=0.8, frames=frames, frame_rate=100.0,
+            pixel_size=PIXEL, noise_px=noise_px, missing=0.02, seed=seed,
+            corr_frames=corr_frames, shared=shared, layered=layered,
         )  # fmt: skip
         with tempfile.TemporaryDirectory() as tmp:
-            cell = cell_for(sim, Path(tmp), 100.0, '"fit"')
+            cell = cell_for(sim, Path(tmp), 100.0, '"fit"', sim.sigma if given else None)
             prof = make_profiles(check_tracks(sim.tracks), cell, linked=False)
         t = prof.table
         z = (t["v"] - speed(t["r"])) / t["v_se"]
         z_all.append(z.to_numpy())
+        zdv = ((t["dv"] - dv(t["r"])) / t["dv_se"]).dropna()
+        zdv_all.append(zdv.to_numpy())
         w, start = prof.tracking["ring_width"], prof.tracking["ring_start"]
         edges = ring_edges(R_I, R_O, D, w / D)
         ring = np.floor((t["r"] - start) / w).astype(int)
+        # the floor N grains at rest over the record would show: sqrt(2 / N) sigma f / T
+        grains = np.histogram(sim.radii[0], edges)[0][ring]
+        implied = np.median(np.sqrt(2 / grains[grains > 0]) * sim.sigma * 100.0 / frames)
+        floors.append(prof.tracking["floor"] / implied)
         phi_err = np.nanmedian(np.abs(t["phi"] / sim.packing(edges)[ring] - 1))
         dv_err = np.nanmedian(np.abs(t["dv"] / dv(t["r"]) - 1))
-        print(
-            f"seed {seed}: {len(sim.tracks)} positions, {len(t)} rings, 90% coverage "
-            f"{np.mean(np.abs(z) < 1.645):.3f}, 68% {np.mean(np.abs(z) < 1):.3f}; positional "
-            f"noise {prof.tracking['positional_noise']:.3g} m (truth {sim.sigma:.3g}); "
-            f"floor {prof.tracking['floor']:.2g} m/s; median |phi error| {phi_err:.2%}, "
-            f"|dv error| {dv_err:.2%}; block {prof.tracking['block_frames']} frames"
-        )
-        if seed == 11:
+        if not quiet:
+            print(
+                f"seed {seed}: {len(sim.tracks)} positions, {len(t)} rings, 90% coverage "
+                f"{np.mean(np.abs(z) < 1.645):.3f}, 68% {np.mean(np.abs(z) < 1):.3f}; "
+                f"positional noise {prof.tracking['positional_noise']:.3g} m (truth "
+                f"{sim.sigma:.3g}); floor {prof.tracking['floor']:.2g} m/s "
+                f"({floors[-1]:.2f} x what the noise implies); median |phi error| "
+                f"{phi_err:.2%}, |dv error| {dv_err:.2%} in {zdv.size} rings with delta_v; "
+                f"block {prof.tracking['block_frames']} frames"
+            )
+        if seed == 11 and figure is not None:
             fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
             x = (t["r"] - R_I) / D
             ax[0].errorbar(
@@ -192,11 +227,92 @@ def roundtrip(speed, grid, figure, seeds, corr_frames=3.0, shared=0.0):
             ax[1].legend(fontsize=7)
             fig.tight_layout()
             fig.savefig(figure, dpi=110)
-    z = np.concatenate(z_all)
-    print(
-        f"all seeds: {z.size} rings, 90% coverage {np.mean(np.abs(z) < 1.645):.3f}, "
-        f"68% coverage {np.mean(np.abs(z) < 1):.3f}; figure {figure}"
+    z, zdv = np.concatenate(z_all), np.concatenate(zdv_all)
+    out = {
+        "rings": z.size,
+        "cov90": np.mean(np.abs(z) < 1.645),
+        "cov68": np.mean(np.abs(z) < 1),
+        "dv_rings": zdv.size,
+        "dv_cov90": np.mean(np.abs(zdv) < 1.645) if zdv.size else np.nan,
+        "floor": float(np.median(floors)),
+    }
+    if not quiet:
+        print(
+            f"all seeds: {z.size} rings, 90% coverage {out['cov90']:.3f}, 68% coverage "
+            f"{out['cov68']:.3f}; delta_v 90% coverage {out['dv_cov90']:.3f} in "
+            f"{zdv.size} rings; floor {out['floor']:.2f} x implied; figure {figure}"
+        )
+    return out
+
+
+def fit_tracked(speed, out: Path):
+    """Profile one tracked record and fit it: are mu_s, A and b inside their 94% HDIs?"""
+    import arviz as az
+
+    from bayes_rheo.io.results import load
+
+    def dv(r):
+        return 0.3 * speed(r) + 1e-6
+
+    sim = simulate_tracks(
+        speed, R_i=R_I, R_o=R_O, d=D, dv=dv, phi=0.8, frames=3000, frame_rate=100.0,
+        pixel_size=PIXEL, noise_px=0.1, missing=0.02, seed=11, corr_frames=10, shared=0.5,
+    )  # fmt: skip
+    out.mkdir(parents=True, exist_ok=True)
+    tracks = out / "tracks.parquet"
+    sim.tracks.to_parquet(tracks)
+    rng = np.random.default_rng(11)
+    meta = {
+        "dataset": "tracked", "particle": "glass-circle", "material": "glass", "d": D,
+        "rho": RHO, "shape": {"circle": 1.0},
+        "cell": {"R_i": R_I, "R_o": R_O, "wall_speed": U},
+        "stress": {"P": FLOW["P"] * (1 + 0.02 * rng.standard_normal()), "P_se": 0.02 * FLOW["P"],
+                   "tau_i": FLOW["S0"] * (1 + 0.05 * rng.standard_normal()),
+                   "tau_i_se": 0.05 * FLOW["S0"]},
+        "slow_run": {"mu_s": FLOW["mu_s"] + 0.01 * rng.standard_normal(), "mu_s_se": 0.01},
+    }  # fmt: skip
+    cell = out / "cell.toml"
+    cell.write_text(
+        to_toml(meta) + f'\n[tracks]\npixel_size = {PIXEL}\nframe_rate = 100.0\ncentre = "fit"\n'
+        f"grain_area = {sim.grain_area}\n"
     )
+    dataset = out / "tracked"
+    if not dataset.exists():
+        assert cli(["profiles", str(tracks), "--cell", str(cell), "--out", str(dataset)]) == 0
+    result = out / "fit.nc"
+    if not result.exists():
+        assert cli(["fit", str(dataset), "--out", str(result), "--seed", "2"]) == 0
+    post = load(result)["posterior"]
+    for name in ("mu_s", "A", "b"):
+        x = post[name].isel(particle=0)
+        lo, hi = np.asarray(az.hdi(x, prob=0.94))
+        truth = FLOW[name]
+        print(
+            f"{name}: truth {truth:.3g}, posterior mean {float(x.mean()):.3g}, 94% HDI "
+            f"[{lo:.3g}, {hi:.3g}]: {'inside' if lo <= truth <= hi else 'OUTSIDE'}"
+        )
+
+
+def table(speed, grid, seeds):
+    """Coverage by correlation time, layer sharing and packing, noise 0.1 and 0.3 px."""
+    print(
+        "| packing | correlation [frames] | shared | noise [px] | frames | rings | 90% | 68% | "
+        "delta_v 90% (rings) | floor / implied |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for layered, given in ((False, False), (True, False), (True, True)):
+        for corr, shared, noise in ((3, 0.0, 0.1), (10, 0.5, 0.1), (30, 0.5, 0.1), (5, 0.5, 0.3)):
+            # a record of at least 100 correlation times, so that rings hold their blocks
+            frames = max(1500, 100 * corr)
+            o = roundtrip(speed, grid, None, seeds, corr, shared, layered, noise, frames=frames,
+                          quiet=True, given=given)  # fmt: skip
+            packing = "random" if not layered else "layered" + (", noise given" if given else "")
+            print(
+                f"| {packing} | {corr} | {shared} | {noise} | "
+                f"{frames} | {o['rings']} | {o['cov90']:.3f} | {o['cov68']:.3f} | "
+                f"{o['dv_cov90']:.3f} ({o['dv_rings']}) | {o['floor']:.2f} |",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

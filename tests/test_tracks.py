@@ -330,6 +330,31 @@ def test_a_grains_area_is_shared_among_the_rings_it_overlaps():
     assert one.max() == pytest.approx((np.arcsin(0.5) + 0.5 * np.sqrt(0.75)) * 2 / np.pi)
 
 
+def test_a_layered_simulation_keeps_its_rows_and_gives_phi(tmp_path):
+    sim = simulate_tracks(
+        speed, R_i=R_I, R_o=R_O, d=D, dv=fluctuation, phi=0.8, frames=300, frame_rate=100.0,
+        pixel_size=PIXEL, noise_px=0.1, layered=True, shared=0.5, max_grains=900, seed=3,
+    )  # fmt: skip
+    rows = R_I + D / 2 + D * np.sqrt(3) / 2 * np.arange(20)
+    off = np.abs(sim.radii[..., None] - rows).min(axis=-1)
+    assert np.quantile(off, 0.999) < 0.25 * D
+    prof = make_profiles(check_tracks(sim.tracks), load_cell(cell_file(tmp_path, sim)),
+                         linked=False)  # fmt: skip
+    assert prof.table["phi"].notna().all(), prof.messages
+    # the rows' rattle (a twentieth of a grain over 3 frames) looks like detection noise
+    # at lags 1 and 2: said, and a measured noise given in the cell file is used instead
+    assert any("positional noise" in m and "uncertain" in m for m in prof.messages)
+    given = make_profiles(
+        check_tracks(sim.tracks), load_cell(cell_file(tmp_path, sim, positional_noise=sim.sigma)),
+        linked=False,
+    )  # fmt: skip
+    assert given.tracking["positional_noise"] == sim.sigma
+    assert given.tracking["floor"] < prof.tracking["floor"] / 5
+    t = given.table.dropna(subset=["dv"])
+    z = (t["dv"] - fluctuation(t["r"])) / t["dv_se"]
+    assert len(z) >= 8 and np.mean(np.abs(z) < 1.645) >= 0.8, z.to_numpy()
+
+
 def test_the_fluctuations_correlation_time_is_seen_through_the_positional_noise():
     from bayes_rheo.tracks.profile import _tau_signal
 

@@ -15,6 +15,9 @@ more tables::
     grain_area = 5.7e-5      # optional: m^2 per grain, for phi(r) (no phi without it)
     search_range = 0.4       # optional: linking radius in grain diameters (unlinked tracks)
     memory = 3               # optional: frames a grain may vanish and be relinked
+    positional_noise = 4e-6  # optional: m, the detection noise per coordinate measured on
+                             # grains at rest or a fixed marker (else estimated from the
+                             # radial displacements of the slowest ring)
 
     [profile]                # optional
     ring_width = 0.5         # in grain diameters (the paper's binning)
@@ -57,6 +60,9 @@ class TracksTable(_Strict):
     grain_area: float | None = Field(default=None, gt=0)
     search_range: float = Field(default=0.4, gt=0, le=1.0)
     memory: int = Field(default=3, ge=0)
+    positional_noise: float | None = Field(
+        default=None, gt=0, description="m, detection noise per coordinate, if measured"
+    )
 
 
 class ProfileTable(_Strict):

@@ -420,7 +420,21 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     n_frames = int(frames.size)
     block_of = {}
     # positional noise from the slowest ring's radial displacements at lags 1 and 2
-    sigma, sigma2_se = _positional_noise(d, samples)
+    sigma, sigma2_se, steady = _positional_noise(d, samples)
+    if tr.positional_noise is not None:
+        sigma, sigma2_se = tr.positional_noise, 0.0
+        messages.append(
+            f"positional noise {sigma:.3g} m as given (tracks.positional_noise); the radial "
+            f"displacements would say {_positional_noise(d, samples)[0]:.3g} m"
+        )
+    elif not steady:
+        messages.append(
+            f"positional noise {sigma:.3g} m is uncertain: the slowest ring's radial "
+            "displacements at lags 1, 2 and 4 are not detection noise plus a steady motion "
+            "(grains rattling at the frame scale look like noise, and the floor and delta_v "
+            "then come out too large); give tracks.positional_noise if it is measured on "
+            "grains at rest or a fixed marker"
+        )
     for k, g in samples.groupby("ring"):
         if len(g) < prof.min_samples:
             continue
@@ -441,7 +455,7 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     if tr.grain_area is not None:
         phi_of = _packing(d, edges, block_of, f.min(), cell, centre, metres)
     rows, groups, kept, dropped = [], [], [], {"samples": 0, "blocks": 0}
-    floors = []
+    floors, parts = [], []
     by_ring = dict(tuple(samples.groupby("ring")))
     for k in range(n_rings):
         g = by_ring.get(k)
@@ -468,9 +482,11 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         segments = len(g.drop_duplicates(["piece", "block"]))
         floor_k = math.sqrt(2.0 * pieces) * sigma * fps / n
         excess = 2.0 * (sigma * fps) ** 2 * (segments - pieces) / n**2
-        v_se = math.sqrt(max(naive**2 - excess, 0.0) + floor_k**2)
+        fluct2 = max(naive**2 - excess, 0.0)
+        v_se = math.sqrt(fluct2 + floor_k**2)
         floors.append(floor_k)
         rows.append({"r": float(g["r"].mean()), "v": abs(v), "v_se": v_se, "ring": k})
+        parts.append((fluct2, floor_k**2, n, block_of[k] / BLOCK_TAUS))
         kept.append(k)
         groups.append(g)
     # v changes across a ring: by e^(kappa dr), with kappa = d log v / dr from the
@@ -479,14 +495,13 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     # the spread about the local mean, not across the ring's shear.
     kappa, curvature = _log_slope(rows)
     no_phi, no_dv = [], []
-    for row, g, kap, curv in zip(rows, groups, kappa, curvature, strict=True):
+    for row, g, kap, curv, part in zip(rows, groups, kappa, curvature, parts, strict=True):
         rj = g["r"].to_numpy()
         rbar = row["r"]
         if kap != 0.0:
             row["r"] = rbar + _mean_radius(rj - rbar, kap, curv)
         # the local quadratic of log v is itself uncertain: a quarter of its curvature
         # term, log of the ring mean moved by ~ curv var(r) / 2, goes into v_se
-        row["v_se"] = math.hypot(row["v_se"], row["v"] * 0.125 * abs(curv) * float(np.var(rj)))
         one = g[g["one_frame"]]
         local = np.exp(kap * (one["r"].to_numpy() - row["r"]))
         row["dv"], row["dv_se"] = _fluctuation(
@@ -494,6 +509,15 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         )
         if not np.isfinite(row["dv"]):
             no_dv.append(f"{row['r']:.4g}")
+        # The noise subtraction can take out all the block variance where the noise
+        # dominates it, leaving the floor term alone. The ring's own fluctuations, each
+        # grain's correlated over tau frames, keep at least dv^2 tau / N of it.
+        fluct2, floor2, n, tau = part
+        if np.isfinite(row["dv"]):
+            fluct2 = max(fluct2, row["dv"] ** 2 * tau / n)
+        row["v_se"] = math.hypot(
+            math.sqrt(fluct2 + floor2), row["v"] * 0.125 * abs(curv) * float(np.var(rj))
+        )
         if phi_of is not None:
             row["phi"], row["phi_se"], why = phi_of[row["ring"]]
             if why:
@@ -705,19 +729,22 @@ def _check_centre(df: pd.DataFrame, centre, cell: Cell) -> None:
         )
 
 
-def _positional_noise(d: pd.DataFrame, samples: pd.DataFrame) -> tuple[float, float]:
+def _positional_noise(d: pd.DataFrame, samples: pd.DataFrame) -> tuple[float, float, bool]:
     """Positional noise [m] from radial displacements at lags 1 and 2 in the slowest ring.
 
-    Returns sigma and the standard error of sigma^2: ``(4 MSD_1 - MSD_2) / 6`` with each
-    mean's error from its squares' spread, inflated by 1.5 for the overlap of successive
+    Returns sigma, the standard error of sigma^2 and whether the displacements look like
+    noise plus a steady motion. ``sigma^2 = (4 MSD_1 - MSD_2) / 6`` with each mean's
+    error from its squares' spread, inflated by 1.5 for the overlap of successive
     displacements (two Gaussian displacements sharing one position correlate their
-    squares by 1/4).
+    squares by 1/4). The same estimate from lags 2 and 4 must agree within five
+    standard errors and 30%; where it does not, the radial motion at the frame scale
+    (a rattle) is mixed into the estimate.
     """
     p = d["particle"].to_numpy()
     f = d["frame"].to_numpy()
     rr = d["r"].to_numpy()
     lag = {}
-    for k in (1, 2):
+    for k in (1, 2, 4):
         same = (p[k:] == p[:-k]) & (f[k:] - f[:-k] == k)
         j = np.flatnonzero(same)
         lag[k] = pd.DataFrame({"dr2": (rr[j + k] - rr[j]) ** 2, "r": rr[j]})
@@ -727,20 +754,32 @@ def _positional_noise(d: pd.DataFrame, samples: pd.DataFrame) -> tuple[float, fl
     if candidates.empty:
         candidates = speeds.sort_values()
     width = samples.groupby("ring")["r"].agg(["min", "max"])
+
+    def estimate(a, b):
+        # sigma^2 from the mean squared displacements at lags k and 2k, and its se
+        s2 = (4.0 * a.mean() - b.mean()) / 6.0
+        se = math.sqrt(1.5 * (16 * a.var() / len(a) + b.var() / len(b))) / 6.0
+        return s2, se
+
     for ring in candidates.index[:3]:
         lo, hi = width.loc[ring, "min"], width.loc[ring, "max"]
-        m1 = lag[1][(lag[1]["r"] >= lo) & (lag[1]["r"] <= hi)]["dr2"]
-        m2 = lag[2][(lag[2]["r"] >= lo) & (lag[2]["r"] <= hi)]["dr2"]
-        if len(m1) > 50 and len(m2) > 50:
-            s2 = (4.0 * m1.mean() - m2.mean()) / 6.0
+        m = {k: lag[k][(lag[k]["r"] >= lo) & (lag[k]["r"] <= hi)]["dr2"] for k in lag}
+        if len(m[1]) > 50 and len(m[2]) > 50:
+            s2, se = estimate(m[1], m[2])
             if s2 > 0:
-                se = math.sqrt(1.5 * (16 * m1.var() / len(m1) + m2.var() / len(m2))) / 6.0
-                return float(math.sqrt(s2)), float(se)
+                steady = True
+                if len(m[4]) > 50:
+                    s2_far, se_far = estimate(m[2], m[4])
+                    gap = abs(s2_far - s2)
+                    steady = gap <= max(5.0 * math.hypot(se, se_far), 0.3 * s2)
+                return float(math.sqrt(s2)), float(se), steady
     m1 = lag[1]["dr2"]
     if not len(m1):
-        return 0.0, 0.0
-    return float(math.sqrt(max(m1.mean(), 0.0) / 2.0)), float(
-        math.sqrt(1.5 * m1.var() / len(m1)) / 2.0
+        return 0.0, 0.0, False
+    return (
+        float(math.sqrt(max(m1.mean(), 0.0) / 2.0)),
+        float(math.sqrt(1.5 * m1.var() / len(m1)) / 2.0),
+        False,
     )
 
 

@@ -87,6 +87,7 @@ def simulate_tracks(
     missing: float = 0.0,
     corr_frames: float = 3.0,
     shared: float = 0.0,
+    layered: bool = False,
     max_grains: int | None = None,
     seed: int = 0,
 ) -> SimulatedTracks:
@@ -117,6 +118,11 @@ def simulate_tracks(
     shared : float
         Fraction (0 to 1) of the tangential fluctuation's variance shared by the grains
         of a layer one grain wide (the layer a grain is in at each frame).
+    layered : bool
+        Grains in layers parallel to the walls, as a packing of nearly equal grains
+        orders next to a wall: layer k at ``R_i + d/2 + k d sqrt(3)/2`` (hexagonal
+        rows), each grain held to its layer's radius (radial fluctuations about it,
+        a twentieth of a grain), the layer's grains spaced by a diameter over phi.
     max_grains : int, optional
         Keep at most this many grains (a thinner packing, for quick tests).
     seed : int
@@ -130,16 +136,27 @@ def simulate_tracks(
         half = R_o / pixel_size * 1.02
         centre = (half, half)
     area = np.pi * d * d / 4
-    # grains per ring of width d/2 from phi(r)
-    edges = np.arange(R_i + d / 2, R_o - d / 2 + 1e-12, d / 2)
-    radii = []
-    for a, b in zip(edges[:-1], edges[1:], strict=True):
-        mid = 0.5 * (a + b)
-        n = rng.poisson(float(phi(mid)) * np.pi * (b * b - a * a) / area)
-        radii.append(np.sqrt(rng.uniform(a * a, b * b, n)))
-    r0 = np.concatenate(radii)
+    if layered:
+        # hexagonal rows: per layer, as many grains as give phi over its band
+        rows = R_i + d / 2 + d * np.sqrt(3) / 2 * np.arange(int((R_o - R_i - d) / d / 0.866) + 1)
+        band = d * np.sqrt(3) / 2
+        per = [rng.poisson(float(phi(x)) * 2 * np.pi * x * band / area) for x in rows]
+        r0 = np.repeat(rows, per)
+        row_of = np.repeat(np.arange(rows.size), per)
+    else:
+        # grains per ring of width d/2 from phi(r)
+        edges = np.arange(R_i + d / 2, R_o - d / 2 + 1e-12, d / 2)
+        radii = []
+        for a, b in zip(edges[:-1], edges[1:], strict=True):
+            mid = 0.5 * (a + b)
+            n = rng.poisson(float(phi(mid)) * np.pi * (b * b - a * a) / area)
+            radii.append(np.sqrt(rng.uniform(a * a, b * b, n)))
+        r0 = np.concatenate(radii)
     if max_grains is not None and r0.size > max_grains:
-        r0 = rng.choice(r0, max_grains, replace=False)
+        keep = rng.choice(r0.size, max_grains, replace=False)
+        r0 = r0[keep]
+        if layered:
+            row_of = row_of[keep]
     n = r0.size
     theta = rng.uniform(0, 2 * np.pi, n)
     dt = 1.0 / frame_rate
@@ -147,7 +164,8 @@ def simulate_tracks(
     kick = np.sqrt(1 - rho * rho)
     ut = dv(r0) * rng.standard_normal(n)
     ur = 0.1 * dv(r0) * rng.standard_normal(n)
-    n_layers = int(np.ceil((R_o - R_i) / d))
+    n_layers = int(row_of.max()) + 1 if layered else int(np.ceil((R_o - R_i) / d))
+    jitter = np.zeros(n)  # a layered grain's offset from its row
     # each layer's shared part, unit variance (drawn only where asked: the same seed
     # gives the same independent fluctuations as before)
     common = rng.standard_normal(n_layers) if shared else np.zeros(n_layers)
@@ -165,11 +183,15 @@ def simulate_tracks(
         u_t = ut
         if shared:
             common = rho * common + kick * rng.standard_normal(n_layers)
-            layer = np.minimum(((r - R_i) / d).astype(int), n_layers - 1)
+            layer = row_of if layered else np.minimum(((r - R_i) / d).astype(int), n_layers - 1)
             u_t = own * ut + share * s * common[layer]
-        ur = rho * ur + kick * 0.1 * s * rng.standard_normal(n)
         theta = theta + (v(r) + u_t) / r * dt
-        r = np.clip(r + ur * dt, R_i + d / 2, R_o - d / 2)
+        if layered:
+            jitter = rho * jitter + kick * 0.05 * d * rng.standard_normal(n)
+            r = np.clip(r0 + jitter, R_i + d / 2, R_o - d / 2)
+        else:
+            ur = rho * ur + kick * 0.1 * s * rng.standard_normal(n)
+            r = np.clip(r + ur * dt, R_i + d / 2, R_o - d / 2)
     frame = np.repeat(np.arange(frames), n)
     particle = np.tile(np.arange(n), frames)
     x = xs.ravel() + noise_px * rng.standard_normal(frame.size)
