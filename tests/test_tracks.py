@@ -332,7 +332,7 @@ def test_a_grains_area_is_shared_among_the_rings_it_overlaps():
 
 def test_a_layered_simulation_keeps_its_rows_and_gives_phi(tmp_path):
     sim = simulate_tracks(
-        speed, R_i=R_I, R_o=R_O, d=D, dv=fluctuation, phi=0.8, frames=300, frame_rate=100.0,
+        speed, R_i=R_I, R_o=R_O, d=D, dv=fluctuation, phi=0.8, frames=600, frame_rate=100.0,
         pixel_size=PIXEL, noise_px=0.1, layered=True, shared=0.5, max_grains=900, seed=3,
     )  # fmt: skip
     rows = R_I + D / 2 + D * np.sqrt(3) / 2 * np.arange(20)

@@ -371,8 +371,14 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     # the ring of a sample from its grain's radius averaged over a few frames: positional
     # noise would move a grain near an edge back and forth between two rings, cutting its
     # track into pieces whose noise no longer telescopes
+    # A grain changes ring only when that radius is past the edge by RING_HYSTERESIS_D
+    # grain diameters: a grain rattling in a layer that sits near an edge stays in one.
     r_smooth = _track_mean(rr, p, RING_SMOOTHING_FRAMES)
-    ring = np.floor((0.5 * (r_smooth[i] + r_smooth[i + 1]) - edges[0]) / w).astype(int)
+    ring = _rings_with_hysteresis(
+        (0.5 * (r_smooth[i] + r_smooth[i + 1]) - edges[0]) / w,
+        np.r_[True, np.diff(i) != 1],
+        RING_HYSTERESIS_D * cell.d / w,
+    )
     ok = (ring >= 0) & (ring < n_rings)
     # a new track piece starts wherever the previous sample is not its predecessor
     piece = np.cumsum(np.r_[True, np.diff(i) != 1] | np.r_[True, np.diff(ring) != 0])
@@ -605,6 +611,31 @@ def _outside_message(cell: Cell, r: np.ndarray, outside: np.ndarray, centre) -> 
 
 #: A sample's ring is read from its grain's radius averaged over this many frames each side.
 RING_SMOOTHING_FRAMES = 5
+
+
+#: A grain moves to the next ring once past the edge by this many grain diameters.
+RING_HYSTERESIS_D = 0.1
+
+
+def _rings_with_hysteresis(x: np.ndarray, new: np.ndarray, margin: float) -> np.ndarray:
+    """Ring index of each sample from its position ``x`` in ring widths, with hysteresis.
+
+    Along a track (``new`` marks where one starts) the ring changes only when ``x``
+    leaves the current ring by more than ``margin`` ring widths.
+    """
+    import numba
+
+    @numba.njit(cache=True)
+    def assign(x, new, margin):
+        out = np.empty(x.size, np.int64)
+        k = 0
+        for j in range(x.size):
+            if new[j] or x[j] < k - margin or x[j] > k + 1 + margin:
+                k = int(np.floor(x[j]))
+            out[j] = k
+        return out
+
+    return assign(np.ascontiguousarray(x, dtype=np.float64), np.asarray(new, np.bool_), margin)
 
 
 def _track_mean(x: np.ndarray, track: np.ndarray, half: int) -> np.ndarray:
