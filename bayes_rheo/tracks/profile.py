@@ -47,6 +47,7 @@ import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numba
 import numpy as np
 import pandas as pd
 
@@ -623,19 +624,20 @@ def _rings_with_hysteresis(x: np.ndarray, new: np.ndarray, margin: float) -> np.
     Along a track (``new`` marks where one starts) the ring changes only when ``x``
     leaves the current ring by more than ``margin`` ring widths.
     """
-    import numba
+    return _assign_rings(
+        np.ascontiguousarray(x, dtype=np.float64), np.asarray(new, np.bool_), float(margin)
+    )
 
-    @numba.njit(cache=True)
-    def assign(x, new, margin):
-        out = np.empty(x.size, np.int64)
-        k = 0
-        for j in range(x.size):
-            if new[j] or x[j] < k - margin or x[j] > k + 1 + margin:
-                k = int(np.floor(x[j]))
-            out[j] = k
-        return out
 
-    return assign(np.ascontiguousarray(x, dtype=np.float64), np.asarray(new, np.bool_), margin)
+@numba.njit(cache=True)
+def _assign_rings(x, new, margin):  # pragma: no cover - compiled
+    out = np.empty(x.size, np.int64)
+    k = 0
+    for j in range(x.size):
+        if new[j] or x[j] < k - margin or x[j] > k + 1 + margin:
+            k = int(np.floor(x[j]))
+        out[j] = k
+    return out
 
 
 def _track_mean(x: np.ndarray, track: np.ndarray, half: int) -> np.ndarray:
@@ -705,8 +707,10 @@ def _check_whole_rings(d: pd.DataFrame, edges, cell: Cell) -> None:
 ARC_FALSE_ALARM = 1e-4
 #: A given centre this many grain diameters from the tracks' own is named wrong.
 CENTRE_TOLERANCE_D = 0.1
-#: The given centre is checked on the tracks of this many grains.
+#: The given centre is checked on the tracks of this many grains, at most this many
+#: of their detections.
 CENTRE_CHECK_GRAINS = 500
+CENTRE_CHECK_POSITIONS = 50_000
 #: Misfit increase (in units of the noise variance; chi-square, 2 dof) the tracks
 #: must show at the given centre before it is refused.
 CENTRE_CHI2 = 50.0
@@ -740,6 +744,9 @@ def _check_centre(df: pd.DataFrame, centre, cell: Cell) -> None:
         return
     ids = np.sort(moving.to_numpy())[:CENTRE_CHECK_GRAINS]
     part = df[df["particle"].isin(ids)]
+    # every k-th detection of those tracks: a circle needs far fewer than a record has
+    step = max(1, len(part) // CENTRE_CHECK_POSITIONS)
+    part = part.iloc[::step]
     try:
         fitted = fit_centre(part, start=centre)
     except TracksError:
@@ -963,17 +970,15 @@ def ring_overlap(r, edges: np.ndarray, grain_area: float) -> tuple[np.ndarray, n
     r = np.asarray(r, float)
     a = math.sqrt(grain_area / math.pi)
     w = edges[1] - edges[0]
-    m = int(math.ceil(a / w)) + 1
+    m = int(math.ceil(a / w))  # a disk reaches at most m rings either side of its own
     own = np.floor((r - edges[0]) / w).astype(int)
     ring = own[:, None] + np.arange(-m, m + 1)[None, :]
     inside = (ring >= 0) & (ring < len(edges) - 1)
-    k = np.clip(ring, 0, len(edges) - 2)
-
-    def S(edge):
-        y = np.clip((edge - r[:, None]) / a, -1.0, 1.0)
-        return (np.arcsin(y) + y * np.sqrt(1.0 - y * y)) / np.pi
-
-    fraction = np.where(inside, S(edges[k + 1]) - S(edges[k]), 0.0)
+    # the 2 m + 2 edges about each grain, at their unclipped places (uniform rings)
+    edge = edges[0] + w * (own[:, None] + np.arange(-m, m + 2)[None, :])
+    y = np.clip((edge - r[:, None]) / a, -1.0, 1.0)
+    S = (np.arcsin(y) + y * np.sqrt(1.0 - y * y)) / np.pi
+    fraction = np.where(inside, np.diff(S, axis=1), 0.0)
     return ring, fraction
 
 
