@@ -214,6 +214,22 @@ def fit_centre(df: pd.DataFrame, start: tuple[float, float] | None = None) -> tu
     """
     from scipy.optimize import least_squares
 
+    residuals, x, y, _ = _radius_residuals(df)
+    if start is None:
+        # Kasa fit: x^2 + y^2 = 2 a x + 2 b y + c
+        M = np.column_stack([2 * x, 2 * y, np.ones_like(x)])
+        a, b, _ = np.linalg.lstsq(M, x**2 + y**2, rcond=None)[0]
+        start = (a, b)
+    sol = least_squares(residuals, np.asarray(start, float), x_scale="jac")
+    return float(sol.x[0]), float(sol.x[1])
+
+
+def _radius_residuals(df: pd.DataFrame):
+    """Each track's radii about a centre ``c`` less their mean: ``residuals(c)``.
+
+    Uses the tracks with at least 10 detections (at least 3 of them); also returns their
+    positions x, y and how many tracks they are.
+    """
     counts = df["particle"].map(df["particle"].value_counts())
     use = df[counts >= 10]
     if use["particle"].nunique() < 3:
@@ -222,11 +238,6 @@ def fit_centre(df: pd.DataFrame, start: tuple[float, float] | None = None) -> tu
         )
     x, y = use["x"].to_numpy(float), use["y"].to_numpy(float)
     codes, _ = pd.factorize(use["particle"])
-    if start is None:
-        # Kasa fit: x^2 + y^2 = 2 a x + 2 b y + c
-        M = np.column_stack([2 * x, 2 * y, np.ones_like(x)])
-        a, b, _ = np.linalg.lstsq(M, x**2 + y**2, rcond=None)[0]
-        start = (a, b)
     n = np.bincount(codes)
 
     def residuals(c):
@@ -234,8 +245,7 @@ def fit_centre(df: pd.DataFrame, start: tuple[float, float] | None = None) -> tu
         mean = np.bincount(codes, r) / n
         return r - mean[codes]
 
-    sol = least_squares(residuals, np.asarray(start, float), x_scale="jac")
-    return float(sol.x[0]), float(sol.x[1])
+    return residuals, x, y, n.size
 
 
 # --------------------------------------------------------------------------- profiles
@@ -369,11 +379,10 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     w = prof.ring_width * cell.d
     edges = ring_edges(cell.R_i, cell.R_o, cell.d, prof.ring_width)
     n_rings = len(edges) - 1
-    # the ring of a sample from its grain's radius averaged over a few frames: positional
-    # noise would move a grain near an edge back and forth between two rings, cutting its
-    # track into pieces whose noise no longer telescopes
-    # A grain changes ring only when that radius is past the edge by RING_HYSTERESIS_D
-    # grain diameters: a grain rattling in a layer that sits near an edge stays in one.
+    # A sample's ring from its grain's radius averaged over a few frames, changed only
+    # once that radius is RING_HYSTERESIS_D grain diameters past the edge: positional
+    # noise or a rattle would move a grain near an edge back and forth between two rings,
+    # cutting its track into pieces whose noise no longer telescopes.
     r_smooth = _track_mean(rr, p, RING_SMOOTHING_FRAMES)
     ring = _rings_with_hysteresis(
         (0.5 * (r_smooth[i] + r_smooth[i + 1]) - edges[0]) / w,
@@ -429,11 +438,11 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     # positional noise from the slowest ring's radial displacements at lags 1 and 2
     sigma, sigma2_se, steady = _positional_noise(d, samples)
     if tr.positional_noise is not None:
-        sigma, sigma2_se = tr.positional_noise, 0.0
         messages.append(
-            f"positional noise {sigma:.3g} m as given (tracks.positional_noise); the radial "
-            f"displacements would say {_positional_noise(d, samples)[0]:.3g} m"
+            f"positional noise {tr.positional_noise:.3g} m as given (tracks.positional_noise); "
+            f"the radial displacements would say {sigma:.3g} m"
         )
+        sigma, sigma2_se = tr.positional_noise, 0.0
     elif not steady:
         messages.append(
             f"positional noise {sigma:.3g} m is uncertain: the slowest ring's radial "
@@ -716,17 +725,6 @@ CENTRE_CHECK_POSITIONS = 50_000
 CENTRE_CHI2 = 50.0
 
 
-def _radius_misfit(df: pd.DataFrame, c) -> tuple[float, int]:
-    """Sum of squared deviations of each track's radii about ``c`` from its mean, and dof."""
-    counts = df["particle"].map(df["particle"].value_counts())
-    use = df[counts >= 10]
-    codes, _ = pd.factorize(use["particle"])
-    r = np.hypot(use["x"].to_numpy(float) - c[0], use["y"].to_numpy(float) - c[1])
-    n = np.bincount(codes)
-    mean = np.bincount(codes, r) / n
-    return float(np.sum((r - mean[codes]) ** 2)), int(r.size - n.size - 2)
-
-
 def _check_centre(df: pd.DataFrame, centre, cell: Cell) -> None:
     """Raise if the tracks circle about a point other than the given centre.
 
@@ -754,8 +752,10 @@ def _check_centre(df: pd.DataFrame, centre, cell: Cell) -> None:
     off = math.hypot(fitted[0] - centre[0], fitted[1] - centre[1])
     # the tracks must decide: the given centre's misfit beyond the fitted one's by far
     # more than the positional noise explains (grains at rest fit any centre)
-    rss_fit, dof = _radius_misfit(part, fitted)
-    rss_given, _ = _radius_misfit(part, centre)
+    residuals, x, _, tracks = _radius_residuals(part)
+    rss_fit = float(np.sum(residuals(fitted) ** 2))
+    rss_given = float(np.sum(residuals(centre) ** 2))
+    dof = x.size - tracks - 2
     decided = (rss_given - rss_fit) > CENTRE_CHI2 * rss_fit / max(dof, 1)
     if decided and off * cell.metres_per_unit > CENTRE_TOLERANCE_D * cell.d:
         raise TracksError(
