@@ -120,7 +120,7 @@ def simulate_tracks(
         of a layer one grain wide (the layer a grain is in at each frame).
     layered : bool
         Grains in layers parallel to the walls, as a packing of nearly equal grains
-        orders next to a wall: layer k at ``R_i + d/2 + k d sqrt(3)/2`` (hexagonal
+        orders itself next to a wall: layer k at ``R_i + d/2 + k d sqrt(3)/2`` (hexagonal
         rows), each grain held to its layer's radius (radial fluctuations about it,
         a twentieth of a grain), the layer's grains spaced by a diameter over phi.
     max_grains : int, optional
@@ -138,8 +138,8 @@ def simulate_tracks(
     area = np.pi * d * d / 4
     if layered:
         # hexagonal rows: per layer, as many grains as give phi over its band
-        rows = R_i + d / 2 + d * np.sqrt(3) / 2 * np.arange(int((R_o - R_i - d) / d / 0.866) + 1)
         band = d * np.sqrt(3) / 2
+        rows = R_i + d / 2 + band * np.arange(int((R_o - R_i - d) / band) + 1)
         per = [rng.poisson(float(phi(x)) * 2 * np.pi * x * band / area) for x in rows]
         r0 = np.repeat(rows, per)
         row_of = np.repeat(np.arange(rows.size), per)
