@@ -13,6 +13,7 @@ from bayes_rheo.io.toml_text import to_toml
 from bayes_rheo.tracks import (
     TracksError,
     check_tracks,
+    edges_between_layers,
     fit_centre,
     load_cell,
     load_tracks,
@@ -157,11 +158,10 @@ def test_fluctuation_and_packing_within_their_errors(sims, tmp_path):
     t = prof.table.dropna(subset=["dv"])
     rel = np.abs(t["dv"] / fluctuation(t["r"]) - 1)
     assert np.median(rel) < 0.05, rel.to_numpy()
-    w, start = prof.tracking["ring_width"], prof.tracking["ring_start"]
-    edges = ring_edges(R_I, R_O, D, w / D)
-    assert edges[0] == pytest.approx(start)
+    edges = prof.edges
+    assert edges[0] == pytest.approx(prof.tracking["ring_start"])
     truth = sim.packing(edges)
-    ring = np.floor((prof.table["r"] - start) / w).astype(int)
+    ring = np.searchsorted(edges, prof.table["r"], side="right") - 1
     phi = prof.table[["phi", "phi_se"]].assign(truth=truth[ring]).dropna()
     z = (phi["phi"] - phi["truth"]) / np.hypot(phi["phi_se"], 0.01 * phi["truth"])
     assert np.mean(np.abs(z) < 3) >= 0.9, phi
@@ -179,7 +179,7 @@ def test_the_tracking_floor_is_the_speed_of_grains_at_rest(tmp_path):
     floor = prof.tracking["floor"]
     # N grains at rest over T frames: sqrt(2 / N) sigma f / T, the noise telescoping
     # along each grain's whole record (grains near a ring edge must not switch rings)
-    n = np.histogram(sim.radii[0], ring_edges(R_I, R_O, D, prof.tracking["ring_width"] / D))[0]
+    n = np.histogram(sim.radii[0], prof.edges)[0]
     implied = float(np.median(np.sqrt(2 / n[n > 0]) * sim.sigma * 100.0 / 400))
     print(f"floor {floor:.3g} m/s, implied {implied:.3g}, rms speed at rest {rms:.3g} m/s")
     assert 0.8 < floor / implied < 1.25
@@ -300,40 +300,69 @@ def test_a_camera_that_sees_part_of_the_cell_needs_its_field(sims, tmp_path):
     image = 2 * sim.centre[0]
     cell = load_cell(cell_file(tmp_path, sim, field=[x_cut, image, 0.0, image]))
     prof = make_profiles(df, cell, linked=False)
-    w, start = prof.tracking["ring_width"], prof.tracking["ring_start"]
-    edges = ring_edges(R_I, R_O, D, w / D)
-    assert edges[0] == pytest.approx(start)
-    ring = np.floor((prof.table["r"] - start) / w).astype(int)
+    edges = prof.edges
+    assert edges[0] == pytest.approx(prof.tracking["ring_start"])
+    ring = np.searchsorted(edges, prof.table["r"], side="right") - 1
     truth = sim.packing(edges)[ring]
     rel = (prof.table["phi"] / truth - 1).dropna()
     # the field's share of each ring is taken out: phi of the whole ring, to a few %
     assert np.median(np.abs(rel)) < 0.05, rel.to_numpy()
 
 
-def test_a_grains_area_is_shared_among_the_rings_it_overlaps():
+@pytest.mark.parametrize("uneven", [False, True])
+def test_a_grains_area_is_shared_among_the_rings_it_overlaps(uneven):
     edges = ring_edges(R_I, R_O, D, 0.5)
     area = np.pi * D * D / 4
     rng = np.random.default_rng(2)
-    r = rng.uniform(R_I + D, R_O - D, 6)
+    if uneven:  # edges moved out of layers: rings from 0.2 to 1.8 widths
+        edges[1:-1] += rng.uniform(-0.4, 0.4, edges.size - 2) * (edges[1] - edges[0])
+    r = np.r_[rng.uniform(R_I + D, R_O - D, 6), edges[0] - D / 4, edges[-1] + D / 4]
     ring, share = ring_overlap(r, edges, area)
-    np.testing.assert_allclose(share.sum(axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose(share[:6].sum(axis=1), 1.0, atol=1e-12)
     # against points drawn in the disk, radii measured in the annulus
     u = rng.random((2, 400_000))
     for j, rj in enumerate(r):
         x = rj + D / 2 * np.sqrt(u[0]) * np.cos(2 * np.pi * u[1])
         y = D / 2 * np.sqrt(u[0]) * np.sin(2 * np.pi * u[1])
-        k = np.floor((np.hypot(x, y) - edges[0]) / (edges[1] - edges[0])).astype(int)
-        counts = np.bincount(k - ring[j, 0], minlength=ring.shape[1]) / u.shape[1]
-        np.testing.assert_allclose(share[j], counts[: ring.shape[1]], atol=0.004)
-    # a ring half a grain wide about a layer of centres holds 0.609 of each grain
-    one = ring_overlap([edges[0] + D / 4], edges, area)[1]
-    assert one.max() == pytest.approx((np.arcsin(0.5) + 0.5 * np.sqrt(0.75)) * 2 / np.pi)
+        k = np.searchsorted(edges, np.hypot(x, y), side="right") - 1
+        k = np.where((k >= 0) & (k < edges.size - 1), k, -999)
+        expected = [np.mean(k == ring_k) for ring_k in ring[j]]
+        # the strips leave out the edges' curvature (sagitta a^2 / 2r, 1% of a grain)
+        np.testing.assert_allclose(share[j], expected, atol=0.006)
+    if not uneven:
+        # a ring half a grain wide about a layer of centres holds 0.609 of each grain
+        one = ring_overlap([edges[0] + D / 4], edges, area)[1]
+        assert one.max() == pytest.approx((np.arcsin(0.5) + 0.5 * np.sqrt(0.75)) * 2 / np.pi)
+
+
+def test_ring_edges_move_out_of_layers_and_stay_in_a_random_packing():
+    edges = ring_edges(R_I, R_O, D, 0.5)
+    rng = np.random.default_rng(4)
+    # rows 0.87 d apart (hexagonal) with a rattle of 0.03 d: several sit on an edge
+    rows = R_I + D / 2 + D * np.sqrt(3) / 2 * np.arange(14)
+    r = rng.choice(rows, 200_000) + 0.03 * D * rng.standard_normal(200_000)
+    moved = edges_between_layers(edges, r, D, frames=100)  # 2000 grains
+    assert moved[0] == edges[0] and moved[-1] == edges[-1] and np.all(np.diff(moved) > 0)
+    on_edge = np.abs(edges[:, None] - rows[None, :]).min(axis=1) < 0.1 * D
+    assert on_edge[1:-1].sum() >= 3
+    # every layer whole: no edge within 0.12 d of a row, the rest of the edges unmoved
+    assert np.abs(moved[:, None] - rows[None, :]).min() > 0.12 * D
+    far = np.abs(edges[:, None] - rows[None, :]).min(axis=1) > 0.25 * D
+    np.testing.assert_array_equal(moved[far], edges[far])
+    # grains spread at random, many or few (their Poisson gaps are no layers): no moves
+    for grains in (3000, 300, 100):
+        r = np.sqrt(rng.uniform(R_I**2, R_O**2, grains))
+        np.testing.assert_array_equal(edges_between_layers(edges, r, D), edges)
+    # the same rows of only 100 grains cannot be told from grains at random
+    r = rng.choice(rows, 100) + 0.03 * D * rng.standard_normal(100)
+    np.testing.assert_array_equal(edges_between_layers(edges, r, D), edges)
 
 
 def test_a_layered_simulation_keeps_its_rows_and_gives_phi(tmp_path):
     sim = simulate_tracks(
         speed, R_i=R_I, R_o=R_O, d=D, dv=fluctuation, phi=0.8, frames=600, frame_rate=100.0,
-        pixel_size=PIXEL, noise_px=0.1, layered=True, shared=0.5, max_grains=900, seed=3,
+        pixel_size=PIXEL, noise_px=0.1, layered=True, shared=0.5, rattle=0.05, max_grains=900,
+        seed=3,
     )  # fmt: skip
     rows = R_I + D / 2 + D * np.sqrt(3) / 2 * np.arange(20)
     off = np.abs(sim.radii[..., None] - rows).min(axis=-1)
@@ -341,7 +370,12 @@ def test_a_layered_simulation_keeps_its_rows_and_gives_phi(tmp_path):
     prof = make_profiles(check_tracks(sim.tracks), load_cell(cell_file(tmp_path, sim)),
                          linked=False)  # fmt: skip
     assert prof.table["phi"].notna().all(), prof.messages
-    # the rows' rattle (a twentieth of a grain over 3 frames) looks like detection noise
+    # one ring per row: the rows 0.87 d apart sit on ring edges, which move into the gaps
+    r = prof.table["r"].to_numpy()
+    assert np.abs(r[:, None] - rows[None, :]).min(axis=1).max() < D / 20
+    assert np.diff(r).min() > D / 2
+    assert any("moved into the gaps between layers" in m for m in prof.messages)
+    # a rattle filling the cage (a twentieth of a grain over 3 frames) looks like detection noise
     # at lags 1 and 2: said, and a measured noise given in the cell file is used instead
     assert any("positional noise" in m and "uncertain" in m for m in prof.messages)
     given = make_profiles(

@@ -8,6 +8,7 @@ from bayes_rheo.tracks.cell import Cell, TracksError, load_cell
 from bayes_rheo.tracks.profile import (
     Profiles,
     check_tracks,
+    edges_between_layers,
     fit_centre,
     link,
     load_tracks,
@@ -29,6 +30,7 @@ __all__ = [
     "load_cell",
     "load_tracks",
     "make_profiles",
+    "edges_between_layers",
     "ring_edges",
     "ring_overlap",
     "simulate_tracks",

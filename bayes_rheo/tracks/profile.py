@@ -11,7 +11,9 @@ The steps, each with the physics it rests on:
    ``memory`` frames), the tangential speed ``u = r_mid dtheta / dt``, signed so that the
    grains next to the inner wall move forward (the sense is measured and reported).
 4. **Rings** of ``ring_width`` grain diameters, the first centred on the layer of grains
-   touching the inner wall (centres at R_i + d/2), so that no edge splits it. Per ring:
+   touching the inner wall (centres at R_i + d/2), so that no edge splits it; where the
+   grains order into layers further in (their radial density has gaps), an edge inside
+   a layer moves into the gap beside it. Per ring:
    a sample's ring is read from its grain's radius averaged over 11 frames (positional
    noise does not move grains between rings); ``v`` the mean of ``u`` over every
    grain-frame sample weighted by its duration (its absolute value: the likelihood
@@ -80,6 +82,9 @@ class Profiles:
         What was dropped or decided, and why (printed by the CLI).
     samples : pandas.DataFrame
         The displacement samples (``r, u, ring, frame``), for figures and tests.
+    edges : numpy.ndarray
+        The rings' edges [m]: ``ring_width`` apart from ``ring_start``, except where an
+        edge was moved out of a layer of grains (:func:`edges_between_layers`).
     """
 
     table: pd.DataFrame
@@ -87,6 +92,7 @@ class Profiles:
     centre: tuple[float, float]
     messages: list[str] = field(default_factory=list)
     samples: pd.DataFrame | None = None
+    edges: np.ndarray | None = None
 
 
 # --------------------------------------------------------------------------- reading
@@ -377,17 +383,25 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     r_mid = 0.5 * (rr[i] + rr[i + 1])
     u = r_mid * dtheta / dt
     w = prof.ring_width * cell.d
-    edges = ring_edges(cell.R_i, cell.R_o, cell.d, prof.ring_width)
-    n_rings = len(edges) - 1
     # A sample's ring from its grain's radius averaged over a few frames, changed only
     # once that radius is RING_HYSTERESIS_D grain diameters past the edge: positional
     # noise or a rattle would move a grain near an edge back and forth between two rings,
     # cutting its track into pieces whose noise no longer telescopes.
     r_smooth = _track_mean(rr, p, RING_SMOOTHING_FRAMES)
+    r_ring = 0.5 * (r_smooth[i] + r_smooth[i + 1])
+    nominal = ring_edges(cell.R_i, cell.R_o, cell.d, prof.ring_width)
+    edges = edges_between_layers(nominal, r_ring, cell.d, int(np.ptp(f)) + 1)
+    n_rings = len(edges) - 1
+    moved = np.flatnonzero(edges != nominal)
+    if moved.size:
+        messages.append(
+            f"{moved.size} ring edge(s) moved into the gaps between layers of grains, so "
+            "that no layer is split between two rings (r = "
+            + ", ".join(f"{nominal[k]:.4g} to {edges[k]:.4g}" for k in moved)
+            + " m)"
+        )
     ring = _rings_with_hysteresis(
-        (0.5 * (r_smooth[i] + r_smooth[i + 1]) - edges[0]) / w,
-        np.r_[True, np.diff(i) != 1],
-        RING_HYSTERESIS_D * cell.d / w,
+        r_ring, np.r_[True, np.diff(i) != 1], edges, RING_HYSTERESIS_D * cell.d
     )
     ok = (ring >= 0) & (ring < n_rings)
     # a new track piece starts wherever the previous sample is not its predecessor
@@ -580,7 +594,7 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         "ring_start": float(edges[0]),
         "linked": linked,
     }
-    return Profiles(table, tracking, centre, messages, samples)
+    return Profiles(table, tracking, centre, messages, samples, edges)
 
 
 def _outside_message(cell: Cell, r: np.ndarray, outside: np.ndarray, centre) -> str:
@@ -627,24 +641,29 @@ RING_SMOOTHING_FRAMES = 5
 RING_HYSTERESIS_D = 0.1
 
 
-def _rings_with_hysteresis(x: np.ndarray, new: np.ndarray, margin: float) -> np.ndarray:
-    """Ring index of each sample from its position ``x`` in ring widths, with hysteresis.
+def _rings_with_hysteresis(r: np.ndarray, new: np.ndarray, edges, margin: float) -> np.ndarray:
+    """Ring index of each sample from its radius ``r`` [m], with hysteresis.
 
-    Along a track (``new`` marks where one starts) the ring changes only when ``x``
-    leaves the current ring by more than ``margin`` ring widths.
+    Along a track (``new`` marks where one starts) the ring changes only when ``r``
+    leaves the current ring by more than ``margin`` [m]; -1 below the rings, ``len(edges)
+    - 1`` above them.
     """
     return _assign_rings(
-        np.ascontiguousarray(x, dtype=np.float64), np.asarray(new, np.bool_), float(margin)
+        np.ascontiguousarray(r, dtype=np.float64),
+        np.asarray(new, np.bool_),
+        np.ascontiguousarray(edges, dtype=np.float64),
+        float(margin),
     )
 
 
 @numba.njit(cache=True)
-def _assign_rings(x, new, margin):  # pragma: no cover - compiled
-    out = np.empty(x.size, np.int64)
-    k = 0
-    for j in range(x.size):
-        if new[j] or x[j] < k - margin or x[j] > k + 1 + margin:
-            k = int(np.floor(x[j]))
+def _assign_rings(r, new, edges, margin):  # pragma: no cover - compiled
+    out = np.empty(r.size, np.int64)
+    n = edges.size - 1
+    k = -1
+    for j in range(r.size):
+        if new[j] or k < 0 or k >= n or r[j] < edges[k] - margin or r[j] > edges[k + 1] + margin:
+            k = np.searchsorted(edges, r[j], side="right") - 1
         out[j] = k
     return out
 
@@ -680,6 +699,60 @@ def ring_edges(R_i: float, R_o: float, d: float, ring_width: float) -> np.ndarra
     return start + w * np.arange(n + 1)
 
 
+#: The radial density of grains is smoothed over this many grain diameters (an sd).
+LAYER_SMOOTHING_D = 0.05
+#: A gap between layers is this many grain diameters either side of its least dense point.
+LAYER_GAP_D = 0.1
+#: ... and holds so few grains that a packing without layers would leave it this rarely.
+LAYER_GAP_CHANCE = 1e-4
+
+
+def edges_between_layers(edges: np.ndarray, r: np.ndarray, d: float, frames: int = 1):
+    """Move inner ring edges that cut through a layer of grains into the gap beside it.
+
+    Next to a wall, nearly equal grains order into layers ~0.87 d apart, and a ring
+    edge inside a layer splits it into two rings of the same radius (the grains that
+    happen to sit on either side). ``r`` are the samples' radii over ``frames`` frames,
+    so that a count of samples over ``frames`` is a number of grains. An inner edge
+    where grains sit (the smoothed density above a quarter of the cell's mean) moves to
+    the least dense point within 0.4 ring widths of it if that point is a gap: the
+    grains within ``LAYER_GAP_D`` of it are so few that as many grains spread evenly
+    over the annulus (Poisson) would leave so few with a chance below
+    ``LAYER_GAP_CHANCE``.
+    Grains at random do not move the edges, however few; the first and last edges
+    never move.
+    """
+    from scipy.ndimage import gaussian_filter1d
+    from scipy.stats import poisson
+
+    edges = np.asarray(edges, float)
+    step = d / 100.0
+    bins = np.arange(edges[0], edges[-1] + step, step)
+    if edges.size < 3 or bins.size < 3:
+        return edges.copy()
+    counts = np.histogram(r, bins)[0].astype(float) / frames  # grains per bin
+    density = gaussian_filter1d(counts, LAYER_SMOOTHING_D * d / step, mode="constant")
+    centres = 0.5 * (bins[1:] + bins[:-1])
+    mean = density.mean()
+    cumulative = np.r_[0.0, np.cumsum(counts)]
+    # grains spread evenly over the annulus: their number per unit radius grows as r
+    area = cumulative[-1] / (bins[-1] ** 2 - bins[0] ** 2)
+    half = int(round(LAYER_GAP_D * d / step))
+    out = edges.copy()
+    for k in range(1, edges.size - 1):
+        width = min(edges[k] - edges[k - 1], edges[k + 1] - edges[k])
+        window = np.flatnonzero(np.abs(centres - edges[k]) <= 0.4 * width)
+        if window.size == 0 or np.interp(edges[k], centres, density) <= 0.25 * mean:
+            continue
+        low = window[np.argmin(density[window])]
+        lo, hi = max(low - half, 0), min(low + half + 1, counts.size)
+        grains = cumulative[hi] - cumulative[lo]
+        expected = area * (bins[hi] ** 2 - bins[lo] ** 2)
+        if poisson.cdf(math.floor(grains), expected) < LAYER_GAP_CHANCE:
+            out[k] = centres[low]
+    return out
+
+
 def _check_whole_rings(d: pd.DataFrame, edges, cell: Cell) -> None:
     """Without a field of view, every ring must be seen all round (or phi would be wrong).
 
@@ -688,7 +761,7 @@ def _check_whole_rings(d: pd.DataFrame, edges, cell: Cell) -> None:
     only where that is below ``ARC_FALSE_ALARM``, so sparse rings of grains at rest are
     not taken for a field limit.
     """
-    ring = np.floor((d["r"].to_numpy() - edges[0]) / (edges[1] - edges[0])).astype(int)
+    ring = np.searchsorted(edges, d["r"].to_numpy(), side="right") - 1
     theta = d["theta"].to_numpy()
     inside = ring[(ring >= 0) & (ring < len(edges) - 1)]
     counts = np.bincount(inside, minlength=len(edges) - 1)
@@ -968,14 +1041,19 @@ def ring_overlap(r, edges: np.ndarray, grain_area: float) -> tuple[np.ndarray, n
         share inside the rings.
     """
     r = np.asarray(r, float)
+    edges = np.asarray(edges, float)
     a = math.sqrt(grain_area / math.pi)
-    w = edges[1] - edges[0]
-    m = int(math.ceil(a / w))  # a disk reaches at most m rings either side of its own
-    own = np.floor((r - edges[0]) / w).astype(int)
+    width = np.diff(edges)
+    m = int(math.ceil(a / width.min()))  # a disk reaches at most m rings either side of its own
+    n = edges.size - 1
+    own = np.searchsorted(edges, r, side="right") - 1  # -1 below the rings, n above
     ring = own[:, None] + np.arange(-m, m + 1)[None, :]
-    inside = (ring >= 0) & (ring < len(edges) - 1)
-    # the 2 m + 2 edges about each grain, at their unclipped places (uniform rings)
-    edge = edges[0] + w * (own[:, None] + np.arange(-m, m + 2)[None, :])
+    inside = (ring >= 0) & (ring < n)
+    # the 2 m + 2 edges about each grain, the rings continued at the end rings' widths
+    # outside them
+    below = edges[0] - width[0] * np.arange(m + 1, 0, -1)
+    ext = np.r_[below, edges, edges[-1] + width[-1] * np.arange(1, m + 2)]
+    edge = ext[own[:, None] + (m + 1) + np.arange(-m, m + 2)[None, :]]
     y = np.clip((edge - r[:, None]) / a, -1.0, 1.0)
     S = (np.arcsin(y) + y * np.sqrt(1.0 - y * y)) / np.pi
     fraction = np.where(inside, np.diff(S, axis=1), 0.0)
