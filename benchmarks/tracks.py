@@ -41,7 +41,6 @@ from bayes_rheo.tracks import (
     load_cell,
     load_tracks,
     make_profiles,
-    ring_edges,
     simulate_tracks,
 )
 
@@ -159,7 +158,7 @@ def cell_for(sim, tmp, frame_rate, centre, noise=None):
 
 
 def roundtrip(speed, grid, figure, seeds, corr_frames=3.0, shared=0.0, layered=False,
-              noise_px=0.1, frames=3000, quiet=False, given=False):  # fmt: skip
+              noise_px=0.1, frames=3000, quiet=False, given=False, rattle=None):  # fmt: skip
     """Profiles of ``seeds`` simulated records against the v(r) they were made from."""
     import matplotlib
 
@@ -174,7 +173,7 @@ def roundtrip(speed, grid, figure, seeds, corr_frames=3.0, shared=0.0, layered=F
         sim = simulate_tracks(
             speed, R_i=R_I, R_o=R_O, d=D, dv=dv, phi=0.8, frames=frames, frame_rate=100.0,
             pixel_size=PIXEL, noise_px=noise_px, missing=0.02, seed=seed,
-            corr_frames=corr_frames, shared=shared, layered=layered,
+            corr_frames=corr_frames, shared=shared, layered=layered, rattle=rattle,
         )  # fmt: skip
         with tempfile.TemporaryDirectory() as tmp:
             cell = cell_for(sim, Path(tmp), 100.0, '"fit"', sim.sigma if given else None)
@@ -184,9 +183,8 @@ def roundtrip(speed, grid, figure, seeds, corr_frames=3.0, shared=0.0, layered=F
         z_all.append(z.to_numpy())
         zdv = ((t["dv"] - dv(t["r"])) / t["dv_se"]).dropna()
         zdv_all.append(zdv.to_numpy())
-        w, start = prof.tracking["ring_width"], prof.tracking["ring_start"]
-        edges = ring_edges(R_I, R_O, D, w / D)
-        ring = np.floor((t["r"] - start) / w).astype(int)
+        edges = prof.edges
+        ring = np.searchsorted(edges, t["r"], side="right") - 1
         # the floor N grains at rest over the record would show: sqrt(2 / N) sigma f / T
         grains = np.histogram(sim.radii[0], edges)[0][ring]
         implied = np.median(np.sqrt(2 / grains[grains > 0]) * sim.sigma * 100.0 / frames)
@@ -294,19 +292,29 @@ def fit_tracked(speed, out: Path):
 
 
 def table(speed, grid, seeds):
-    """Coverage by correlation time, layer sharing and packing, noise 0.1 and 0.3 px."""
+    """Coverage by correlation time, layer sharing and packing, noise 0.1 and 0.3 px.
+
+    Layered packings rattle as their fluctuations carry them (the simulator's default);
+    the last rows rattle to a twentieth of a grain at the frame scale everywhere, where
+    the positional noise cannot be read from the grains' own displacements.
+    """
     print(
         "| packing | correlation [frames] | shared | noise [px] | frames | rings | 90% | 68% | "
         "delta_v 90% (rings) | floor / implied |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|")
-    for layered, given in ((False, False), (True, False), (True, True)):
-        for corr, shared, noise in ((3, 0.0, 0.1), (10, 0.5, 0.1), (30, 0.5, 0.1), (5, 0.5, 0.3)):
+    configs = ((3, 0.0, 0.1), (10, 0.5, 0.1), (30, 0.5, 0.1), (5, 0.5, 0.3))
+    rows = [("random", False, False, None, configs)]
+    rows += [("layered", True, False, None, configs)]
+    rows += [("layered, noise given", True, True, None, configs)]
+    rows += [("layered, cage rattle 0.05 d", True, False, 0.05, configs[:1])]
+    rows += [("layered, cage rattle 0.05 d, noise given", True, True, 0.05, configs[:1])]
+    for packing, layered, given, rattle, cases in rows:
+        for corr, shared, noise in cases:
             # a record of at least 100 correlation times, so that rings hold their blocks
             frames = max(1500, 100 * corr)
             o = roundtrip(speed, grid, None, seeds, corr, shared, layered, noise, frames=frames,
-                          quiet=True, given=given)  # fmt: skip
-            packing = "random" if not layered else "layered" + (", noise given" if given else "")
+                          quiet=True, given=given, rattle=rattle)  # fmt: skip
             print(
                 f"| {packing} | {corr} | {shared} | {noise} | "
                 f"{frames} | {o['rings']} | {o['cov90']:.3f} | {o['cov68']:.3f} | "

@@ -88,6 +88,7 @@ def simulate_tracks(
     corr_frames: float = 3.0,
     shared: float = 0.0,
     layered: bool = False,
+    rattle: float | None = None,
     max_grains: int | None = None,
     seed: int = 0,
 ) -> SimulatedTracks:
@@ -122,7 +123,13 @@ def simulate_tracks(
         Grains in layers parallel to the walls, as a packing of nearly equal grains
         orders itself next to a wall: layer k at ``R_i + d/2 + k d sqrt(3)/2`` (hexagonal
         rows), each grain held to its layer's radius (radial fluctuations about it,
-        a twentieth of a grain), the layer's grains spaced by a diameter over phi.
+        ``rattle``), the layer's grains spaced by a diameter over phi.
+    rattle : float, optional
+        A layered grain's radial rattle about its row (sd, in grain diameters, over the
+        fluctuations' correlation time). By default the distance a tenth of its velocity
+        fluctuation carries it in a correlation time (as the radial fluctuation of a
+        packing without layers), at most 0.05 (its cage): grains that creep barely
+        rattle, grains in the sheared layer fill their cage.
     max_grains : int, optional
         Keep at most this many grains (a thinner packing, for quick tests).
     seed : int
@@ -166,6 +173,12 @@ def simulate_tracks(
     ur = 0.1 * dv(r0) * rng.standard_normal(n)
     n_layers = int(row_of.max()) + 1 if layered else int(np.ceil((R_o - R_i) / d))
     jitter = np.zeros(n)  # a layered grain's offset from its row
+    if rattle is None:
+        cage = np.minimum(0.05 * d, 0.1 * dv(r0) * corr_frames / frame_rate)
+    else:
+        cage = np.full(n, rattle * d)
+    if layered:
+        jitter = cage * rng.standard_normal(n)  # the rattle's steady state from the start
     # each layer's shared part, unit variance (drawn only where asked: the same seed
     # gives the same independent fluctuations as before)
     common = rng.standard_normal(n_layers) if shared else np.zeros(n_layers)
@@ -187,7 +200,7 @@ def simulate_tracks(
             u_t = own * ut + share * s * common[layer]
         theta = theta + (v(r) + u_t) / r * dt
         if layered:
-            jitter = rho * jitter + kick * 0.05 * d * rng.standard_normal(n)
+            jitter = rho * jitter + kick * cage * rng.standard_normal(n)
             r = np.clip(r0 + jitter, R_i + d / 2, R_o - d / 2)
         else:
             ur = rho * ur + kick * 0.1 * s * rng.standard_normal(n)
