@@ -353,6 +353,10 @@ def test_ring_edges_move_out_of_layers_and_stay_in_a_random_packing():
     for grains in (3000, 300, 100):
         r = np.sqrt(rng.uniform(R_I**2, R_O**2, grains))
         np.testing.assert_array_equal(edges_between_layers(edges, r, D), edges)
+    # ... nor where the walls keep centres half a grain away (no grain there is no gap)
+    for _ in range(20):
+        r = np.sqrt(rng.uniform((R_I + D / 2) ** 2, (R_O - D / 2) ** 2, 10_000))
+        np.testing.assert_array_equal(edges_between_layers(edges, r, D), edges)
     # the same rows of only 100 grains cannot be told from grains at random
     r = rng.choice(rows, 100) + 0.03 * D * rng.standard_normal(100)
     np.testing.assert_array_equal(edges_between_layers(edges, r, D), edges)

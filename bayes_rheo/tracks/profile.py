@@ -726,6 +726,7 @@ def edges_between_layers(edges: np.ndarray, r: np.ndarray, d: float, frames: int
     from scipy.stats import poisson
 
     edges = np.asarray(edges, float)
+    r = np.asarray(r, float)
     step = d / 100.0
     bins = np.arange(edges[0], edges[-1] + step, step)
     if edges.size < 3 or bins.size < 3:
@@ -735,8 +736,10 @@ def edges_between_layers(edges: np.ndarray, r: np.ndarray, d: float, frames: int
     centres = 0.5 * (bins[1:] + bins[:-1])
     mean = density.mean()
     cumulative = np.r_[0.0, np.cumsum(counts)]
-    # grains spread evenly over the annulus: their number per unit radius grows as r
-    area = cumulative[-1] / (bins[-1] ** 2 - bins[0] ** 2)
+    # grains spread evenly over the annulus they reach (their centres stay half a grain
+    # from a wall): their number per unit radius grows as r
+    reach = np.clip(bins, r.min(), r.max()) ** 2 if r.size else bins**2
+    area = cumulative[-1] / max(reach[-1] - reach[0], np.finfo(float).tiny)
     half = int(round(LAYER_GAP_D * d / step))
     out = edges.copy()
     for k in range(1, edges.size - 1):
@@ -747,7 +750,7 @@ def edges_between_layers(edges: np.ndarray, r: np.ndarray, d: float, frames: int
         low = window[np.argmin(density[window])]
         lo, hi = max(low - half, 0), min(low + half + 1, counts.size)
         grains = cumulative[hi] - cumulative[lo]
-        expected = area * (bins[hi] ** 2 - bins[lo] ** 2)
+        expected = area * (reach[hi] - reach[lo])
         if poisson.cdf(math.floor(grains), expected) < LAYER_GAP_CHANCE:
             out[k] = centres[low]
     return out
