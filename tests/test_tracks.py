@@ -488,3 +488,24 @@ def test_the_dataset_format_checks_the_tracking_table(sims, tmp_path):
     meta.write_text(meta.read_text().replace("[tracking]\nfloor = ", "[tracking]\nfloor = -"))
     with pytest.raises(DatasetError, match=r"tracking.floor: floor = -.* m/s is not positive"):
         load_dataset(out)
+
+
+def test_block_means_read_a_correlated_series_short_by_the_share_expected():
+    from bayes_rheo.tracks.profile import _block_mean_se, _block_variance_share
+
+    # AR(1) series with an integrated autocorrelation time of 20 frames, cut into blocks
+    # four of those long: the batch-means variance falls short of the mean's true variance
+    rng = np.random.default_rng(3)
+    series, T, tau, frames = 3000, 1600, 20.0, 80
+    rho = (tau - 1) / (tau + 1)
+    x = np.empty((series, T))
+    x[:, 0] = rng.standard_normal(series)
+    for t in range(1, T):
+        x[:, t] = rho * x[:, t - 1] + np.sqrt(1 - rho**2) * rng.standard_normal(series)
+    blocks = np.arange(T) // frames
+    read = np.array([_block_mean_se(row, blocks, 4)[1] ** 2 for row in x])
+    share = _block_variance_share(tau, frames)
+    assert 0.8 < share < 0.93
+    assert read.mean() / x.mean(axis=1).var() == pytest.approx(share, rel=0.07)
+    # uncorrelated samples: block means see it all
+    assert _block_variance_share(1.0, frames) == 1.0

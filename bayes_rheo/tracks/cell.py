@@ -70,7 +70,7 @@ class ProfileTable(_Strict):
 
     ring_width: float = Field(default=0.5, gt=0, le=5.0)
     min_samples: int = Field(default=200, ge=1)
-    min_blocks: int = Field(default=10, ge=2)
+    min_blocks: int = Field(default=10, ge=4)  # an se from B blocks: t with B - 1 dof
 
 
 @dataclass(frozen=True)

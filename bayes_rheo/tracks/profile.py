@@ -305,6 +305,20 @@ def _tau_signal(means: np.ndarray, counts: np.ndarray, noise_speed: float) -> fl
     return max(1.0, tau)
 
 
+def _block_variance_share(tau: float, frames: int) -> float:
+    """Share of a mean's variance that means over blocks of ``frames`` frames show.
+
+    For a series correlated as ``rho^k`` with integrated autocorrelation time ``tau``
+    (``rho = (tau - 1) / (tau + 1)``), a block's sum has variance
+    ``s^2 [b tau - 2 rho (1 - rho^b) / (1 - rho)^2]`` against the ``s^2 b tau`` of the
+    long record: 0.875 for blocks four integrated autocorrelation times long.
+    """
+    rho = (tau - 1.0) / (tau + 1.0)
+    if rho <= 0.0 or frames < 1:
+        return 1.0
+    return 1.0 - 2.0 * rho * (1.0 - rho**frames) / (frames * (1.0 - rho) * (1.0 + rho))
+
+
 def _block_mean_se(values, blocks, n_blocks_min, weights=None):
     """Weighted mean of ``values`` and its standard error from block means.
 
@@ -448,7 +462,7 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     # independent
     frames = np.arange(f.min(), f.max() + 1)
     n_frames = int(frames.size)
-    block_of = {}
+    block_of, tau_of = {}, {}
     # positional noise from the slowest ring's radial displacements at lags 1 and 2
     sigma, sigma2_se, steady = _positional_noise(d, samples)
     if tr.positional_noise is not None:
@@ -471,6 +485,7 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         per_frame = g.groupby("frame")["u"].agg(["mean", "size"])
         tau = _tau_signal(per_frame["mean"].to_numpy(), per_frame["size"].to_numpy(), sigma * fps)
         block_of[int(k)] = max(1, math.ceil(BLOCK_TAUS * tau)) if np.isfinite(tau) else 0
+        tau_of[int(k)] = tau
     # a ring whose fluctuations the positional noise hides takes the median measured
     # ring's correlation, and no ring's blocks are shorter than that
     measured = [b for b in block_of.values() if b > 0]
@@ -498,7 +513,7 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         # each sample weighs its duration in frames: the mean is displacement over time,
         # which telescopes along a track piece through missed frames
         weight = g["frames"].to_numpy()
-        v, naive, _ = _block_mean_se(
+        v, naive, n_blocks = _block_mean_se(
             g["u"].to_numpy(), g["block"].to_numpy(), prof.min_blocks, weight
         )
         if not np.isfinite(naive) or naive <= 0:
@@ -513,6 +528,12 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         floor_k = math.sqrt(2.0 * pieces) * sigma * fps / n
         excess = 2.0 * (sigma * fps) ** 2 * (segments - pieces) / n**2
         fluct2 = max(naive**2 - excess, 0.0)
+        # block means of finite length read the correlated fluctuations' variance short,
+        # and an se from B blocks spreads as Student's t with B - 1 degrees of freedom:
+        # the Gaussian error a likelihood takes from v_se has that t's variance
+        tau_k = tau_of[k] if np.isfinite(tau_of[k]) else block_of[k] / BLOCK_TAUS
+        dof = n_blocks - 1
+        fluct2 *= dof / (dof - 2) / _block_variance_share(tau_k, block_of[k])
         v_se = math.sqrt(fluct2 + floor_k**2)
         floors.append(floor_k)
         rows.append({"r": float(g["r"].mean()), "v": abs(v), "v_se": v_se, "ring": k})
