@@ -509,3 +509,20 @@ def test_block_means_read_a_correlated_series_short_by_the_share_expected():
     assert read.mean() / x.mean(axis=1).var() == pytest.approx(share, rel=0.07)
     # uncorrelated samples: block means see it all
     assert _block_variance_share(1.0, frames) == 1.0
+
+
+def test_delta_v_is_reported_at_the_rings_radius():
+    from bayes_rheo.tracks.profile import _fluctuation_at_ring_radius
+
+    # delta_v = exp(k r): a ring's RMS over samples spread evenly across it reads high
+    k, width = 300.0, 0.002
+    centres = 0.05 + width * (0.5 + np.arange(12))
+    offsets = [np.linspace(-width / 2, width / 2, 2001) for _ in centres]
+    rows = []
+    for r, x in zip(centres, offsets, strict=True):
+        rms = np.sqrt(np.mean(np.exp(2 * k * (r + x))))
+        rows.append({"r": r, "dv": rms, "dv_se": 0.01 * rms})
+    assert rows[5]["dv"] / np.exp(k * centres[5]) > 1.01
+    _fluctuation_at_ring_radius(rows, offsets)
+    got = np.array([row["dv"] for row in rows])
+    np.testing.assert_allclose(got, np.exp(k * centres), rtol=2e-3)

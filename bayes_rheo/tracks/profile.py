@@ -545,7 +545,7 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     # mean (not the samples' mean radius, which biases v by ~w^2 kappa^2 / 24), and dv is
     # the spread about the local mean, not across the ring's shear.
     kappa, curvature = _log_slope(rows)
-    no_phi, no_dv = [], []
+    no_phi, no_dv, dv_radii = [], [], []
     for row, g, kap, curv, part in zip(rows, groups, kappa, curvature, parts, strict=True):
         rj = g["r"].to_numpy()
         rbar = row["r"]
@@ -560,6 +560,7 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         )
         if not np.isfinite(row["dv"]):
             no_dv.append(f"{row['r']:.4g}")
+        dv_radii.append(one["r"].to_numpy() - row["r"])
         # The noise subtraction can take out all the block variance where the noise
         # dominates it, leaving the floor term alone. The ring's own fluctuations, each
         # grain's correlated over tau frames, keep at least dv^2 tau / N of it.
@@ -574,6 +575,7 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
             if why:
                 no_phi.append(f"r = {row['r']:.4g} m ({why})")
         del row["ring"]
+    _fluctuation_at_ring_radius(rows, dv_radii)
     if dropped["samples"]:
         messages.append(
             f"dropped {dropped['samples']} of {n_rings} rings with fewer than "
@@ -967,6 +969,30 @@ def _log_slope(rows: list[dict]) -> tuple[list[float], list[float]]:
         slope.append(float(c1))
         curvature.append(float(2 * c2))
     return slope, curvature
+
+
+def _fluctuation_at_ring_radius(rows: list[dict], offsets: list[np.ndarray]) -> None:
+    """Each ring's delta_v at its radius, not averaged over the ring's shear.
+
+    A ring's fluctuation is the root mean square over its samples; where delta_v
+    changes across the ring as ``e^(s x + c x^2 / 2)`` (slope and curvature of log
+    delta_v from the neighbouring rings, ``x`` a sample's offset from the ring's
+    radius), that is ``sqrt(mean e^(2 s x + c x^2))`` times delta_v at the ring's
+    radius, the radius v is reported at. Rings without delta_v are skipped.
+    """
+    have = [k for k, row in enumerate(rows) if np.isfinite(row["dv"])]
+    if len(have) < 2:
+        return
+    slope, curvature = _log_slope(
+        [{"r": rows[k]["r"], "v": rows[k]["dv"], "v_se": rows[k]["dv_se"]} for k in have]
+    )
+    for k, s, c in zip(have, slope, curvature, strict=True):
+        x = offsets[k]
+        if x.size == 0 or (s == 0.0 and c == 0.0):
+            continue
+        share = math.sqrt(float(np.mean(np.exp(2.0 * s * x + c * x * x))))
+        rows[k]["dv"] /= share
+        rows[k]["dv_se"] /= share
 
 
 def _fluctuation(
