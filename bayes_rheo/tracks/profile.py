@@ -319,6 +319,18 @@ def _block_variance_share(tau: float, frames: int) -> float:
     return 1.0 - 2.0 * rho * (1.0 - rho**frames) / (frames * (1.0 - rho) * (1.0 + rho))
 
 
+def _block_variance_scale(tau: float, frames: int, n_blocks: int) -> float:
+    """Factor on a block-means variance for the Gaussian error a likelihood takes.
+
+    Blocks of finite length read a correlated series' variance short (by
+    :func:`_block_variance_share`), and an se from ``B`` blocks spreads as Student's t
+    with ``B - 1`` degrees of freedom, whose variance is ``(B - 1) / (B - 3)`` times the
+    Gaussian's.
+    """
+    dof = n_blocks - 1
+    return dof / (dof - 2) / _block_variance_share(tau, frames)
+
+
 def _block_mean_se(values, blocks, n_blocks_min, weights=None):
     """Weighted mean of ``values`` and its standard error from block means.
 
@@ -528,16 +540,14 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         floor_k = math.sqrt(2.0 * pieces) * sigma * fps / n
         excess = 2.0 * (sigma * fps) ** 2 * (segments - pieces) / n**2
         fluct2 = max(naive**2 - excess, 0.0)
-        # block means of finite length read the correlated fluctuations' variance short,
-        # and an se from B blocks spreads as Student's t with B - 1 degrees of freedom:
-        # the Gaussian error a likelihood takes from v_se has that t's variance
+        # block means read the correlated fluctuations' variance short, and an se from
+        # few blocks has a t's tails: v_se carries both
         tau_k = tau_of[k] if np.isfinite(tau_of[k]) else block_of[k] / BLOCK_TAUS
-        dof = n_blocks - 1
-        fluct2 *= dof / (dof - 2) / _block_variance_share(tau_k, block_of[k])
+        fluct2 *= _block_variance_scale(tau_k, block_of[k], n_blocks)
         v_se = math.sqrt(fluct2 + floor_k**2)
         floors.append(floor_k)
         rows.append({"r": float(g["r"].mean()), "v": abs(v), "v_se": v_se, "ring": k})
-        parts.append((fluct2, floor_k**2, n, block_of[k] / BLOCK_TAUS))
+        parts.append((fluct2, floor_k**2, n, block_of[k] / BLOCK_TAUS, tau_k, block_of[k]))
         kept.append(k)
         groups.append(g)
     # v changes across a ring: by e^(kappa dr), with kappa = d log v / dr from the
@@ -556,15 +566,16 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         one = g[g["one_frame"]]
         local = np.exp(kap * (one["r"].to_numpy() - row["r"]))
         row["dv"], row["dv_se"] = _fluctuation(
-            one, row["v"], local, sigma * fps, 2.0 * fps**2 * sigma2_se, prof.min_blocks
-        )
+            one, row["v"], local, sigma * fps, 2.0 * fps**2 * sigma2_se, prof.min_blocks,
+            tau=part[4], block=part[5],
+        )  # fmt: skip
         if not np.isfinite(row["dv"]):
             no_dv.append(f"{row['r']:.4g}")
         dv_radii.append(one["r"].to_numpy() - row["r"])
         # The noise subtraction can take out all the block variance where the noise
         # dominates it, leaving the floor term alone. The ring's own fluctuations, each
         # grain's correlated over tau frames, keep at least dv^2 tau / N of it.
-        fluct2, floor2, n, tau = part
+        fluct2, floor2, n, tau = part[:4]
         if np.isfinite(row["dv"]):
             fluct2 = max(fluct2, row["dv"] ** 2 * tau / n)
         row["v_se"] = math.hypot(
@@ -1002,6 +1013,9 @@ def _fluctuation(
     noise_speed: float,
     noise_var_se: float,
     min_blocks: int,
+    *,
+    tau: float,
+    block: int,
 ):
     """Velocity fluctuation about the local mean with the tracking noise removed, and its se.
 
@@ -1010,6 +1024,9 @@ def _fluctuation(
     to ``noise_var_se``; where grains creep that share can be thousands of times the
     fluctuations' variance, and its error then dominates the fluctuation's: it is carried
     into the se, and a fluctuation variance below twice its se is not resolved (NaN).
+    The block means of ``u^2`` are read as v's are (:func:`_block_variance_scale`), the
+    square of a Gaussian series correlated as ``rho^k`` being correlated as ``rho^(2k)``
+    (``tau`` is the ring mean's integrated autocorrelation time, ``block`` its blocks').
     """
     if len(one) < 20:
         return math.nan, math.nan
@@ -1017,9 +1034,11 @@ def _fluctuation(
     blocks = one["block"].to_numpy()
     noise = 2.0 * noise_speed**2
     var = float(np.mean(u**2)) - noise
-    _, se_var, _ = _block_mean_se(u**2, blocks, min_blocks)
+    _, se_var, n_blocks = _block_mean_se(u**2, blocks, min_blocks)
     if not np.isfinite(se_var) or se_var <= 0:
         return math.nan, math.nan
+    rho2 = ((tau - 1.0) / (tau + 1.0)) ** 2
+    se_var *= math.sqrt(_block_variance_scale((1.0 + rho2) / (1.0 - rho2), block, n_blocks))
     se_var = math.hypot(se_var, noise_var_se)
     if var <= 2.0 * se_var:
         return math.nan, math.nan  # not resolved from the tracking noise
