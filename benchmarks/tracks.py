@@ -190,7 +190,8 @@ def roundtrip(speed, grid, figure, seeds, corr_frames=3.0, shared=0.0, layered=F
         implied = np.median(np.sqrt(2 / grains[grains > 0]) * sim.sigma * 100.0 / frames)
         floors.append(prof.tracking["floor"] / implied)
         phi_err = np.nanmedian(np.abs(t["phi"] / sim.packing(edges)[ring] - 1))
-        dv_err = np.nanmedian(np.abs(t["dv"] / dv(t["r"]) - 1))
+        rel = np.abs(t["dv"] / dv(t["r"]) - 1).dropna()
+        dv_err = np.median(rel) if rel.size else np.nan
         if not quiet:
             print(
                 f"seed {seed}: {len(sim.tracks)} positions, {len(t)} rings, 90% coverage "

@@ -382,6 +382,10 @@ def test_a_layered_simulation_keeps_its_rows_and_gives_phi(tmp_path):
     # a rattle filling the cage (a twentieth of a grain over 3 frames) looks like detection noise
     # at lags 1 and 2: said, and a measured noise given in the cell file is used instead
     assert any("positional noise" in m and "uncertain" in m for m in prof.messages)
+    # that noise is only an upper bound: nothing is subtracted with it, so delta_v is left
+    # out with a note
+    assert prof.table["dv"].isna().all()
+    assert any("delta_v left out in all" in m for m in prof.messages)
     given = make_profiles(
         check_tracks(sim.tracks), load_cell(cell_file(tmp_path, sim, positional_noise=sim.sigma)),
         linked=False,

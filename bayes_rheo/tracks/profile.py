@@ -483,13 +483,16 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
             f"the radial displacements would say {sigma:.3g} m"
         )
         sigma, sigma2_se = tr.positional_noise, 0.0
-    elif not steady:
+    # a rattle mixed into the estimate makes it an upper bound: safe to add (the floor),
+    # not to subtract (from the block variance, or from the speeds' variance for delta_v)
+    noise_bounds_only = tr.positional_noise is None and not steady
+    if noise_bounds_only:
         messages.append(
             f"positional noise {sigma:.3g} m is uncertain: the slowest ring's radial "
             "displacements at lags 1, 2 and 4 are not detection noise plus a steady motion "
-            "(grains rattling at the frame scale look like noise, and the floor and delta_v "
-            "then come out too large); give tracks.positional_noise if it is measured on "
-            "grains at rest or a fixed marker"
+            "(grains rattling at the frame scale look like noise); it is taken as an upper "
+            "bound, so the floor and v_se may be large and delta_v is left out; give "
+            "tracks.positional_noise if it is measured on grains at rest or a fixed marker"
         )
     for k, g in samples.groupby("ring"):
         if len(g) < prof.min_samples:
@@ -538,7 +541,9 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         pieces = g["piece"].nunique()
         segments = len(g.drop_duplicates(["piece", "block"]))
         floor_k = math.sqrt(2.0 * pieces) * sigma * fps / n
-        excess = 2.0 * (sigma * fps) ** 2 * (segments - pieces) / n**2
+        excess = (
+            0.0 if noise_bounds_only else 2.0 * (sigma * fps) ** 2 * (segments - pieces) / n**2
+        )
         fluct2 = max(naive**2 - excess, 0.0)
         # block means read the correlated fluctuations' variance short, and an se from
         # few blocks has a t's tails: v_se carries both
@@ -565,10 +570,12 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         # term, log of the ring mean moved by ~ curv var(r) / 2, goes into v_se
         one = g[g["one_frame"]]
         local = np.exp(kap * (one["r"].to_numpy() - row["r"]))
-        row["dv"], row["dv_se"] = _fluctuation(
-            one, row["v"], local, sigma * fps, 2.0 * fps**2 * sigma2_se, prof.min_blocks,
-            tau=part[4], block=part[5],
-        )  # fmt: skip
+        row["dv"], row["dv_se"] = math.nan, math.nan
+        if not noise_bounds_only:
+            row["dv"], row["dv_se"] = _fluctuation(
+                one, row["v"], local, sigma * fps, 2.0 * fps**2 * sigma2_se, prof.min_blocks,
+                tau=part[4], block=part[5],
+            )  # fmt: skip
         if not np.isfinite(row["dv"]):
             no_dv.append(f"{row['r']:.4g}")
         dv_radii.append(one["r"].to_numpy() - row["r"])
@@ -592,7 +599,12 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
             f"dropped {dropped['samples']} of {n_rings} rings with fewer than "
             f"profile.min_samples = {prof.min_samples} grain-frame samples"
         )
-    if no_dv:
+    if no_dv and noise_bounds_only:
+        messages.append(
+            f"delta_v left out in all {len(rows)} rings: the positional noise, taken as an "
+            "upper bound (above), cannot be subtracted from the speeds' variance"
+        )
+    elif no_dv:
         messages.append(
             f"delta_v left out in {len(no_dv)} of {len(rows)} rings (r = {', '.join(no_dv)} m): "
             "their fluctuation variance is not resolved from the positional noise's share "
