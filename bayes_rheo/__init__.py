@@ -2,6 +2,8 @@
 
 import os
 import platform
+import sys
+import warnings
 
 
 def _pin_blas_kernels() -> None:
@@ -21,8 +23,19 @@ def _pin_blas_kernels() -> None:
             flags = next((line for line in f if line.startswith("flags")), "").split()
     except OSError:
         return
-    if "avx2" in flags and "fma" in flags:
-        os.environ["OPENBLAS_CORETYPE"] = "Haswell"
+    if "avx2" not in flags or "fma" not in flags:
+        return
+    os.environ["OPENBLAS_CORETYPE"] = "Haswell"
+    if "numpy" in sys.modules and "avx512f" in flags:
+        # OpenBLAS chose its kernels when numpy loaded: on this CPU, not the pinned ones
+        warnings.warn(
+            "numpy was imported before bayes_rheo, so OpenBLAS keeps the AVX-512 kernels it "
+            "chose for this CPU: a seeded fit in this process can give other draws than "
+            "`bayes-rheo fit` or another machine. Import bayes_rheo first, or start Python "
+            "with OPENBLAS_CORETYPE=Haswell.",
+            RuntimeWarning,
+            stacklevel=3,
+        )
 
 
 _pin_blas_kernels()

@@ -52,3 +52,24 @@ def test_openblas_kernels_are_pinned_where_numpy_comes_after_bayes_rheo():
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "['Haswell']"
+
+
+def test_numpy_before_bayes_rheo_is_said_where_the_pin_cannot_act():
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        pytest.skip("x86-64 only")
+    with open("/proc/cpuinfo") as f:
+        flags = next((line for line in f if line.startswith("flags")), "").split()
+    if "avx512f" not in flags or "avx2" not in flags:
+        pytest.skip("no AVX-512: OpenBLAS picks the pinned kernels itself")
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_CORETYPE"}
+    out = subprocess.run(
+        [sys.executable, "-W", "always", "-c", "import numpy\nimport bayes_rheo"],
+        env=env, capture_output=True, text=True,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert "numpy was imported before bayes_rheo" in out.stderr
+    quiet = subprocess.run(
+        [sys.executable, "-W", "always", "-c", "import bayes_rheo\nimport numpy"],
+        env=env, capture_output=True, text=True,
+    )  # fmt: skip
+    assert quiet.returncode == 0 and quiet.stderr == "", quiet.stderr
