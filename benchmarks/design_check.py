@@ -14,6 +14,9 @@ refit's diagnostics. The check: the top candidate shrinks the target more, and i
 predicted sd is within a factor 1.5 of the realised one.
 """
 
+import bayes_rheo  # noqa: F401  first, before numpy: it pins OpenBLAS's kernels
+
+# isort: split
 import argparse
 import tempfile
 import time

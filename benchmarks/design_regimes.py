@@ -19,6 +19,9 @@ the simulated run and the regime the refit's ``auto`` rule called. The target: e
 ratio within 1.5x either way.
 """
 
+import bayes_rheo  # noqa: F401  first, before numpy: it pins OpenBLAS's kernels
+
+# isort: split
 import argparse
 import dataclasses
 import os

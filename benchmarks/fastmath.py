@@ -11,6 +11,9 @@ saves its values; printed are the medians per variant, their ratio, and how far 
 variants' values differ.
 """
 
+import bayes_rheo  # noqa: F401  first, before numpy: it pins OpenBLAS's kernels
+
+# isort: split
 import json
 import subprocess
 import sys

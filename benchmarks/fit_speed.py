@@ -25,6 +25,9 @@ Run: python3 -m uv run python benchmarks/fit_speed.py [--no-per-dataset] [--cond
    window of 100 draws and after warm-up, bulk ESS, R-hat, divergences.
 """
 
+import bayes_rheo  # noqa: F401  first, before numpy: it pins OpenBLAS's kernels
+
+# isort: split
 import argparse
 import time
 

@@ -17,6 +17,9 @@ divergences. Before anything it checks the JAX log density and gradient against 
 numba ones at three points.
 """
 
+import bayes_rheo  # noqa: F401  first, before numpy: it pins OpenBLAS's kernels
+
+# isort: split
 import argparse
 import dataclasses
 import tempfile

@@ -3,6 +3,9 @@
 Run: python3 -m uv run python benchmarks/forward.py
 """
 
+import bayes_rheo  # noqa: F401  first, before numpy: it pins OpenBLAS's kernels
+
+# isort: split
 import sys
 import time
 from pathlib import Path

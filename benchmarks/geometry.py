@@ -19,6 +19,9 @@ and bulk and tail ESS >= 400, checked every 100 draws; ``--draws`` is then the c
 table adds the draws per chain at the stop and the gradients spent in the warm-up.
 """
 
+import bayes_rheo  # noqa: F401  first, before numpy: it pins OpenBLAS's kernels
+
+# isort: split
 import argparse
 import tempfile
 import time

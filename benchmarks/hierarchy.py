@@ -9,6 +9,9 @@ Run: python3 -m uv run python benchmarks/hierarchy.py [--draws N] [--tune N] [--
    on the same data and the LOO table, each fit timed, and the total.
 """
 
+import bayes_rheo  # noqa: F401  first, before numpy: it pins OpenBLAS's kernels
+
+# isort: split
 import argparse
 import time
 from pathlib import Path

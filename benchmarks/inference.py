@@ -11,6 +11,9 @@ Run: python3 -m uv run python benchmarks/inference.py [--quick]
    b and the ratio to NUTS.
 """
 
+import bayes_rheo  # noqa: F401  first, before numpy: it pins OpenBLAS's kernels
+
+# isort: split
 import sys
 import time
 import warnings

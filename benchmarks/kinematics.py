@@ -14,6 +14,9 @@ Prints, per bundled dataset:
   --result, the posterior mean and sd and the combined z-score.
 """
 
+import bayes_rheo  # noqa: F401  first, before numpy: it pins OpenBLAS's kernels
+
+# isort: split
 import argparse
 import sys
 import time

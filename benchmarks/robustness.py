@@ -19,6 +19,9 @@ draws. Then how many converged. ``--datasets`` fits a subset of the simulated da
 ``--nuts`` passes nutpie settings over the spec's (e.g. ``step_size_window=0.3``).
 """
 
+import bayes_rheo  # noqa: F401  first, before numpy: it pins OpenBLAS's kernels
+
+# isort: split
 import argparse
 import tempfile
 import time

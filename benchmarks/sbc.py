@@ -18,6 +18,9 @@ per-task overhead is the difference of the slopes. First, it times 1000 tasks th
 nothing (``--repeats 0``: only these): the layer's own cost per task.
 """
 
+import bayes_rheo  # noqa: F401  first, before numpy: it pins OpenBLAS's kernels
+
+# isort: split
 import argparse
 import subprocess
 import sys

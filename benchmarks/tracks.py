@@ -25,6 +25,9 @@ shared) with ``bayes-rheo profiles`` and fits it with ``bayes-rheo fit``, then s
 whether mu_s, A and b lie inside their 94% HDIs.
 """
 
+import bayes_rheo  # noqa: F401  first, before numpy: it pins OpenBLAS's kernels
+
+# isort: split
 import argparse
 import tempfile
 import time
