@@ -562,6 +562,7 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     kappa, curvature = _log_slope(rows)
     no_phi, no_dv, dv_radii = [], [], []
     for row, g, kap, curv, part in zip(rows, groups, kappa, curvature, parts, strict=True):
+        fluct2, floor2, n, tau, tau_k, block = part
         rj = g["r"].to_numpy()
         rbar = row["r"]
         if kap != 0.0:
@@ -574,7 +575,7 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         if not noise_bounds_only:
             row["dv"], row["dv_se"] = _fluctuation(
                 one, row["v"], local, sigma * fps, 2.0 * fps**2 * sigma2_se, prof.min_blocks,
-                tau=part[4], block=part[5],
+                tau=tau_k, block=block,
             )  # fmt: skip
         if not np.isfinite(row["dv"]):
             no_dv.append(f"{row['r']:.4g}")
@@ -582,7 +583,6 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         # The noise subtraction can take out all the block variance where the noise
         # dominates it, leaving the floor term alone. The ring's own fluctuations, each
         # grain's correlated over tau frames, keep at least dv^2 tau / N of it.
-        fluct2, floor2, n, tau = part[:4]
         if np.isfinite(row["dv"]):
             fluct2 = max(fluct2, row["dv"] ** 2 * tau / n)
         row["v_se"] = math.hypot(
