@@ -174,7 +174,7 @@ def _print_summary(dt, fmt: str) -> None:
     import json
 
     from bayes_rheo.analysis.summary import format_table, judgements, summarize, warnings_for
-    from bayes_rheo.io.spec import spec_of_result
+    from bayes_rheo.io.results import FitResult
 
     summary = summarize(dt)
     if fmt == "json":
@@ -187,7 +187,7 @@ def _print_summary(dt, fmt: str) -> None:
         writer.writerows(summary["parameters"])
     else:
         print(format_table(summary))
-    spec = spec_of_result(dt.attrs) if "model_spec" in dt.attrs else None
+    spec = FitResult.of(dt).spec if "model_spec" in dt.attrs else None
     notes = warnings_for(summary) + judgements(dt, spec)
     for line in notes:
         print(line, file=sys.stderr if fmt != "table" else sys.stdout)
@@ -282,13 +282,13 @@ def _refit_in_batch(args: argparse.Namespace, pending: dict) -> dict:
 
 def _compare(args: argparse.Namespace) -> int:
     import json
-    import tempfile
 
     from bayes_rheo.analysis.compare import format_report, report
-    from bayes_rheo.io.results import is_fit_of, load, save, stored_datasets
+    from bayes_rheo.io.results import is_fit_of, load, load_result, save
     from bayes_rheo.io.spec import MODELS, load_spec
 
-    dt = load(args.result)
+    result = load_result(args.result)
+    dt = result.tree
     if "sigma_shape_mu_s" not in dt["posterior"] and "mu_s_population" not in dt["posterior"]:
         print(
             f"note: {args.result} was fitted without a hierarchy on mu_s; contrasts are "
@@ -304,40 +304,36 @@ def _compare(args: argparse.Namespace) -> int:
         others[key] = other
     if args.refit:
         from bayes_rheo.forward.observation import same_model_on
-        from bayes_rheo.io.spec import spec_of_result
 
-        fitted = spec_of_result(dt.attrs)
+        datasets = result.datasets
         pending = {}
-        with tempfile.TemporaryDirectory() as tmp:
-            datasets = stored_datasets(dt, tmp)
-            for name in COMPARISON_SPECS:
-                target = args.result.with_name(f"{args.result.stem}.{name}{args.result.suffix}")
-                spec = load_spec(MODELS / f"{name}.toml")
-                if same_model_on(datasets, fitted, spec):
-                    print(
-                        f"not refitting {name}: on these data it is the fitted model "
-                        "(the same inner-wall regime for every dataset)",
-                        file=sys.stderr,
-                    )
-                    continue
-                cached = load(target) if target.exists() else None
-                if cached is not None and is_fit_of(cached, datasets, spec):
-                    others[name] = cached
-                    print(f"reusing {target}", file=sys.stderr)
-                    continue
-                if args.serial:
-                    print(f"fitting {name} ...", file=sys.stderr)
-                    others[name] = _fit_with(
-                        args, datasets, spec, progress="phases", posterior_predictive=False
-                    )
-                    save(others[name], target)
-                    print(f"wrote {target}", file=sys.stderr)
-                else:
-                    pending[name] = (target, MODELS / f"{name}.toml", spec)
+        for name in COMPARISON_SPECS:
+            target = args.result.with_name(f"{args.result.stem}.{name}{args.result.suffix}")
+            spec = load_spec(MODELS / f"{name}.toml")
+            if same_model_on(datasets, result.spec, spec):
+                print(
+                    f"not refitting {name}: on these data it is the fitted model "
+                    "(the same inner-wall regime for every dataset)",
+                    file=sys.stderr,
+                )
+                continue
+            cached = load(target) if target.exists() else None
+            if cached is not None and is_fit_of(cached, datasets, spec):
+                others[name] = cached
+                print(f"reusing {target}", file=sys.stderr)
+                continue
+            if args.serial:
+                print(f"fitting {name} ...", file=sys.stderr)
+                others[name] = _fit_with(
+                    args, datasets, spec, progress="phases", posterior_predictive=False
+                )
+                save(others[name], target)
+                print(f"wrote {target}", file=sys.stderr)
+            else:
+                pending[name] = (target, MODELS / f"{name}.toml", spec)
         if pending:
             others.update(_refit_in_batch(args, pending))
-    with tempfile.TemporaryDirectory() as tmp:
-        rep = report(dt, others or None, datasets=stored_datasets(dt, tmp), force=args.force)
+    rep = report(dt, others or None, datasets=result.datasets, force=args.force)
     if args.format == "json":
         print(json.dumps(rep, indent=2))
     else:
@@ -378,22 +374,17 @@ def _design(args: argparse.Namespace) -> int:
 
 
 def _plot(args: argparse.Namespace) -> int:
-    import tempfile
-
     import matplotlib
 
     matplotlib.use("Agg")  # files only, whatever the environment's backend
     import matplotlib.pyplot as plt
 
     from bayes_rheo import plots
-    from bayes_rheo.io.results import load, stored_datasets
+    from bayes_rheo.io.results import load_result
 
-    dt = load(args.result)
+    result = load_result(args.result)
     out = args.out or args.result.with_name(f"{args.result.stem}-figures")
-    names = args.only
-    with tempfile.TemporaryDirectory() as tmp:
-        datasets = stored_datasets(dt, tmp)
-        figures = plots.figures(dt, datasets, n_draws=args.draws, names=names)
+    figures = plots.figures(result.tree, result.datasets, n_draws=args.draws, names=args.only)
     if not out.exists():
         print(f"bayes-rheo plot: creating the folder {out}", file=sys.stderr)
     for name, fig in figures.items():

@@ -322,17 +322,14 @@ def candidate_run(dt, candidate, *, draw: int, seed: int = 0, name: str | None =
     -------
     SimulatedDataset
     """
-    import tempfile
-
     from bayes_rheo.analysis import design as dz
-    from bayes_rheo.io.results import stored_datasets
-    from bayes_rheo.io.spec import spec_of_result
+    from bayes_rheo.io.results import FitResult
 
-    spec = spec_of_result(dt.attrs)
+    result = FitResult.of(dt)
+    spec = result.spec
     post = dt["posterior"]
     idx = np.array([draw])
-    with tempfile.TemporaryDirectory() as tmp:
-        datasets = {ds.name: ds for ds in stored_datasets(dt, tmp)}
+    datasets = {ds.name: ds for ds in result.datasets}
     ds = datasets[dz.candidate_cell(candidate, datasets)]
     ref = dz.reference_cell(post, ds, idx)
     theta = dz.type_draws(dt, post, candidate, idx)

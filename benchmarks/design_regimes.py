@@ -57,11 +57,11 @@ def refit_with_run(
     from bayes_rheo.forward.observation import inner_wall_regimes
     from bayes_rheo.inference.fit import fit
     from bayes_rheo.io.datasets import load_datasets
-    from bayes_rheo.io.results import stored_datasets
-    from bayes_rheo.io.spec import load_spec, spec_of_result
+    from bayes_rheo.io.results import FitResult
+    from bayes_rheo.io.spec import load_spec
 
     dt = load(result)
-    spec = spec_of_result(dt.attrs) if model is None else load_spec(model)
+    spec = FitResult(dt).spec if model is None else load_spec(model)
     cand = Candidate(**candidate)
     sim = simulate.candidate_run(dt, cand, draw=draw, seed=seed, name="candidate")
     t = sim.truth
@@ -70,7 +70,7 @@ def refit_with_run(
         sim.meta["d"], sim.meta["rho"], t["P"])))  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        datasets = stored_datasets(dt, tmp / "fitted")
+        datasets = FitResult(dt).datasets
         simulate.write_dataset(tmp / "new" / "candidate", sim)
         new = load_datasets([tmp / "new" / "candidate"])
         called = {w.dataset: w for w in inner_wall_regimes(new, spec)}["candidate"]

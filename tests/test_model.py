@@ -14,7 +14,6 @@ from bayes_rheo.io.spec import (
     MODELS,
     load_spec,
     parse_spec,
-    spec_of_result,
 )
 
 
@@ -126,7 +125,7 @@ def test_fixed_boundary_takes_wall_fluidity_from_data(ellipses):
 
 def test_derived_fields_from_a_result(tmp_path):
     from bayes_rheo.analysis.derived import posterior_fields
-    from bayes_rheo.io.results import load, stored_datasets
+    from bayes_rheo.io.results import FitResult, load
 
     result = tmp_path / "fit.nc"
     assert (
@@ -148,7 +147,7 @@ def test_derived_fields_from_a_result(tmp_path):
         == 0
     )
     dt = load(result)
-    datasets = stored_datasets(dt, tmp_path / "data")
+    datasets = FitResult(dt).datasets
     assert [ds.name for ds in datasets] == ["acrylic-pentagon-7.5kPa"]
     fields = posterior_fields(dt, datasets, n_draws=10)["acrylic-pentagon-7.5kPa"]
     assert fields.sizes["sample"] == 10
@@ -158,7 +157,7 @@ def test_derived_fields_from_a_result(tmp_path):
     # the same draws through the numpy physics give the model's own v at the rings
     # (v_model is not stored by fit; the model recomputes it from the draws)
     assert "v_model" not in dt["posterior"]
-    m = build_model(datasets, spec_of_result(dt.attrs))
+    m = build_model(datasets, FitResult(dt).spec)
     v_model = pm.compute_deterministics(
         dt["posterior"].to_dataset(), var_names=["v_model"], model=m, progressbar=False
     )["v_model"]

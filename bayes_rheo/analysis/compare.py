@@ -27,13 +27,12 @@ would settle an undetermined parameter.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
 
 import numpy as np
 import xarray as xr
 
 from bayes_rheo.analysis.summary import convergence
-from bayes_rheo.io.results import stored_metas
+from bayes_rheo.io.results import FitResult, ParticleInfo, stored_metas
 from bayes_rheo.io.spec import PARAMETERS
 
 #: Relative difference below which two particle types count as practically equal.
@@ -52,20 +51,9 @@ RULE = (
 )
 
 
-@dataclass(frozen=True)
-class ParticleInfo:
-    """Material and shape composition of a particle type."""
-
-    material: str
-    shape: dict[str, float]
-
-
-def particle_info(dt: xr.DataTree) -> dict[str, ParticleInfo]:
+def particle_info(dt: xr.DataTree | FitResult) -> dict[str, ParticleInfo]:
     """Material and shape composition of every particle type in a result."""
-    info = {}
-    for meta in stored_metas(dt).values():
-        info[meta["particle"]] = ParticleInfo(meta["material"], dict(meta["shape"]))
-    return info
+    return FitResult.of(dt).particles
 
 
 def contrast_pairs(info: dict[str, ParticleInfo]) -> list[dict]:
@@ -518,9 +506,8 @@ def predict_new_type_speed(
     """
     from bayes_rheo.analysis.derived import solve_draw
     from bayes_rheo.forward import physics as ph
-    from bayes_rheo.io.spec import spec_of_result
 
-    spec = spec_of_result(dt.attrs)
+    spec = FitResult.of(dt).spec
     rheology = predict_new_type(dt, shape, material, seed=seed)
     stacked = {k: rheology[k].stack(sample=("chain", "draw")).values for k in rheology.data_vars}
     post = dt["posterior"].to_dataset().sel(dataset=reference.name)

@@ -13,6 +13,7 @@ import xarray as xr
 
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.io.datasets import Dataset
+from bayes_rheo.io.results import FitResult
 
 FIELDS = ("v", "gammadot", "I", "mu", "xi", "g", "g_loc")
 
@@ -89,10 +90,9 @@ def posterior_fields(
         ``(chain, draw)`` posterior.
     """
     from bayes_rheo.forward.observation import observed_log_speed
-    from bayes_rheo.io.spec import spec_of_result
 
     post = dt["posterior"].to_dataset()
-    spec = spec_of_result(dt.attrs)
+    spec = FitResult.of(dt).spec
     total = post.sizes["chain"] * post.sizes["draw"]
     rng = np.random.default_rng(seed)
     picks = rng.choice(total, size=min(n_draws, total), replace=False)

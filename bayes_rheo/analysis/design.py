@@ -47,7 +47,6 @@ What it assumes, and where it breaks:
 
 from __future__ import annotations
 
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -65,8 +64,8 @@ from bayes_rheo.forward.observation import (
 )
 from bayes_rheo.io.candidates import Candidate, CandidateError
 from bayes_rheo.io.datasets import Dataset
-from bayes_rheo.io.results import stored_datasets
-from bayes_rheo.io.spec import PARAMETERS, spec_of_result
+from bayes_rheo.io.results import FitResult
+from bayes_rheo.io.spec import PARAMETERS
 
 #: Fisher coordinates (log scale), the type's three first.
 COORDS = ("mu_s", "A", "b", "P", "S0", "tau0", "r0", "g_i", "g_o")
@@ -639,11 +638,11 @@ def design(
     bad = [t for t in target if t not in PARAMETERS]
     if bad:
         raise CandidateError(f"target: expected some of {', '.join(PARAMETERS)}, got {bad}")
-    spec = spec_of_result(dt.attrs)
+    result = FitResult.of(dt)
+    spec = result.spec
     post = dt["posterior"]
     idx = _draw_index(post, n_draws, seed) if draw_index is None else np.asarray(draw_index)
-    with tempfile.TemporaryDirectory() as tmp:
-        datasets = {ds.name: ds for ds in stored_datasets(dt, tmp)}
+    datasets = {ds.name: ds for ds in result.datasets}
     t_idx = [PARAMETERS.index(t) for t in target]
     rows = []
     for cand in candidates:

@@ -568,7 +568,7 @@ def resample(ds: Dataset, rng: np.random.Generator) -> Dataset:
 
     return dataclasses.replace(
         ds,
-        _sha256="",  # not the content of any file
+        files={},  # not the content of any file
         profiles=prof,
         P=draw(ds.P, ds.P_se),
         tau_i=draw(ds.tau_i, ds.tau_i_se),

@@ -8,7 +8,7 @@ import arviz as az
 import numpy as np
 import xarray as xr
 
-from bayes_rheo.io.results import sampling_time, stored_metas
+from bayes_rheo.io.results import FitResult, sampling_time, stored_metas
 from bayes_rheo.io.spec import PARAMETERS, variance_prior
 
 HDI_PROB = 0.94
@@ -63,9 +63,7 @@ def summarize(dt: xr.DataTree, hdi_prob: float = HDI_PROB) -> dict:
                 }
             )
     if "model_spec" in dt.attrs:
-        from bayes_rheo.io.spec import spec_of_result
-
-        ratios = prior_sd_ratios(dt, spec_of_result(dt.attrs))
+        ratios = prior_sd_ratios(dt, FitResult.of(dt).spec)
         for row in rows:
             ratio = ratios[(row["name"], row["particle"])]
             row["prior_sd_ratio"] = ratio
@@ -237,9 +235,7 @@ def prior_draws(dt: xr.DataTree, draws: int = 2000, seed: int = 0) -> xr.Dataset
         Variables ``mu_s``, ``A`` (cooperative rheology), ``b`` on dims (chain, draw,
         particle), one chain.
     """
-    from bayes_rheo.io.spec import spec_of_result
-
-    spec = spec_of_result(dt.attrs)
+    spec = FitResult.of(dt).spec
     rng = np.random.default_rng(seed)
     meta = _metas(dt)
     particles = sorted(meta)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import tempfile
 from pathlib import Path
 
 from bayes_rheo.batch.core import Task, result_path
@@ -44,16 +43,13 @@ def fit_spec(result: str, spec: str, target: str, draws: int, tune: int, chains:
     on two cores do not oversubscribe them.
     """
     from bayes_rheo.inference.fit import fit
-    from bayes_rheo.io.results import load, save, stored_datasets
+    from bayes_rheo.io.results import load_result, save
     from bayes_rheo.io.spec import load_spec
 
-    dt = load(result)
-    with tempfile.TemporaryDirectory() as tmp:
-        datasets = stored_datasets(dt, tmp)
-        refit = fit(
-            datasets, load_spec(spec), draws=draws, tune=tune, chains=chains, seed=seed,
-            progress="quiet", posterior_predictive=False, nuts={"cores": 1},
-        )  # fmt: skip
+    refit = fit(
+        load_result(result).datasets, load_spec(spec), draws=draws, tune=tune, chains=chains,
+        seed=seed, progress="quiet", posterior_predictive=False, nuts={"cores": 1},
+    )  # fmt: skip
     save(refit, Path(target))
     ss = refit["sample_stats"]
     return {

@@ -170,6 +170,9 @@ class Dataset:
     profiles : pandas.DataFrame
         One row per ring in file order (strictly increasing ``r``), float columns as in
         profiles.csv; NaN marks a quantity not measured at that ring.
+    files : dict of str to bytes
+        The bytes of ``meta.toml`` and ``profiles.csv`` as read and validated: what a
+        result stores of the data it was fitted to, and what :meth:`content_hash` is of.
     """
 
     name: str
@@ -195,7 +198,7 @@ class Dataset:
     tracking_floor: float | None
     path: Path
     profiles: pd.DataFrame = field(repr=False)
-    _sha256: str = field(repr=False)
+    files: dict[str, bytes] = field(repr=False)
 
     @property
     def r(self) -> np.ndarray:
@@ -238,17 +241,16 @@ class Dataset:
         Returns
         -------
         str
-            Hexadecimal digest.
+            Hexadecimal digest; empty for a dataset that holds no files (a resample).
         """
-        return self._sha256
-
-
-def _content_hash(meta: bytes, profiles: bytes) -> str:
-    digest = hashlib.sha256()
-    for name, data in ((META, meta), (PROFILES, profiles)):
-        digest.update(f"{name}\0{len(data)}\0".encode())
-        digest.update(data)
-    return digest.hexdigest()
+        if not self.files:
+            return ""
+        digest = hashlib.sha256()
+        for name in (META, PROFILES):
+            data = self.files[name]
+            digest.update(f"{name}\0{len(data)}\0".encode())
+            digest.update(data)
+        return digest.hexdigest()
 
 
 # --------------------------------------------------------------------------- meta.toml
@@ -773,8 +775,20 @@ def _inspect(folder: Path) -> tuple[Dataset | None, list[Problem]]:
         return None, [Problem(folder, "path", message)]
 
     meta_report, profiles_report = _Report(folder / META), _Report(folder / PROFILES)
-    meta_bytes = _read(folder / META, meta_report)
-    profiles_bytes = _read(folder / PROFILES, profiles_report)
+    files = {META: _read(folder / META, meta_report)}
+    files[PROFILES] = _read(folder / PROFILES, profiles_report)
+    return _parse(folder, files, meta_report, profiles_report)
+
+
+def _parse(
+    folder: Path, files: dict[str, bytes | None], meta_report: _Report, profiles_report: _Report
+) -> tuple[Dataset | None, list[Problem]]:
+    """Check the two files' bytes; return the dataset (None on problems) and the problems.
+
+    Where a file could not be read (None), the other is still checked and its problems
+    returned.
+    """
+    meta_bytes, profiles_bytes = files[META], files[PROFILES]
     values = _check_meta(meta_bytes, folder, meta_report) if meta_bytes is not None else {}
     radii = values.get("cell.R_i"), values.get("cell.R_o")
     cell = radii if None not in radii else None
@@ -782,9 +796,8 @@ def _inspect(folder: Path) -> tuple[Dataset | None, list[Problem]]:
     if profiles_bytes is not None:
         profiles = _check_profiles(profiles_bytes, cell, profiles_report)
     problems = meta_report.problems + profiles_report.problems
-    if problems:
+    if problems or meta_bytes is None or profiles_bytes is None or profiles is None:
         return None, problems
-    assert meta_bytes is not None and profiles_bytes is not None and profiles is not None
     dataset = Dataset(
         name=values["dataset"],
         particle=values["particle"],
@@ -809,9 +822,41 @@ def _inspect(folder: Path) -> tuple[Dataset | None, list[Problem]]:
         tracking_floor=values.get("tracking.floor"),
         path=folder,
         profiles=profiles,
-        _sha256=_content_hash(meta_bytes, profiles_bytes),
+        files={META: meta_bytes, PROFILES: profiles_bytes},
     )
     return dataset, []
+
+
+def dataset_from_files(folder: PathLike, files: dict[str, bytes]) -> Dataset:
+    """Validate a dataset given its two files' bytes (as a result stores them).
+
+    Parameters
+    ----------
+    folder : path-like
+        The folder the files are named by in messages (its name must be the dataset's).
+    files : dict
+        ``{"meta.toml": bytes, "profiles.csv": bytes}``.
+
+    Returns
+    -------
+    Dataset
+
+    Raises
+    ------
+    DatasetError
+        Listing every problem, as :func:`load_dataset` does.
+    """
+    folder = Path(folder)
+    missing = [name for name in (META, PROFILES) if name not in files]
+    if missing:
+        raise data_error(folder, "file", f"{', '.join(missing)} missing")
+    dataset, problems = _parse(
+        folder, dict(files), _Report(folder / META), _Report(folder / PROFILES)
+    )
+    if problems:
+        raise DatasetError(problems)
+    assert dataset is not None
+    return dataset
 
 
 def _expand(paths: PathLike | Iterable[PathLike]) -> list[Path]:

@@ -4,10 +4,11 @@ A result is the xarray DataTree :func:`bayes_rheo.inference.fit.fit` returns; th
 module reads and writes it without importing the sampler. Its attrs follow one schema
 (:class:`ResultAttrs`): the package version, the model spec (JSON), the content hash
 of the data, the seed and the wall time. The data themselves are its ``datasets``
-group (each dataset's ``meta.toml`` and ``profiles.csv`` as text, so a result file is
-self-contained). Readers get
-the stored datasets back through :func:`stored_metas` and :func:`stored_datasets`, and
-ask whether a file is a fit of given data with a given spec through :func:`is_fit_of`.
+group (each dataset's ``meta.toml`` and ``profiles.csv``, the bytes that were fitted,
+as text, so a result file is self-contained). Readers hold a result as a
+:class:`FitResult`: its spec, its datasets (validated from the stored bytes), its
+particle types; and ask whether a file is a fit of given data with a given spec through
+:func:`is_fit_of`.
 """
 
 from __future__ import annotations
@@ -18,7 +19,10 @@ import os
 import shutil
 import tempfile
 import tomllib
+import warnings
 from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +31,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from bayes_rheo.errors import ResultError
 from bayes_rheo.io._atomic import atomic_path, file_mode
-from bayes_rheo.io.datasets import Dataset
+from bayes_rheo.io.datasets import META, PROFILES, Dataset, dataset_from_files
+from bayes_rheo.io.spec import ModelSpec, SpecError
 
 
 class ResultAttrs(BaseModel):
@@ -48,11 +53,27 @@ class ResultAttrs(BaseModel):
 
     @property
     def result_id(self) -> str:
-        """Identity of what was fitted: the spec, the data and the package version."""
+        """Identity of what was fitted: the spec's values, the data and the package version.
+
+        The spec counts by what it sets (:meth:`ModelSpec.content_hash`), not by its
+        text: a comment in the spec file leaves the id as it was.
+        """
         digest = hashlib.sha256()
-        for part in (self.model_spec, self.data_hash, self.bayes_rheo_version):
+        for part in (self.spec.content_hash(), self.data_hash, self.bayes_rheo_version):
             digest.update(part.encode())
         return digest.hexdigest()[:16]
+
+    @cached_property
+    def spec(self) -> ModelSpec:
+        """The model spec the result was fitted with."""
+        return _spec_of(self.model_spec)
+
+
+def _spec_of(text: str, source: str = "result") -> ModelSpec:
+    try:
+        return ModelSpec.model_validate_json(text)
+    except ValidationError as exc:
+        raise SpecError(f"{source}: model_spec is not a valid spec: {exc}") from None
 
 
 def result_attrs(dt: xr.DataTree, source: str = "result") -> ResultAttrs:
@@ -75,9 +96,12 @@ def datasets_group(datasets: Sequence[Dataset]) -> xr.Dataset:
 
     The data a result was fitted to travel with it, so that every reader (summary,
     compare, plots) works from the file alone; :func:`stored_datasets` gives them back.
+    The text is the bytes that were validated and fitted, decoded as they are (line
+    endings and all), so the stored files hash to the result's ``data_hash`` even when
+    the folder has changed since.
     """
     variables = {
-        var: ("dataset", np.array([(ds.path / file).read_text() for ds in datasets], object))
+        var: ("dataset", np.array([ds.files[file].decode("utf-8") for ds in datasets], object))
         for file, var in STORED_FILES.items()
     }
     return xr.Dataset(variables, coords={"dataset": [ds.name for ds in datasets]})
@@ -102,26 +126,29 @@ def stored_metas(dt: xr.DataTree) -> dict[str, dict]:
     return {name: tomllib.loads(files["meta.toml"]) for name, files in stored_files(dt).items()}
 
 
-def stored_datasets(dt: xr.DataTree, folder: Path | str) -> list[Dataset]:
-    """Write the datasets stored in a result into ``folder`` and load them (validated)."""
-    from bayes_rheo.io.datasets import load_datasets
+def stored_datasets(dt: xr.DataTree, source: str = "result") -> list[Dataset]:
+    """Return the datasets stored in a result, validated from their stored bytes.
 
-    folder = Path(folder)
-    paths = []
-    for name, files in stored_files(dt).items():
-        target = folder / name
-        target.mkdir(parents=True, exist_ok=True)
-        for file, text in files.items():
-            (target / file).write_text(text)
-        paths.append(target)
-    return load_datasets(paths)
+    Each is named ``{source}/{dataset}`` in messages and in its ``path``; nothing is
+    written to disk.
+    """
+    return [
+        dataset_from_files(
+            Path(source) / name, {file: text.encode("utf-8") for file, text in files.items()}
+        )
+        for name, files in stored_files(dt).items()
+    ]
 
 
-def is_fit_of(dt: xr.DataTree, datasets: Sequence[Dataset], spec) -> bool:
-    """Whether ``dt`` is a fit of exactly these data with exactly this spec."""
+def is_fit_of(dt: xr.DataTree, datasets: Sequence[Dataset], spec: ModelSpec) -> bool:
+    """Whether ``dt`` is a fit of exactly these data with this spec's values."""
+    try:
+        fitted = ResultAttrs.model_validate(dict(dt.attrs)).spec
+    except (ValidationError, SpecError):
+        return False
     return (
         dt.attrs.get("data_hash") == data_hash(datasets)
-        and dt.attrs.get("model_spec") == spec.model_dump_json()
+        and fitted.content_hash() == spec.content_hash()
     )
 
 
@@ -198,17 +225,123 @@ def load(path: Path | str, check: bool = True) -> xr.DataTree:
         except OSError as exc:
             raise ResultError(f"{path}: not a bayes_rheo result (NetCDF): {exc}") from None
     if check:
-        attrs = result_attrs(dt, str(path))
+        check_identity(dt, str(path))
         from bayes_rheo import __version__
 
+        attrs = result_attrs(dt, str(path))
         if attrs.bayes_rheo_version != __version__:
-            import warnings
-
             warnings.warn(
                 f"{path}: written by bayes_rheo {attrs.bayes_rheo_version}, this is {__version__}",
                 stacklevel=2,
             )
     return dt
+
+
+def check_identity(dt: xr.DataTree, source: str = "result") -> ResultAttrs:
+    """Check a result's attrs, its ``result_id`` and that its stored data are the data fitted.
+
+    Raises :class:`ResultError` naming what disagrees: the attrs' schema, a
+    ``result_id`` that is not the id of the stored spec, data hash and version, or stored
+    datasets whose bytes do not hash to ``data_hash``.
+    """
+    attrs = result_attrs(dt, source)
+    try:
+        expected = attrs.result_id
+    except SpecError as exc:
+        raise ResultError(f"{source}: model_spec: {exc}") from None
+    stored = dt.attrs.get("result_id")
+    if stored is not None and stored != expected:
+        raise ResultError(
+            f"{source}: result_id: {stored} is not the id of the stored spec, data hash and "
+            f"version ({expected}); the attrs were changed after the fit, or it was written "
+            "by a bayes_rheo that identified results otherwise"
+        )
+    if stored_files(dt):
+        found = hashlib.sha256()
+        for files in stored_files(dt).values():
+            found.update(_files_hash(files).encode())
+        if found.hexdigest() != attrs.data_hash:
+            raise ResultError(
+                f"{source}: datasets: the stored datasets' files do not hash to data_hash "
+                f"({attrs.data_hash[:12]}...): they are not the data that were fitted"
+            )
+    return attrs
+
+
+def _files_hash(files: dict[str, str]) -> str:
+    """:meth:`Dataset.content_hash` of a dataset's stored files (text as stored)."""
+    digest = hashlib.sha256()
+    for name in (META, PROFILES):
+        data = files[name].encode("utf-8")
+        digest.update(f"{name}\0{len(data)}\0".encode())
+        digest.update(data)
+    return digest.hexdigest()
+
+
+@dataclass(frozen=True, eq=False)
+class FitResult:
+    """A result and what every reader of it needs, each worked out once.
+
+    Attributes
+    ----------
+    tree : xarray.DataTree
+        The result as written by ``bayes-rheo fit`` (posterior, log-likelihood, ...).
+    source : str
+        Where it came from, for messages (a file name).
+    """
+
+    tree: xr.DataTree
+    source: str = "result"
+
+    @classmethod
+    def of(cls, result: FitResult | xr.DataTree) -> FitResult:
+        """Return ``result`` itself, or a :class:`FitResult` holding a DataTree."""
+        return result if isinstance(result, FitResult) else cls(result)
+
+    @cached_property
+    def attrs(self) -> ResultAttrs:
+        """The validated attrs."""
+        return result_attrs(self.tree, self.source)
+
+    @cached_property
+    def spec(self) -> ModelSpec:
+        """The model spec the result was fitted with."""
+        if "model_spec" not in self.tree.attrs:
+            raise SpecError(
+                f"{self.source}: no model_spec attribute (not written by bayes-rheo fit)"
+            )
+        return _spec_of(self.tree.attrs["model_spec"], self.source)
+
+    @cached_property
+    def datasets(self) -> list[Dataset]:
+        """The fitted datasets, validated from the bytes the result stores."""
+        return stored_datasets(self.tree, self.source)
+
+    @cached_property
+    def metas(self) -> dict[str, dict]:
+        """Each stored dataset's parsed ``meta.toml``, by dataset name."""
+        return stored_metas(self.tree)
+
+    @cached_property
+    def particles(self) -> dict[str, ParticleInfo]:
+        """Material and shape composition of every particle type, by particle name."""
+        return {
+            meta["particle"]: ParticleInfo(meta["material"], dict(meta["shape"]))
+            for meta in self.metas.values()
+        }
+
+
+@dataclass(frozen=True)
+class ParticleInfo:
+    """Material and shape composition (number fractions) of a particle type."""
+
+    material: str
+    shape: dict[str, float]
+
+
+def load_result(path: Path | str, check: bool = True) -> FitResult:
+    """Read a result written by :func:`save` as a :class:`FitResult` (see :func:`load`)."""
+    return FitResult(load(path, check=check), str(path))
 
 
 def sampling_time(dt: xr.DataTree) -> float:

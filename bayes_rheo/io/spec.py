@@ -195,8 +195,12 @@ class ModelSpec(_Strict):
     source: str = ""
 
     def content_hash(self) -> str:
-        """Return the hash of the resolved spec (its source text included) [hex]."""
-        return hashlib.sha256(self.model_dump_json().encode()).hexdigest()
+        """Return the hash of what the spec sets [hex]: its resolved values, not its text.
+
+        ``source`` (the TOML text, comments and all) is left out, so a comment added to a
+        spec file changes neither this hash nor a result's ``result_id``.
+        """
+        return hashlib.sha256(self.model_dump_json(exclude={"source"}).encode()).hexdigest()
 
     @model_validator(mode="after")
     def _group_scales_given(self):
@@ -292,18 +296,6 @@ def parse_spec(text: str, source: str = "<string>", base_dir: Path | str = MODEL
                 msg = "unknown key (a typo?)"
             lines.append(f"{source}: {_location(err['loc'])}: {msg}")
         raise SpecError("\n".join(lines)) from None
-
-
-def spec_of_result(attrs) -> ModelSpec:
-    """Return the model spec a result was fitted with (stored resolved, as JSON)."""
-    try:
-        return ModelSpec.model_validate_json(attrs["model_spec"])
-    except KeyError:
-        raise SpecError(
-            "result has no model_spec attribute (not written by bayes-rheo fit)"
-        ) from None
-    except ValidationError as exc:
-        raise SpecError(f"result model_spec is not a valid spec: {exc}") from None
 
 
 def load_spec(path: Path | str = DEFAULT_MODEL) -> ModelSpec:
