@@ -8,9 +8,12 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from bayes_rheo import __version__
-from bayes_rheo.io.resources import shipped
+from bayes_rheo.io.resources import BUNDLED_DATA
 
-BUNDLED_DATA = shipped("data")
+
+def _say(line: str) -> None:
+    """Write one progress or note line on stderr, at once."""
+    print(line, file=sys.stderr, flush=True)
 
 
 def _validate(args: argparse.Namespace) -> int:
@@ -95,28 +98,13 @@ def _sbc(args: argparse.Namespace) -> int:
     )
     report = run(
         work, args.out, workers=args.workers, scheduler=args.scheduler, serial=args.serial,
-        progress=lambda line: print(line, file=sys.stderr, flush=True),
+        progress=_say,
     )  # fmt: skip
     print(f"sbc: {report.line()}")
     for key in report.failed:
         print(f"  {key}: {report.records[key].get('error', 'lost')}", file=sys.stderr)
-    summary = sbc.summarize(args.out)
-    if summary["replications"]:
-        lo, hi = summary["band_99"]
-        print(
-            f"ranks of {summary['replications']} replications among up to "
-            f"{summary['thin_to']} draws (fewer where the ESS is smaller), 10 bins, 99% "
-            f"binomial band [{lo:.0f}, {hi:.0f}]:"
-        )
-        for name, q in summary["quantities"].items():
-            flag = f"  {q['outside_band_99']} bin(s) outside" if q["outside_band_99"] else ""
-            if q["ess_below_9"]:
-                flag += f"  ESS < 9 in {q['ess_below_9']} replication(s)"
-            print(
-                f"  {name:<28} {q['counts']}  chi2 p {q['chi2_p']:.3f}  KS p {q['ks_p']:.3f}"
-                f"  ESS median {q['ess_bulk_median']:.0f}" + flag
-            )
-        print(f"report: {Path(args.out) / 'report.json'}, figure: {Path(args.out) / 'ranks.png'}")
+    for line in sbc.summary_lines(sbc.summarize(args.out), args.out):
+        print(line)
     return 1 if report.failed else 0
 
 
@@ -128,17 +116,7 @@ def _simulate(args: argparse.Namespace) -> int:
     sims = simulate.simulate_all(spec)
     out = Path(args.out)
     if args.check:
-        stale = []
-        for name, sim in sims.items():
-            folder = out / name
-            expected = {
-                "meta.toml": simulate.to_toml(sim.meta),
-                "profiles.csv": sim.profiles.to_csv(index=False, float_format="%.6e"),
-            }
-            for file, text in expected.items():
-                path = folder / file
-                if not path.exists() or path.read_text() != text:
-                    stale.append(str(path))
+        stale = simulate.stale_datasets(sims, out)
         for path in stale:
             print(f"{path}: differs from a fresh simulation of {args.spec}", file=sys.stderr)
         if stale:
@@ -193,21 +171,6 @@ def _print_summary(dt, fmt: str) -> None:
         print(line, file=sys.stderr if fmt != "table" else sys.stdout)
 
 
-def _fit_with(args: argparse.Namespace, datasets, spec, **options):
-    """Run :func:`bayes_rheo.inference.fit.fit` with the sampler flags of ``fit`` / ``compare``."""
-    from bayes_rheo.inference.fit import fit
-
-    return fit(
-        datasets,
-        spec,
-        draws=args.draws,
-        tune=args.tune,
-        chains=args.chains,
-        seed=args.seed,
-        **options,
-    )
-
-
 def _fit(args: argparse.Namespace) -> int:
     from bayes_rheo.inference.progress import Phases
     from bayes_rheo.io.datasets import load_datasets
@@ -223,10 +186,15 @@ def _fit(args: argparse.Namespace) -> int:
     phases = Phases("quiet" if args.quiet else ("phases" if args.no_progress else "progress"))
     until = {}
     if not args.fixed_draws:
-        from bayes_rheo.analysis.summary import enough_draws
+        from bayes_rheo.analysis.summary import CHECK_EVERY, enough_draws
 
         until = {"until": enough_draws, "check_every": CHECK_EVERY}
-    dt = _fit_with(args, datasets, spec, progress=phases, **until)
+    from bayes_rheo.inference.fit import fit
+
+    dt = fit(
+        datasets, spec, draws=args.draws, tune=args.tune, chains=args.chains, seed=args.seed,
+        progress=phases, **until,
+    )  # fmt: skip
     if not args.out.parent.exists():
         phases.say(f"creating the folder {args.out.parent}")
     phases.say(f"writing {args.out}")
@@ -249,95 +217,36 @@ FIGURE_NAMES = (
     "prior_posterior",
 )
 
-#: Draws per chain between two checks of whether ``fit`` can stop sampling.
-CHECK_EVERY = 100
-
-#: Specs fitted by ``compare --refit``: the hierarchy structures, the local rheology and
-#: the inner-wall boundary models.
-COMPARISON_SPECS = ("pooled", "shape", "material", "paper", "local", "wall_local", "wall_latent")
-
-
-def _refit_in_batch(args: argparse.Namespace, pending: dict) -> dict:
-    """Fit the pending comparison specs in parallel on the batch layer; load the results."""
-    from bayes_rheo.batch import refit, run
-    from bayes_rheo.errors import InputError
-    from bayes_rheo.io.results import load
-
-    records = args.result.with_name(f"{args.result.stem}.refits")
-    work = refit.tasks(
-        args.result, load(args.result).attrs["data_hash"], pending, records,
-        draws=args.draws, tune=args.tune, chains=args.chains, seed=args.seed,
-    )  # fmt: skip
-    print(f"fitting {', '.join(pending)} in parallel (records in {records}) ...", file=sys.stderr)
-    report = run(
-        work, records, workers=args.workers, scheduler=args.scheduler,
-        progress=lambda line: print(line, file=sys.stderr, flush=True),
-    )  # fmt: skip
-    print(f"refits: {report.line()}", file=sys.stderr)
-    if report.failed:
-        errors = "; ".join(f"{k}: {report.records[k].get('error', 'lost')}" for k in report.failed)
-        raise InputError(f"--refit: {len(report.failed)} fit(s) failed: {errors}")
-    return {name: load(target) for name, (target, _, _) in pending.items()}
-
 
 def _compare(args: argparse.Namespace) -> int:
     import json
 
     from bayes_rheo.analysis.compare import format_report, report
-    from bayes_rheo.io.results import is_fit_of, load, load_result, save
-    from bayes_rheo.io.spec import MODELS, load_spec
+    from bayes_rheo.io.results import load, load_result
 
     result = load_result(args.result)
-    dt = result.tree
-    if "sigma_shape_mu_s" not in dt["posterior"] and "mu_s_population" not in dt["posterior"]:
-        print(
+    if not {"sigma_shape_mu_s", "mu_s_population"} & set(result.tree["posterior"].data_vars):
+        _say(
             f"note: {args.result} was fitted without a hierarchy on mu_s; contrasts are "
-            "between independently fitted particle types",
-            file=sys.stderr,
+            "between independently fitted particle types"
         )
     others = {}
     for path in args.against:
         other = load(path)
         key = other.attrs.get("model_name", path.stem)
-        if key in others or key == dt.attrs.get("model_name"):
+        if key in others or key == result.tree.attrs.get("model_name"):
             key = f"{key} ({path})"
         others[key] = other
     if args.refit:
-        from bayes_rheo.forward.observation import same_model_on
+        from bayes_rheo.batch.refit import comparison_fits
 
-        datasets = result.datasets
-        pending = {}
-        for name in COMPARISON_SPECS:
-            target = args.result.with_name(f"{args.result.stem}.{name}{args.result.suffix}")
-            spec = load_spec(MODELS / f"{name}.toml")
-            if same_model_on(datasets, result.spec, spec):
-                print(
-                    f"not refitting {name}: on these data it is the fitted model "
-                    "(the same inner-wall regime for every dataset)",
-                    file=sys.stderr,
-                )
-                continue
-            cached = load(target) if target.exists() else None
-            if cached is not None and is_fit_of(cached, datasets, spec):
-                others[name] = cached
-                print(f"reusing {target}", file=sys.stderr)
-                continue
-            if args.serial:
-                print(f"fitting {name} ...", file=sys.stderr)
-                others[name] = _fit_with(
-                    args, datasets, spec, progress="phases", posterior_predictive=False
-                )
-                save(others[name], target)
-                print(f"wrote {target}", file=sys.stderr)
-            else:
-                pending[name] = (target, MODELS / f"{name}.toml", spec)
-        if pending:
-            others.update(_refit_in_batch(args, pending))
-    rep = report(dt, others or None, datasets=result.datasets, force=args.force)
-    if args.format == "json":
-        print(json.dumps(rep, indent=2))
-    else:
-        print(format_report(rep))
+        others |= comparison_fits(
+            args.result, result, draws=args.draws, tune=args.tune, chains=args.chains,
+            seed=args.seed, serial=args.serial, workers=args.workers, scheduler=args.scheduler,
+            say=_say,
+        )  # fmt: skip
+    rep = report(result.tree, others or None, datasets=result.datasets, force=args.force)
+    print(json.dumps(rep, indent=2) if args.format == "json" else format_report(rep))
     return 0
 
 
@@ -363,13 +272,11 @@ def _design(args: argparse.Namespace) -> int:
         import matplotlib.pyplot as plt
 
         from bayes_rheo import plots
-        from bayes_rheo.io._atomic import atomic_path
 
         fig = plots.design(rows, target[0])
-        with atomic_path(args.plot, suffix=args.plot.suffix or ".png") as tmp:
-            fig.savefig(tmp, dpi=150)
+        plots.save_figure(fig, args.plot, dpi=150)
         plt.close(fig)
-        print(f"wrote {args.plot}", file=sys.stderr)
+        _say(f"wrote {args.plot}")
     return 0
 
 
@@ -402,8 +309,36 @@ def _summary(args: argparse.Namespace) -> int:
     return 0
 
 
+def _sampler_flags(p, *, draws: int, tune: int, chains: int, what: str = "", draws_help=""):
+    """Add ``--draws``, ``--tune``, ``--chains`` and ``--seed`` with this command's defaults."""
+    of = f" ({what})" if what else ""
+    p.add_argument(
+        "--draws", type=_positive_int, default=draws,
+        help=draws_help or f"draws per chain{of} (default {draws})",
+    )  # fmt: skip
+    p.add_argument(
+        "--tune", type=_positive_int, default=tune,
+        help=f"warm-up draws per chain{of} (default {tune})",
+    )  # fmt: skip
+    p.add_argument(
+        "--chains", type=_positive_int, default=chains, help=f"chains{of} (default {chains})"
+    )
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+
+
+def _cluster_flags(p, what: str) -> None:
+    """Add ``--workers``, ``--scheduler`` and ``--serial`` (where the batch of fits runs)."""
+    p.add_argument(
+        "--workers", type=_positive_int, default=None, help=f"{what}: workers (default: cores)"
+    )
+    p.add_argument("--scheduler", default=None, help=f"{what}: address of a Dask scheduler")
+    p.add_argument("--serial", action="store_true", help=f"{what} one after another, here")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser."""
+    from bayes_rheo.batch.refit import COMPARISON_SPECS
+
     parser = argparse.ArgumentParser(
         prog="bayes-rheo",
         description="Bayesian inference of the nonlocal rheology of dense granular flows.",
@@ -421,20 +356,13 @@ def build_parser() -> argparse.ArgumentParser:
         "unpooled, pooled, shape, material, paper, local, wall_local, wall_latent)",
     )
     p.add_argument("--out", type=Path, default=Path("results/fit.nc"), help="result file")
-    p.add_argument(
-        "--draws",
-        type=_positive_int,
-        default=3000,
-        help="draws per chain at most: sampling stops at the first check (every 100 draws) "
-        "where every mu_s, A, b and group scale has R-hat <= 1.01 and bulk and tail ESS >= "
-        "400 (default 3000)",
-    )
+    _sampler_flags(
+        p, draws=3000, tune=400, chains=4,
+        draws_help="draws per chain at most: sampling stops at the first check (every 100 "
+        "draws) where every mu_s, A, b and group scale has R-hat <= 1.01 and bulk and tail "
+        "ESS >= 400 (default 3000)",
+    )  # fmt: skip
     p.add_argument("--fixed-draws", action="store_true", help="draw exactly --draws per chain")
-    p.add_argument(
-        "--tune", type=_positive_int, default=400, help="warm-up draws per chain (default 400)"
-    )
-    p.add_argument("--chains", type=_positive_int, default=4)
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--no-progress",
         action="store_true",
@@ -461,13 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="fit " + ", ".join(COMPARISON_SPECS) + " to the result's data for LOO "
         "(saved beside RESULT and reused)",
     )
-    p.add_argument("--workers", type=_positive_int, default=None, help="refits: workers")
-    p.add_argument("--scheduler", default=None, help="refits: address of a Dask scheduler")
-    p.add_argument("--serial", action="store_true", help="refits one after another, here")
-    p.add_argument("--draws", type=_positive_int, default=1000)
-    p.add_argument("--tune", type=_positive_int, default=1000)
-    p.add_argument("--chains", type=_positive_int, default=4)
-    p.add_argument("--seed", type=int, default=0)
+    _cluster_flags(p, "refits")
+    _sampler_flags(p, draws=1000, tune=1000, chains=4, what="refits")
     p.add_argument("--format", choices=("table", "json"), default="table")
     p.add_argument(
         "--force",
@@ -530,14 +453,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--design", nargs="*", type=Path, help="dataset folders (default: bundled)")
     p.add_argument("--replications", type=_positive_int, required=True)
     p.add_argument("--out", type=Path, required=True, help="folder of the per-task results")
-    p.add_argument("--workers", type=_positive_int, default=None, help="default: core count")
-    p.add_argument("--scheduler", default=None, help="address of a running Dask scheduler")
-    p.add_argument("--serial", action="store_true", help="no cluster: one task after another")
-    p.add_argument("--draws", type=_positive_int, default=1000)
-    p.add_argument("--tune", type=_positive_int, default=500)
-    p.add_argument("--chains", type=_positive_int, default=1, help="per task (one per core)")
+    _cluster_flags(p, "replications")
+    _sampler_flags(p, draws=1000, tune=500, chains=1, what="each replication (one per core)")
     p.add_argument("--thin-to", type=_positive_int, default=99)
-    p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=_sbc)
 
     p = sub.add_parser("simulate", help="regenerate the bundled synthetic datasets")

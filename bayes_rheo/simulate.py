@@ -21,9 +21,8 @@ from scipy.optimize import brentq
 
 from bayes_rheo.errors import OptionError
 from bayes_rheo.forward import physics as ph
-from bayes_rheo.io._atomic import atomic_path
+from bayes_rheo.io import datasets
 from bayes_rheo.io.resources import shipped
-from bayes_rheo.io.toml_text import to_toml
 
 DEFAULT_SPEC = shipped("data") / "simulation.toml"
 
@@ -285,24 +284,32 @@ def simulate_all(spec: dict) -> dict[str, SimulatedDataset]:
     return out
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    with atomic_path(path) as tmp, open(tmp, "w", newline="") as f:
-        f.write(text)
-
-
 def write_dataset(folder: Path, sim: SimulatedDataset) -> None:
-    """Write ``meta.toml`` and ``profiles.csv`` into ``folder``, each atomically.
+    """Check and write ``meta.toml`` and ``profiles.csv`` into ``folder``, each atomically.
 
     Parameters
     ----------
     folder : path
         Dataset folder (created if missing).
     sim : SimulatedDataset
-        What to write.
+        What to write (:func:`bayes_rheo.io.datasets.write_dataset`).
     """
-    folder = Path(folder)
-    _atomic_write(folder / "meta.toml", to_toml(sim.meta))
-    _atomic_write(folder / "profiles.csv", sim.profiles.to_csv(index=False, float_format="%.6e"))
+    datasets.write_dataset(folder, sim.meta, sim.profiles)
+
+
+def stale_datasets(sims: dict[str, SimulatedDataset], out: Path) -> list[Path]:
+    """Return the files under ``out`` that differ from the simulated datasets ``sims``.
+
+    Each dataset's files are compared as text with the files :func:`write_dataset`
+    would write (a file missing counts as differing).
+    """
+    stale = []
+    for name, sim in sims.items():
+        for file, data in datasets.dataset_files(sim.meta, sim.profiles).items():
+            path = Path(out) / name / file
+            if not path.exists() or path.read_text() != data.decode("utf-8"):
+                stale.append(path)
+    return stale
 
 
 def candidate_run(dt, candidate, *, draw: int, seed: int = 0, name: str | None = None):

@@ -54,11 +54,11 @@ def refit_with_run(
     from bayes_rheo import simulate
     from bayes_rheo.analysis.summary import convergence
     from bayes_rheo.forward import physics as ph
-    from bayes_rheo.forward.observation import inner_wall_regimes
     from bayes_rheo.inference.fit import fit
     from bayes_rheo.io.datasets import load_datasets
     from bayes_rheo.io.results import FitResult
     from bayes_rheo.io.spec import load_spec
+    from bayes_rheo.problem.observation import inner_wall_regimes
 
     dt = load(result)
     spec = FitResult(dt).spec if model is None else load_spec(model)

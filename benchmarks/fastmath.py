@@ -29,16 +29,19 @@ def child(variant: str, work: Path) -> None:
 
     import pytensor
 
-    from bayes_rheo.cli import BUNDLED_DATA
     from bayes_rheo.inference import fit as F
     from bayes_rheo.io.datasets import load_datasets
+    from bayes_rheo.io.resources import BUNDLED_DATA
     from bayes_rheo.io.spec import load_spec
+    from bayes_rheo.problem import resolve
 
     if variant == "fast":
         F.exact_arithmetic = contextlib.nullcontext  # PyTensor's default flags
     with pytensor.config.change_flags(numba__fastmath=True):
         t = time.perf_counter()
-        _, compiled = F.compile_model(load_datasets([BUNDLED_DATA]), load_spec("cooperative"))
+        _, compiled = F.compile_model(
+            resolve(load_datasets([BUNDLED_DATA]), load_spec("cooperative"))
+        )
         compile_s = time.perf_counter() - t
     f = F._native_logp(compiled)
     points_file = work / "points.npy"

@@ -5,7 +5,7 @@ Run: python3 -m uv run python benchmarks/fit_speed.py [--no-per-dataset] [--cond
 
 1. Per dataset, logp + gradient of the one-dataset model through nutpie's compiled C
    function: with the fused kernel (the default) and with the reference PyTensor graph
-   (build_model(forward="graph")), beside the bare compiled tridiagonal solve of the
+   (tests/reference: build_model(log_speed=graph_log_speed)), beside the bare compiled tridiagonal solve of the
    same grid (a PyTensor function) and the kernel alone; medians of 7 repeats, all in
    this run. Also the compile time of both one-dataset models.
 2. With --conditioning, the posterior's curvature at the mode of the eight-dataset
@@ -29,7 +29,9 @@ import bayes_rheo  # noqa: F401  first, before numpy: it pins OpenBLAS's kernels
 
 # isort: split
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import arviz as az
 import numpy as np
@@ -37,15 +39,20 @@ import nutpie
 import pytensor
 import pytensor.tensor as pt
 
-from bayes_rheo.cli import BUNDLED_DATA
 from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
-from bayes_rheo.forward.observation import kernel_inputs
 from bayes_rheo.inference.fit import _native_logp, fit
-from bayes_rheo.inference.model import build_model, initial_values
-from bayes_rheo.inference.ops import tridiagonal_solve
+from bayes_rheo.inference.model import build_model, initial_values, kernel_log_speed
 from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.resources import BUNDLED_DATA
 from bayes_rheo.io.spec import load_spec
+from bayes_rheo.problem import resolve
+
+# isort: split
+# the reference PyTensor graph and its tridiagonal-solve Op live with the tests
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from reference.graph import graph_log_speed  # noqa: E402
+from reference.tridiagonal import tridiagonal_solve  # noqa: E402
 
 
 def median_time(fn, repeat=7, number=300):
@@ -68,9 +75,10 @@ def per_dataset(datasets, spec):
         row = {}
         for forward in ("kernel", "graph"):
             t = time.perf_counter()
-            m = build_model([ds], spec, forward=forward)
+            log_speed = {"kernel": kernel_log_speed, "graph": graph_log_speed}[forward]
+            m = build_model(resolve([ds], spec), log_speed=log_speed)
             c = nutpie.compile_pymc_model(
-                m, initial_points=initial_values([ds], spec), jitter_rvs=set()
+                m, initial_points=initial_values(resolve([ds], spec)), jitter_rvs=set()
             )
             row[f"compile_{forward}"] = time.perf_counter() - t
             f = _native_logp(c)
@@ -89,7 +97,7 @@ def per_dataset(datasets, spec):
             rng.normal(size=n),
         ]
         row["solve"] = median_time(lambda s=solve, a=args: s(*a), number=2000)
-        layout, offsets, r = kernel_inputs([ds], spec)
+        layout, offsets, r = resolve([ds], spec).kernel_inputs()
         params = np.array([[ds.truth[k] for k in kernel.PARAMS]])
         row["alone"] = median_time(
             lambda p=params, lay=layout, o=offsets, r=r: kernel.log_speed_batch(p, lay, o, r),
@@ -108,9 +116,9 @@ def conditioning(datasets, spec):
 
     from bayes_rheo.inference.fit import hessian, optimise_start
 
-    model = build_model(datasets, spec)
+    model = build_model(resolve(datasets, spec))
     compiled = nutpie.compile_pymc_model(
-        model, initial_points=initial_values(datasets, spec), jitter_rvs=set()
+        model, initial_points=initial_values(resolve(datasets, spec)), jitter_rvs=set()
     )
     f = _native_logp(compiled)
     x0 = np.asarray(compiled.initial_point_func(0), dtype=float)
@@ -192,10 +200,13 @@ def geometry(datasets, spec, args):
     from bayes_rheo.inference.fit import UNSTORED, hessian, optimise_start
 
     draws, tune = min(args.draws, 300), min(args.tune, 300)
-    model = build_model(datasets, spec)
+    model = build_model(resolve(datasets, spec))
     keep = [v.name for v in model.free_RVs + model.deterministics if v.name not in UNSTORED]
     compiled = nutpie.compile_pymc_model(
-        model, initial_points=initial_values(datasets, spec), jitter_rvs=set(), var_names=keep
+        model,
+        initial_points=initial_values(resolve(datasets, spec)),
+        jitter_rvs=set(),
+        var_names=keep,
     )
     f = _native_logp(compiled)
     mode, info = optimise_start(compiled)

@@ -38,6 +38,7 @@ from bayes_rheo.inference import fit as F
 from bayes_rheo.inference.model import build_model, initial_values
 from bayes_rheo.inference.ops import LogSpeedBatch
 from bayes_rheo.io.spec import load_spec
+from bayes_rheo.problem import resolve
 
 jax.config.update("jax_enable_x64", True)
 
@@ -92,12 +93,12 @@ def register_jax() -> None:
 def jax_model(datasets, spec):
     """The default model compiled to JAX (logp and its gradient by JAX)."""
     register_jax()
-    model = build_model(datasets, spec)
+    model = build_model(resolve(datasets, spec))
     keep = [v.name for v in model.free_RVs + model.deterministics if v.name not in F.UNSTORED]
     with F.exact_arithmetic():
         return nutpie.compile_pymc_model(
             model, backend="jax", gradient_backend="jax",
-            initial_points=initial_values(datasets, spec), jitter_rvs=set(), var_names=keep,
+            initial_points=initial_values(resolve(datasets, spec)), jitter_rvs=set(), var_names=keep,
         )  # fmt: skip
 
 
@@ -165,7 +166,7 @@ def main():
             )  # fmt: skip
             m = statistics(dt, time.perf_counter() - t)
             print(f"| {name} | numba, low_rank | {row(m)}", flush=True)
-        _, native = F.compile_model(datasets, spec)
+        _, native = F.compile_model(resolve(datasets, spec))
         native, _, _ = F._start_at_the_mode(native, F.Phases("quiet"))
         t = time.perf_counter()
         cj = jax_model(datasets, spec)

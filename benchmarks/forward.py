@@ -83,7 +83,7 @@ def main():
         f" median {np.median(errors):.2e}"
     )
 
-    from bayes_rheo.inference.graph import compile_speed_profile
+    from reference.graph import compile_speed_profile
 
     f = compile_speed_profile(r, R_i=0.1, R_o=0.27, d=CASE["d"], rho=CASE["rho"])
     f.trust_input = True

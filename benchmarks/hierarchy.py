@@ -19,9 +19,10 @@ from pathlib import Path
 import arviz as az
 
 from bayes_rheo.analysis.compare import format_report, report
-from bayes_rheo.cli import BUNDLED_DATA, COMPARISON_SPECS
+from bayes_rheo.batch.refit import COMPARISON_SPECS
 from bayes_rheo.inference.fit import fit
 from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.resources import BUNDLED_DATA
 from bayes_rheo.io.results import save
 from bayes_rheo.io.spec import MODELS, load_spec
 

@@ -17,6 +17,7 @@ import bayes_rheo  # noqa: F401  first, before numpy: it pins OpenBLAS's kernels
 import sys
 import time
 import warnings
+from pathlib import Path
 
 import arviz as az
 import numpy as np
@@ -27,15 +28,19 @@ from pytensor.graph.basic import Apply
 from pytensor.graph.op import Op
 from scipy.integrate import solve_bvp
 
-import bayes_rheo.inference.model as model_module
-from bayes_rheo.cli import BUNDLED_DATA
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.inference.fit import fit
-from bayes_rheo.inference.graph import FlowGraph
 from bayes_rheo.inference.model import build_model
-from bayes_rheo.inference.ops import tridiagonal_solve
+from bayes_rheo.inference.ops import LogSpeedBatch
 from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.resources import BUNDLED_DATA
 from bayes_rheo.io.spec import load_spec
+from bayes_rheo.problem import resolve
+
+# isort: split
+# the reference PyTensor graph and its tridiagonal-solve Op live with the tests
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from reference.tridiagonal import tridiagonal_solve  # noqa: E402
 
 QUICK = "--quick" in sys.argv
 NAMES = [BUNDLED_DATA / "acrylic-ellipse-10kPa", BUNDLED_DATA / "acrylic-ellipse-7.5kPa"]
@@ -52,7 +57,7 @@ def median_time(fn, repeat=7, number=200):
 
 
 def per_dataset_cost(datasets, spec):
-    m = build_model(datasets[:1], spec)
+    m = build_model(resolve(datasets[:1], spec))
     logp_dlogp = m.logp_dlogp_function(ravel_inputs=True, mode="NUMBA")
     logp_dlogp.trust_input = True
     x = np.concatenate([np.ravel(v) for v in m.initial_point().values()])
@@ -110,11 +115,11 @@ def nuts_fit(datasets, spec):
 
 
 class BVPLogSpeed(Op):
-    """log v at fixed radii by scipy solve_bvp (tol 1e-3), no gradient."""
+    """log v at the likelihood's rings by scipy solve_bvp (tol 1e-3), no gradient."""
 
-    def __init__(self, ds):
+    def __init__(self, ds, r):
         self.ds = ds
-        self.r = ds.r
+        self.r = r
 
     def make_node(self, *params):
         params = [pt.as_tensor_variable(p).astype("float64") for p in params]
@@ -144,19 +149,22 @@ class BVPLogSpeed(Op):
 
 
 def black_box(datasets, spec):
-    ops = {ds.name: BVPLogSpeed(ds) for ds in datasets}
-    original = model_module.flow_graph
+    """The model with its forward solve replaced by solve_bvp Ops (the likelihood's one call)."""
+    problem = resolve(datasets, spec)
+    ops = [BVPLogSpeed(ds, r) for ds, r in zip(problem.datasets, problem.rings, strict=True)]
+    used = []
 
-    def bvp_flow_graph(r_eval, *, grid, d, rho, P, S0, tau0, r0, mu_s, A, b, g_i, g_o, **_):
-        name = next(n for n, op in ops.items() if np.array_equal(op.r, r_eval))
-        log_v = ops[name](P, S0, tau0, r0, mu_s, A, b, g_i, g_o)
-        return FlowGraph(None, None, None, None, pt.exp(log_v), log_v)
+    def bvp_log_speed(problem, params, rows):
+        used.append(list(rows))
+        return pt.concatenate(
+            [ops[j](*(params[i, c] for c in range(9))) for i, j in enumerate(rows)]
+        )
 
-    model_module.flow_graph = bvp_flow_graph
-    try:
-        m = build_model(datasets, spec)
-    finally:
-        model_module.flow_graph = original
+    m = build_model(problem, log_speed=bvp_log_speed)
+    if not used or any(isinstance(op, LogSpeedBatch) for op in _ops_of(m)):
+        raise RuntimeError(
+            "the black-box model still holds the fused kernel: nothing was replaced"
+        )
     draws, tune = (100, 100) if QUICK else (1000, 1000)
     t = time.perf_counter()
     with m:
@@ -175,6 +183,13 @@ def black_box(datasets, spec):
         f"3. Black box: solve_bvp Op without gradient, DEMetropolisZ, 4 chains x {draws} after {tune}"
     )
     return summarize(dt, "DEMetropolisZ", wall)
+
+
+def _ops_of(model):
+    from pytensor.graph.traversal import ancestors
+
+    outputs = [v for v in model.observed_RVs + model.potentials]
+    return {v.owner.op for v in ancestors(outputs) if v.owner is not None}
 
 
 def main():

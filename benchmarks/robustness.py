@@ -33,10 +33,10 @@ import numpy as np
 from bayes_rheo import simulate
 from bayes_rheo.analysis.compare import verdict
 from bayes_rheo.analysis.summary import diagnostics, enough_draws
-from bayes_rheo.forward.observation import inner_wall_regimes
 from bayes_rheo.inference.fit import fit
 from bayes_rheo.io.datasets import load_datasets
 from bayes_rheo.io.spec import load_spec
+from bayes_rheo.problem.observation import inner_wall_regimes
 
 DIVERGENCES_MAX = 0.001  # the robustness criterion, stricter than compare's gate
 

@@ -32,8 +32,8 @@ import numpy as np
 
 from bayes_rheo.batch import Task, run, sbc
 from bayes_rheo.batch.core import local_cluster
-from bayes_rheo.cli import BUNDLED_DATA
 from bayes_rheo.cli import main as cli
+from bayes_rheo.io.resources import BUNDLED_DATA
 
 ELLIPSE = BUNDLED_DATA / "acrylic-ellipse-10kPa"
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from bayes_rheo.batch import Task, execute, run, sbc
-from bayes_rheo.cli import BUNDLED_DATA
+from bayes_rheo.io.resources import BUNDLED_DATA
 
 DESIGN = [str(BUNDLED_DATA / "acrylic-ellipse-10kPa")]
 SETTINGS = dict(draws=30, tune=30, chains=1, thin_to=19, seed=5)

@@ -4,7 +4,8 @@ import json
 
 import pytest
 
-from bayes_rheo.cli import BUNDLED_DATA, main
+from bayes_rheo.cli import main
+from bayes_rheo.io.resources import BUNDLED_DATA
 
 
 def test_cli_fit_and_summary_end_to_end(tmp_path, capsys):

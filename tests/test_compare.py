@@ -26,17 +26,17 @@ from bayes_rheo.analysis.compare import (
     yielded_width,
 )
 from bayes_rheo.analysis.derived import posterior_fields
-from bayes_rheo.cli import BUNDLED_DATA
 from bayes_rheo.inference.fit import with_group_scales
 from bayes_rheo.inference.model import (
     _effect_scale,
-    _group_design,
     build_model,
     initial_values,
     zero_sum_basis,
 )
 from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.resources import BUNDLED_DATA
 from bayes_rheo.io.spec import load_spec
+from bayes_rheo.problem import GroupDesign, resolve
 
 PARTICLES = ["acrylic-circle", "acrylic-ellipse", "acrylic-pentagon", "vi3", "vi4"]
 
@@ -196,7 +196,7 @@ def test_dataset_log_likelihood_sums_every_measurement_of_a_dataset():
 def hierarchical_prior():
     datasets = load_datasets([BUNDLED_DATA / "vi3-7.5kPa", BUNDLED_DATA / "acrylic-circle-10kPa"])
     spec = load_spec()
-    model = build_model(datasets, spec)
+    model = build_model(resolve(datasets, spec))
     with model:
         prior = pm.sample_prior_predictive(draws=50, random_seed=5)
     return model, with_group_scales(prior, spec, 5, group="prior")
@@ -224,8 +224,8 @@ def test_hierarchy_combines_shape_composition_and_material(hierarchical_prior):
 def test_start_reproduces_slow_run_mu_s_with_zero_sum_effects():
     datasets = load_datasets([BUNDLED_DATA])
     spec = load_spec()
-    start = initial_values(datasets, spec)
-    design = _group_design(datasets, sorted({ds.particle for ds in datasets}))
+    start = initial_values(resolve(datasets, spec))
+    design = GroupDesign.of(datasets, sorted({ds.particle for ds in datasets}))
     # the effects in the sampler's coordinates (unit Student-t over a zero-sum basis)
     c = _effect_scale(spec, "mu_s")
     effect = {

@@ -14,9 +14,11 @@ from bayes_rheo.io.datasets import (
     Dataset,
     DatasetError,
     Problem,
+    dataset_files,
     load_dataset,
     load_datasets,
     validate,
+    write_dataset,
 )
 
 NAME = "acrylic-ellipse-10kPa"
@@ -737,3 +739,26 @@ def test_content_hash_changes_with_any_byte(folder):
     digest = load_dataset(folder).content_hash()
     edit(folder / "meta.toml", 'note = "how it was made"', 'note = "how it was made."')
     assert load_dataset(folder).content_hash() != digest
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def test_written_datasets_are_checked_first_and_appear_whole(folder, tmp_path):
+    import tomllib
+
+    ds = load_dataset(folder)
+    meta = tomllib.loads(ds.files["meta.toml"].decode())
+    target = tmp_path / "out" / NAME
+    written = write_dataset(target, meta, ds.profiles, replace=False)
+    assert sorted(p.name for p in target.parent.iterdir()) == [NAME]  # no temporary left
+    assert load_dataset(target).files == written.files
+    assert written.files == dataset_files(meta, ds.profiles)
+    with pytest.raises(DatasetError, match="already exists"):
+        write_dataset(target, meta, ds.profiles, replace=False)
+    # in cm by mistake: refused with the format's own message, nothing written
+    bad = tmp_path / "bad" / NAME
+    meta["cell"] = {**meta["cell"], "R_o": meta["cell"]["R_o"] * 100}
+    with pytest.raises(DatasetError, match=r"cell\.R_o"):
+        write_dataset(bad, meta, ds.profiles)
+    assert not bad.parent.exists() or not any(bad.parent.iterdir())

@@ -15,11 +15,12 @@ from bayes_rheo.analysis.design import (
     reference_cell,
     sensitivities,
 )
-from bayes_rheo.cli import BUNDLED_DATA, main
+from bayes_rheo.cli import main
 from bayes_rheo.forward import kernel
 from bayes_rheo.inference.fit import _result_attrs
 from bayes_rheo.io.candidates import CandidateError, load_candidates
 from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.resources import BUNDLED_DATA
 from bayes_rheo.io.results import datasets_group, save
 from bayes_rheo.io.spec import MODELS, load_spec
 
@@ -195,7 +196,7 @@ def test_every_operating_point_is_found_and_the_cell_reaches_the_continuous_one(
 
 
 def test_the_fit_rule_call_probability_matches_its_monte_carlo():
-    from bayes_rheo.forward.observation import local_call_probability, wall_b_needed
+    from bayes_rheo.problem.observation import local_call_probability, wall_b_needed
 
     rng = np.random.default_rng(4)
     mu_w, mu_s, I_w, b_max = 0.27, 0.25, 0.004, 8.0

@@ -5,12 +5,13 @@ import pymc as pm
 import pytensor
 import pytest
 
-from bayes_rheo.cli import BUNDLED_DATA
 from bayes_rheo.inference.fit import fit, laplace_starts
 from bayes_rheo.inference.model import build_model
 from bayes_rheo.inference.progress import Phases
 from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.resources import BUNDLED_DATA
 from bayes_rheo.io.spec import load_spec
+from bayes_rheo.problem import resolve
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +25,10 @@ def small_fit():
 def test_log_likelihood_equals_pymc(small_fit):
     dt, datasets, spec = small_fit
     reference = pm.compute_log_likelihood(
-        dt.copy(), model=build_model(datasets, spec), extend_inferencedata=False, progressbar=False
+        dt.copy(),
+        model=build_model(resolve(datasets, spec)),
+        extend_inferencedata=False,
+        progressbar=False,
     )
     ours = dt["log_likelihood"]
     assert set(ours.data_vars) == set(reference.data_vars)
@@ -35,7 +39,7 @@ def test_log_likelihood_equals_pymc(small_fit):
 
 def test_posterior_predictive_follows_the_models_observation_distributions(small_fit):
     dt, datasets, spec = small_fit
-    model = build_model(datasets, spec)
+    model = build_model(resolve(datasets, spec))
     post = dt["posterior"].to_dataset()
     values = [model.rvs_to_values[rv] for rv in model.free_RVs]
     pp = dt["posterior_predictive"]
@@ -108,7 +112,7 @@ def test_sampling_until_a_rule_holds_stops_at_a_check_and_equals_the_fixed_run()
 
     datasets = load_datasets([BUNDLED_DATA / "acrylic-ellipse-10kPa"])
     spec = load_spec("cooperative")
-    _, compiled = compile_model(datasets, spec)
+    _, compiled = compile_model(resolve(datasets, spec))
     seen = []
 
     def until(dt):  # holds from the third check on: a rule of the draws only
@@ -139,7 +143,7 @@ def test_the_specs_tree_depth_caps_the_sampler():
     datasets = load_datasets([BUNDLED_DATA / "acrylic-ellipse-10kPa"])
     spec = load_spec("cooperative")
     shallow = spec.model_copy(update={"sampler": spec.sampler.model_copy(update={"maxdepth": 4})})
-    _, compiled = compile_model(datasets, shallow)
+    _, compiled = compile_model(resolve(datasets, shallow))
     dt = sample_compiled(compiled, shallow, draws=20, tune=20, chains=1, seed=2)
     depth = dt["sample_stats"]["depth"].to_numpy()
     assert depth.max() == 4 and dt["sample_stats"]["maxdepth_reached"].to_numpy().any()

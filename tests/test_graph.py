@@ -4,9 +4,9 @@ import numpy as np
 import pytensor
 import pytensor.tensor as pt
 import pytest
+from reference import graph
 
 from bayes_rheo.forward import physics as ph
-from bayes_rheo.inference import graph
 
 CELL = dict(R_i=0.1, R_o=0.27, d=0.0085, rho=1140.0)
 CASE = dict(

@@ -9,6 +9,7 @@ from scipy import stats
 from bayes_rheo.inference.model import build_model, group_scale_draws
 from bayes_rheo.io.datasets import load_datasets
 from bayes_rheo.io.spec import DEFAULT_MODEL, SpecError, load_spec, variance_prior
+from bayes_rheo.problem import resolve
 from tests.conftest import BUNDLED_DATA
 
 N = 4000
@@ -32,7 +33,7 @@ def test_the_models_effects_are_the_scale_mixture_integrated_in_closed_form():
     """The prior of the effects the sampler sees equals sigma^2 ~ InvGamma, e ~ N(0, sigma)."""
     spec = load_spec()
     datasets = load_datasets([BUNDLED_DATA])
-    with build_model(datasets, spec):
+    with build_model(resolve(datasets, spec)):
         prior = pm.sample_prior_predictive(
             draws=N, var_names=["b_shape_effect", "A_material_effect"], random_seed=4
         )["prior"]

@@ -49,7 +49,11 @@ def test_the_wheel_runs_validate_simulate_and_fit_outside_the_checkout(tmp_path)
     work.mkdir()
     # the package resolves its shipped folders inside site-packages, not in the repo
     where = _run(
-        [str(python), "-c", "from bayes_rheo.cli import BUNDLED_DATA; print(BUNDLED_DATA)"],
+        [
+            str(python),
+            "-c",
+            "from bayes_rheo.io.resources import BUNDLED_DATA; print(BUNDLED_DATA)",
+        ],
         cwd=work,
         env=env,
     ).stdout.strip()

@@ -4,10 +4,10 @@ import numpy as np
 import pytensor
 import pytensor.tensor as pt
 import pytest
+from reference.graph import flow_graph
 
 from bayes_rheo.forward import kernel as K
 from bayes_rheo.forward import physics as ph
-from bayes_rheo.inference.graph import flow_graph
 from bayes_rheo.inference.ops import log_speed_batch_op
 
 CELL = dict(R_i=0.10, R_o=0.27, d=0.0085, rho=1140.0)

@@ -5,16 +5,18 @@ import pymc as pm
 import pytest
 import xarray as xr
 
-from bayes_rheo.cli import BUNDLED_DATA, main
+from bayes_rheo.cli import main
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.inference.model import build_model
 from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.resources import BUNDLED_DATA
 from bayes_rheo.io.spec import (
     DEFAULT_MODEL,
     MODELS,
     load_spec,
     parse_spec,
 )
+from bayes_rheo.problem import resolve
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +33,7 @@ def spec():
 
 @pytest.fixture(scope="module")
 def model(ellipses, spec):
-    return build_model(ellipses, spec)
+    return build_model(resolve(ellipses, spec))
 
 
 def test_prior_predictive_is_finite_and_physical(model, ellipses):
@@ -102,7 +104,7 @@ def test_other_boundary_modes_and_local_rheology_build(ellipses, inner, rheology
     text = text.replace('inner = "auto"', f'inner = "{inner}"').replace(
         'rheology = "cooperative"', f'rheology = "{rheology}"'
     )
-    m = build_model(ellipses, parse_spec(text))
+    m = build_model(resolve(ellipses, parse_spec(text)))
     assert np.isfinite(m.compile_logp()(m.initial_point()))
     assert ("A" in m.named_vars) == (rheology == "cooperative")
     # a wall fluidity the forward model does not use is not a parameter
@@ -115,12 +117,12 @@ def test_other_boundary_modes_and_local_rheology_build(ellipses, inner, rheology
 
 def test_fixed_boundary_takes_wall_fluidity_from_data(ellipses):
     text = DEFAULT_MODEL.read_text().replace('inner = "auto"', 'inner = "fixed"')
-    m = build_model(ellipses, parse_spec(text))
+    m = build_model(resolve(ellipses, parse_spec(text)))
     assert np.isfinite(m.compile_logp()(m.initial_point()))
     assert "g_i" not in m.named_vars and "g_o" in m.named_vars
     vi4 = load_datasets([BUNDLED_DATA / "vi4-0.58kPa"])
     with pytest.raises(ValueError, match=r"meta.toml.*tau_i"):
-        build_model(vi4, parse_spec(text))
+        build_model(resolve(vi4, parse_spec(text)))
 
 
 def test_derived_fields_from_a_result(tmp_path):
@@ -157,7 +159,7 @@ def test_derived_fields_from_a_result(tmp_path):
     # the same draws through the numpy physics give the model's own v at the rings
     # (v_model is not stored by fit; the model recomputes it from the draws)
     assert "v_model" not in dt["posterior"]
-    m = build_model(datasets, FitResult(dt).spec)
+    m = build_model(resolve(datasets, FitResult(dt).spec))
     v_model = pm.compute_deterministics(
         dt["posterior"].to_dataset(), var_names=["v_model"], model=m, progressbar=False
     )["v_model"]
@@ -174,7 +176,7 @@ def _wall_values(m, point):
 
 def test_local_inner_wall_is_the_local_fluidity_at_the_wall(ellipses):
     spec = parse_spec(DEFAULT_MODEL.read_text().replace('inner = "auto"', 'inner = "local"'))
-    m = build_model(ellipses, spec)
+    m = build_model(resolve(ellipses, spec))
     assert "g_i_d_over_U_z" not in m.named_vars and "wall_ratio_z" not in m.named_vars
     point = m.initial_point()
     point["wall_inertial_number_z"] = np.array([0.7, -1.2])
@@ -200,7 +202,7 @@ def _simulated(tmp_path, name):
 
 
 def test_auto_inner_wall_tells_creeping_from_flowing_walls(tmp_path, bundled):
-    from bayes_rheo.forward.observation import inner_wall_regimes
+    from bayes_rheo.problem.observation import inner_wall_regimes
 
     spec = parse_spec(DEFAULT_MODEL.read_text())
     assert spec.boundary.inner == "auto"
@@ -217,7 +219,7 @@ def test_auto_inner_wall_tells_creeping_from_flowing_walls(tmp_path, bundled):
     for w in inner_wall_regimes(mixed, mixture):
         assert (w.regime == "either") == (w.dataset in fast), w
     # a mixed design: the model samples each wall in its own coordinates
-    m = build_model(mixed, spec)
+    m = build_model(resolve(mixed, spec))
     assert list(m.coords["local_wall"]) == sorted(fast)
     assert len(m.coords["latent_wall"]) == len(mixed) - len(fast)
     point = m.initial_point()
@@ -236,7 +238,7 @@ def test_auto_inner_wall_tells_creeping_from_flowing_walls(tmp_path, bundled):
 def test_a_boundary_spec_that_gives_every_wall_the_same_regime_is_the_same_model(
     tmp_path, bundled
 ):
-    from bayes_rheo.forward.observation import same_model_on
+    from bayes_rheo.problem.observation import same_model_on
 
     default, latent, local, paper = (
         load_spec(n) for n in ("cooperative", "wall_latent", "wall_local", "paper")
@@ -258,14 +260,14 @@ def test_a_boundary_spec_that_gives_every_wall_the_same_regime_is_the_same_model
 def test_a_wall_that_may_yield_is_a_mixture_of_its_two_regimes(tmp_path):
     from scipy.special import logit
 
-    from bayes_rheo.forward.observation import WALL_DEPENDENT
     from bayes_rheo.inference.fit import add_observation_groups
     from bayes_rheo.inference.model import wall_regime_draws
+    from bayes_rheo.problem.observation import WALL_DEPENDENT
 
     _, flowing = _simulated(tmp_path / "flowing", "flowing")
     pair = [ds for ds in flowing if ds.particle == "nylon-pentagon"]
     spec = load_spec("wall_mixture")
-    m = build_model(pair, spec)
+    m = build_model(resolve(pair, spec))
     assert list(m.coords["either_wall"]) == [ds.name for ds in pair]
     point = m.initial_point()
     point["wall_offset"] = np.array([0.08, -0.05])
@@ -291,7 +293,7 @@ def test_a_wall_that_may_yield_is_a_mixture_of_its_two_regimes(tmp_path):
             ("chain", "draw", "dataset"), g_i[None, None])  # fmt: skip
         coords = {"dataset": [ds.name for ds in pair], "particle": ["nylon-pentagon"]}
         dt = xr.DataTree.from_dict({"posterior": xr.Dataset(data, coords=coords)})
-        add_observation_groups(dt, pair, spec, posterior_predictive=False)
+        add_observation_groups(dt, resolve(pair, spec), posterior_predictive=False)
         ll = dt["log_likelihood"].to_dataset()
         out = np.zeros(len(pair))
         for name in WALL_DEPENDENT:

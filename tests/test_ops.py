@@ -8,8 +8,7 @@ import pytensor.tensor as pt
 import pytest
 from pytensor.gradient import pushforward, verify_grad
 from pytensor.link.numba.dispatch.basic import numba_funcify, numba_funcify_default_op_cache_key
-
-from bayes_rheo.inference.ops import TridiagonalSolve, adjoint_solve, tridiagonal_solve
+from reference.tridiagonal import TridiagonalSolve, adjoint_solve, tridiagonal_solve
 
 MODES = ["NUMBA", "FAST_COMPILE", "CVM"]
 

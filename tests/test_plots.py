@@ -15,6 +15,7 @@ from bayes_rheo.inference.model import build_model
 from bayes_rheo.io.datasets import load_datasets
 from bayes_rheo.io.results import data_hash, save
 from bayes_rheo.io.spec import load_spec
+from bayes_rheo.problem import resolve
 from bayes_rheo.simulate import DEFAULT_SPEC
 
 matplotlib.use("Agg")
@@ -26,7 +27,7 @@ FLOW = ["mu_s", "A", "b", "P", "S0", "tau0", "r0", "g_i", "g_o", "v_floor", "log
 def prior_result(spec, names=NAMES):
     """A result whose posterior is prior draws, with the attrs a fit writes."""
     datasets = load_datasets([DATA / n for n in names])
-    model = build_model(datasets, spec)
+    model = build_model(resolve(datasets, spec))
     with model:
         flow = [n for n in FLOW if n in model.named_vars]
         prior = pm.sample_prior_predictive(draws=40, var_names=flow, random_seed=2)

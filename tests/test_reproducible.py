@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from bayes_rheo.cli import BUNDLED_DATA
+from bayes_rheo.io.resources import BUNDLED_DATA
 
 HERE = Path(__file__).parent
 

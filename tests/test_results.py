@@ -8,6 +8,7 @@ import xarray as xr
 
 from bayes_rheo import __version__
 from bayes_rheo.errors import ResultError
+from bayes_rheo.io.datasets import load_datasets
 from bayes_rheo.io.results import (
     ResultAttrs,
     data_hash,
@@ -19,7 +20,6 @@ from bayes_rheo.io.results import (
     stored_datasets,
     stored_metas,
 )
-from bayes_rheo.io.datasets import load_datasets
 from bayes_rheo.io.spec import load_spec, parse_spec
 
 

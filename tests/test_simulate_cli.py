@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 from bayes_rheo import simulate
-from bayes_rheo.cli import BUNDLED_DATA, main
+from bayes_rheo.cli import main
 from bayes_rheo.forward import physics as ph
+from bayes_rheo.io.resources import BUNDLED_DATA
 
 TRUTH_KEYS = ("R_i", "R_o", "d", "rho", "P", "S0", "tau0", "r0", "mu_s", "A", "b", "g_i", "g_o")
 

@@ -6,9 +6,10 @@ import numpy as np
 import xarray as xr
 
 from bayes_rheo.analysis.summary import identifiability, prior_sd_ratios, summarize
-from bayes_rheo.cli import BUNDLED_DATA
 from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.resources import BUNDLED_DATA
 from bayes_rheo.io.spec import load_spec
+from bayes_rheo.problem import resolve
 
 PARTICLES = ["acrylic-circle", "acrylic-ellipse", "acrylic-pentagon", "vi3", "vi4"]
 
@@ -81,7 +82,7 @@ def test_numpy_prior_draws_follow_the_models_prior():
     datasets = load_datasets([BUNDLED_DATA])
     dt = grouped_result({"mu_s": 0.03}, spec)
     ours = prior_draws(dt, draws=4000, seed=1)
-    with build_model(datasets, spec):
+    with build_model(resolve(datasets, spec)):
         ref = pm.sample_prior_predictive(draws=4000, var_names=["mu_s", "A", "b"], random_seed=2)
     ref = ref["prior"]
     for name in ("mu_s", "A", "b"):

@@ -45,7 +45,7 @@ def solve_draw(ds: Dataset, grid: ph.Grid, params: dict, spec) -> ph.FlowSolutio
     ``params`` are the nine flow parameters of :func:`bayes_rheo.forward.physics.solve_flow`;
     a wall with boundary mode ``fixed`` takes its fluidity from the data instead.
     """
-    from bayes_rheo.forward.observation import (
+    from bayes_rheo.problem.observation import (
         sampled_walls,
         unsampled_wall_fluidity,
         wall_modes,
@@ -89,7 +89,7 @@ def posterior_fields(
         :func:`bayes_rheo.inference.model.build_model`). ``sample`` indexes the stacked
         ``(chain, draw)`` posterior.
     """
-    from bayes_rheo.forward.observation import observed_log_speed
+    from bayes_rheo.problem.observation import observed_log_speed
 
     post = dt["posterior"].to_dataset()
     spec = FitResult.of(dt).spec

@@ -56,19 +56,20 @@ import xarray as xr
 
 from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
-from bayes_rheo.forward.observation import (
+from bayes_rheo.forward.params import FLOW_PARAMS
+from bayes_rheo.io.candidates import Candidate, CandidateError
+from bayes_rheo.io.datasets import Dataset
+from bayes_rheo.io.results import FitResult
+from bayes_rheo.io.spec import PARAMETERS
+from bayes_rheo.problem.observation import (
     local_call_probability,
     regime_b_max,
     ring_mask,
     shear_rate_from_speed,
 )
-from bayes_rheo.io.candidates import Candidate, CandidateError
-from bayes_rheo.io.datasets import Dataset
-from bayes_rheo.io.results import FitResult
-from bayes_rheo.io.spec import PARAMETERS
 
 #: Fisher coordinates (log scale), the type's three first.
-COORDS = ("mu_s", "A", "b", "P", "S0", "tau0", "r0", "g_i", "g_o")
+COORDS = (*PARAMETERS, *(name for name in FLOW_PARAMS if name not in PARAMETERS))
 #: Rings whose predicted speed is within this factor of the tracking floor are left out.
 FLOOR_MARGIN = 3.0
 #: Prior sd of log tau0 for a new run (HalfNormal on tau0 / P: broad in log).
@@ -515,12 +516,12 @@ def _packing_information(ds: Dataset, ref: Reference, r0) -> np.ndarray:
 def fit_regime_local(params, logv, ref: Reference, spec) -> np.ndarray:
     """Probability per draw that the fit's ``auto`` rule calls the run's inner wall local.
 
-    The rule (:func:`bayes_rheo.forward.observation.inner_wall_regimes`) reads the
+    The rule (:func:`bayes_rheo.problem.observation.inner_wall_regimes`) reads the
     measured wall stress ratio, the slow run's mu_s and the shear rate of the two rings
     nearest the wall. Here: the predicted wall stress and speeds, and the measurement
     errors of the wall stress (the reference cell's relative error) and of the run's own
     slow run about the draw's mu_s (the reference's error), by
-    :func:`bayes_rheo.forward.observation.local_call_probability`, as
+    :func:`bayes_rheo.problem.observation.local_call_probability`, as
     :func:`bayes_rheo.simulate.candidate_run` makes the run. Where the rule calls
     a wall local that is latent (a transitional wall) the fit takes b from the wall
     assumption: a narrower and biased b, which the prediction here does not model.

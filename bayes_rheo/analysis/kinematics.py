@@ -29,8 +29,8 @@ import numpy as np
 from scipy.optimize import curve_fit
 
 from bayes_rheo.forward import physics as ph
-from bayes_rheo.forward.observation import shear_rate_from_speed
 from bayes_rheo.io.datasets import Dataset, data_error
+from bayes_rheo.problem.observation import shear_rate_from_speed
 
 #: Rings used by the speed fit and the Fourier derivative: speed at least this many
 #: standard errors (rings near the tracking floor carry no slope).

@@ -15,6 +15,8 @@ HDI_PROB = 0.94
 #: Thresholds below which a plain warning is printed.
 R_HAT_MAX = 1.01
 ESS_MIN = 400
+#: Draws per chain between two checks of whether ``bayes-rheo fit`` can stop sampling.
+CHECK_EVERY = 100
 
 
 def _float(x) -> float | None:

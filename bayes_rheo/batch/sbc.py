@@ -32,6 +32,7 @@ from bayes_rheo.batch.core import DONE, Task, read_record
 from bayes_rheo.errors import InputError
 from bayes_rheo.io import results
 from bayes_rheo.io._atomic import atomic_path
+from bayes_rheo.problem import resolve
 
 
 def tasks(
@@ -86,7 +87,7 @@ def _compiled(spec: str, design: tuple[str, ...], spec_hash: str, expected_data:
             f"{spec} on {', '.join(design)}: the spec or the data changed since the batch "
             f"was set up ({found} now, {expected} then)"
         )
-    model, compiled = compile_model(datasets, model_spec)
+    model, compiled = compile_model(resolve(datasets, model_spec))
     return model_spec, model, compiled
 
 
@@ -252,3 +253,25 @@ def _figure(out: Path, report: dict, bins: int, lo: float, hi: float) -> None:
     with atomic_path(out / "ranks.png", suffix=".png") as tmp:
         fig.savefig(tmp, dpi=100)
     plt.close(fig)
+
+
+def summary_lines(summary: dict, out: Path | str) -> list[str]:
+    """Return the lines ``bayes-rheo sbc`` prints of a :func:`summarize` report (none if empty)."""
+    if not summary["replications"]:
+        return []
+    lo, hi = summary["band_99"]
+    lines = [
+        f"ranks of {summary['replications']} replications among up to "
+        f"{summary['thin_to']} draws (fewer where the ESS is smaller), 10 bins, 99% "
+        f"binomial band [{lo:.0f}, {hi:.0f}]:"
+    ]
+    for name, q in summary["quantities"].items():
+        flag = f"  {q['outside_band_99']} bin(s) outside" if q["outside_band_99"] else ""
+        if q["ess_below_9"]:
+            flag += f"  ESS < 9 in {q['ess_below_9']} replication(s)"
+        lines.append(
+            f"  {name:<28} {q['counts']}  chi2 p {q['chi2_p']:.3f}  KS p {q['ks_p']:.3f}"
+            f"  ESS median {q['ess_bulk_median']:.0f}" + flag
+        )
+    lines.append(f"report: {Path(out) / 'report.json'}, figure: {Path(out) / 'ranks.png'}")
+    return lines

@@ -29,7 +29,7 @@ checks this kernel's values and Jacobian against it and against finite differenc
 A failed solve (a vanishing or non-finite pivot, a non-finite parameter) gives NaN for
 every ring of that dataset, which the model turns into a rejected point.
 
-This module needs numpy and numba only.
+This module needs numpy and numba only (and :mod:`.params` for the parameters' names).
 """
 
 from __future__ import annotations
@@ -39,8 +39,10 @@ import math
 import numba
 import numpy as np
 
+from bayes_rheo.forward.params import FLOW_PARAMS
+
 #: Flow parameters, in the order of the columns of the parameter matrix and Jacobian.
-PARAMS = ("P", "S0", "tau0", "r0", "mu_s", "A", "b", "g_i", "g_o")
+PARAMS = FLOW_PARAMS
 NPAR = len(PARAMS)
 _P, _S0, _TAU0, _R0, _MUS, _A, _B, _GI, _GO = range(NPAR)
 

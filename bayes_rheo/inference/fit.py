@@ -17,7 +17,6 @@ from pymc.backends.arviz import patch_nutpie_idata
 from scipy.optimize import minimize
 
 from bayes_rheo import __version__
-from bayes_rheo.forward.observation import inner_wall_regimes, measurements, posterior_log_speed
 from bayes_rheo.inference.model import (
     build_model,
     group_scale_draws,
@@ -28,6 +27,8 @@ from bayes_rheo.inference.progress import Phases
 from bayes_rheo.io.datasets import Dataset
 from bayes_rheo.io.results import ResultAttrs, data_hash, datasets_group
 from bayes_rheo.io.spec import ModelSpec
+from bayes_rheo.problem import FitProblem, resolve
+from bayes_rheo.problem.observation import measurements, posterior_log_speed
 
 #: Deterministics left out of the stored posterior (recomputed on demand).
 UNSTORED = ("v_model",)
@@ -270,7 +271,8 @@ def fit(
     """
     phases = progress if isinstance(progress, Phases) else Phases(progress)
     start = time.perf_counter()
-    model, compiled = _compile(datasets, spec, phases)
+    problem = resolve(datasets, spec)
+    model, compiled = _compile(problem, phases)
     compiled_at = time.perf_counter()
     compiled, found, laplace = _start_at_the_mode(compiled, phases)
     sampling_from = time.perf_counter()
@@ -287,9 +289,7 @@ def fit(
         + (", posterior predictive" if posterior_predictive else "")
         + ")"
     )
-    add_observation_groups(
-        dt, datasets, spec, seed=seed, posterior_predictive=posterior_predictive
-    )
+    add_observation_groups(dt, problem, seed=seed, posterior_predictive=posterior_predictive)
     dt["sample_stats"].attrs.update(
         {
             "compile_time_s": compiled_at - start,
@@ -306,13 +306,13 @@ def fit(
     return dt
 
 
-def compile_model(datasets: Sequence[Dataset], spec: ModelSpec):
+def compile_model(problem: FitProblem):
     """Build the model and compile it as :func:`fit` does; return ``(model, compiled)``.
 
     For many fits of one design with other observations (``compiled.with_data``), as
     simulation-based calibration does; sample with :func:`sample_compiled`.
     """
-    return _compile(datasets, spec, Phases("quiet"))
+    return _compile(problem, Phases("quiet"))
 
 
 def sample_compiled(
@@ -330,23 +330,23 @@ def sample_compiled(
     )
 
 
-def _compile(datasets: Sequence[Dataset], spec: ModelSpec, phases: Phases):
+def _compile(problem: FitProblem, phases: Phases):
     """Build the PyMC model and compile its log density with nutpie (numba)."""
-    particles = sorted({ds.particle for ds in datasets})
+    spec = problem.spec
     phases.say(
-        f"building the {spec.name} model: {len(datasets)} dataset(s), "
-        f"{len(particles)} particle type(s)"
+        f"building the {spec.name} model: {len(problem.datasets)} dataset(s), "
+        f"{len(problem.particles)} particle type(s)"
     )
-    model = build_model(datasets, spec)
+    model = build_model(problem)
     if spec.rheology == "cooperative" and spec.boundary.inner in ("auto", "local"):
-        for wall in inner_wall_regimes(datasets, spec):
+        for wall in problem.regimes:
             phases.say(f"  inner wall of {wall.dataset}: {wall.regime}, {wall.reason}")
     phases.say("compiling the log density (numba; cached on disk after the first run)")
     # v_model is not stored (bayes_rheo.analysis.derived recomputes every field from the draws)
     keep = [v.name for v in model.free_RVs + model.deterministics if v.name not in UNSTORED]
     with exact_arithmetic():
         compiled = nutpie.compile_pymc_model(
-            model, initial_points=initial_values(datasets, spec), jitter_rvs=set(), var_names=keep
+            model, initial_points=initial_values(problem), jitter_rvs=set(), var_names=keep
         )
     return model, compiled
 
@@ -507,15 +507,14 @@ def _result_attrs(datasets: Sequence[Dataset], spec: ModelSpec, seed: int, wall:
 
 def add_observation_groups(
     dt: xr.DataTree,
-    datasets: Sequence[Dataset],
-    spec: ModelSpec,
+    problem: FitProblem,
     *,
     seed: int = 0,
     posterior_predictive: bool = True,
 ) -> None:
     """Add the ``log_likelihood`` (and ``posterior_predictive``) groups from the draws.
 
-    Every measurement of :func:`bayes_rheo.forward.observation.measurements` is evaluated on the
+    Every measurement of :func:`bayes_rheo.problem.observation.measurements` is evaluated on the
     posterior with numpy and the fused kernel: the same expressions the model was built
     from, so nothing is compiled after sampling. Equal to
     ``pm.compute_log_likelihood`` and to the model's observation distributions
@@ -527,11 +526,11 @@ def add_observation_groups(
         for name in ("v_floor", "log_v_extra_sd", "P", "S0", "tau0", "r0", "phi0", "phi_i")
     }
     latent["mu_s"] = post["mu_s"].transpose("chain", "draw", "particle").to_numpy()
-    latent["log_v_at"] = posterior_log_speed(post, datasets, spec)
+    latent["log_v_at"] = posterior_log_speed(post, problem)
     coords = {"chain": post["chain"].to_numpy(), "draw": post["draw"].to_numpy()}
     loglik, predictive = {}, {}
     rng = np.random.default_rng(seed)
-    for obs in measurements(datasets, latent, xp=np):
+    for obs in measurements(problem.datasets, latent, xp=np):
         dims = ("chain", "draw", obs.dim)
         z = (obs.observed - obs.mu) / obs.sigma
         loglik[obs.name] = (dims, -0.5 * z * z - np.log(obs.sigma) - 0.5 * np.log(2 * np.pi))

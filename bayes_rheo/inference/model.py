@@ -1,4 +1,4 @@
-"""The PyMC model: datasets and a model spec in, a ``pm.Model`` out.
+"""The PyMC model: a resolved problem (datasets and a model spec) in, a ``pm.Model`` out.
 
 Levels: particle type (shares ``mu_s``, ``A``, ``b``) -> dataset (latent pressure,
 stress profile, packing profile, wall fluidities, noise scales) -> rings.
@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 import pymc as pm
@@ -24,23 +23,16 @@ import pytensor.tensor as pt
 import xarray as xr
 from scipy.special import expit
 
-from bayes_rheo.errors import OptionError
-from bayes_rheo.forward import kernel
-from bayes_rheo.forward import physics as ph
-from bayes_rheo.forward.observation import (
-    WALL_DEPENDENT,
-    inner_wall_regimes,
-    kernel_inputs,
-    measurements,
-    ring_mask,
-    sampled_walls,
-    unsampled_wall_fluidity,
-    wall_modes,
-)
-from bayes_rheo.inference.graph import flow_graph
+from bayes_rheo.forward.params import FLOW_PARAMS, STRESS_PARAMS
 from bayes_rheo.inference.ops import log_speed_batch_op
-from bayes_rheo.io.datasets import Dataset, DatasetError, Problem, data_error
+from bayes_rheo.io.datasets import Dataset
 from bayes_rheo.io.spec import PARAMETERS, ModelSpec, variance_prior
+from bayes_rheo.problem import FitProblem, GroupDesign
+from bayes_rheo.problem.observation import (
+    WALL_DEPENDENT,
+    measurements,
+    unsampled_wall_fluidity,
+)
 
 
 def _lognormal(name, prior, dims=None):
@@ -49,7 +41,7 @@ def _lognormal(name, prior, dims=None):
     return pm.Deterministic(name, prior.median * pt.exp(prior.sigma * z), dims=dims)
 
 
-def initial_values(datasets: Sequence[Dataset], spec: ModelSpec) -> dict[str, np.ndarray]:
+def initial_values(problem: FitProblem) -> dict[str, np.ndarray]:
     """Return a starting point for the sampler taken from the measurements (not a prior).
 
     ``mu_s`` of each particle type from its slow runs where there are any (with a
@@ -60,10 +52,8 @@ def initial_values(datasets: Sequence[Dataset], spec: ModelSpec) -> dict[str, np
 
     Parameters
     ----------
-    datasets : sequence of Dataset
+    problem : FitProblem
         As passed to :func:`build_model`.
-    spec : ModelSpec
-        The spec.
 
     Returns
     -------
@@ -72,8 +62,9 @@ def initial_values(datasets: Sequence[Dataset], spec: ModelSpec) -> dict[str, np
         ``mu_s_z`` or ``mu_s_alpha_z``, ``wall_ratio_z``; and
         ``phi_i``, ``phi_far``, centred effects on their own scales).
     """
+    datasets, spec = problem.datasets, problem.spec
     pri = spec.priors
-    particles = sorted({ds.particle for ds in datasets})
+    particles = problem.particles
     mu_s = {}
     for p in particles:
         slow = [ds.slow_mu_s for ds in datasets if ds.particle == p and ds.slow_mu_s is not None]
@@ -86,8 +77,7 @@ def initial_values(datasets: Sequence[Dataset], spec: ModelSpec) -> dict[str, np
         ratio.append(np.clip(tau_i / (mu_s[ds.particle] * ds.P), 0.8, 1.6))
     mu_s_z = np.log(np.array([mu_s[p] for p in particles]) / pri.mu_s.median) / pri.mu_s.sigma
     ratio = np.array(ratio)
-    local = np.array([w.may_be_local for w in inner_wall_regimes(datasets, spec)])
-    local &= spec.rheology == "cooperative"
+    local = problem.local
     start = {}
     if (~local).any():
         z = np.log(ratio[~local] / pri.wall_ratio.median) / pri.wall_ratio.sigma
@@ -113,7 +103,7 @@ def initial_values(datasets: Sequence[Dataset], spec: ModelSpec) -> dict[str, np
         # alpha and zero-sum effects reproducing the per-type values by least squares
         # (the composition weights sum to 1, so centring the shape effects moves their
         # mean into alpha without changing any type's value)
-        design = _group_design(datasets, particles)
+        design = problem.design
         columns, blocks = [np.ones((len(particles), 1))], [("alpha", 1)]
         if "shape" in structure:
             columns.append(design.weights)
@@ -143,35 +133,6 @@ def _phi_at_wall(ds: Dataset, wall: str) -> float:
     phi = ds.profiles["phi"].to_numpy(dtype=float)
     phi = phi[np.isfinite(phi)]
     return float(np.mean(phi[:3] if wall == "inner" else phi[-3:]))
-
-
-@dataclass(frozen=True)
-class GroupDesign:
-    """Shapes and materials of the particle types.
-
-    Attributes
-    ----------
-    shapes, materials : list of str
-        Levels present in the data (sorted).
-    weights : ndarray, shape (particle, shape)
-        Shape composition by number of each particle type.
-    material : ndarray of int, shape (particle,)
-        Material index of each particle type.
-    """
-
-    shapes: list[str]
-    materials: list[str]
-    weights: np.ndarray
-    material: np.ndarray
-
-
-def _group_design(datasets: Sequence[Dataset], particles: list[str]) -> GroupDesign:
-    first = {p: next(ds for ds in datasets if ds.particle == p) for p in particles}
-    shapes = sorted({s for ds in first.values() for s in ds.shape})
-    materials = sorted({ds.material for ds in first.values()})
-    weights = np.array([[first[p].shape.get(s, 0.0) for s in shapes] for p in particles])
-    material = np.array([materials.index(first[p].material) for p in particles])
-    return GroupDesign(shapes, materials, weights, material)
 
 
 def zero_sum_basis(n: int) -> np.ndarray:
@@ -343,51 +304,30 @@ def wall_regime_draws(draws: xr.Dataset, seed: int) -> dict[str, xr.DataArray]:
     return out
 
 
-def model_log_speed(datasets: Sequence[Dataset], spec: ModelSpec, params, *, forward="kernel"):
-    """Symbolic ``log v`` at every ring (the ``ring`` dim) from a (D, 9) parameter matrix.
+def kernel_log_speed(problem: FitProblem, params, rows):
+    """Symbolic ``log v`` at every ring of the datasets ``rows`` from a (D, 9) parameter matrix.
 
-    ``forward="kernel"``: one :class:`bayes_rheo.inference.ops.LogSpeedBatch` call for all
-    datasets. ``forward="graph"``: the reference, a PyTensor forward graph per dataset.
+    One :class:`bayes_rheo.inference.ops.LogSpeedBatch` call for all of them (a dataset may
+    appear twice: the latent regime of a wall that may yield).
     """
-    if forward == "kernel":
-        layout, offsets, r_eval = kernel_inputs(datasets, spec)
-        return log_speed_batch_op(params, layout, offsets, r_eval)[0]
-    if forward != "graph":
-        raise ValueError(f"forward: expected 'kernel' or 'graph', got {forward!r}")
-    inner, outer = wall_modes(spec)
-    out = []
-    for j, ds in enumerate(datasets):
-        grid = ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
-        fg = flow_graph(
-            ds.r[ring_mask(ds)],
-            grid=grid,
-            d=ds.d,
-            rho=ds.rho,
-            **{name: params[j, i] for i, name in enumerate(kernel.PARAMS)},
-            inner=inner,
-            outer=outer,
-            rheology=spec.rheology,
-        )
-        out.append(fg.log_v_at)
-    return pt.concatenate(out)
+    layout, offsets, r_eval = problem.kernel_inputs(rows)
+    return log_speed_batch_op(params, layout, offsets, r_eval)[0]
 
 
-def build_model(
-    datasets: Sequence[Dataset], spec: ModelSpec, *, forward: str = "kernel"
-) -> pm.Model:
+def build_model(problem: FitProblem, *, log_speed=kernel_log_speed) -> pm.Model:
     """Build the PyMC model of one or more particle types (pooled as the spec's hierarchy says).
 
     Parameters
     ----------
-    datasets : sequence of Dataset
-        Datasets; those with the same ``particle`` share ``mu_s``, ``A``, ``b``.
-    spec : ModelSpec
-        Model spec (priors, boundary modes, resolution).
-    forward : {"kernel", "graph"}
-        The likelihood's forward model: the fused numba kernel (one Op for every
-        dataset, :func:`model_log_speed`) or the reference PyTensor graph (one copy
-        of :func:`bayes_rheo.inference.graph.flow_graph` per dataset; slow to compile, kept to
-        test the kernel against).
+    problem : FitProblem
+        The datasets and the model spec (priors, boundary modes, resolution), resolved
+        (:func:`bayes_rheo.problem.resolve`); datasets with the same ``particle`` share
+        ``mu_s``, ``A``, ``b``.
+    log_speed : callable
+        ``log_speed(problem, params, rows)``: the likelihood's forward model, symbolic
+        ``log v`` at the rings of the datasets ``rows`` from their (D, 9) parameters
+        (default :func:`kernel_log_speed`, the fused kernel; the tests put the reference
+        PyTensor graph here to check it against).
 
     Returns
     -------
@@ -396,14 +336,12 @@ def build_model(
         ``tau_o_obs``, ``phi_obs``, ``tau_r_obs``, ``P_r_obs``, ``slow_mu_s_obs`` where
         the data have them.
     """
-    _check_datasets(datasets)
-    names = [ds.name for ds in datasets]
-    particles = sorted({ds.particle for ds in datasets})
-    ring_labels = [f"{ds.name}/{i}" for ds in datasets for i in range(int(ring_mask(ds).sum()))]
-    coords = {"particle": particles, "dataset": names, "ring": ring_labels}
+    datasets, spec = problem.datasets, problem.spec
+    ring_labels = problem.ring_labels
+    coords = {"particle": problem.particles, "dataset": problem.names, "ring": ring_labels}
     with pm.Model(coords=coords) as model:
-        pm.Data("ring_r", np.concatenate([ds.r[ring_mask(ds)] for ds in datasets]), dims="ring")
-        design = _group_design(datasets, particles)
+        pm.Data("ring_r", np.concatenate(problem.rings), dims="ring")
+        design = problem.design
         if spec.hierarchy.grouped():
             model.add_coords({"shape": design.shapes, "material": design.materials})
         rheology = {
@@ -413,8 +351,8 @@ def build_model(
             else None,
             "b": _particle_parameter("b", spec, design),
         }
-        k = np.array([particles.index(ds.particle) for ds in datasets])
-        cell = _dataset_parameters(datasets, spec, rheology["mu_s"][k], rheology["b"][k])
+        k = problem.particle_index
+        cell = _dataset_parameters(problem, rheology["mu_s"][k], rheology["b"][k])
         alternative = cell.pop("latent_regime", None)
         columns = {
             **cell,
@@ -422,17 +360,17 @@ def build_model(
             "A": rheology["A"][k] if rheology["A"] is not None else np.ones(len(datasets)),
             "b": rheology["b"][k],
         }  # A is unused by the local rheology
-        params = pt.stack([pt.as_tensor(columns[name]) for name in kernel.PARAMS], axis=1)
-        solved = list(datasets)
+        params = pt.stack([pt.as_tensor(columns[name]) for name in FLOW_PARAMS], axis=1)
+        solved = list(range(len(datasets)))
         if alternative is not None:  # the latent regime's rows, in the same kernel call
             idx, S0_lat, g_i_lat = alternative
-            alt = {name: pt.as_tensor(columns[name])[idx] for name in kernel.PARAMS}
+            alt = {name: pt.as_tensor(columns[name])[idx] for name in FLOW_PARAMS}
             alt |= {"S0": S0_lat, "g_i": g_i_lat}
             params = pt.concatenate(
-                [params, pt.stack([alt[name] for name in kernel.PARAMS], axis=1)]
+                [params, pt.stack([alt[name] for name in FLOW_PARAMS], axis=1)]
             )
-            solved += [datasets[j] for j in idx]
-        log_v_all = model_log_speed(solved, spec, params, forward=forward)
+            solved += list(idx)
+        log_v_all = log_speed(problem, params, solved)
         n_rings = len(ring_labels)
         log_v_at = log_v_all if alternative is None else log_v_all[:n_rings]
         pm.Deterministic("v_model", pt.exp(log_v_at), dims="ring")
@@ -440,7 +378,7 @@ def build_model(
         latent = {
             "log_v_at": log_v_at,
             "mu_s": rheology["mu_s"],
-            **{key: cell[key] for key in ("P", "S0", "tau0", "r0")},
+            **{key: cell[key] for key in STRESS_PARAMS},
             **nuisance,
         }
         blocks = measurements(datasets, latent, xp=pt)
@@ -478,7 +416,7 @@ def _mix_wall_regimes(sub, local_blocks, latent_blocks, spec: ModelSpec) -> None
 
     The observed variables hold every dataset's measurements under the local regime;
     the potential ``inner_wall_regime`` turns each such dataset's wall-dependent part
-    (:data:`bayes_rheo.forward.observation.WALL_DEPENDENT`) into the mixture
+    (:data:`bayes_rheo.problem.observation.WALL_DEPENDENT`) into the mixture
     ``log(pi L_local + (1 - pi) L_latent)``: it adds
     ``log(pi + (1 - pi) exp(log L_latent - log L_local))`` per wall. The posterior
     log-odds that each wall is local given the draw's parameters is kept
@@ -507,55 +445,26 @@ def _mix_wall_regimes(sub, local_blocks, latent_blocks, spec: ModelSpec) -> None
     pm.Potential("inner_wall_regime", pt.logaddexp(np.log(pi), np.log1p(-pi) + diff).sum())
 
 
-def _check_datasets(datasets: Sequence[Dataset]) -> None:
-    """Check names are unique and the datasets of one particle type agree on its grains."""
-    if not datasets:
-        raise OptionError("build_model needs at least one dataset")
-    names = [ds.name for ds in datasets]
-    if len(set(names)) != len(names):
-        raise DatasetError(
-            [
-                Problem(
-                    ds.path / "meta.toml", "dataset", f"dataset names must be unique, got {names}"
-                )
-                for ds in datasets
-                if names.count(ds.name) > 1
-            ]
-        )
-    for p in sorted({ds.particle for ds in datasets}):
-        members = [ds for ds in datasets if ds.particle == p]
-        for key in ("d", "rho", "material", "shape"):
-            values = {repr(getattr(ds, key)) for ds in members}
-            if len(values) > 1:
-                raise data_error(
-                    members[0].path / "meta.toml",
-                    key,
-                    f"datasets of particle {p!r} disagree on {key}: "
-                    + ", ".join(f"{ds.name}={getattr(ds, key)}" for ds in members),
-                )
-
-
-def _dataset_parameters(datasets: Sequence[Dataset], spec: ModelSpec, mu_s, b) -> dict:
+def _dataset_parameters(problem: FitProblem, mu_s, b) -> dict:
     """Return each dataset's flow parameters: P, S0, tau0, r0 and the wall fluidities.
 
     In standardised coordinates: P about its measured value, tau0 and r0 scaled by P
     and d, a latent g_i and g_o by the wall shear rate ``U / d`` (sampled only where the
     forward model uses them). ``mu_s`` and ``b`` are each dataset's particle type's.
     The wall stress ratio ``wall_ratio = S0 / (mu_s P)`` is sampled for a latent inner
-    wall; a local one (see :func:`inner_wall_regimes`) samples its inertial number
+    wall; a local one (:attr:`bayes_rheo.problem.FitProblem.local`) samples its inertial number
     ``I_w`` instead, with ``mu_w = mu_s + b I_w`` and ``g_i = I_w / (mu_w T)``: the
     speed data pin ``I_w`` and the torque pins ``mu_s + b I_w``, a straight ridge in
     log coordinates where ``wall_ratio`` and ``b`` would make a curved one.
     """
+    datasets, spec = problem.datasets, problem.spec
     pri = spec.priors
     P_obs = np.array([ds.P for ds in datasets])
     P = pm.Deterministic(
         "P", P_obs * pt.exp(pri.P.sigma * pm.Normal("P_z", 0, 1, dims="dataset")), dims="dataset"
     )
-    regimes = inner_wall_regimes(datasets, spec)
-    local = np.array([w.may_be_local for w in regimes]) & (spec.rheology == "cooperative")
-    either = np.array([w.regime == "either" for w in regimes]) & local
-    names = np.array([ds.name for ds in datasets])
+    local, either = problem.local, problem.either
+    names = np.array(problem.names)
     walls = {
         "latent_wall": names[~local],
         "local_wall": names[local],
@@ -585,7 +494,7 @@ def _dataset_parameters(datasets: Sequence[Dataset], spec: ModelSpec, mu_s, b) -
         "r0", d * _lognormal("r0_over_d", pri.r0_over_d, dims="dataset"), dims="dataset"
     )
     wall_rate = np.array([ds.wall_speed / ds.d for ds in datasets])
-    if "g_i" in sampled_walls(spec):
+    if "g_i" in problem.sampled_walls:
         g_i = pt.zeros(len(datasets))
         if (~local).any():
             idx = np.flatnonzero(~local)
@@ -598,7 +507,7 @@ def _dataset_parameters(datasets: Sequence[Dataset], spec: ModelSpec, mu_s, b) -
         out["g_i"] = pm.Deterministic("g_i", g_i, dims="dataset")
     else:
         out["g_i"] = np.array([unsampled_wall_fluidity(ds, spec, "g_i") for ds in datasets])
-    if "g_o" in sampled_walls(spec):
+    if "g_o" in problem.sampled_walls:
         out["g_o"] = pm.Deterministic(
             "g_o", wall_rate * _lognormal("g_o_d_over_U", pri.g_o_d_over_U, dims="dataset"),
             dims="dataset",

@@ -36,6 +36,8 @@ import io
 import math
 import os
 import re
+import shutil
+import tempfile
 import tomllib
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -46,9 +48,14 @@ import numpy as np
 import pandas as pd
 
 from bayes_rheo.errors import InputError
+from bayes_rheo.io._atomic import atomic_path, file_mode
+from bayes_rheo.io.toml_text import to_toml
 
 META = "meta.toml"
 PROFILES = "profiles.csv"
+
+#: How profiles.csv writes its numbers (seven significant digits).
+FLOAT_FORMAT = "%.6e"
 
 #: Largest plausible cell radius [m]; larger radii are most likely given in cm.
 MAX_RADIUS = 5.0
@@ -963,3 +970,76 @@ def validate(paths: PathLike | Iterable[PathLike]) -> list[Problem]:
         Every problem found, empty if all datasets are valid.
     """
     return _inspect_all(paths)[1]
+
+
+# --------------------------------------------------------------------------- writing
+
+
+def dataset_files(meta: dict[str, Any], profiles: pd.DataFrame) -> dict[str, bytes]:
+    """Return the two files of a dataset as the format writes them (not yet checked).
+
+    Parameters
+    ----------
+    meta : dict
+        The ``meta.toml`` document (nested tables as dicts).
+    profiles : pandas.DataFrame
+        One row per ring, the columns of ``profiles.csv``.
+
+    Returns
+    -------
+    dict
+        ``{"meta.toml": bytes, "profiles.csv": bytes}``; numbers in profiles.csv as
+        :data:`FLOAT_FORMAT`.
+    """
+    table = profiles.to_csv(index=False, float_format=FLOAT_FORMAT, lineterminator="\n")
+    return {META: to_toml(meta).encode("utf-8"), PROFILES: table.encode("utf-8")}
+
+
+def write_dataset(
+    folder: PathLike, meta: dict[str, Any], profiles: pd.DataFrame, *, replace: bool = True
+) -> Dataset:
+    """Check a dataset and write its folder; return it as loaded.
+
+    The files are validated before anything is written (:func:`dataset_from_files`: a
+    :class:`DatasetError` names every problem, and nothing reaches disk), then each is
+    written beside its target and renamed over it, so a reader never sees a
+    half-written file; a new folder appears with both files at once.
+
+    Parameters
+    ----------
+    folder : path-like
+        The dataset folder, named after the dataset (created if missing).
+    meta, profiles
+        As for :func:`dataset_files`.
+    replace : bool
+        Whether an existing folder's files may be replaced; if not, an existing folder
+        is an error.
+
+    Returns
+    -------
+    Dataset
+    """
+    folder = Path(folder)
+    files = dataset_files(meta, profiles)
+    dataset = dataset_from_files(folder, files)
+    if folder.exists() and not replace:
+        raise data_error(
+            folder, "path", "already exists; expected a new folder (nothing is overwritten)"
+        )
+    if folder.exists():
+        for name, data in files.items():
+            with atomic_path(folder / name) as tmp:
+                tmp.write_bytes(data)
+        return dataset
+    # a new folder appears whole: built beside its place under a temporary name
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix=f".{folder.name}."))
+    try:
+        for name, data in files.items():
+            (tmp / name).write_bytes(data)
+        os.chmod(tmp, file_mode() | 0o111)
+        os.replace(tmp, folder)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return dataset

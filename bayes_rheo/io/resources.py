@@ -31,3 +31,7 @@ def shipped(name: str) -> Path:
         f"bayes_rheo's {name}/ folder is neither in the installed package ({packaged}) "
         f"nor beside it ({checkout}): reinstall bayes_rheo"
     )
+
+
+#: The bundled synthetic datasets (``data/``): what ``bayes-rheo fit`` fits by default.
+BUNDLED_DATA = shipped("data")

@@ -110,7 +110,7 @@ class Boundary(_Strict):
 
     #: inner wall only: ``local``, the wall at its local fluidity g_loc(R_i) (it carries
     #: b); ``auto``, per dataset latent where its data exclude a local wall, else local or
-    #: latent as the fit weighs them (:func:`bayes_rheo.forward.observation.inner_wall_regimes`)
+    #: latent as the fit weighs them (:func:`bayes_rheo.problem.observation.inner_wall_regimes`)
     inner: Literal["latent", "local", "auto", "zero_flux", "fixed"] = "latent"
     outer: Literal["latent", "zero_flux", "fixed"] = "latent"
 

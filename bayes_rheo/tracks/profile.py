@@ -42,9 +42,6 @@ with a message that says how many and why.
 from __future__ import annotations
 
 import math
-import os
-import shutil
-import tempfile
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -53,8 +50,7 @@ import numba
 import numpy as np
 import pandas as pd
 
-from bayes_rheo.io.datasets import PROFILES, load_dataset
-from bayes_rheo.io.toml_text import to_toml
+from bayes_rheo.io import datasets
 from bayes_rheo.tracks.cell import Cell, TracksError
 
 REQUIRED = ("frame", "x", "y")
@@ -1145,11 +1141,11 @@ def ring_overlap(r, edges: np.ndarray, grain_area: float) -> tuple[np.ndarray, n
 
 
 def write_dataset(out: Path | str, profiles: Profiles, cell: Cell, source: str = "") -> Path:
-    """Write the dataset folder atomically and validate it; return its path.
+    """Validate the dataset and write its folder atomically; return its path.
 
-    The folder is built beside ``out`` under a temporary name, checked with
-    :func:`bayes_rheo.io.datasets.load_dataset`, then renamed into place: an
-    interrupted or invalid run leaves nothing at ``out``. An existing ``out`` is an
+    :func:`bayes_rheo.io.datasets.write_dataset` checks the files before writing and
+    builds the folder beside ``out`` under a temporary name, then renames it into place:
+    an interrupted or invalid run leaves nothing at ``out``. An existing ``out`` is an
     error (nothing is overwritten).
     """
     out = Path(out)
@@ -1163,20 +1159,10 @@ def write_dataset(out: Path | str, profiles: Profiles, cell: Cell, source: str =
         raise TracksError(
             f"--out {out}: already exists; expected a new folder (nothing is overwritten)"
         )
-    out.parent.mkdir(parents=True, exist_ok=True)
     meta = dict(cell.meta)
     tracking = dict(profiles.tracking)
     if source:
         tracking["source"] = source
     meta["tracking"] = tracking
-    tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{name}."))
-    try:
-        folder = tmp / name
-        folder.mkdir()
-        (folder / "meta.toml").write_text(to_toml(meta))
-        profiles.table.to_csv(folder / PROFILES, index=False, float_format="%.6e")
-        load_dataset(folder)  # the format's own checks
-        os.replace(folder, out)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+    datasets.write_dataset(out, meta, profiles.table, replace=False)
     return out

@@ -14,7 +14,8 @@ import pytensor
 import pytensor.tensor as pt
 
 from bayes_rheo.forward import physics as ph
-from bayes_rheo.inference.ops import tridiagonal_solve
+from bayes_rheo.forward.params import FLOW_PARAMS
+from reference.tridiagonal import tridiagonal_solve
 
 
 @dataclass
@@ -115,7 +116,7 @@ def _finish(r_eval, grid, mu, g) -> FlowGraph:
     return FlowGraph(mu, g, gammadot, v, v_at, pt.log(pt.maximum(v_at, 1e-300)))
 
 
-_PARAMS = ("P", "S0", "tau0", "r0", "mu_s", "A", "b", "g_i", "g_o")
+_PARAMS = FLOW_PARAMS
 
 
 def compile_speed_profile(r_eval, *, R_i, R_o, d, rho, grid=None, mode=None, **modes):
@@ -152,3 +153,29 @@ def compile_speed_profile(r_eval, *, R_i, R_o, d, rho, grid=None, mode=None, **m
         **modes,
     )
     return pytensor.function(args, fg.v_at, mode=mode, on_unused_input="ignore")
+
+
+def graph_log_speed(problem, params, rows):
+    """``log v`` at the rings of the datasets ``rows``: one reference graph per dataset.
+
+    A stand-in for :func:`bayes_rheo.inference.model.kernel_log_speed`, for
+    ``build_model(problem, log_speed=graph_log_speed)``.
+    """
+    spec = problem.spec
+    inner, outer = problem.modes
+    out = []
+    for i, j in enumerate(rows):
+        ds = problem.datasets[j]
+        grid = ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
+        fg = flow_graph(
+            problem.rings[j],
+            grid=grid,
+            d=ds.d,
+            rho=ds.rho,
+            **{name: params[i, c] for c, name in enumerate(FLOW_PARAMS)},
+            inner=inner,
+            outer=outer,
+            rheology=spec.rheology,
+        )
+        out.append(fg.log_v_at)
+    return pt.concatenate(out)

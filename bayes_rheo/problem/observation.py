@@ -8,9 +8,9 @@
   fluidities are parameters (:func:`sampled_walls`) and the value used where not
   (:func:`unsampled_wall_fluidity`, from the data for a ``fixed`` wall), and whether
   an inner wall flows at its local fluidity or creeps below it (:func:`inner_wall_regimes`);
-- the fused kernel's inputs for a set of datasets (:func:`kernel_inputs`) and the
-  kernel's parameter matrix of posterior draws (:func:`flow_parameters`,
-  :func:`posterior_log_speed`).
+- the kernel's parameter matrix of posterior draws (:func:`flow_parameters`,
+  :func:`posterior_log_speed`; the kernel's constant inputs are the resolved
+  problem's, :meth:`bayes_rheo.problem.FitProblem.kernel_inputs`).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from types import ModuleType
+from typing import TYPE_CHECKING
 
 import numpy as np
 import xarray as xr
@@ -25,8 +26,12 @@ from scipy.special import ndtr
 
 from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.params import FLOW_PARAMS, STRESS_PARAMS
 from bayes_rheo.io.datasets import Dataset, data_error
 from bayes_rheo.io.spec import ModelSpec
+
+if TYPE_CHECKING:
+    from bayes_rheo.problem.resolved import FitProblem
 
 
 def shear_rate_from_speed(dv_dr, v, r):
@@ -225,79 +230,55 @@ def wall_modes(spec: ModelSpec) -> tuple[str, str]:
     return inner, outer
 
 
-def kernel_inputs(datasets: Sequence[Dataset], spec: ModelSpec):
-    """Constant inputs of :func:`bayes_rheo.forward.kernel.log_speed_batch` for ``datasets``.
-
-    Returns
-    -------
-    layout : ndarray, shape (D, 8)
-    offsets : ndarray of int64, shape (D + 1,)
-    r_eval : ndarray, shape (M,)
-        The rings strictly inside each cell, datasets concatenated (the ``ring`` dim).
-    """
-    inner, outer = wall_modes(spec)
-    rows, rings = [], []
-    for ds in datasets:
-        grid = ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
-        rows.append(
-            kernel.layout(
-                R_i=ds.R_i, R_o=ds.R_o, d=ds.d, rho=ds.rho, n=grid.n,
-                inner=inner, outer=outer, rheology=spec.rheology,
-            )
-        )  # fmt: skip
-        rings.append(ds.r[ring_mask(ds)])
-    offsets = np.concatenate([[0], np.cumsum([r.size for r in rings])]).astype(np.int64)
-    return np.array(rows), offsets, np.concatenate(rings)
-
-
-def flow_parameters(post: xr.Dataset, datasets: Sequence[Dataset], spec: ModelSpec):
+def flow_parameters(post: xr.Dataset, problem: FitProblem):
     """Return the kernel's (..., dataset, 9) parameter array of every posterior draw.
 
     Parameters
     ----------
     post : xarray.Dataset
         Posterior (dims ``chain, draw``, and ``dataset`` / ``particle``).
-    datasets : sequence of Dataset
-        The fitted datasets, in the model's order.
-    spec : ModelSpec
-        The spec (a wall fluidity it does not sample comes from
-        :func:`bayes_rheo.inference.model.unsampled_wall_fluidity`).
+    problem : FitProblem
+        The fitted problem (a wall fluidity its spec does not sample comes from
+        :func:`unsampled_wall_fluidity`).
 
     Returns
     -------
     ndarray, shape (chain, draw, dataset, 9)
+        Columns in the order of :data:`bayes_rheo.forward.params.FLOW_PARAMS`.
     """
-    names = [ds.name for ds in datasets]
+    datasets, spec = problem.datasets, problem.spec
 
     def per_dataset(name):
-        return post[name].sel(dataset=names).transpose("chain", "draw", "dataset").to_numpy()
+        return (
+            post[name].sel(dataset=problem.names).transpose("chain", "draw", "dataset").to_numpy()
+        )
 
     def per_particle(name):
         values = post[name].sel(particle=[ds.particle for ds in datasets])
         return values.transpose("chain", "draw", "particle").to_numpy()
 
     shape = (post.sizes["chain"], post.sizes["draw"], len(datasets))
-    columns = {name: per_dataset(name) for name in ("P", "S0", "tau0", "r0")}
+    columns = {name: per_dataset(name) for name in STRESS_PARAMS}
     columns |= {"mu_s": per_particle("mu_s"), "b": per_particle("b")}
     columns["A"] = per_particle("A") if "A" in post else np.ones(shape)
     for key in ("g_i", "g_o"):
-        if key in sampled_walls(spec):
+        if key in problem.sampled_walls:
             columns[key] = per_dataset(key)
         else:
             values = [unsampled_wall_fluidity(ds, spec, key) for ds in datasets]
             columns[key] = np.broadcast_to(np.array(values), shape)
-    return np.stack([columns[name] for name in kernel.PARAMS], axis=-1)
+    return np.stack([columns[name] for name in FLOW_PARAMS], axis=-1)
 
 
-def posterior_log_speed(post: xr.Dataset, datasets: Sequence[Dataset], spec: ModelSpec):
+def posterior_log_speed(post: xr.Dataset, problem: FitProblem):
     """Return the forward model's log v at every ring (``ring`` dim) for every draw.
 
     Returns
     -------
     ndarray, shape (chain, draw, ring)
     """
-    params = flow_parameters(post, datasets, spec)
-    layout, offsets, r_eval = kernel_inputs(datasets, spec)
+    params = flow_parameters(post, problem)
+    layout, offsets, r_eval = problem.kernel_inputs()
     flat = params.reshape(-1, *params.shape[2:])
     out = np.empty((flat.shape[0], r_eval.size))
     for i in range(flat.shape[0]):
@@ -404,7 +385,7 @@ def _speed(datasets, latent, xp) -> list[Measurement]:
 def _pressure_and_wall_stresses(datasets, latent, xp) -> list[Measurement]:
     """Measure P of every dataset and the wall stresses (Eq. 9) where given."""
     names = [ds.name for ds in datasets]
-    P, S0, tau0, r0 = (latent[key] for key in ("P", "S0", "tau0", "r0"))
+    P, S0, tau0, r0 = (latent[key] for key in STRESS_PARAMS)
     out = [
         _block(
             "P_obs", "dataset", names, P, [ds.P_se for ds in datasets], [ds.P for ds in datasets]
@@ -441,7 +422,7 @@ def _pressure_and_wall_stresses(datasets, latent, xp) -> list[Measurement]:
 
 def _profiles(datasets, latent, xp) -> list[Measurement]:
     """Measure the phi(r), tau(r) and P(r) profiles (Eq. 8, 9) where a dataset has them."""
-    P, S0, tau0, r0 = (latent[key] for key in ("P", "S0", "tau0", "r0"))
+    P, S0, tau0, r0 = (latent[key] for key in STRESS_PARAMS)
     predictors = {
         "phi": lambda j, r: ph.packing_fraction(
             r, R_i=datasets[j].R_i, phi0=latent["phi0"][..., j, None], r0=r0[..., j, None],

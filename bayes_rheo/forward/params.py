@@ -1,0 +1,41 @@
+"""The nine parameters of one flow in the cell, named once for every layer.
+
+A flow is set by the confining pressure and the stress profile's three parameters
+(``P``, ``S0``, ``tau0``, ``r0``), the rheology (``mu_s``, ``A``, ``b``) and the two
+wall fluidities (``g_i``, ``g_o``). :class:`FlowParams` holds one flow's values; its
+field order is the column order of the kernel's parameter matrix
+(:func:`bayes_rheo.forward.kernel.log_speed_batch`) and of every array built for it.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+
+class FlowParams(NamedTuple):
+    """One flow's parameters (SI units; floats, arrays or symbolic tensors alike).
+
+    Attributes
+    ----------
+    P : confining pressure [Pa]
+    S0, tau0, r0 : the stress profile's wall stress [Pa], its far-field offset [Pa] and
+        decay length [m] (:func:`bayes_rheo.forward.physics.shear_stress`)
+    mu_s, A, b : static friction coefficient, nonlocal amplitude and slope of mu(I)
+    g_i, g_o : fluidity at the inner and outer wall [1/s]
+    """
+
+    P: object
+    S0: object
+    tau0: object
+    r0: object
+    mu_s: object
+    A: object
+    b: object
+    g_i: object
+    g_o: object
+
+
+#: Field names of :class:`FlowParams`, in the kernel's column order.
+FLOW_PARAMS: tuple[str, ...] = FlowParams._fields
+#: The parameters of the stress profile (per dataset, with the pressure).
+STRESS_PARAMS: tuple[str, ...] = ("P", "S0", "tau0", "r0")

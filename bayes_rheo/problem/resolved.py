@@ -1,0 +1,213 @@
+"""The fit's problem: datasets and a spec, checked and resolved once (:func:`resolve`)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from bayes_rheo.errors import OptionError
+from bayes_rheo.forward import kernel
+from bayes_rheo.forward import physics as ph
+from bayes_rheo.io.datasets import Dataset, DatasetError, Problem, data_error
+from bayes_rheo.io.spec import ModelSpec
+from bayes_rheo.problem.observation import (
+    WallRegime,
+    inner_wall_regimes,
+    ring_mask,
+    sampled_walls,
+    wall_modes,
+)
+
+
+@dataclass(frozen=True)
+class GroupDesign:
+    """Shapes and materials of the particle types.
+
+    Attributes
+    ----------
+    shapes, materials : list of str
+        Levels present in the data (sorted).
+    weights : ndarray, shape (particle, shape)
+        Shape composition by number of each particle type.
+    material : ndarray of int, shape (particle,)
+        Material index of each particle type.
+    """
+
+    shapes: list[str]
+    materials: list[str]
+    weights: np.ndarray
+    material: np.ndarray
+
+    @classmethod
+    def of(cls, datasets: Sequence[Dataset], particles: list[str]) -> GroupDesign:
+        """Return the design of ``particles`` (sorted names) from the datasets' grains."""
+        first = {p: next(ds for ds in datasets if ds.particle == p) for p in particles}
+        shapes = sorted({s for ds in first.values() for s in ds.shape})
+        materials = sorted({ds.material for ds in first.values()})
+        weights = np.array([[first[p].shape.get(s, 0.0) for s in shapes] for p in particles])
+        material = np.array([materials.index(first[p].material) for p in particles])
+        return cls(shapes, materials, weights, material)
+
+
+@dataclass(frozen=True, eq=False)
+class FitProblem:
+    """A spec on a set of datasets, with everything the stages of a fit ask of the pair.
+
+    Attributes
+    ----------
+    datasets : tuple of Dataset
+        The data, in the model's order (the ``dataset`` dim).
+    spec : ModelSpec
+        The model spec.
+    regimes : tuple of WallRegime
+        Each dataset's inner wall regime
+        (:func:`bayes_rheo.problem.observation.inner_wall_regimes`).
+    local : ndarray of bool
+        Datasets whose inner wall has a local regime, alone or weighed against the latent
+        one (cooperative rheology only).
+    either : ndarray of bool
+        Those whose regime the fit weighs (a subset of ``local``).
+    particles : list of str
+        Particle types, sorted (the ``particle`` dim).
+    particle_index : ndarray of int
+        Each dataset's particle type, as an index into ``particles``.
+    design : GroupDesign
+        Shapes and materials of the particle types.
+    modes : tuple of str
+        The forward model's inner and outer boundary modes.
+    sampled_walls : tuple of str
+        The wall fluidities that are model quantities.
+    rings : tuple of ndarray
+        Each dataset's ring radii inside the cell (the likelihood's rings).
+    layout : ndarray, shape (dataset, 8)
+        The kernel's layout row of each dataset.
+    """
+
+    datasets: tuple[Dataset, ...]
+    spec: ModelSpec
+    regimes: tuple[WallRegime, ...]
+    local: np.ndarray
+    either: np.ndarray
+    particles: list[str]
+    particle_index: np.ndarray
+    design: GroupDesign
+    modes: tuple[str, str]
+    sampled_walls: tuple[str, ...]
+    rings: tuple[np.ndarray, ...]
+    layout: np.ndarray
+
+    @property
+    def names(self) -> list[str]:
+        """Dataset names, in order."""
+        return [ds.name for ds in self.datasets]
+
+    @property
+    def ring_labels(self) -> list[str]:
+        """``{dataset}/{i}`` of every likelihood ring (the ``ring`` dim)."""
+        pairs = zip(self.datasets, self.rings, strict=True)
+        return [f"{ds.name}/{i}" for ds, r in pairs for i in range(r.size)]
+
+    def kernel_inputs(self, rows: Sequence[int] | None = None):
+        """Constant inputs of :func:`bayes_rheo.forward.kernel.log_speed_batch`.
+
+        Parameters
+        ----------
+        rows : sequence of int, optional
+            Datasets to solve, by index, in order (one may repeat, as the latent regime
+            of a wall that may yield does); all of them by default.
+
+        Returns
+        -------
+        layout : ndarray, shape (D, 8)
+        offsets : ndarray of int64, shape (D + 1,)
+        r_eval : ndarray, shape (M,)
+            The rings strictly inside each cell, datasets concatenated.
+        """
+        rows = list(range(len(self.datasets))) if rows is None else list(rows)
+        rings = [self.rings[j] for j in rows]
+        offsets = np.concatenate([[0], np.cumsum([r.size for r in rings])]).astype(np.int64)
+        return self.layout[rows], offsets, np.concatenate(rings)
+
+
+def resolve(datasets: Sequence[Dataset], spec: ModelSpec) -> FitProblem:
+    """Check ``datasets`` against each other and resolve ``spec`` on them, once.
+
+    Parameters
+    ----------
+    datasets : sequence of Dataset
+        Datasets; those with the same ``particle`` share ``mu_s``, ``A``, ``b``.
+    spec : ModelSpec
+        The model spec.
+
+    Returns
+    -------
+    FitProblem
+
+    Raises
+    ------
+    OptionError
+        Without datasets.
+    DatasetError
+        Where dataset names repeat or the datasets of one particle type disagree on its
+        grains (``d``, ``rho``, ``material``, ``shape``).
+    """
+    datasets = tuple(datasets)
+    _check_datasets(datasets)
+    regimes = inner_wall_regimes(datasets, spec)
+    cooperative = spec.rheology == "cooperative"
+    local = np.array([w.may_be_local for w in regimes]) & cooperative
+    either = np.array([w.regime == "either" for w in regimes]) & local
+    particles = sorted({ds.particle for ds in datasets})
+    inner, outer = wall_modes(spec)
+    layout = [
+        kernel.layout(
+            R_i=ds.R_i, R_o=ds.R_o, d=ds.d, rho=ds.rho,
+            n=ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain).n,
+            inner=inner, outer=outer, rheology=spec.rheology,
+        )
+        for ds in datasets
+    ]  # fmt: skip
+    return FitProblem(
+        datasets=datasets,
+        spec=spec,
+        regimes=regimes,
+        local=local,
+        either=either,
+        particles=particles,
+        particle_index=np.array([particles.index(ds.particle) for ds in datasets]),
+        design=GroupDesign.of(datasets, particles),
+        modes=(inner, outer),
+        sampled_walls=sampled_walls(spec),
+        rings=tuple(ds.r[ring_mask(ds)] for ds in datasets),
+        layout=np.array(layout),
+    )
+
+
+def _check_datasets(datasets: Sequence[Dataset]) -> None:
+    """Check names are unique and the datasets of one particle type agree on its grains."""
+    if not datasets:
+        raise OptionError("a fit needs at least one dataset")
+    names = [ds.name for ds in datasets]
+    if len(set(names)) != len(names):
+        raise DatasetError(
+            [
+                Problem(
+                    ds.path / "meta.toml", "dataset", f"dataset names must be unique, got {names}"
+                )
+                for ds in datasets
+                if names.count(ds.name) > 1
+            ]
+        )
+    for p in sorted({ds.particle for ds in datasets}):
+        members = [ds for ds in datasets if ds.particle == p]
+        for key in ("d", "rho", "material", "shape"):
+            values = {repr(getattr(ds, key)) for ds in members}
+            if len(values) > 1:
+                raise data_error(
+                    members[0].path / "meta.toml",
+                    key,
+                    f"datasets of particle {p!r} disagree on {key}: "
+                    + ", ".join(f"{ds.name}={getattr(ds, key)}" for ds in members),
+                )
