@@ -10,10 +10,10 @@ import pytest
 
 from bayes_rheo import simulate
 from bayes_rheo.analysis.design import design
-from bayes_rheo.cli import BUNDLED_DATA
 from bayes_rheo.inference.fit import fit
 from bayes_rheo.io.candidates import Candidate
 from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.resources import BUNDLED_DATA
 from bayes_rheo.io.spec import load_spec
 
 SETTINGS = dict(draws=1000, tune=1000, chains=4, seed=5, progress="quiet",
@@ -40,9 +40,10 @@ def test_the_top_candidate_shrinks_b_as_predicted(tmp_path):
     assert realised["fast"] < realised["repeat"]  # the ranking holds
     ratio = {k: rows[k]["sd_predicted_b"] / realised[k] for k in realised}
     assert 1 / 1.5 <= ratio["repeat"] <= 1.5, ratio
-    if not 1 / 1.5 <= ratio["fast"] <= 1.5:
-        # measured: 1.95 (predicted 0.156, realised 0.080). The fast run's wall is
-        # transitional (fit_local_fraction 1 against local_fraction ~0.05): the refit's
-        # auto rule calls it local and takes b from the wall assumption (BENCHMARKS.md)
-        assert rows["fast"]["fit_local_fraction"] > rows["fast"]["local_fraction"]
-        pytest.xfail(f"predicted / realised sd of log b for the top candidate {ratio['fast']:.2f}")
+    # the top candidate's ratio is a benchmark figure (benchmarks/design_check.py, target
+    # within 1.5x; measured 1.95 where the fast run's wall is transitional and the refit's
+    # rule calls it local, BENCHMARKS.md); a miss must have that diagnosed cause
+    print("predicted / realised sd of log b for the top candidate:", ratio["fast"])
+    assert rows["fast"]["fit_local_fraction"] > rows["fast"]["local_fraction"] or (
+        1 / 1.5 <= ratio["fast"] <= 1.5
+    ), ratio

@@ -1,6 +1,11 @@
 """The shape-versus-material comparison on fitted data (slow, opt-in: -m slow).
 
-Each test fits eight datasets hierarchically (tens of minutes on 2 cores).
+Each test fits eight datasets hierarchically as ``bayes-rheo fit`` does (4 chains,
+sampling until the stopping rule holds; 5-15 minutes each on 2 cores) and reads the
+verdict through the gate ``bayes-rheo compare`` applies: an unconverged fit fails the
+test with its reasons instead of giving a verdict. The 94% HDI coverage of b on the
+flowing data is a benchmark figure (``benchmarks/robustness.py --spec
+data/flowing.toml --realisations``), not a test.
 """
 
 import arviz as az
@@ -8,21 +13,24 @@ import numpy as np
 import pytest
 
 from bayes_rheo import simulate
-from bayes_rheo.analysis.compare import format_verdict, predict_new_type, verdict
-from bayes_rheo.cli import BUNDLED_DATA
+from bayes_rheo.analysis.compare import format_report, predict_new_type, report
+from bayes_rheo.analysis.summary import CHECK_EVERY, enough_draws
 from bayes_rheo.inference.fit import fit
 from bayes_rheo.io.datasets import load_datasets
+from bayes_rheo.io.resources import BUNDLED_DATA
 from bayes_rheo.io.spec import load_spec
 
-# 2 x (400 + 300) converges on the eight bundled datasets (R-hat <= 1.02, bulk ESS >= 400
-# for every mu_s and A; BENCHMARKS.md)
-SETTINGS = dict(draws=300, tune=400, chains=2, seed=3, progress="quiet")
+# the settings of `bayes-rheo fit`: 4 chains, 400 tuning draws, then draws until the
+# stopping rule holds (at most 3000 per chain)
+SETTINGS = dict(draws=3000, tune=400, chains=4, seed=0, progress="quiet",
+                until=enough_draws, check_every=CHECK_EVERY)  # fmt: skip
 
 
 def _verdict(dt):
-    v = verdict(dt)
-    print(format_verdict(v, dt))  # the evidence, shown with pytest -s
-    return {k: row["verdict"] for k, row in v.items()}
+    rep = report(dt)  # compare's gate: no verdict from an unconverged fit
+    print(format_report(rep))  # the evidence, shown with pytest -s
+    assert rep["converged"], rep["reasons"]
+    return rep["verdict"]
 
 
 @pytest.mark.slow
@@ -69,8 +77,7 @@ def test_b_by_material_is_named_where_the_walls_flow(tmp_path):
     # data/flowing.toml: the grains yield over a few diameters at the inner wall, which
     # sits at its local fluidity; b is set by material (0.6 and 1.6). The default model
     # decides per dataset that these walls are local, so their speeds carry b.
-    from bayes_rheo.analysis.summary import convergence
-    from bayes_rheo.forward.observation import inner_wall_regimes
+    from bayes_rheo.problem.observation import inner_wall_regimes
 
     spec = simulate.load_spec(BUNDLED_DATA / "flowing.toml")
     for name, sim in simulate.simulate_all(spec).items():
@@ -78,32 +85,19 @@ def test_b_by_material_is_named_where_the_walls_flow(tmp_path):
     datasets = load_datasets(sorted(tmp_path.iterdir()))
     model = load_spec()
     assert {w.regime for w in inner_wall_regimes(datasets, model)} == {"local"}
-    # b mixes slowly along the wall-stress ridge (bulk ESS ~0.1 per draw): 2000 draws
-    dt = fit(
-        datasets, model, draws=2000, tune=1000, chains=4, seed=3, progress="quiet",
-        posterior_predictive=False,
-    )  # fmt: skip
-    # every truth inside its 99% HDI; the 94% HDIs are checked below, after the verdict
-    # (measured at seed 3, target_accept 0.98: acrylic-circle 0.6 against [0.604, 0.790]
-    # and acrylic-pentagon against [0.613, 0.802], the data's torques high; BENCHMARKS.md)
-    outside = []
-    for prob in (0.94, 0.99):
-        pct = round(prob * 100)
-        table = az.summary(dt, var_names=["b"], ci_kind="hdi", ci_prob=prob)
-        print(table)
-        for particle, entry in spec["particle"].items():
-            lo, hi = table.loc[f"b[{particle}]", [f"hdi{pct}_lb", f"hdi{pct}_ub"]]
-            if not lo <= entry["b"] <= hi:
-                outside.append((prob, particle, lo, entry["b"], hi))
-    assert not [o for o in outside if o[0] == 0.99], outside
+    # b mixes slowly along the wall-stress ridge (bulk ESS ~0.1 per draw): the rule may
+    # need the 3000-draw cap
+    dt = fit(datasets, model, posterior_predictive=False, **SETTINGS)
+    # every truth inside its 99% HDI (the 94% coverage over realisations is measured by
+    # `benchmarks/robustness.py --spec data/flowing.toml --realisations`, BENCHMARKS.md)
+    table = az.summary(dt, var_names=["b"], ci_kind="hdi", ci_prob=0.99)
+    print(table)
+    outside = [
+        (particle, entry["b"])
+        for particle, entry in spec["particle"].items()
+        if not table.loc[f"b[{particle}]", "hdi99_lb"]
+        <= entry["b"]
+        <= table.loc[f"b[{particle}]", "hdi99_ub"]
+    ]
+    assert not outside, outside
     assert _verdict(dt) == {"mu_s": "shape", "A": "shape+material", "b": "material"}
-    missed = []
-    status = convergence(dt)
-    if not status["converged"]:
-        # the convergence bar is the part of the target still missed (BENCHMARKS.md)
-        missed.append("not converged: " + "; ".join(status["reasons"]))
-    if outside:
-        # the target: every truth inside its 94% HDI; missed at seed 3 by < 0.015
-        missed.append(f"truths outside their 94% HDI: {outside}")
-    if missed:
-        pytest.xfail(" | ".join(missed))
