@@ -350,12 +350,50 @@ def _block_mean_se(values, blocks, n_blocks_min, weights=None):
 def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     """Ring profiles of v, dv and phi, and the tracking floor, from linked tracks.
 
-    ``df`` has ``frame, x, y, particle`` (identities given or from :func:`link`).
+    ``df`` has ``frame, x, y, particle`` (identities given or from :func:`link`). The
+    stages: positions about the cell's centre (:func:`_polar_positions`), displacement
+    samples in rings (:func:`_ring_samples`), the positional noise
+    (:func:`_noise_estimate`), each ring's block length (:func:`_block_lengths`), each
+    ring's mean speed and its error (:func:`_ring_speeds`), then the ring's radius,
+    delta_v and phi (:func:`_finish_rings`).
     """
-    tr, prof = cell.tracks, cell.profile
-    metres = cell.metres_per_unit
-    fps = tr.frame_rate
-    messages = []
+    messages: list[str] = []
+    d, centre = _polar_positions(df, cell, messages)
+    samples, edges = _ring_samples(d, cell, messages)
+    f = d["frame"].to_numpy()
+    n_frames = int(f.max() - f.min() + 1)
+    noise = _noise_estimate(d, samples, cell, messages)
+    block_of, tau_of = _block_lengths(samples, cell, noise.sigma)
+    samples["block"] = (samples["frame"] - f.min()) // samples["ring"].map(block_of).fillna(
+        n_frames
+    ).astype(int)
+    # phi: a grain counts in every frame of its track, missed frames included
+    phi_of = None
+    if cell.tracks.grain_area is not None:
+        phi_of = _packing(d, edges, block_of, f.min(), cell, centre, cell.metres_per_unit)
+    rings = _ring_speeds(samples, len(edges) - 1, n_frames, block_of, tau_of, noise, cell)
+    table = _finish_rings(rings, noise, phi_of, cell, messages)
+    floor = float(np.median([ring.floor for ring in rings.kept]))
+    tracking = {
+        "floor": floor,
+        "positional_noise": noise.sigma,
+        "frame_rate": cell.tracks.frame_rate,
+        "frames": n_frames,
+        "block_frames": max(block_of[ring.ring] for ring in rings.kept),
+        "ring_width": cell.profile.ring_width * cell.d,
+        "ring_start": float(edges[0]),
+        "linked": linked,
+    }
+    return Profiles(table, tracking, centre, messages, samples, edges)
+
+
+def _polar_positions(df: pd.DataFrame, cell: Cell, messages: list[str]):
+    """Positions about the cell's centre in metres, those outside the annulus dropped.
+
+    Returns the table ``particle, frame, r, theta`` sorted by particle and frame, and
+    the centre (in the tracks' units).
+    """
+    tr, metres = cell.tracks, cell.metres_per_unit
     if tr.centre == "fit":
         centre = fit_centre(df)
         messages.append(f"centre fitted from the tracks: ({centre[0]:.6g}, {centre[1]:.6g})")
@@ -393,6 +431,16 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
             "theta": np.arctan2(Y, X)[keep],
         }
     ).sort_values(["particle", "frame"], kind="stable")
+    return d, centre
+
+
+def _ring_samples(d: pd.DataFrame, cell: Cell, messages: list[str]):
+    """Azimuthal speed samples of consecutive sightings of a grain, each in its ring.
+
+    Returns the samples (``r, u, ring, frame, one_frame, frames, dr, piece``; ``u``
+    signed so that the grains next to the inner wall move forward) and the ring edges.
+    """
+    tr, prof = cell.tracks, cell.profile
     p = d["particle"].to_numpy()
     f = d["frame"].to_numpy()
     rr = d["r"].to_numpy()
@@ -400,11 +448,10 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     gap = np.diff(f)
     pair = (p[1:] == p[:-1]) & (gap >= 1) & (gap <= tr.memory + 1)
     i = np.flatnonzero(pair)
-    dt = gap[i] / fps
+    dt = gap[i] / tr.frame_rate
     dtheta = np.angle(np.exp(1j * (th[i + 1] - th[i])))
     r_mid = 0.5 * (rr[i] + rr[i + 1])
     u = r_mid * dtheta / dt
-    w = prof.ring_width * cell.d
     # A sample's ring from its grain's radius averaged over a few frames, changed only
     # once that radius is RING_HYSTERESIS_D grain diameters past the edge: positional
     # noise or a rattle would move a grain near an edge back and forth between two rings,
@@ -465,12 +512,26 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
             "are x and y pixels read as metres, or is frame_rate wrong? expected speeds "
             "up to the wall speed"
         )
-    # each ring's block length: four integrated autocorrelation times of its ring-mean
-    # series, the positional noise's share taken out, so that block means are close to
-    # independent
-    frames = np.arange(f.min(), f.max() + 1)
-    n_frames = int(frames.size)
-    block_of, tau_of = {}, {}
+    return samples, edges
+
+
+@dataclass(frozen=True)
+class _Noise:
+    """The positional noise [m], its variance's standard error, and whether it is a bound.
+
+    ``bounds_only``: a rattle mixed into the estimate makes it an upper bound, safe to
+    add (the floor), not to subtract (from the block variance, or from the speeds'
+    variance for delta_v).
+    """
+
+    sigma: float
+    sigma2_se: float
+    bounds_only: bool
+
+
+def _noise_estimate(d: pd.DataFrame, samples: pd.DataFrame, cell: Cell, messages) -> _Noise:
+    """Return the positional noise: given, or from the slowest ring's radial displacements."""
+    tr = cell.tracks
     # positional noise from the slowest ring's radial displacements at lags 1 and 2
     sigma, sigma2_se, steady = _positional_noise(d, samples)
     if tr.positional_noise is not None:
@@ -479,10 +540,8 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
             f"the radial displacements would say {sigma:.3g} m"
         )
         sigma, sigma2_se = tr.positional_noise, 0.0
-    # a rattle mixed into the estimate makes it an upper bound: safe to add (the floor),
-    # not to subtract (from the block variance, or from the speeds' variance for delta_v)
-    noise_bounds_only = tr.positional_noise is None and not steady
-    if noise_bounds_only:
+    bounds_only = tr.positional_noise is None and not steady
+    if bounds_only:
         messages.append(
             f"positional noise {sigma:.3g} m is uncertain: the slowest ring's radial "
             "displacements at lags 1, 2 and 4 are not detection noise plus a steady motion "
@@ -490,28 +549,60 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
             "bound, so the floor and v_se may be large and delta_v is left out; give "
             "tracks.positional_noise if it is measured on grains at rest or a fixed marker"
         )
+    return _Noise(sigma, sigma2_se, bounds_only)
+
+
+def _block_lengths(samples: pd.DataFrame, cell: Cell, sigma: float):
+    """Each ring's block length [frames] and correlation time of its ring-mean speed.
+
+    Four integrated autocorrelation times of its ring-mean series, the positional
+    noise's share taken out, so that block means are close to independent; a ring whose
+    fluctuations the noise hides takes the median measured ring's, and no ring's blocks
+    are shorter than that.
+    """
+    fps = cell.tracks.frame_rate
+    block_of, tau_of = {}, {}
     for k, g in samples.groupby("ring"):
-        if len(g) < prof.min_samples:
+        if len(g) < cell.profile.min_samples:
             continue
         per_frame = g.groupby("frame")["u"].agg(["mean", "size"])
         tau = _tau_signal(per_frame["mean"].to_numpy(), per_frame["size"].to_numpy(), sigma * fps)
         block_of[int(k)] = max(1, math.ceil(BLOCK_TAUS * tau)) if np.isfinite(tau) else 0
         tau_of[int(k)] = tau
-    # a ring whose fluctuations the positional noise hides takes the median measured
-    # ring's correlation, and no ring's blocks are shorter than that
     measured = [b for b in block_of.values() if b > 0]
     if block_of:
         typical = int(np.median(measured)) if measured else 1
         block_of = {k: max(b, typical) for k, b in block_of.items()}
-    samples["block"] = (samples["frame"] - f.min()) // samples["ring"].map(block_of).fillna(
-        n_frames
-    ).astype(int)
-    # phi: a grain counts in every frame of its track, missed frames included
-    phi_of = None
-    if tr.grain_area is not None:
-        phi_of = _packing(d, edges, block_of, f.min(), cell, centre, metres)
-    rows, groups, kept, dropped = [], [], [], {"samples": 0, "blocks": 0}
-    floors, parts = [], []
+    return block_of, tau_of
+
+
+@dataclass
+class _Ring:
+    """A ring's profile row and what its radius, delta_v and v_se still need."""
+
+    ring: int  # index among the ring edges
+    row: dict
+    samples: pd.DataFrame
+    fluct2: float  # the block variance of the mean, corrected
+    floor: float  # the ring's tracking floor [m/s]
+    n: float  # frames summed over its samples
+    tau: float  # correlation time of the ring-mean speed [frames]
+    block: int  # block length [frames]
+
+
+@dataclass
+class _Rings:
+    kept: list[_Ring]
+    dropped_samples: int
+    dropped_blocks: int
+    n_rings: int
+    n_frames: int
+
+
+def _ring_speeds(samples, n_rings, n_frames, block_of, tau_of, noise: _Noise, cell) -> _Rings:
+    """Each ring's mean speed and its standard error from block means (rings too thin dropped)."""
+    prof, fps, sigma = cell.profile, cell.tracks.frame_rate, noise.sigma
+    kept, dropped = [], {"samples": 0, "blocks": 0}
     by_ring = dict(tuple(samples.groupby("ring")))
     for k in range(n_rings):
         g = by_ring.get(k)
@@ -538,7 +629,7 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         segments = len(g.drop_duplicates(["piece", "block"]))
         floor_k = math.sqrt(2.0 * pieces) * sigma * fps / n
         excess = (
-            0.0 if noise_bounds_only else 2.0 * (sigma * fps) ** 2 * (segments - pieces) / n**2
+            0.0 if noise.bounds_only else 2.0 * (sigma * fps) ** 2 * (segments - pieces) / n**2
         )
         fluct2 = max(naive**2 - excess, 0.0)
         # block means read the correlated fluctuations' variance short, and an se from
@@ -546,19 +637,25 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         tau_k = tau_of[k] if np.isfinite(tau_of[k]) else block_of[k] / BLOCK_TAUS
         fluct2 *= _block_variance_scale(tau_k, block_of[k], n_blocks)
         v_se = math.sqrt(fluct2 + floor_k**2)
-        floors.append(floor_k)
-        rows.append({"r": float(g["r"].mean()), "v": abs(v), "v_se": v_se, "ring": k})
-        parts.append((fluct2, floor_k**2, n, block_of[k] / BLOCK_TAUS, tau_k, block_of[k]))
-        kept.append(k)
-        groups.append(g)
-    # v changes across a ring: by e^(kappa dr), with kappa = d log v / dr from the
-    # neighbouring rings. The ring's r is where that local exponential equals the ring
-    # mean (not the samples' mean radius, which biases v by ~w^2 kappa^2 / 24), and dv is
-    # the spread about the local mean, not across the ring's shear.
+        row = {"r": float(g["r"].mean()), "v": abs(v), "v_se": v_se}
+        kept.append(_Ring(k, row, g, fluct2, floor_k, n, tau_k, block_of[k]))
+    return _Rings(kept, dropped["samples"], dropped["blocks"], n_rings, n_frames)
+
+
+def _finish_rings(rings: _Rings, noise: _Noise, phi_of, cell: Cell, messages) -> pd.DataFrame:
+    """Each ring's radius, delta_v, final v_se and phi; the profile table, with its notes.
+
+    v changes across a ring: by e^(kappa dr), with kappa = d log v / dr from the
+    neighbouring rings. The ring's r is where that local exponential equals the ring
+    mean (not the samples' mean radius, which biases v by ~w^2 kappa^2 / 24), and dv is
+    the spread about the local mean, not across the ring's shear.
+    """
+    prof, fps, sigma = cell.profile, cell.tracks.frame_rate, noise.sigma
+    rows = [ring.row for ring in rings.kept]
     kappa, curvature = _log_slope(rows)
     no_phi, no_dv, dv_radii = [], [], []
-    for row, g, kap, curv, part in zip(rows, groups, kappa, curvature, parts, strict=True):
-        fluct2, floor2, n, tau, tau_k, block = part
+    for ring, kap, curv in zip(rings.kept, kappa, curvature, strict=True):
+        row, g = ring.row, ring.samples
         rj = g["r"].to_numpy()
         rbar = row["r"]
         if kap != 0.0:
@@ -568,10 +665,10 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         one = g[g["one_frame"]]
         local = np.exp(kap * (one["r"].to_numpy() - row["r"]))
         row["dv"], row["dv_se"] = math.nan, math.nan
-        if not noise_bounds_only:
+        if not noise.bounds_only:
             row["dv"], row["dv_se"] = _fluctuation(
-                one, row["v"], local, sigma * fps, 2.0 * fps**2 * sigma2_se, prof.min_blocks,
-                tau=tau_k, block=block,
+                one, row["v"], local, sigma * fps, 2.0 * fps**2 * noise.sigma2_se,
+                prof.min_blocks, tau=ring.tau, block=ring.block,
             )  # fmt: skip
         if not np.isfinite(row["dv"]):
             no_dv.append(f"{row['r']:.4g}")
@@ -579,23 +676,25 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         # The noise subtraction can take out all the block variance where the noise
         # dominates it, leaving the floor term alone. The ring's own fluctuations, each
         # grain's correlated over tau frames, keep at least dv^2 tau / N of it.
+        # (the correlation time the ring's blocks were cut for, BLOCK_TAUS to a block)
+        fluct2 = ring.fluct2
         if np.isfinite(row["dv"]):
-            fluct2 = max(fluct2, row["dv"] ** 2 * tau / n)
+            fluct2 = max(fluct2, row["dv"] ** 2 * (ring.block / BLOCK_TAUS) / ring.n)
         row["v_se"] = math.hypot(
-            math.sqrt(fluct2 + floor2), row["v"] * 0.125 * abs(curv) * float(np.var(rj))
+            math.sqrt(fluct2 + ring.floor**2), row["v"] * 0.125 * abs(curv) * float(np.var(rj))
         )
         if phi_of is not None:
-            row["phi"], row["phi_se"], why = phi_of[row["ring"]]
+            row["phi"], row["phi_se"], why = phi_of[ring.ring]
             if why:
                 no_phi.append(f"r = {row['r']:.4g} m ({why})")
-        del row["ring"]
     _fluctuation_at_ring_radius(rows, dv_radii)
-    if dropped["samples"]:
+    n_rings, n_frames = rings.n_rings, rings.n_frames
+    if rings.dropped_samples:
         messages.append(
-            f"dropped {dropped['samples']} of {n_rings} rings with fewer than "
+            f"dropped {rings.dropped_samples} of {n_rings} rings with fewer than "
             f"profile.min_samples = {prof.min_samples} grain-frame samples"
         )
-    if no_dv and noise_bounds_only:
+    if no_dv and noise.bounds_only:
         messages.append(
             f"delta_v left out in all {len(rows)} rings: the positional noise, taken as an "
             "upper bound (above), cannot be subtracted from the speeds' variance"
@@ -610,9 +709,9 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
         messages.append(
             f"phi left out in {len(no_phi)} of {len(rows)} rings: " + ", ".join(no_phi)
         )
-    if dropped["blocks"]:
+    if rings.dropped_blocks:
         messages.append(
-            f"dropped {dropped['blocks']} of {n_rings} rings whose speeds stay correlated "
+            f"dropped {rings.dropped_blocks} of {n_rings} rings whose speeds stay correlated "
             f"so long that the {n_frames} frames hold fewer than profile.min_blocks = "
             f"{prof.min_blocks} independent blocks"
         )
@@ -625,18 +724,7 @@ def make_profiles(df: pd.DataFrame, cell: Cell, *, linked: bool) -> Profiles:
     table = pd.DataFrame(rows)
     if "phi" in table and table["phi"].isna().all():
         table = table.drop(columns=["phi", "phi_se"])
-    floor = float(np.median(floors))
-    tracking = {
-        "floor": floor,
-        "positional_noise": sigma,
-        "frame_rate": fps,
-        "frames": n_frames,
-        "block_frames": max(block_of[k] for k in kept),
-        "ring_width": w,
-        "ring_start": float(edges[0]),
-        "linked": linked,
-    }
-    return Profiles(table, tracking, centre, messages, samples, edges)
+    return table
 
 
 def _outside_message(cell: Cell, r: np.ndarray, outside: np.ndarray, centre) -> str:
