@@ -92,7 +92,8 @@ def trace_fit():
             return
         code = frame.f_code
         names = code.co_varnames[: code.co_argcount + code.co_kwonlyargcount]
-        values = [frame.f_locals.get(n) for n in names]
+        # a method of the problem reading itself hands nothing on
+        values = [frame.f_locals.get(n) for n in names if n != "self"]
         if holds_pair(values):
             kind = "pair"
         elif any(
