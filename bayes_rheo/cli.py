@@ -35,75 +35,28 @@ def _validate(args: argparse.Namespace) -> int:
 
 
 def _profiles(args: argparse.Namespace) -> int:
-    import time
-
     from bayes_rheo import tracks
 
-    cell = tracks.load_cell(args.cell)
-    t = time.perf_counter()
-    df = tracks.load_tracks(args.tracks)
-    linked = "particle" not in df.columns
-    print(
-        f"read {len(df)} positions in {df['frame'].nunique()} frames from {args.tracks} "
-        f"({time.perf_counter() - t:.1f} s)",
-        file=sys.stderr,
-    )
-    if linked:
-        t = time.perf_counter()
-        df = tracks.link(df, cell)
-        print(
-            f"linked into {df['particle'].nunique()} tracks with trackpy "
-            f"(search_range {cell.tracks.search_range:g} d, memory {cell.tracks.memory}; "
-            f"{time.perf_counter() - t:.1f} s)",
-            file=sys.stderr,
-        )
-    t = time.perf_counter()
-    prof = tracks.make_profiles(df, cell, linked=linked)
-    for message in prof.messages:
-        print(f"note: {message}", file=sys.stderr)
-    out = tracks.write_dataset(args.out, prof, cell, source=Path(args.tracks).name)
-    tr = prof.tracking
-    print(
-        f"wrote {out}: {len(prof.table)} rings of {tr['ring_width']:.3g} m, blocks of "
-        f"{tr['block_frames']} frames, positional noise {tr['positional_noise']:.2g} m, "
-        f"tracking floor {tr['floor']:.2g} m/s ({time.perf_counter() - t:.1f} s)"
-    )
+    _, line = tracks.dataset_from_tracks(args.tracks, args.cell, args.out, say=_say)
+    print(line)
     return 0
 
 
 def _sbc(args: argparse.Namespace) -> int:
-    from bayes_rheo.batch import run, sbc
+    from bayes_rheo.batch import sbc
     from bayes_rheo.io.datasets import load_datasets
     from bayes_rheo.io.spec import DEFAULT_MODEL, load_spec
 
     spec = str(args.model or DEFAULT_MODEL)
     load_spec(spec)  # a bad spec is reported here, not on every worker
     design = [str(ds.path) for ds in load_datasets(args.design or [BUNDLED_DATA])]
-    work = sbc.tasks(
-        spec, design, args.replications, draws=args.draws, tune=args.tune,
-        chains=args.chains, thin_to=args.thin_to, seed=args.seed,
-    )  # fmt: skip
-    where = (
-        "in this process"
-        if args.serial
-        else f"on {args.scheduler}"
-        if args.scheduler
-        else f"on a local cluster of {args.workers or 'one worker per core'}"
-    )
-    print(
-        f"sbc: {args.replications} replications of {spec} on {len(design)} dataset(s), "
-        f"{args.chains} chain(s) x ({args.tune} + {args.draws}) each, {where}; results in "
-        f"{args.out}",
-        file=sys.stderr,
-    )
-    report = run(
-        work, args.out, workers=args.workers, scheduler=args.scheduler, serial=args.serial,
-        progress=_say,
+    report, lines = sbc.calibrate(
+        spec, design, args.replications, args.out, draws=args.draws, tune=args.tune,
+        chains=args.chains, thin_to=args.thin_to, seed=args.seed, workers=args.workers,
+        scheduler=args.scheduler, serial=args.serial, say=_say,
     )  # fmt: skip
     print(f"sbc: {report.line()}")
-    for key in report.failed:
-        print(f"  {key}: {report.records[key].get('error', 'lost')}", file=sys.stderr)
-    for line in sbc.summary_lines(sbc.summarize(args.out), args.out):
+    for line in lines:
         print(line)
     return 1 if report.failed else 0
 
@@ -207,15 +160,9 @@ def _fit(args: argparse.Namespace) -> int:
 
 #: The figures of ``bayes-rheo plot`` (bayes_rheo.plots.FIGURES, without importing matplotlib).
 FIGURE_NAMES = (
-    "speed",
-    "flow_curve",
-    "shear_rate",
-    "forest",
-    "pair",
-    "cooperative_length",
-    "fluidity_function",
-    "prior_posterior",
-)
+    "speed", "flow_curve", "shear_rate", "forest", "pair", "cooperative_length",
+    "fluidity_function", "prior_posterior",
+)  # fmt: skip
 
 
 def _compare(args: argparse.Namespace) -> int:

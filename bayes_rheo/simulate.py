@@ -21,6 +21,7 @@ from scipy.optimize import brentq
 
 from bayes_rheo.errors import OptionError
 from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.params import FlowParams
 from bayes_rheo.io import datasets
 from bayes_rheo.io.resources import shipped
 
@@ -347,14 +348,14 @@ def candidate_run(dt, candidate, *, draw: int, seed: int = 0, name: str | None =
             f"candidate {candidate.label!r}: no operating point at draw {draw} (the design "
             "found none for this draw either)"
         )
-    P, S0, tau0, r0, mu_s, A, b, g_i, g_o = op.params[0]
+    flow = FlowParams(*op.params[0])
     common = dict(load_spec()["common"])
     common |= {
         "slip": ref.slip,
-        "g_i_per_wall_rate": g_i * ds.d / U,
-        "g_o_over_g_i": g_o / g_i,
-        "tau0_over_P": tau0 / P,
-        "r0_over_d": r0 / ds.d,
+        "g_i_per_wall_rate": flow.g_i * ds.d / U,
+        "g_o_over_g_i": flow.g_o / flow.g_i,
+        "tau0_over_P": flow.tau0 / flow.P,
+        "r0_over_d": flow.r0 / ds.d,
     }
     phi = {k: float(ref.draws[k][0]) for k in ("phi_i", "phi0") if ref.draws[k] is not None}
     common["phi0"] = phi.get("phi0", common["phi0"])
@@ -363,10 +364,10 @@ def candidate_run(dt, candidate, *, draw: int, seed: int = 0, name: str | None =
         "shape": dict(candidate.shape or ds.shape),
         "d": ds.d,
         "rho": ds.rho,
-        "mu_s": float(mu_s),
+        "mu_s": float(flow.mu_s),
         "mu_s_se": ds.slow_mu_s_se or 0.02,
-        "A": float(A),
-        "b": float(b),
+        "A": float(flow.A),
+        "b": float(flow.b),
         "phi_i": phi.get("phi_i", 0.77),
         "phi_rcp": float((ds.truth or {}).get("phi_rcp", 0.84)),
     }
@@ -377,7 +378,7 @@ def candidate_run(dt, candidate, *, draw: int, seed: int = 0, name: str | None =
         "S0_paper": 0.0,
     }
     if op.local[0]:
-        entry["wall_ratio"] = float(S0 / (mu_s * P))
+        entry["wall_ratio"] = float(flow.S0 / (flow.mu_s * flow.P))
     cell = {"R_i": ds.R_i, "R_o": ds.R_o, "wall_speed": U}
     label = name or f"candidate-{ds.particle}-{candidate.P / 1000:g}kPa-{U / ds.d:g}dps"
     rng = np.random.default_rng(seed)

@@ -290,7 +290,7 @@ def test_ctrl_c_stops_the_batch_cleanly_and_the_same_command_resumes(tmp_path):
 
 
 def test_the_cli_says_what_an_interrupted_batch_did(monkeypatch, capsys):
-    import bayes_rheo.batch
+    import bayes_rheo.batch.core
     from bayes_rheo.batch.core import BatchReport, Interrupted
     from bayes_rheo.cli import main
 
@@ -298,7 +298,7 @@ def test_the_cli_says_what_an_interrupted_batch_did(monkeypatch, capsys):
         keys = [t.key for t in work]
         raise Interrupted(BatchReport(keys[:1], [], [], {}, 3.0, not_run=keys[1:]))
 
-    monkeypatch.setattr(bayes_rheo.batch, "run", interrupted)
+    monkeypatch.setattr(bayes_rheo.batch.core, "run", interrupted)
     code = main(["sbc", "--design", *DESIGN, "--replications", "3", "--serial", "--out", "x"])
     assert code == 130
     err = capsys.readouterr().err

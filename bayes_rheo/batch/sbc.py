@@ -275,3 +275,36 @@ def summary_lines(summary: dict, out: Path | str) -> list[str]:
         )
     lines.append(f"report: {Path(out) / 'report.json'}, figure: {Path(out) / 'ranks.png'}")
     return lines
+
+
+def calibrate(
+    spec: str, design: list[str], replications: int, out: Path | str, *, draws: int,
+    tune: int, chains: int, thin_to: int, seed: int, workers: int | None = None,
+    scheduler: str | None = None, serial: bool = False, say=print,
+):  # fmt: skip
+    """``bayes-rheo sbc``: run (or resume) the replications, then summarise the ranks.
+
+    ``say`` gets the plan, the batch's progress lines and every failure. Returns the
+    batch report (:class:`bayes_rheo.batch.core.BatchReport`) and the summary's lines
+    (:func:`summary_lines`).
+    """
+    from bayes_rheo.batch.core import run
+
+    work = tasks(
+        spec, design, replications, draws=draws, tune=tune, chains=chains,
+        thin_to=thin_to, seed=seed,
+    )  # fmt: skip
+    if serial:
+        where = "in this process"
+    elif scheduler:
+        where = f"on {scheduler}"
+    else:
+        where = f"on a local cluster of {workers or 'one worker per core'}"
+    say(
+        f"sbc: {replications} replications of {spec} on {len(design)} dataset(s), "
+        f"{chains} chain(s) x ({tune} + {draws}) each, {where}; results in {out}"
+    )
+    report = run(work, out, workers=workers, scheduler=scheduler, serial=serial, progress=say)
+    for key in report.failed:
+        say(f"  {key}: {report.records[key].get('error', 'lost')}")
+    return report, summary_lines(summarize(out), out)

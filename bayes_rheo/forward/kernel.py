@@ -62,7 +62,54 @@ _GT1 = 0.5 + 0.5 / math.sqrt(3.0)
 _TINY = 1e-300
 _LOG_TINY = math.log(_TINY)
 
-N_W1, N_W2 = 30, 11  # workspace rows (1-D and 2-D)
+# Rows of the kernel's workspaces, one per array a stage fills: W1 holds vectors over
+# the grid's nodes (or the nine parameters), W2 their derivatives (node x parameter).
+(
+    W1_R,
+    W1_MU,
+    W1_G,
+    W1_GD,
+    W1_F,
+    W1_OMEGA,
+    W1_W,
+    W1_V,
+    W1_SL,
+    W1_Z,
+    W1_PSI,
+    W1_SIG,
+    W1_DPSI,
+    W1_DSIG,
+    W1_ML,
+    W1_MR,
+    W1_DTLO,
+    W1_DWID,
+    W1_DMT,
+    W1_LO,
+    W1_DI,
+    W1_UPR,
+    W1_RHS,
+    W1_WGT,
+    W1_CDIAG,
+    W1_CRHS,
+    W1_COEF,
+    W1_CP,
+    W1_IPIV,
+    W1_U,
+) = range(30)
+(
+    W2_DMU,
+    W2_DG,
+    W2_DGD,
+    W2_DF,
+    W2_DOMEGA,
+    W2_DV,
+    W2_DSL,
+    W2_DZ,
+    W2_DML,
+    W2_DMR,
+    W2_RES,
+) = range(11)
+N_W1, N_W2 = W1_U + 1, W2_RES + 1  # workspace rows (1-D and 2-D)
 _jit = numba.njit(cache=True, fastmath=False, error_model="numpy")
 
 
@@ -151,9 +198,9 @@ def _dataset(p, R_i, R_o, d, rho, n, inner, outer, local, r_eval, logv, jac, W1,
     iP = 1.0 / P
 
     # ---- stress ratio at the nodes and its partials (only P, S0, tau0, r0) ----
-    r = W1[0, :N1]
-    mu = W1[1, :N1]
-    dmu = W2[0, :N1]
+    r = W1[W1_R, :N1]
+    mu = W1[W1_MU, :N1]
+    dmu = W2[W2_DMU, :N1]
     dmu[:] = 0.0
     for k in range(N1):
         r[k] = R_i + L * (k * h)
@@ -167,8 +214,8 @@ def _dataset(p, R_i, R_o, d, rho, n, inner, outer, local, r_eval, logv, jac, W1,
             r[k], e, R_i, S0, tau0, r0, iP
         )
 
-    g = W1[2, :N1]
-    dg = W2[1, :N1]
+    g = W1[W1_G, :N1]
+    dg = W2[W2_DG, :N1]
     dg[:] = 0.0
     if local == LOCAL:
         # g = g_loc = (mu - mu_s)^+ / (b mu T)
@@ -194,10 +241,10 @@ def _dataset(p, R_i, R_o, d, rho, n, inner, outer, local, r_eval, logv, jac, W1,
             return
 
     # ---- shear rate and angular velocity (fourth-order cumulative Newton-Cotes) ----
-    gd = W1[3, :N1]
-    dgd = W2[2, :N1]
-    F = W1[4, :N1]
-    dF = W2[3, :N1]
+    gd = W1[W1_GD, :N1]
+    dgd = W2[W2_DGD, :N1]
+    F = W1[W1_F, :N1]
+    dF = W2[W2_DF, :N1]
     for k in range(N1):
         gd[k] = mu[k] * g[k]
         fk = 2.0 * (L / r[k]) * h
@@ -206,11 +253,11 @@ def _dataset(p, R_i, R_o, d, rho, n, inner, outer, local, r_eval, logv, jac, W1,
         for j in range(NPAR):
             dgd[k, j] = dmu[k, j] * gk + mk * dg[k, j]
             dF[k, j] = fk * dgd[k, j]
-    omega = W1[5, :N1]
+    omega = W1[W1_OMEGA, :N1]
     omega[:] = 0.0
-    domega = W2[4, :N1]
+    domega = W2[W2_DOMEGA, :N1]
     domega[:] = 0.0
-    w = W1[6, :4]
+    w = W1[W1_W, :4]
     for k in range(n - 1, -1, -1):
         if k == 0:
             base = 0
@@ -247,10 +294,10 @@ def _dataset(p, R_i, R_o, d, rho, n, inner, outer, local, r_eval, logv, jac, W1,
                 )  # fmt: skip
 
     # ---- speeds and exact slopes at the nodes, Hermite interpolation to the rings ----
-    v = W1[7, :N1]
-    dv = W2[5, :N1]
-    sl = W1[8, :N1]  # dv/dr = v/r - 2 gammadot
-    dsl = W2[6, :N1]
+    v = W1[W1_V, :N1]
+    dv = W2[W2_DV, :N1]
+    sl = W1[W1_SL, :N1]  # dv/dr = v/r - 2 gammadot
+    dsl = W2[W2_DSL, :N1]
     for k in range(N1):
         rk = r[k]
         v[k] = rk * omega[k]
@@ -322,13 +369,13 @@ def _cooperative(
     iP = 1.0 / P
 
     # node coefficients z = h^2 (L^2 |mu - mu_s| / (A d)^2 - L^2 / (4 r^2)), clipped
-    z = W1[9, :N1]
-    dz = W2[7, :N1]
+    z = W1[W1_Z, :N1]
+    dz = W2[W2_DZ, :N1]
     dz[:] = 0.0
-    psi = W1[10, :N1]
-    sig = W1[11, :N1]
-    dpsi = W1[12, :N1]  # d psi / dz
-    dsig = W1[13, :N1]
+    psi = W1[W1_PSI, :N1]
+    sig = W1[W1_SIG, :N1]
+    dpsi = W1[W1_DPSI, :N1]  # d psi / dz
+    dsig = W1[W1_DSIG, :N1]
     c = h2 * L2 / Ad2
     for k in range(N1):
         delta = mu[k] - mu_s
@@ -345,17 +392,17 @@ def _cooperative(
         psi[k], sig[k], dpsi[k], dsig[k] = _fitted(zk)
 
     # source loads over each cell's yielded part (two-point Gauss-Legendre)
-    ml = W1[14, :n]
+    ml = W1[W1_ML, :n]
     ml[:] = 0.0
-    mr = W1[15, :n]
+    mr = W1[W1_MR, :n]
     mr[:] = 0.0
-    dml = W2[8, :n]
+    dml = W2[W2_DML, :n]
     dml[:] = 0.0
-    dmr = W2[9, :n]
+    dmr = W2[W2_DMR, :n]
     dmr[:] = 0.0
-    dtlo = W1[16, :NPAR]
-    dwid = W1[17, :NPAR]
-    dmt = W1[18, :NPAR]
+    dtlo = W1[W1_DTLO, :NPAR]
+    dwid = W1[W1_DWID, :NPAR]
+    dmt = W1[W1_DMT, :NPAR]
     iAd2bT = 1.0 / (Ad2 * b * T)
     for k in range(n):
         a = mu[k] - mu_s
@@ -436,21 +483,21 @@ def _cooperative(
             dmr[k, j] *= h2
 
     # tridiagonal system; one Thomas factorisation for u and the nine sensitivities
-    lo = W1[19, :N1]
+    lo = W1[W1_LO, :N1]
     lo[:] = 0.0
-    di = W1[20, :N1]
-    upr = W1[21, :N1]
+    di = W1[W1_DI, :N1]
+    upr = W1[W1_UPR, :N1]
     upr[:] = 0.0
-    rhs = W1[22, :N1]
-    wgt = W1[23, :N1]
+    rhs = W1[W1_RHS, :N1]
+    wgt = W1[W1_WGT, :N1]
     for k in range(N1):
         wgt[k] = 1.0 / (12.0 + z[k])
     # per-row coefficients of the derivatives: d diag = -cdiag dz, d rhs = -crhs dz - coef dM
-    cdiag = W1[24, :N1]
+    cdiag = W1[W1_CDIAG, :N1]
     cdiag[:] = 0.0
-    crhs = W1[25, :N1]
+    crhs = W1[W1_CRHS, :N1]
     crhs[:] = 0.0
-    coef = W1[26, :N1]
+    coef = W1[W1_COEF, :N1]
     coef[:] = 0.0
     for i in range(1, n):
         wi = wgt[i]
@@ -490,9 +537,9 @@ def _cooperative(
         di[n] = 1.0
         rhs[n] = sqrtPn * g_o
 
-    cp = W1[27, :N1]
-    ipiv = W1[28, :N1]
-    u = W1[29, :N1]
+    cp = W1[W1_CP, :N1]
+    ipiv = W1[W1_IPIV, :N1]
+    u = W1[W1_U, :N1]
     prev_c = 0.0
     prev_u = 0.0
     for i in range(N1):
@@ -511,7 +558,7 @@ def _cooperative(
             return False
 
     # sensitivity right-hand sides: d rhs - dA u (interior rows, then the walls)
-    res = W2[10, :N1]
+    res = W2[W2_RES, :N1]
     res[:] = 0.0
     for i in range(1, n):
         al = 12.0 * wgt[i - 1] ** 2 * u[i - 1]  # -d lower = 12 w^2 dz[i-1]

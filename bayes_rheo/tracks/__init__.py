@@ -8,6 +8,7 @@ from bayes_rheo.tracks.cell import Cell, TracksError, load_cell
 from bayes_rheo.tracks.profile import (
     Profiles,
     check_tracks,
+    dataset_from_tracks,
     edges_between_layers,
     fit_centre,
     link,
@@ -25,6 +26,7 @@ __all__ = [
     "SimulatedTracks",
     "TracksError",
     "check_tracks",
+    "dataset_from_tracks",
     "edges_between_layers",
     "fit_centre",
     "link",

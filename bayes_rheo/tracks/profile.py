@@ -1254,3 +1254,44 @@ def write_dataset(out: Path | str, profiles: Profiles, cell: Cell, source: str =
     meta["tracking"] = tracking
     datasets.write_dataset(out, meta, profiles.table, replace=False)
     return out
+
+
+def dataset_from_tracks(
+    tracks: Path | str, cell_file: Path | str, out: Path | str, say=print
+) -> tuple[Path, str]:
+    """``bayes-rheo profiles``: read the tracks and the cell, link, profile, write the dataset.
+
+    ``say`` gets one line per stage as it ends (with its seconds) and every note of
+    :func:`make_profiles`. Returns the folder written and a line saying what it holds.
+    """
+    import time
+
+    from bayes_rheo.tracks.cell import load_cell
+
+    cell = load_cell(cell_file)
+    t = time.perf_counter()
+    df = load_tracks(tracks)
+    linked = "particle" not in df.columns
+    say(
+        f"read {len(df)} positions in {df['frame'].nunique()} frames from {tracks} "
+        f"({time.perf_counter() - t:.1f} s)"
+    )
+    if linked:
+        t = time.perf_counter()
+        df = link(df, cell)
+        say(
+            f"linked into {df['particle'].nunique()} tracks with trackpy "
+            f"(search_range {cell.tracks.search_range:g} d, memory {cell.tracks.memory}; "
+            f"{time.perf_counter() - t:.1f} s)"
+        )
+    t = time.perf_counter()
+    prof = make_profiles(df, cell, linked=linked)
+    for message in prof.messages:
+        say(f"note: {message}")
+    written = write_dataset(out, prof, cell, source=Path(tracks).name)
+    tr = prof.tracking
+    return written, (
+        f"wrote {written}: {len(prof.table)} rings of {tr['ring_width']:.3g} m, blocks of "
+        f"{tr['block_frames']} frames, positional noise {tr['positional_noise']:.2g} m, "
+        f"tracking floor {tr['floor']:.2g} m/s ({time.perf_counter() - t:.1f} s)"
+    )
