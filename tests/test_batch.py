@@ -289,7 +289,7 @@ def test_ctrl_c_stops_the_batch_cleanly_and_the_same_command_resumes(tmp_path):
         assert len((tmp_path / f"t{i}.log").read_text().splitlines()) == 1
 
 
-def test_the_cli_says_what_an_interrupted_batch_did(monkeypatch, capsys):
+def test_the_cli_says_what_an_interrupted_batch_did(monkeypatch, capsys, tmp_path):
     import bayes_rheo.batch.core
     from bayes_rheo.batch.core import BatchReport, Interrupted
     from bayes_rheo.cli import main
@@ -299,7 +299,8 @@ def test_the_cli_says_what_an_interrupted_batch_did(monkeypatch, capsys):
         raise Interrupted(BatchReport(keys[:1], [], [], {}, 3.0, not_run=keys[1:]))
 
     monkeypatch.setattr(bayes_rheo.batch.core, "run", interrupted)
-    code = main(["sbc", "--design", *DESIGN, "--replications", "3", "--serial", "--out", "x"])
+    out = str(tmp_path / "x")  # were the runner not replaced, nothing lands in the checkout
+    code = main(["sbc", "--design", *DESIGN, "--replications", "3", "--serial", "--out", out])
     assert code == 130
     err = capsys.readouterr().err
     assert "bayes-rheo sbc: interrupted; 1 finished, 0 resumed (done before), 0 failed, " in err
