@@ -225,10 +225,9 @@ def load(path: Path | str, check: bool = True) -> xr.DataTree:
         except OSError as exc:
             raise ResultError(f"{path}: not a bayes_rheo result (NetCDF): {exc}") from None
     if check:
-        check_identity(dt, str(path))
+        attrs = check_identity(dt, str(path))
         from bayes_rheo import __version__
 
-        attrs = result_attrs(dt, str(path))
         if attrs.bayes_rheo_version != __version__:
             warnings.warn(
                 f"{path}: written by bayes_rheo {attrs.bayes_rheo_version}, this is {__version__}",
@@ -256,9 +255,10 @@ def check_identity(dt: xr.DataTree, source: str = "result") -> ResultAttrs:
             f"version ({expected}); the attrs were changed after the fit, or it was written "
             "by a bayes_rheo that identified results otherwise"
         )
-    if stored_files(dt):
+    stored_data = stored_files(dt)
+    if stored_data:
         found = hashlib.sha256()
-        for files in stored_files(dt).values():
+        for files in stored_data.values():
             found.update(_files_hash(files).encode())
         if found.hexdigest() != attrs.data_hash:
             raise ResultError(
