@@ -19,7 +19,7 @@ RINGS = np.arange(0.1 + 0.0085 / 4, 0.27 - 0.0085 / 8, 0.0085 / 2)
 @pytest.mark.parametrize("mode", ["NUMBA", "FAST_COMPILE"])
 def test_compiled_graph_equals_numpy_physics(mode, inner):
     f = graph.compile_speed_profile(RINGS, mode=mode, inner=inner, **CELL)
-    v = f(*CASE.values())
+    v = f(*CASE.values(), 0.5)  # nu: the fixed exponent (unused)
     v_np = ph.speed_profile(RINGS, inner=inner, **CELL, **CASE)
     np.testing.assert_allclose(v, v_np, rtol=1e-11)
 

@@ -13,9 +13,10 @@ from bayes_rheo.inference.ops import log_speed_batch_op
 CELL = dict(R_i=0.10, R_o=0.27, d=0.0085, rho=1140.0)
 RINGS = CELL["R_i"] + CELL["d"] * (0.25 + 0.5 * np.arange(40))
 # creeping: the wall stress ratio 2% above mu_s, the flow localised at the wall
-CREEPING = dict(
-    P=10000.0, S0=2450.0, tau0=600.0, r0=0.03, mu_s=0.24, A=0.28, b=1.1, g_i=0.05, g_o=1e-6
-)
+CREEPING = {
+    **dict(P=10000.0, S0=2450.0, tau0=600.0, r0=0.03, mu_s=0.24, A=0.28, b=1.1),
+    **dict(g_i=0.05, g_o=1e-6, nu=0.5),
+}
 # flowing: mu > mu_s over several grains, a short cooperative length
 FLOWING = dict(CREEPING, S0=3300.0, tau0=300.0, A=0.15, b=0.6, g_i=2.0, g_o=1e-3)
 MODES = [
@@ -24,7 +25,18 @@ MODES = [
     ("dirichlet", "zero_flux", "cooperative"),
     ("zero_flux", "zero_flux", "cooperative"),
     ("dirichlet", "dirichlet", "local"),
+    # the cooperative length's exponent free: nu about 0.35 and 0.75 (see _sweep)
+    ("dirichlet", "dirichlet", "free"),
+    ("zero_flux", "dirichlet", "free"),
+    ("dirichlet", "zero_flux", "free"),
 ]
+
+
+def _kind(rheology: str) -> dict:
+    """``rheology`` and ``exponent`` of a mode (``"free"``: cooperative, exponent free)."""
+    if rheology == "free":
+        return {"rheology": "cooperative", "exponent": "free"}
+    return {"rheology": rheology}
 
 
 def _params(case: dict) -> np.ndarray:
@@ -32,17 +44,21 @@ def _params(case: dict) -> np.ndarray:
 
 
 def _sweep(seed: int, count: int) -> list[np.ndarray]:
-    """Parameter sets about both regimes, each parameter moved by up to ~30%."""
+    """Parameter sets about both regimes, each parameter moved by up to ~30%.
+
+    The exponent ``nu`` is about 0.35 in the creeping sets and about 0.75 in the
+    flowing ones (a fixed-exponent layout does not read it).
+    """
     rng = np.random.default_rng(seed)
     out = []
-    for base in (CREEPING, FLOWING):
+    for base in (dict(CREEPING, nu=0.35), dict(FLOWING, nu=0.75)):
         for _ in range(count):
             out.append(_params(base) * np.exp(rng.uniform(-0.3, 0.3, K.NPAR)))
     return out
 
 
 def _run(params, *, n, inner, outer, rheology, rings=RINGS, cell=CELL):
-    layout = K.layout(**cell, n=n, inner=inner, outer=outer, rheology=rheology)[None]
+    layout = K.layout(**cell, n=n, inner=inner, outer=outer, **_kind(rheology))[None]
     offsets = np.array([0, rings.size])
     return K.log_speed_batch(np.atleast_2d(params), layout, offsets, rings)
 
@@ -59,13 +75,18 @@ def _reference_jacobian(n, inner, outer, rheology, cell=CELL, rings=RINGS):
         **{name: theta[i] for i, name in enumerate(K.PARAMS)},
         inner=inner,
         outer=outer,
-        rheology=rheology,
+        **_kind(rheology),
     )
     jac = pytensor.gradient.jacobian(fg.log_v_at, theta)
     return pytensor.function([theta], [fg.log_v_at, jac], mode="FAST_COMPILE")
 
 
-@pytest.mark.parametrize(("inner", "outer", "rheology"), MODES)
+# the free exponent's wall modes are checked against the numpy model and finite
+# differences below; one compiled reference Jacobian of it is enough here
+@pytest.mark.parametrize(
+    ("inner", "outer", "rheology"),
+    [m for m in MODES if m[2] != "free" or m[:2] == ("dirichlet", "dirichlet")],
+)
 def test_values_and_jacobian_equal_the_reference_graph(inner, outer, rheology):
     n = 160
     reference = _reference_jacobian(n, inner, outer, rheology)
@@ -100,6 +121,8 @@ def test_values_equal_the_numpy_forward_model(inner, outer, rheology):
             sol = ph.solve_flow(**CELL, **kw, grid=grid, rheology="local")
             np.testing.assert_allclose(sol.speed_at(RINGS), ref, rtol=1e-14, atol=1e-300)
         else:
+            if rheology != "free":
+                kw["nu"] = 0.5  # the fixed exponent
             ref = ph.speed_profile(RINGS, **CELL, **kw, inner=inner, outer=outer, grid=grid)
         logv, _ = _run(theta, n=200, inner=inner, outer=outer, rheology=rheology)
         np.testing.assert_allclose(logv, np.log(np.maximum(ref, 1e-300)), rtol=1e-12, atol=1e-12)
@@ -108,6 +131,8 @@ def test_values_equal_the_numpy_forward_model(inner, outer, rheology):
 @pytest.mark.parametrize(("inner", "outer", "rheology"), MODES)
 def test_jacobian_against_finite_differences(inner, outer, rheology):
     theta = _params(FLOWING if inner == "zero_flux" else CREEPING)
+    if rheology == "free":
+        theta[K.PARAMS.index("nu")] = 0.4 if inner == "zero_flux" else 0.65
     _, jac = _run(theta, n=160, inner=inner, outer=outer, rheology=rheology)
     for j in range(K.NPAR):
         step = 1e-6 * theta[j]

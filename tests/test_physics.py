@@ -17,7 +17,7 @@ def rings(R_i, R_o, d):
     return np.arange(R_i + d / 4, R_o - d / 8, d / 2)
 
 
-def homogeneous(n, *, mu, mu_s, A, d, g_i, g_o, inner="dirichlet"):
+def homogeneous(n, *, mu, mu_s, A, d, g_i, g_o, inner="dirichlet", nu=0.5):
     grid = ph.Grid.make(R_I, R_O, n)
     system = ph.fluidity_system(
         lambda r: mu + 0.0 * r,
@@ -30,6 +30,7 @@ def homogeneous(n, *, mu, mu_s, A, d, g_i, g_o, inner="dirichlet"):
         g_i=g_i,
         g_o=g_o,
         inner=inner,
+        nu=nu,
     )
     return grid, ph.solve_tridiagonal(*system) / grid.sqrtP
 
@@ -69,6 +70,17 @@ def test_constant_mu_matches_bessel_closed_form_with_convergence_order(inner, or
     assert np.all(orders > order), (errors, orders)
 
 
+@pytest.mark.parametrize("nu", [0.3, 0.75])
+def test_a_free_exponent_sets_the_length_of_the_bessel_closed_form(nu):
+    # xi = A d |mu - mu_s|^-nu: the constant-mu solution is the Bessel one at that length
+    mu, mu_s, A, d = 0.2, 0.26, 0.3, 0.008
+    xi = A * d / (mu_s - mu) ** nu
+    assert abs(ph.cooperative_length(mu, mu_s=mu_s, A=A, d=d, nu=nu) / xi - 1.0) < 1e-14
+    grid, g = homogeneous(320, mu=mu, mu_s=mu_s, A=A, d=d, g_i=2.0, g_o=0.05, nu=nu)
+    exact = bessel_solution(grid.r, xi, 2.0, 0.05)
+    assert np.max(np.abs(g / exact - 1.0)) < 1e-8
+
+
 def test_exact_for_constant_coefficients_whatever_the_step():
     # with xi shorter than a cell the scheme must still decay at the exact rate
     mu, mu_s, A, d = 0.1, 0.3, 0.1, 0.004
@@ -93,7 +105,7 @@ def independent_bvp(params, r_eval, inner="dirichlet"):
     def rhs(r, y):
         g, gp, _ = y
         mu = mu_of(r)
-        kappa = np.abs(mu - p["mu_s"]) / (p["A"] * p["d"]) ** 2
+        kappa = np.abs(mu - p["mu_s"]) ** (2.0 * p.get("nu", 0.5)) / (p["A"] * p["d"]) ** 2
         g_loc = ph.local_fluidity(mu, mu_s=p["mu_s"], b=p["b"], T=T)
         return np.vstack([gp, kappa * (g - g_loc) - gp / r, -2.0 * mu * g / r])
 
@@ -109,16 +121,23 @@ def independent_bvp(params, r_eval, inner="dirichlet"):
 
 
 @pytest.mark.parametrize(
-    "ratio, A, b, g_o, inner",
+    "ratio, A, b, g_o, inner, nu",
     [
-        (1.02, 0.28, 1.1, 1e-4, "dirichlet"),  # acrylic ellipses, locally flowing at the wall
-        (0.95, 0.13, 1.1, 0.0, "dirichlet"),  # creeping, short cooperative length
-        (1.08, 0.45, 0.6, 1e-3, "dirichlet"),
-        (1.04, 0.3, 1.0, 0.0, "zero_flux"),
+        (1.02, 0.28, 1.1, 1e-4, "dirichlet", 0.5),  # acrylic ellipses, flowing at the wall
+        (0.95, 0.13, 1.1, 0.0, "dirichlet", 0.5),  # creeping, short cooperative length
+        (1.08, 0.45, 0.6, 1e-3, "dirichlet", 0.5),
+        (1.04, 0.3, 1.0, 0.0, "zero_flux", 0.5),
+        # the cooperative length's exponent free, on either side of 1/2 (below 1/2 the
+        # coefficient |mu - mu_s|^(2 nu) has an infinite slope at yield: solve_bvp needs
+        # more than 300,000 nodes at nu = 0.3, and this scheme converges at first order
+        # there; worst |d log v| 7e-4 at 16 cells per grain, BENCHMARKS.md)
+        (1.02, 0.28, 1.1, 1e-4, "dirichlet", 0.35),
+        (1.08, 0.45, 0.6, 1e-3, "dirichlet", 0.8),
+        (1.04, 0.3, 1.0, 0.0, "zero_flux", 0.35),
     ],
 )
-def test_agrees_with_scipy_solve_bvp(ratio, A, b, g_o, inner):
-    params = dict(ACRYLIC, S0=ratio * 0.24 * 1e4, mu_s=0.24, A=A, b=b, g_i=1.0, g_o=g_o)
+def test_agrees_with_scipy_solve_bvp(ratio, A, b, g_o, inner, nu):
+    params = dict(ACRYLIC, S0=ratio * 0.24 * 1e4, mu_s=0.24, A=A, b=b, g_i=1.0, g_o=g_o, nu=nu)
     r = rings(R_I, R_O, params["d"])
     v = ph.speed_profile(r, inner=inner, **params)
     v_ref = independent_bvp(params, r, inner)

@@ -1,8 +1,10 @@
 """The likelihood's forward model as one fused numba kernel, with its exact Jacobian.
 
 For every dataset of a fit, :func:`log_speed_batch` returns ``log v`` at the measured
-rings and its derivatives with respect to the nine flow parameters
-``(P, S0, tau0, r0, mu_s, A, b, g_i, g_o)`` (:data:`PARAMS`). It is the same
+rings and its derivatives with respect to the ten flow parameters
+``(P, S0, tau0, r0, mu_s, A, b, g_i, g_o, nu)`` (:data:`PARAMS`; ``nu``, the exponent
+of the cooperative length, is used only by the layout's ``FREE_EXPONENT`` rheology,
+else it is 1/2 and its column is zero). It is the same
 discretisation as :mod:`bayes_rheo.forward.physics` on the uniform grid the model uses
 (:meth:`bayes_rheo.forward.physics.Grid.default`), computed in one pass per dataset
 (:func:`_dataset`), stage by stage, each stage with its derivatives by the chain rule
@@ -17,7 +19,7 @@ written out by hand:
    (:func:`_fitted_weights`), the source loads (:func:`_source_loads`), the interior
    and wall rows (:func:`_interior_rows`, :func:`_wall_row`), then one Thomas
    factorisation of the tridiagonal matrix (:func:`_thomas_solve`), reused for the
-   nine sensitivity systems ``A du = d(rhs) - dA u`` (:func:`_tangent_interior`,
+   ten sensitivity systems ``A du = d(rhs) - dA u`` (:func:`_tangent_interior`,
    :func:`_wall_tangent`, :func:`_thomas_resolve`);
 3. the shear rate (:func:`_shear_rate`), the fourth-order angular-velocity quadrature
    with the same clip to the bracket of each cell's end values
@@ -25,7 +27,7 @@ written out by hand:
 4. the cubic Hermite interpolation of ``log(v / (R_o - r))`` (of ``v`` in the cells
    next to the outer wall) to the rings (:func:`_interpolate_rings`).
 
-Forward-mode sensitivities fit here: nine parameters against tens of rings, every
+Forward-mode sensitivities fit here: ten parameters against tens of rings, every
 derivative comes from the one factorisation, and the Jacobian is what the PyTensor Op
 (:mod:`bayes_rheo.inference.ops`) hands back to the gradient, so the compiled model holds one
 kernel call instead of a copy of the forward graph per dataset.
@@ -51,13 +53,13 @@ from bayes_rheo.forward.params import FLOW_PARAMS
 #: Flow parameters, in the order of the columns of the parameter matrix and Jacobian.
 PARAMS = FLOW_PARAMS
 NPAR = len(PARAMS)
-_P, _S0, _TAU0, _R0, _MUS, _A, _B, _GI, _GO = range(NPAR)
+_P, _S0, _TAU0, _R0, _MUS, _A, _B, _GI, _GO, _NU = range(NPAR)
 
 #: Columns of the per-dataset layout matrix (see :func:`layout`).
 LAYOUT = ("R_i", "R_o", "d", "rho", "n", "inner", "outer", "rheology")
 #: Boundary and rheology codes in the layout matrix.
 DIRICHLET, ZERO_FLUX = 0, 1
-COOPERATIVE, LOCAL = 0, 1
+COOPERATIVE, LOCAL, FREE_EXPONENT = 0, 1, 2
 
 # The constants of bayes_rheo.forward.physics (repeated as literals for numba; a test checks
 # that they agree).
@@ -70,7 +72,7 @@ _TINY = 1e-300
 _LOG_TINY = math.log(_TINY)
 
 # Rows of the kernel's workspaces, one per array a stage fills: W1 holds vectors over
-# the grid's nodes (or the nine parameters), W2 their derivatives (node x parameter).
+# the grid's nodes (or the ten parameters), W2 their derivatives (node x parameter).
 (
     W1_R,
     W1_MU,
@@ -197,14 +199,17 @@ def _fail(logv, jac):
 def _admissible(p, local):
     """Whether the parameters ``p`` can be solved for.
 
-    Every parameter must be finite, ``P``, ``r0`` and ``b`` positive, and ``A`` positive
-    for the cooperative rheology (the local one does not use it).
+    Every parameter must be finite, ``P``, ``r0`` and ``b`` positive, ``A`` positive
+    for the cooperative rheology (the local one does not use it) and ``nu`` positive
+    where it is free.
     """
     for j in range(NPAR):
         if not math.isfinite(p[j]):
             return False
     P, r0, A, b = p[_P], p[_R0], p[_A], p[_B]
-    return not (P <= 0.0 or r0 <= 0.0 or b <= 0.0 or (local == COOPERATIVE and A <= 0.0))
+    if P <= 0.0 or r0 <= 0.0 or b <= 0.0:
+        return False
+    return (local == LOCAL or A > 0.0) and (local != FREE_EXPONENT or p[_NU] > 0.0)
 
 
 # ---- stage 1: the stress field ---------------------------------------------------------
@@ -266,17 +271,36 @@ def _local_fluidity(p, T, mu, dmu, g, dg):
 # ---- stage 2b: the cooperative rheology (Eq. 6) -----------------------------------------
 
 
+@_inline
+def _excess_power(ad, nu, free):
+    """``|mu - mu_s|^(2 nu)`` at ``ad = |mu - mu_s|``, and its derivatives by ``ad`` and ``nu``.
+
+    With the exponent fixed (``free`` false) ``nu = 1/2``: the power is ``ad`` itself
+    (exactly, and without a logarithm) and it has no ``nu`` derivative. At ``ad = 0`` the
+    power and both derivatives are taken as zero (``nu > 0``; for ``nu < 1/2`` the slope
+    by ``ad`` is infinite there, on a set of measure zero).
+    """
+    if not free:
+        return ad, 1.0, 0.0
+    if ad <= 0.0:
+        return 0.0, 0.0, 0.0
+    lg = math.log(ad)
+    pw = math.exp(2.0 * nu * lg)
+    return pw, 2.0 * nu * pw / ad, 2.0 * lg * pw
+
+
 @_jit
-def _fitted_weights(p, d, L, n, r, mu, dmu, z, dz, psi, sig, dpsi, dsig):
+def _fitted_weights(p, d, L, n, r, mu, dmu, z, dz, psi, sig, dpsi, dsig, free):
     """Node coefficients ``z = h^2 Q`` of the fitted Numerov scheme and its weights.
 
     With ``u = sqrt(r / L) g`` and the unit coordinate ``t = (r - R_i) / L`` the
-    fluidity equation reads ``u_tt = Q u - S`` with ``Q = L^2 (|mu - mu_s| / (A d)^2 -
-    1 / (4 r^2))``; ``z`` is clipped at ``_Z_MAX`` (zero derivative there, as for the
-    reference's minimum). ``psi``, ``sig`` and their ``z`` derivatives come from
-    :func:`_fitted`; ``dz`` (node x parameter) carries ``mu``'s partials, ``mu_s`` and ``A``.
+    fluidity equation reads ``u_tt = Q u - S`` with ``Q = L^2 (|mu - mu_s|^(2 nu) / (A
+    d)^2 - 1 / (4 r^2))`` (``nu = 1/2`` unless the exponent is ``free``); ``z`` is
+    clipped at ``_Z_MAX`` (zero derivative there, as for the reference's minimum).
+    ``psi``, ``sig`` and their ``z`` derivatives come from :func:`_fitted`; ``dz`` (node
+    x parameter) carries ``mu``'s partials, ``mu_s``, ``A`` and ``nu``.
     """
-    mu_s, A = p[_MUS], p[_A]
+    mu_s, A, nu = p[_MUS], p[_A], p[_NU]
     h = 1.0 / n
     h2 = h * h
     L2 = L * L
@@ -285,15 +309,18 @@ def _fitted_weights(p, d, L, n, r, mu, dmu, z, dz, psi, sig, dpsi, dsig):
     dz[:] = 0.0
     for k in range(n + 1):
         delta = mu[k] - mu_s
-        zk = c * abs(delta) - h2 * L2 / (4.0 * r[k] * r[k])
+        pw, dpw, dpw_nu = _excess_power(abs(delta), nu, free)
+        zk = c * pw - h2 * L2 / (4.0 * r[k] * r[k])
         if zk > _Z_MAX:
             zk = _Z_MAX  # derivative zero, as for the reference's minimum
         else:
-            cs = c if delta > 0.0 else (-c if delta < 0.0 else 0.0)
+            cd = c * dpw
+            cs = cd if delta > 0.0 else (-cd if delta < 0.0 else 0.0)
             for j in range(NPAR):
                 dz[k, j] = cs * dmu[k, j]
             dz[k, _MUS] -= cs
-            dz[k, _A] -= 2.0 * c * abs(delta) / A
+            dz[k, _A] -= 2.0 * c * pw / A
+            dz[k, _NU] += c * dpw_nu
         z[k] = zk
         psi[k], sig[k], dpsi[k], dsig[k] = _fitted(zk)
 
@@ -320,34 +347,43 @@ def _yielded_part(a, cc):
 
 
 @_inline
-def _source_at(x, R_i, L, S0, tau0, r0, iP, mu_s, iAd2bT):
+def _source_at(x, R_i, L, S0, tau0, r0, iP, mu_s, nu, free, iAd2bT):
     """Source ``S`` of ``u_tt = Q u - S`` at radius ``x``, and the coefficients of its tangent.
 
-    ``S = L^2 sqrt(x / L) ((mu - mu_s)^+)^2 / ((A d)^2 b T mu)`` on the exact ``mu(x)``
-    (Eq. 9; zero where unyielded, ``mu = 0`` included). Returns ``S``, ``dS/d excess``
-    and ``S / mu`` (``dS = (cF - cm) dmu`` through ``mu``), then ``dmu/dx`` and the
-    partials of ``mu`` with respect to P, S0, tau0 and r0.
+    ``S = L^2 sqrt(x / L) ((mu - mu_s)^+)^(1 + 2 nu) / ((A d)^2 b T mu)`` on the exact
+    ``mu(x)`` (Eq. 9; zero where unyielded, ``mu = 0`` included; ``nu = 1/2`` unless
+    ``free``). Returns ``S``, ``dS/d excess``, ``S / mu`` (``dS = (cF - cm) dmu``
+    through ``mu``) and ``dS/d nu``, then ``dmu/dx`` and the partials of ``mu`` with
+    respect to P, S0, tau0 and r0.
     """
     e = math.exp(-(x - R_i) / r0)
     mq, mq_x, d_P, d_S0, d_tau0, d_r0 = _stress_ratio(x, e, R_i, S0, tau0, r0, iP)
     excess = max(mq - mu_s, 0.0)
     sq = math.sqrt(x / L)
     imq = 1.0 / mq if excess > 0.0 else 0.0  # S = 0 unyielded, mu = 0 included
-    S = L * L * sq * (excess * excess) * iAd2bT * imq
-    cF = L * L * sq * 2.0 * excess * iAd2bT * imq
-    return S, cF, S * imq, mq_x, d_P, d_S0, d_tau0, d_r0
+    if free:
+        pw, dpw, dpw_nu = _excess_power(excess, nu, free)
+        scale = L * L * sq * iAd2bT * imq
+        S = scale * (excess * pw)
+        cF = scale * (pw + excess * dpw)
+        dS_nu = scale * excess * dpw_nu
+    else:  # nu = 1/2: S is quadratic in the excess
+        S = L * L * sq * (excess * excess) * iAd2bT * imq
+        cF = L * L * sq * 2.0 * excess * iAd2bT * imq
+        dS_nu = 0.0
+    return S, cF, S * imq, dS_nu, mq_x, d_P, d_S0, d_tau0, d_r0
 
 
 @_inline
 def _cell_moments(
-    k, t_lo, width, h, R_i, L, S0, tau0, r0, iP, mu_s, A, b, dlogT_P, iAd2bT,
+    k, t_lo, width, h, R_i, L, S0, tau0, r0, iP, mu_s, A, b, nu, free, dlogT_P, iAd2bT,
     dtlo, dwid, dmt, dml, dmr,
 ):  # fmt: skip
     """Hat-function moments of ``S`` over cell ``k``'s yielded part, and their tangents.
 
     Two-point Gauss-Legendre on ``[t_lo, t_lo + width]``. The tangents run through the
     points' positions (which move with the yielded part: ``dtlo``, ``dwid``), through
-    ``mu`` (``dmt``, scratch) and through ``mu_s``, ``A``, ``b`` and ``T(P)`` directly;
+    ``mu`` (``dmt``, scratch) and through ``mu_s``, ``A``, ``b``, ``nu`` and ``T(P)`` directly;
     they are added to ``dml[k]`` and ``dmr[k]``. Returns the left and right moments
     before the ``h^2`` scale.
     """
@@ -357,8 +393,8 @@ def _cell_moments(
         tq = _GT0 if qd == 0 else _GT1
         t = t_lo + width * tq
         x = R_i + L * (k * h + h * t)
-        S, cF, cm, mq_x, d_P, d_S0, d_tau0, d_r0 = _source_at(
-            x, R_i, L, S0, tau0, r0, iP, mu_s, iAd2bT
+        S, cF, cm, dS_nu, mq_x, d_P, d_S0, d_tau0, d_r0 = _source_at(
+            x, R_i, L, S0, tau0, r0, iP, mu_s, nu, free, iAd2bT
         )
         for j in range(NPAR):
             dmt[j] = mq_x * L * h * (dtlo[j] + dwid[j] * tq)
@@ -375,7 +411,7 @@ def _cell_moments(
             dSj = cx * dt + (cF - cm) * dmt[j]
             dml[k, j] += 0.5 * (dwid[j] * (1.0 - t) - width * dt) * S + wl * dSj
             dmr[k, j] += 0.5 * (dwid[j] * t + width * dt) * S + wr * dSj
-        # parameters entering S directly: mu_s (through F), A, b, T(P)
+        # parameters entering S directly: mu_s (through F), A, b, T(P), nu
         dS_mus = -cF
         dS_A = -2.0 * S / A
         dS_b = -S / b
@@ -388,13 +424,15 @@ def _cell_moments(
         dmr[k, _B] += wr * dS_b
         dml[k, _P] += wl * dS_P
         dmr[k, _P] += wr * dS_P
+        dml[k, _NU] += wl * dS_nu
+        dmr[k, _NU] += wr * dS_nu
         left += wl * S
         right += wr * S
     return left, right
 
 
 @_jit
-def _source_loads(p, R_i, L, d, T, n, mu, dmu, ml, mr, dml, dmr, dtlo, dwid, dmt):
+def _source_loads(p, R_i, L, d, T, n, mu, dmu, ml, mr, dml, dmr, dtlo, dwid, dmt, free):
     """Hat-function moments of the source over each cell's yielded part, and their tangents.
 
     ``ml[k] = h^2 int_0^1 (1 - t) S dt`` and ``mr[k] = h^2 int_0^1 t S dt`` over cell
@@ -404,7 +442,7 @@ def _source_loads(p, R_i, L, d, T, n, mu, dmu, ml, mr, dml, dmr, dtlo, dwid, dmt
     the crossing moves with ``mu`` and ``mu_s``: ``dtlo`` and ``dwid`` are the tangents
     of the part's start and width.
     """
-    S0, tau0, r0, mu_s, A, b = p[_S0], p[_TAU0], p[_R0], p[_MUS], p[_A], p[_B]
+    S0, tau0, r0, mu_s, A, b, nu = p[_S0], p[_TAU0], p[_R0], p[_MUS], p[_A], p[_B], p[_NU]
     h = 1.0 / n
     h2 = h * h
     iP = 1.0 / p[_P]
@@ -434,8 +472,8 @@ def _source_loads(p, R_i, L, d, T, n, mu, dmu, ml, mr, dml, dmr, dtlo, dwid, dmt
                 for j in range(NPAR):
                     dtlo[j] = -dwid[j]
         left, right = _cell_moments(
-            k, t_lo, t_hi - t_lo, h, R_i, L, S0, tau0, r0, iP, mu_s, A, b, dlogT_P, iAd2bT,
-            dtlo, dwid, dmt, dml, dmr,
+            k, t_lo, t_hi - t_lo, h, R_i, L, S0, tau0, r0, iP, mu_s, A, b, nu, free, dlogT_P,
+            iAd2bT, dtlo, dwid, dmt, dml, dmr,
         )  # fmt: skip
         ml[k] = h2 * left
         mr[k] = h2 * right
@@ -581,7 +619,7 @@ def _wall_tangent(row, nb, mode, col, c, r, L, z, dz, psi, dpsi, sig, dsig, load
 
 @_jit
 def _thomas_resolve(n, lo, cp, ipiv, res):
-    """Forward and back substitution of the nine tangent systems with the stored factors."""
+    """Forward and back substitution of the ten tangent systems with the stored factors."""
     for j in range(NPAR):
         res[0, j] *= ipiv[0]
     for i in range(1, n + 1):
@@ -605,24 +643,27 @@ def _fluidity_from_u(L, r, u, du, g, dg):
 
 
 @_jit
-def _cooperative(p, R_i, L, d, T, n, inner, outer, r, mu, dmu, g, dg, W1, W2):
+def _cooperative(p, R_i, L, d, T, n, inner, outer, free, r, mu, dmu, g, dg, W1, W2):
     """Fluidity ``g`` and ``dg`` of the cooperative model (Eq. 6); False if the solve fails.
+
+    ``free``: the exponent of the cooperative length is the parameter ``nu`` (``xi = A d
+    |mu - mu_s|^-nu``), else 1/2 (Eq. 7) and the ``nu`` column of ``dg`` is zero.
 
     The stages in order: the fitted Numerov coefficients, the source loads, the
     tridiagonal rows (interior, then the walls), one Thomas factorisation for ``u`` and
-    the nine tangent systems, and ``g = u / sqrt(r / L)``.
+    the ten tangent systems, and ``g = u / sqrt(r / L)``.
     """
     N1 = n + 1
     h = 1.0 / n
     z, dz = W1[W1_Z, :N1], W2[W2_DZ, :N1]
     psi, sig = W1[W1_PSI, :N1], W1[W1_SIG, :N1]
     dpsi, dsig = W1[W1_DPSI, :N1], W1[W1_DSIG, :N1]  # d psi / dz, d sigma / dz
-    _fitted_weights(p, d, L, n, r, mu, dmu, z, dz, psi, sig, dpsi, dsig)
+    _fitted_weights(p, d, L, n, r, mu, dmu, z, dz, psi, sig, dpsi, dsig, free)
 
     ml, mr = W1[W1_ML, :n], W1[W1_MR, :n]
     dml, dmr = W2[W2_DML, :n], W2[W2_DMR, :n]
     dtlo, dwid, dmt = W1[W1_DTLO, :NPAR], W1[W1_DWID, :NPAR], W1[W1_DMT, :NPAR]
-    _source_loads(p, R_i, L, d, T, n, mu, dmu, ml, mr, dml, dmr, dtlo, dwid, dmt)
+    _source_loads(p, R_i, L, d, T, n, mu, dmu, ml, mr, dml, dmr, dtlo, dwid, dmt, free)
 
     lo, di, upr, rhs = W1[W1_LO, :N1], W1[W1_DI, :N1], W1[W1_UPR, :N1], W1[W1_RHS, :N1]
     wgt, coef = W1[W1_WGT, :N1], W1[W1_COEF, :N1]
@@ -833,7 +874,9 @@ def _dataset(p, R_i, R_o, d, rho, n, inner, outer, local, r_eval, logv, jac, W1,
     g, dg = W1[W1_G, :N1], W2[W2_DG, :N1]
     if local == LOCAL:
         _local_fluidity(p, T, mu, dmu, g, dg)
-    elif not _cooperative(p, R_i, L, d, T, n, inner, outer, r, mu, dmu, g, dg, W1, W2):
+    elif not _cooperative(
+        p, R_i, L, d, T, n, inner, outer, local == FREE_EXPONENT, r, mu, dmu, g, dg, W1, W2
+    ):
         _fail(logv, jac)
         return
 
@@ -854,12 +897,13 @@ def log_speed_batch(params, layout, offsets, r_eval):
 
     Parameters
     ----------
-    params : ndarray, shape (D, 9)
+    params : ndarray, shape (D, 10)
         Flow parameters per dataset, columns :data:`PARAMS` [Pa, Pa, Pa, m, -, -, -,
-        1/s, 1/s].
+        1/s, 1/s, -].
     layout : ndarray, shape (D, 8)
         Per dataset ``R_i, R_o`` [m], ``d`` [m], ``rho`` [kg/m^3], the number of grid
-        intervals, the inner and outer boundary codes and the rheology code
+        intervals, the inner and outer boundary codes and the rheology code (cooperative,
+        local, or cooperative with the exponent free)
         (:data:`LAYOUT`; see :func:`layout`).
     offsets : ndarray of int64, shape (D + 1,)
         Dataset ``k``'s rings are ``r_eval[offsets[k]:offsets[k + 1]]``.
@@ -870,7 +914,7 @@ def log_speed_batch(params, layout, offsets, r_eval):
     -------
     logv : ndarray, shape (M,)
         ``log v`` [log m/s]; NaN for every ring of a dataset whose solve failed.
-    jac : ndarray, shape (M, 9)
+    jac : ndarray, shape (M, 10)
         ``d log v / d params`` of the ring's own dataset.
     """
     M = r_eval.shape[0]
@@ -913,6 +957,7 @@ def layout(
     inner: str = "dirichlet",
     outer: str = "dirichlet",
     rheology: str = "cooperative",
+    exponent: str = "fixed",
 ) -> np.ndarray:
     """One row of the layout matrix of :func:`log_speed_batch`.
 
@@ -930,6 +975,9 @@ def layout(
         Boundary modes.
     rheology : {"cooperative", "local"}
         Rheology.
+    exponent : {"fixed", "free"}
+        Cooperative rheology: the exponent of the cooperative length, 1/2 or the
+        parameter ``nu``.
 
     Returns
     -------
@@ -941,11 +989,11 @@ def layout(
         ("inner", inner, codes),
         ("outer", outer, codes),
         ("rheology", rheology, kinds),
+        ("exponent", exponent, {"fixed": 0, "free": 1}),
     ):
         if value not in allowed:
             raise ValueError(f"{name}: expected one of {sorted(allowed)}, got {value!r}")
     if not (0.0 < R_i < R_o) or d <= 0 or rho <= 0 or int(n) < 8:
         raise ValueError(f"need 0 < R_i < R_o, d > 0, rho > 0, n >= 8; got {R_i, R_o, d, rho, n}")
-    return np.array(
-        [R_i, R_o, d, rho, int(n), codes[inner], codes[outer], kinds[rheology]], dtype=float
-    )
+    kind = FREE_EXPONENT if (rheology, exponent) == ("cooperative", "free") else kinds[rheology]
+    return np.array([R_i, R_o, d, rho, int(n), codes[inner], codes[outer], kind], dtype=float)

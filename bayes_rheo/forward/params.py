@@ -1,8 +1,9 @@
-"""The nine parameters of one flow in the cell, named once for every layer.
+"""The ten parameters of one flow in the cell, named once for every layer.
 
 A flow is set by the confining pressure and the stress profile's three parameters
-(``P``, ``S0``, ``tau0``, ``r0``), the rheology (``mu_s``, ``A``, ``b``) and the two
-wall fluidities (``g_i``, ``g_o``). :class:`FlowParams` holds one flow's values; its
+(``P``, ``S0``, ``tau0``, ``r0``), the rheology (``mu_s``, ``A``, ``b``), the two
+wall fluidities (``g_i``, ``g_o``) and the exponent ``nu`` of the cooperative length
+(1/2, Eq. 7, unless a spec sets it free). :class:`FlowParams` holds one flow's values; its
 field order is the column order of the kernel's parameter matrix
 (:func:`bayes_rheo.forward.kernel.log_speed_batch`) and of every array built for it.
 """
@@ -22,6 +23,7 @@ class FlowParams(NamedTuple):
         decay length [m] (:func:`bayes_rheo.forward.physics.shear_stress`)
     mu_s, A, b : static friction coefficient, nonlocal amplitude and slope of mu(I)
     g_i, g_o : fluidity at the inner and outer wall [1/s]
+    nu : exponent of the cooperative length, ``xi = A d |mu - mu_s|^-nu`` [-]
     """
 
     P: object
@@ -33,6 +35,7 @@ class FlowParams(NamedTuple):
     b: object
     g_i: object
     g_o: object
+    nu: object = 0.5
 
 
 #: Field names of :class:`FlowParams`, in the kernel's column order.

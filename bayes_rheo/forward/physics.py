@@ -11,7 +11,8 @@ Equations (numbers as in the LaTeX source of Fazelpour, Tang & Daniels):
 - stress ratio ``mu = tau / P`` (Eq. 2), shear stress with basal friction (Eq. 9)
   ``tau(r) = S0 (R_i / r)^2 + tau0 (1 - exp(-(r - R_i) / r0))``
 - local fluidity ``g_loc = (mu - mu_s) H(mu - mu_s) / (b mu T)`` (Eq. 5)
-- cooperative length ``xi = A d / sqrt(|mu - mu_s|)`` (Eq. 7)
+- cooperative length ``xi = A d / sqrt(|mu - mu_s|)`` (Eq. 7); with a free exponent
+  ``xi = A d |mu - mu_s|^-nu`` (``nu = 1/2`` is Eq. 7; every function takes ``nu``)
 - fluidity equation ``g'' + g'/r = (g - g_loc) / xi^2`` (Eq. 6)
 - ``gammadot = mu g``, ``d omega / dr = -2 gammadot / r``, ``omega(R_o) = 0``, ``v = r omega``
 - packing fraction ``phi(r) = phi0 (1 - exp(-(r - R_i) / r0)) + phi(R_i)`` (Eq. 8)
@@ -19,14 +20,14 @@ Equations (numbers as in the LaTeX source of Fazelpour, Tang & Daniels):
 
 Discretisation
 --------------
-Because ``1 / xi^2 = |mu - mu_s| / (A d)^2`` the fluidity equation is linear in ``g``
-once ``mu(r)`` is known, and finite at ``mu = mu_s``. The radius is mapped to a
+Because ``1 / xi^2 = |mu - mu_s|^(2 nu) / (A d)^2`` the fluidity equation is linear in
+``g`` once ``mu(r)`` is known, and finite at ``mu = mu_s`` (``nu > 0``). The radius is mapped to a
 uniform coordinate ``s`` in [0, 1] by ``r(s) = R_i + L (exp(beta s) - 1) / (exp(beta) - 1)``,
 which can cluster nodes toward the inner wall (``beta > 0``). The default grid is
 uniform (``beta = 0``): the stress ratio falls outward, so the cooperative length is
 shortest far from the inner wall and clustering was measured to cost accuracy there.
 With ``P = r / r_s`` the equation reads ``(P g_s)_s = r_s^2 kappa P (g - g_loc)``,
-``kappa = |mu - mu_s| / (A d)^2``.
+``kappa = |mu - mu_s|^(2 nu) / (A d)^2``.
 The Liouville substitution ``u = sqrt(P) g`` removes the first derivative:
 
     u_ss = Q u - S,   Q = r_s^2 kappa + (sqrt P)_ss / sqrt P,   S = r_s^2 kappa sqrt(P) g_loc.
@@ -201,8 +202,8 @@ def local_fluidity(mu, *, mu_s, b, T, xp: ModuleType = np):
     return xp.where(yielded, (mu - mu_s) / (b * xp.where(yielded, mu, 1.0) * T), 0.0)
 
 
-def cooperative_length(mu, *, mu_s, A, d):
-    """Cooperative length ``xi = A d / sqrt(|mu - mu_s|)``, Eq. 7 (eq:k4).
+def cooperative_length(mu, *, mu_s, A, d, nu=0.5):
+    """Cooperative length ``xi = A d / |mu - mu_s|^nu``, Eq. 7 (eq:k4) at ``nu = 1/2``.
 
     Parameters
     ----------
@@ -214,6 +215,8 @@ def cooperative_length(mu, *, mu_s, A, d):
         Nonlocal amplitude [-].
     d : float
         Grain diameter [m].
+    nu : float
+        Exponent of the divergence at yield [-] (1/2 in Eq. 7).
 
     Returns
     -------
@@ -221,7 +224,7 @@ def cooperative_length(mu, *, mu_s, A, d):
         xi [m] (infinite at ``mu = mu_s``).
     """
     with np.errstate(divide="ignore"):
-        return A * d / np.sqrt(np.abs(np.asarray(mu, dtype=float) - mu_s))
+        return A * d / _excess_power(np.abs(np.asarray(mu, dtype=float) - mu_s), nu) ** 0.5
 
 
 def local_inertial_number(mu, *, mu_s, b):
@@ -420,15 +423,28 @@ def _fitted_coefficients(z, xp: ModuleType = np):
     return psi * z, psi, sigma
 
 
+def _excess_power(ad, nu):
+    """``|mu - mu_s|^(2 nu)`` given ``ad = |mu - mu_s|``: ``ad`` itself at ``nu = 1/2``.
+
+    The exponent of Eq. 7 keeps the expressions (and the graph) of the fixed-exponent
+    model as they are; any other ``nu``, numeric or symbolic, is a power.
+    """
+    return ad if _is_half(nu) else ad ** (2.0 * nu)
+
+
+def _is_half(nu) -> bool:
+    return isinstance(nu, (int, float)) and nu == 0.5
+
+
 _GAUSS_T = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
 _GAUSS_W = np.array([0.5, 0.5])
 
 
-def _source_loads(stress_ratio, *, grid: Grid, mu_s, A, b, T, d, xp: ModuleType = np):
+def _source_loads(stress_ratio, *, grid: Grid, mu_s, A, b, T, d, nu=0.5, xp: ModuleType = np):
     """Hat-function moments of the local source over each cell.
 
     The source ``S = r_s^2 kappa sqrt(P) g_loc`` is proportional to
-    ``((mu - mu_s)^+)^2``: it has a kink where ``mu`` crosses ``mu_s``, and the yielded
+    ``((mu - mu_s)^+)^(1 + 2 nu)``: it has a kink where ``mu`` crosses ``mu_s``, and the yielded
     layer at the inner wall can be thinner than a cell. Each cell's yielded part is
     located from the linear interpolant of ``mu - mu_s`` and integrated with two-point
     Gauss-Legendre on the exact ``mu(r)``, so the load is right however thin the layer,
@@ -441,7 +457,7 @@ def _source_loads(stress_ratio, *, grid: Grid, mu_s, A, b, T, d, xp: ModuleType 
         ``mu(r)`` [-] for radii ``r`` [m], written with the namespace ``xp``.
     grid : Grid
         The grid.
-    mu_s, A, b, T, d : float
+    mu_s, A, b, T, d, nu : float
         As in :func:`fluidity_system`.
     xp : module
         Array namespace.
@@ -472,7 +488,12 @@ def _source_loads(stress_ratio, *, grid: Grid, mu_s, A, b, T, d, xp: ModuleType 
         r, r_s = grid.r_of_s(s0 + h * t, xp=xp)
         mu = stress_ratio(r)
         yielded = mu > mu_s  # mu_s > 0, so mu > 0 where the source is nonzero
-        F_over_mu = xp.where(yielded, (mu - mu_s) ** 2 / xp.where(yielded, mu, 1.0), 0.0)
+        if _is_half(nu):
+            F = (mu - mu_s) ** 2
+        else:  # a positive base where unyielded too, so the power's gradient stays finite
+            excess = xp.where(yielded, mu - mu_s, 1.0)
+            F = excess * _excess_power(excess, nu)
+        F_over_mu = xp.where(yielded, F / xp.where(yielded, mu, 1.0), 0.0)
         S = (r_s * r_s) * xp.sqrt(r / r_s) * F_over_mu / (Ad2 * b * T)
         left = left + wq * width * (1.0 - t) * S
         right = right + wq * width * t * S
@@ -492,6 +513,7 @@ def fluidity_system(
     g_o=0.0,
     inner: BoundaryMode = "dirichlet",
     outer: BoundaryMode = "dirichlet",
+    nu=0.5,
     xp: ModuleType = np,
 ):
     """Assemble the tridiagonal system for ``u = sqrt(P) g`` on ``grid``.
@@ -517,6 +539,8 @@ def fluidity_system(
         Wall fluidities [1/s] (used by Dirichlet walls).
     inner, outer : {"dirichlet", "zero_flux"}
         Boundary condition at each wall.
+    nu : float
+        Exponent of the cooperative length [-] (1/2 in Eq. 7).
     xp : module
         Array namespace.
 
@@ -527,12 +551,12 @@ def fluidity_system(
     """
     h = grid.h
     mu = stress_ratio(grid.r)
-    rs2k = grid.r_s**2 * xp.abs(mu - mu_s) / (A * d) ** 2
+    rs2k = grid.r_s**2 * _excess_power(xp.abs(mu - mu_s), nu) / (A * d) ** 2
     z = h * h * (rs2k + grid.G)
     phi, psi, sigma = _fitted_coefficients(z, xp=xp)
     # Loads: hat moments of the source (see _source_loads), scaled for the exponential
     # fitting so that constant Q and S are reproduced exactly.
-    ml, mr = _source_loads(stress_ratio, grid=grid, mu_s=mu_s, A=A, b=b, T=T, d=d, xp=xp)
+    ml, mr = _source_loads(stress_ratio, grid=grid, mu_s=mu_s, A=A, b=b, T=T, d=d, nu=nu, xp=xp)
     # Numerov weights with exponential fitting: the neighbour weights 1/(12 + z) keep
     # the off-diagonals positive for any step; the centre weight makes the scheme
     # exact for constant Q and S.
@@ -775,6 +799,7 @@ def fluidity_field(
     g_o,
     inner: BoundaryMode = "dirichlet",
     outer: BoundaryMode = "dirichlet",
+    nu=0.5,
     solve=solve_tridiagonal,
     xp: ModuleType = np,
 ):
@@ -788,7 +813,7 @@ def fluidity_field(
     ----------
     grid : Grid
         The grid.
-    d, rho, P, S0, tau0, r0, mu_s, A, b, g_i, g_o, inner, outer
+    d, rho, P, S0, tau0, r0, mu_s, A, b, g_i, g_o, inner, outer, nu
         As in :func:`solve_flow`.
     solve : callable
         ``solve(lower, diag, upper, rhs) -> u``.
@@ -821,6 +846,7 @@ def fluidity_field(
         g_o=g_o,
         inner=inner,
         outer=outer,
+        nu=nu,
         xp=xp,
     )
     return stress_ratio(grid.r), T, solve(*system) / grid.sqrtP
@@ -845,6 +871,7 @@ def solve_flow(
     outer: BoundaryMode = "dirichlet",
     grid: Grid | None = None,
     rheology: str = "cooperative",
+    nu=0.5,
 ) -> FlowSolution:
     """Solve the cooperative model (or, with ``rheology="local"``, the local law) in the annulus.
 
@@ -880,6 +907,10 @@ def solve_flow(
         Boundary condition at each wall.
     grid : Grid, optional
         Grid to use; default ``Grid.default(R_i, R_o, d)``.
+    rheology : {"cooperative", "local"}
+        The rheology.
+    nu : float
+        Exponent of the cooperative length, ``xi = A d |mu - mu_s|^-nu`` (1/2: Eq. 7).
 
     Returns
     -------
@@ -914,6 +945,7 @@ def solve_flow(
         g_o=g_o,
         inner=inner,
         outer=outer,
+        nu=nu,
     )
     tau = mu * P
     g_loc = local_fluidity(mu, mu_s=mu_s, b=b, T=T)
@@ -941,6 +973,7 @@ def speed_profile(
     inner: BoundaryMode = "dirichlet",
     outer: BoundaryMode = "dirichlet",
     grid: Grid | None = None,
+    nu=0.5,
 ) -> np.ndarray:
     """Tangential speed of the cooperative model at radii ``r`` [m/s].
 
@@ -969,6 +1002,7 @@ def speed_profile(
         inner=inner,
         outer=outer,
         grid=grid,
+        nu=nu,
     )
     r = np.asarray(r, dtype=float)
     if np.any(r < R_i) or np.any(r > R_o):

@@ -55,9 +55,11 @@ def flow_graph(
     b,
     g_i,
     g_o,
+    nu=0.5,
     inner: ph.BoundaryMode = "dirichlet",
     outer: ph.BoundaryMode = "dirichlet",
     rheology: str = "cooperative",
+    exponent: str = "fixed",
 ) -> FlowGraph:
     """Build the forward model for scalar symbolic parameters.
 
@@ -69,13 +71,15 @@ def flow_graph(
         The grid (constant).
     d, rho : float
         Grain diameter [m] and density [kg/m^3] (constants).
-    P, S0, tau0, r0, mu_s, A, b, g_i, g_o : scalar tensors or floats
+    P, S0, tau0, r0, mu_s, A, b, g_i, g_o, nu : scalar tensors or floats
         As in :func:`bayes_rheo.forward.physics.solve_flow`.
     inner, outer : {"dirichlet", "zero_flux"}
         Boundary modes.
     rheology : {"cooperative", "local"}
         ``"local"`` drops the nonlocal term (``g = g_loc``, the limit ``A -> 0``);
         ``A``, ``g_i`` and ``g_o`` are then unused.
+    exponent : {"fixed", "free"}
+        ``"fixed"``: the cooperative length's exponent is 1/2 and ``nu`` is unused.
 
     Returns
     -------
@@ -102,6 +106,7 @@ def flow_graph(
         g_o=g_o,
         inner=inner,
         outer=outer,
+        nu=nu if exponent == "free" else 0.5,
         solve=tridiagonal_solve,
         xp=pt,
     )
@@ -120,7 +125,7 @@ _PARAMS = FLOW_PARAMS
 
 
 def compile_speed_profile(r_eval, *, R_i, R_o, d, rho, grid=None, mode=None, **modes):
-    """Compile ``v(r_eval)`` as a function of the nine flow parameters.
+    """Compile ``v(r_eval)`` as a function of the ten flow parameters.
 
     Parameters
     ----------
@@ -138,7 +143,7 @@ def compile_speed_profile(r_eval, *, R_i, R_o, d, rho, grid=None, mode=None, **m
     Returns
     -------
     callable
-        ``f(P, S0, tau0, r0, mu_s, A, b, g_i, g_o) -> v`` [m/s].
+        ``f(P, S0, tau0, r0, mu_s, A, b, g_i, g_o, nu) -> v`` [m/s].
     """
     grid = grid or ph.Grid.default(R_i, R_o, d)
     if not (np.isclose(grid.R_i, R_i) and np.isclose(grid.R_o, R_o)):
@@ -176,6 +181,7 @@ def graph_log_speed(problem, params, rows):
             inner=inner,
             outer=outer,
             rheology=spec.rheology,
+            exponent=spec.exponent,
         )
         out.append(fg.log_v_at)
     return pt.concatenate(out)
