@@ -96,7 +96,8 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
         ``wall_speed`` [m/s] in place of the cell's, and ``wall_ratio`` for a
         stress-controlled run).
     particle : dict
-        The particle type's entry (material, shape, d, rho, mu_s, A, b, phi_i, phi_rcp).
+        The particle type's entry (material, shape, d, rho, mu_s, A, b, phi_i, phi_rcp;
+        optional ``nu``, the cooperative length's exponent, 1/2 unless given).
     cell : dict
         ``R_i``, ``R_o`` [m], ``wall_speed`` [m/s].
     common : dict
@@ -130,6 +131,8 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
         g_i=g_i,
         g_o=common["g_o_over_g_i"] * g_i,
     )
+    if "nu" in particle:  # xi = A d |mu - mu_s|^-nu; without it, Eq. 7's 1/2
+        params["nu"] = float(particle["nu"])
     if "wall_ratio" in dataset_spec:
         # stress controlled: S0 = wall_ratio mu_s P, and the inner wall at its local
         # fluidity g_loc(R_i) (a wall that yields), as in a flowing layer

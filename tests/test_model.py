@@ -6,6 +6,7 @@ import pytest
 import xarray as xr
 
 from bayes_rheo.cli import main
+from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.inference.model import build_model
 from bayes_rheo.io.datasets import load_datasets
@@ -113,6 +114,39 @@ def test_other_boundary_modes_and_local_rheology_build(ellipses, inner, rheology
     for key, expected in sampled.items():
         assert (key in m.named_vars) == expected
         assert (f"{key}_d_over_U" in m.named_vars) == expected
+
+
+def test_a_free_exponent_model_is_the_reference_graphs_with_nu_per_type(bundled):
+    # the wiring of nu (one per type, its hierarchy, the kernel's layout code) against
+    # the reference graph's logp; the kernel's own Jacobian is test_kernel's
+    from reference.graph import graph_log_speed
+
+    spec = load_spec("free_exponent")
+    datasets = [ds for ds in bundled if ds.name in ("acrylic-circle-10kPa", "vi3-7.5kPa")]
+    problem = resolve(datasets, spec)
+    assert set(problem.kernel_inputs()[0][:, 7]) == {kernel.FREE_EXPONENT}
+    fused = build_model(problem)
+    reference = build_model(problem, log_speed=graph_log_speed)
+    assert fused["nu"].type.shape == (2,)  # one nu per particle type, with its hierarchy
+    assert {"nu_alpha_z", "nu_population"} <= set(fused.named_vars)
+    rng = np.random.default_rng(5)
+    start = fused.initial_point()
+    point = {k: v + 0.3 * rng.standard_normal(np.shape(v)) for k, v in start.items()}
+    logp = fused.compile_logp(mode="FAST_COMPILE")
+    value = logp(point)
+    assert np.isfinite(value)
+    assert value == pytest.approx(reference.compile_logp(mode="FAST_COMPILE")(point), rel=1e-10)
+    # nu moves the likelihood, and the gradient along its intercept is the kernel's
+    grad = fused.compile_dlogp(mode="FAST_COMPILE")(point)
+    names = [v.name for v in fused.value_vars]
+    at = sum(int(np.size(point[n])) for n in names[: names.index("nu_alpha_z")])
+    eps = 1e-6
+    up, down = dict(point), dict(point)
+    up["nu_alpha_z"] = point["nu_alpha_z"] + eps
+    down["nu_alpha_z"] = point["nu_alpha_z"] - eps
+    fd = (logp(up) - logp(down)) / (2 * eps)
+    assert abs(fd) > 1e-2
+    assert grad[at] == pytest.approx(fd, rel=1e-5)
 
 
 def test_fixed_boundary_takes_wall_fluidity_from_data(ellipses):

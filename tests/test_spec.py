@@ -1,5 +1,7 @@
 """Model specs: validation that lists every problem, inheritance, shipped specs by name."""
 
+import re
+
 import pytest
 
 from bayes_rheo.io.spec import (
@@ -27,6 +29,24 @@ def test_bad_spec_reports_every_problem():
     assert "bad.toml: solver.cells_per_grain" in msg
     with pytest.raises(SpecError, match="not valid TOML"):
         parse_spec("name = ", "broken.toml")
+
+
+def test_the_free_exponent_needs_its_prior_and_the_cooperative_rheology():
+    free = load_spec("free_exponent")
+    assert free.exponent == "free" and free.priors.nu.median == 0.5
+    assert free.content_hash() != load_spec("cooperative").content_hash()
+    base = 'base = "cooperative.toml"\nname = "x"\n'
+    cases = {
+        'exponent = "free"\n': 'exponent = "free" needs [priors.nu]',
+        'rheology = "local"\nexponent = "free"\n[priors.nu]\nmedian = 0.5\nsigma = 0.3\n'
+        'why = "w"\n': 'needs rheology = "cooperative"',
+        '[hierarchy]\nnu = "pooled"\n': 'they need exponent = "free"',
+        'exponent = "free"\n[hierarchy]\nnu = "material"\n[priors.nu]\nmedian = 0.5\n'
+        'sigma = 0.3\nwhy = "w"\n': "needs priors.group_scale.nu",
+    }
+    for text, message in cases.items():
+        with pytest.raises(SpecError, match=re.escape(message)):
+            parse_spec(base + text, "x.toml")
 
 
 def test_a_shipped_spec_is_found_by_name(tmp_path, monkeypatch):

@@ -15,6 +15,7 @@ from bayes_rheo.forward import physics as ph
 from bayes_rheo.forward.params import FlowParams
 from bayes_rheo.io.datasets import Dataset
 from bayes_rheo.io.results import FitResult
+from bayes_rheo.io.spec import FIXED_EXPONENT
 
 FIELDS = ("v", "gammadot", "I", "mu", "xi", "g", "g_loc")
 
@@ -37,6 +38,7 @@ def _draw_params(post: xr.Dataset, ds: Dataset, flat: int) -> FlowParams:
         # a wall fluidity the model does not sample is set by solve_draw (or unused)
         g_i=value("g_i", on_ds) if "g_i" in post else 0.0,
         g_o=value("g_o", on_ds) if "g_o" in post else 0.0,
+        nu=value("nu", on_p) if "nu" in post else FIXED_EXPONENT,
     )
 
 

@@ -54,13 +54,14 @@ from functools import partial
 import numpy as np
 import xarray as xr
 
+from bayes_rheo.errors import OptionError
 from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.forward.params import FLOW_PARAMS
 from bayes_rheo.io.candidates import Candidate, CandidateError
 from bayes_rheo.io.datasets import Dataset
 from bayes_rheo.io.results import FitResult
-from bayes_rheo.io.spec import PARAMETERS
+from bayes_rheo.io.spec import FIXED_EXPONENT
 from bayes_rheo.problem.observation import (
     local_call_probability,
     regime_b_max,
@@ -68,8 +69,11 @@ from bayes_rheo.problem.observation import (
     shear_rate_from_speed,
 )
 
+#: The particle type's parameters a candidate run is ranked on. A fit with the
+#: cooperative length's exponent free is not ranked (:func:`design` says so).
+PARAMETERS = ("mu_s", "A", "b")
 #: Fisher coordinates (log scale), the type's three first.
-COORDS = (*PARAMETERS, *(name for name in FLOW_PARAMS if name not in PARAMETERS))
+COORDS = (*PARAMETERS, *(name for name in FLOW_PARAMS if name not in (*PARAMETERS, "nu")))
 #: Rings whose predicted speed is within this factor of the tracking floor are left out.
 FLOOR_MARGIN = 3.0
 #: Prior sd of log tau0 for a new run (HalfNormal on tau0 / P: broad in log).
@@ -188,7 +192,7 @@ def _layout(ds: Dataset, spec, n: int, rings: np.ndarray):
     grid = ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
     row = kernel.layout(
         R_i=ds.R_i, R_o=ds.R_o, d=ds.d, rho=ds.rho, n=grid.n,
-        inner="dirichlet", outer="dirichlet", rheology=spec.rheology,
+        inner="dirichlet", outer="dirichlet", rheology=spec.rheology, exponent=spec.exponent,
     )  # fmt: skip
     layout = np.repeat(np.asarray(row)[None, :], n, axis=0)
     offsets = (np.arange(n + 1) * rings.size).astype(np.int64)
@@ -214,6 +218,7 @@ def _run(theta, ref: Reference, P: float, U: float) -> _Run:
     params[:, 2] = ref.draws["tau0_over_P"] * P
     params[:, 3] = ref.draws["r0_over_d"] * ds.d
     params[:, 4:7] = theta
+    params[:, kernel.PARAMS.index("nu")] = FIXED_EXPONENT
     params[:, 8] = ref.draws["g_o_d_over_U"] * U / ds.d
     g_lat = (
         np.full(n, np.inf)
@@ -641,6 +646,11 @@ def design(
         raise CandidateError(f"target: expected some of {', '.join(PARAMETERS)}, got {bad}")
     result = FitResult.of(dt)
     spec = result.spec
+    if spec.exponent == "free":
+        raise OptionError(
+            f"design: the fit ({spec.name}) has the cooperative length's exponent free; "
+            "candidate runs are ranked for fits with the exponent fixed at 1/2 only"
+        )
     post = dt["posterior"]
     idx = _draw_index(post, n_draws, seed) if draw_index is None else np.asarray(draw_index)
     datasets = {ds.name: ds for ds in result.datasets}

@@ -26,7 +26,7 @@ from scipy.special import expit
 from bayes_rheo.forward.params import FLOW_PARAMS, STRESS_PARAMS
 from bayes_rheo.inference.ops import log_speed_batch_op
 from bayes_rheo.io.datasets import Dataset
-from bayes_rheo.io.spec import PARAMETERS, ModelSpec, variance_prior
+from bayes_rheo.io.spec import FIXED_EXPONENT, PARAMETERS, ModelSpec, variance_prior
 from bayes_rheo.problem import FitProblem, GroupDesign
 from bayes_rheo.problem.observation import (
     WALL_DEPENDENT,
@@ -350,6 +350,7 @@ def build_model(problem: FitProblem, *, log_speed=kernel_log_speed) -> pm.Model:
             if spec.rheology == "cooperative"
             else None,
             "b": _particle_parameter("b", spec, design),
+            "nu": _particle_parameter("nu", spec, design) if spec.exponent == "free" else None,
         }
         k = problem.particle_index
         cell = _dataset_parameters(problem, rheology["mu_s"][k], rheology["b"][k])
@@ -359,7 +360,10 @@ def build_model(problem: FitProblem, *, log_speed=kernel_log_speed) -> pm.Model:
             "mu_s": rheology["mu_s"][k],
             "A": rheology["A"][k] if rheology["A"] is not None else np.ones(len(datasets)),
             "b": rheology["b"][k],
-        }  # A is unused by the local rheology
+            "nu": rheology["nu"][k]
+            if rheology["nu"] is not None
+            else np.full(len(datasets), FIXED_EXPONENT),
+        }  # A is unused by the local rheology, nu where the exponent is fixed
         params = pt.stack([pt.as_tensor(columns[name]) for name in FLOW_PARAMS], axis=1)
         solved = list(range(len(datasets)))
         if alternative is not None:  # the latent regime's rows, in the same kernel call

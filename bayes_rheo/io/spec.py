@@ -66,7 +66,7 @@ class WallOffsetPrior(_Strict):
 
 
 class GroupScales(_Strict):
-    """Scales s of the shape and material effects on log mu_s, log A, log b.
+    """Scales s of the shape and material effects on log mu_s, log A, log b (and log nu).
 
     Each group's scale sigma_g has ``E[sigma_g^2] = s^2``: half-normal with scale s
     (``hierarchy.scales = "sampled"``) or ``sigma_g^2 ~ InvGamma(5/2, 3/2 s^2)``
@@ -76,6 +76,8 @@ class GroupScales(_Strict):
     mu_s: float = Field(gt=0)
     A: float = Field(gt=0)
     b: float = Field(gt=0)
+    #: the free exponent's effects (``exponent = "free"`` with a hierarchy on nu)
+    nu: float | None = Field(default=None, gt=0)
     why: str = Field(min_length=1)
 
 
@@ -89,6 +91,8 @@ class Priors(_Strict):
     mu_s: LogNormalPrior
     A: LogNormalPrior
     b: LogNormalPrior
+    #: the exponent of the cooperative length where it is free (``exponent = "free"``)
+    nu: LogNormalPrior | None = None
     group_scale: GroupScales | None = None
     wall_ratio: LogNormalPrior
     P: RelativePrior
@@ -150,6 +154,8 @@ class Hierarchy(_Strict):
     mu_s: Structure = "none"
     A: Structure = "none"
     b: Structure = "none"
+    #: the free exponent of the cooperative length (``exponent = "free"`` only)
+    nu: Structure = "none"
     #: ``integrated``: each group variance has an inverse-gamma prior and is integrated
     #: out, the zero-sum effects of the group then being multivariate Student-t (no
     #: funnel, no sigma x z ridge), and every posterior draw's group scale drawn after
@@ -159,7 +165,7 @@ class Hierarchy(_Strict):
     #: With sampled scales, parameters whose group effects are sampled centred (effect ~
     #: N(0, sigma)) rather than non-centred (sigma * z): right when the data pin every
     #: effect down, where the non-centred product makes a curved ridge.
-    centred: list[Literal["mu_s", "A", "b"]] = []
+    centred: list[Literal["mu_s", "A", "b", "nu"]] = []
 
     def grouped(self) -> bool:
         """Whether any parameter has group effects (and so needs group scales)."""
@@ -167,7 +173,11 @@ class Hierarchy(_Strict):
 
 
 #: The rheological parameters inferred per particle type (every module's one list).
-PARAMETERS = ("mu_s", "A", "b")
+#: A fit has the ones its spec samples: no ``A`` for the local rheology, ``nu`` only
+#: with the cooperative length's exponent free.
+PARAMETERS = ("mu_s", "A", "b", "nu")
+#: The exponent of the cooperative length in Eq. 7, ``xi = A d / sqrt(|mu - mu_s|)``.
+FIXED_EXPONENT = 0.5
 
 #: Shape a of the inverse-gamma prior of a group variance (``hierarchy.scales =
 #: "integrated"``). With ``beta = (a - 1) s^2`` an effect's marginal prior (Student-t,
@@ -186,6 +196,9 @@ class ModelSpec(_Strict):
 
     name: str
     rheology: Literal["cooperative", "local"] = "cooperative"
+    #: the cooperative length's exponent: ``fixed`` at 1/2 (Eq. 7) or ``free``, ``xi = A
+    #: d |mu - mu_s|^-nu`` with nu inferred per particle type ([priors.nu], hierarchy.nu)
+    exponent: Literal["fixed", "free"] = "fixed"
     hierarchy: Hierarchy = Hierarchy()
     boundary: Boundary = Boundary()
     solver: Solver = Solver()
@@ -198,9 +211,17 @@ class ModelSpec(_Strict):
         """Return the hash of what the spec sets [hex]: its resolved values, not its text.
 
         ``source`` (the TOML text, comments and all) is left out, so a comment added to a
-        spec file changes neither this hash nor a result's ``result_id``.
+        spec file changes neither this hash nor a result's ``result_id``, and neither do
+        the free exponent's keys left unset (the hashes of specs written before them).
         """
-        return hashlib.sha256(self.model_dump_json(exclude={"source"}).encode()).hexdigest()
+        exclude: dict = {"source": True}
+        if self.exponent == "fixed":  # the keys of the free exponent, unset: hashes as before
+            exclude |= {
+                "exponent": True,
+                "hierarchy": {"nu": True},
+                "priors": {"nu": True, "group_scale": {"nu": True}},
+            }
+        return hashlib.sha256(self.model_dump_json(exclude=exclude).encode()).hexdigest()
 
     @model_validator(mode="after")
     def _group_scales_given(self):
@@ -213,6 +234,18 @@ class ModelSpec(_Strict):
                 "hierarchy.centred applies to sampled group scales only (hierarchy.scales = "
                 '"sampled"); integrated scales leave no sigma x z product to centre'
             )
+        free = self.exponent == "free"
+        if free and self.rheology != "cooperative":
+            raise ValueError('exponent = "free" needs rheology = "cooperative"')
+        if free and self.priors.nu is None:
+            raise ValueError('exponent = "free" needs [priors.nu]')
+        if not free and (self.hierarchy.nu != "none" or self.priors.nu is not None):
+            raise ValueError(
+                'hierarchy.nu and [priors.nu] set the free exponent: they need exponent = "free"'
+            )
+        grouped_nu = self.hierarchy.nu in ("shape", "material", "shape+material")
+        if grouped_nu and self.priors.group_scale and self.priors.group_scale.nu is None:
+            raise ValueError(f'hierarchy.nu = "{self.hierarchy.nu}" needs priors.group_scale.nu')
         if self.boundary.inner in ("local", "auto") and self.priors.wall_inertial_number is None:
             raise ValueError(
                 f'boundary.inner = "{self.boundary.inner}" needs [priors.wall_inertial_number]'

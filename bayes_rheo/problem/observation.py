@@ -28,7 +28,7 @@ from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.forward.params import FLOW_PARAMS, STRESS_PARAMS
 from bayes_rheo.io.datasets import Dataset, data_error
-from bayes_rheo.io.spec import ModelSpec
+from bayes_rheo.io.spec import FIXED_EXPONENT, ModelSpec
 
 if TYPE_CHECKING:
     from bayes_rheo.problem.resolved import FitProblem
@@ -243,7 +243,7 @@ def flow_parameters(post: xr.Dataset, problem: FitProblem):
 
     Returns
     -------
-    ndarray, shape (chain, draw, dataset, 9)
+    ndarray, shape (chain, draw, dataset, 10)
         Columns in the order of :data:`bayes_rheo.forward.params.FLOW_PARAMS`.
     """
     datasets, spec = problem.datasets, problem.spec
@@ -261,6 +261,7 @@ def flow_parameters(post: xr.Dataset, problem: FitProblem):
     columns = {name: per_dataset(name) for name in STRESS_PARAMS}
     columns |= {"mu_s": per_particle("mu_s"), "b": per_particle("b")}
     columns["A"] = per_particle("A") if "A" in post else np.ones(shape)
+    columns["nu"] = per_particle("nu") if "nu" in post else np.full(shape, FIXED_EXPONENT)
     for key in ("g_i", "g_o"):
         if key in problem.sampled_walls:
             columns[key] = per_dataset(key)

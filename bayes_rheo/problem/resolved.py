@@ -165,7 +165,7 @@ def resolve(datasets: Sequence[Dataset], spec: ModelSpec) -> FitProblem:
         kernel.layout(
             R_i=ds.R_i, R_o=ds.R_o, d=ds.d, rho=ds.rho,
             n=ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain).n,
-            inner=inner, outer=outer, rheology=spec.rheology,
+            inner=inner, outer=outer, rheology=spec.rheology, exponent=spec.exponent,
         )
         for ds in datasets
     ]  # fmt: skip
