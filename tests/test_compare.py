@@ -15,11 +15,13 @@ from bayes_rheo.analysis.compare import (
     contrast_pairs,
     contrasts,
     dataset_log_likelihood,
+    exponent_verdict,
     format_report,
     particle_info,
     predict_new_type,
     predict_new_type_speed,
     report,
+    rheology_preference,
     unseen_types,
     verdict,
     what_would_settle,
@@ -168,6 +170,67 @@ def test_the_report_says_what_would_settle_an_undetermined_parameter():
     text = format_report(rep)
     assert "b is undetermined: " in text and "flowing layer" in text
     assert json.loads(json.dumps(rep))["effects"]["b"]["shape"]["state"] == "undetermined"
+
+
+@pytest.mark.parametrize(
+    ("nu", "rel_sd", "expected"),
+    [
+        ([0.5] * 5, 0.01, "absent"),  # every type within 10% of 1/2, decisively
+        ([0.5, 0.5, 0.5, 0.5, 0.7], 0.01, "present"),  # one type departs: present
+        ([0.5] * 5, 0.2, "undetermined"),  # wide: neither shown
+        ([0.5, 0.5, 0.5, 0.5, 0.545], 0.01, "undetermined"),  # straddles the ROPE edge
+    ],
+)
+def test_the_exponent_is_judged_against_one_half_by_the_rope_rule(nu, rel_sd, expected):
+    dt = with_attrs(fake_result({"mu_s": [0.24] * 5, "nu": nu}, rel_sd=rel_sd))
+    ev = exponent_verdict(dt)
+    assert ev["verdict"] == expected
+    assert ev["population"] is None  # no intercept in these draws
+    rep = report(dt)
+    assert json.loads(json.dumps(rep))["exponent"]["verdict"] == expected
+    assert "nu vs 1/2: " + expected in format_report(rep)
+    if expected == "undetermined":
+        assert "nu is undetermined against 1/2" in format_report(rep)
+    # a fit whose exponent is fixed has no such verdict, and its report no such key
+    assert exponent_verdict(with_attrs(fake_result({"mu_s": [0.24] * 5}))) is None
+    assert "exponent" not in report(with_attrs(fake_result({"mu_s": [0.24] * 5})))
+
+
+def _fit_with_loglik(spec_name: str, ll: np.ndarray) -> xr.DataTree:
+    """A fit of spec ``spec_name`` with the given pointwise log-likelihood (draw, ring)."""
+    n_ds, n_ring = 6, ll.shape[1] // 6
+    rings = [f"d{k}/{i}" for k in range(n_ds) for i in range(n_ring)]
+    post = xr.Dataset(
+        {"mu_s": (("chain", "draw"), np.full((1, ll.shape[0]), 0.24))},
+        coords={"dataset": [f"d{k}" for k in range(n_ds)]},
+    )
+    loglik = xr.Dataset({"log_v": (("chain", "draw", "ring"), ll[None])}, coords={"ring": rings})
+    dt = xr.DataTree.from_dict({"posterior": post, "log_likelihood": loglik})
+    dt.attrs["model_spec"] = load_spec(spec_name).model_dump_json()
+    return dt
+
+
+def test_the_rheology_sentence_prefers_the_better_fit_and_says_when_it_cannot_tell():
+    rng = np.random.default_rng(4)
+    good = -1.0 + 0.05 * rng.standard_normal((400, 60))
+    fits = {
+        "cooperative": _fit_with_loglik("cooperative", good),
+        "free_exponent": _fit_with_loglik("free_exponent", good + 0.002 * rng.normal(size=60)),
+        "local": _fit_with_loglik("local", good - 1.0 + 0.3 * rng.normal(size=60)),
+        "pooled": _fit_with_loglik("pooled", good - 5.0),  # a hierarchy, not a rheology
+    }
+    pref = rheology_preference(fits)
+    assert pref["models"] == {
+        "cooperative (nu = 1/2)": "cooperative",
+        "cooperative, nu free": "free_exponent",
+        "local": "local",
+    }
+    assert [r["model"] for r in pref["loo"]["datasets"]][-1] == "local"
+    assert "cannot tell" in pref["sentence"] and "nu = 1/2" in pref["sentence"]
+    assert "exponent verdict" in pref["sentence"]
+    two = rheology_preference({k: fits[k] for k in ("cooperative", "local")})
+    assert two["sentence"].startswith("The data prefer cooperative (nu = 1/2) over local by")
+    assert rheology_preference({k: fits[k] for k in ("cooperative", "pooled")}) is None
 
 
 def test_dataset_log_likelihood_sums_every_measurement_of_a_dataset():

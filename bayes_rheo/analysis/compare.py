@@ -35,7 +35,7 @@ import xarray as xr
 from bayes_rheo.analysis.summary import convergence
 from bayes_rheo.forward.params import FlowParams
 from bayes_rheo.io.results import FitResult, ParticleInfo, load, stored_metas
-from bayes_rheo.io.spec import PARAMETERS
+from bayes_rheo.io.spec import FIXED_EXPONENT, PARAMETERS
 
 #: Relative difference below which two particle types count as practically equal.
 ROPE = 0.10
@@ -270,6 +270,12 @@ def what_would_settle(name: str, dt: xr.DataTree) -> str:
             "b is set by the flowing layer (mu > mu_s); more datasets per type with a "
             "wider flowing layer, or v(r) measured more precisely there, would decide it"
         )
+    if name == "nu":
+        return (
+            "nu sets how fast the cooperative length grows toward yield; v(r) over a wider "
+            "range of |mu - mu_s| (runs at several wall stress ratios, or v tracked further "
+            "into the creeping zone) would decide it"
+        )
     if name == "A":
         return (
             "A sets the decay length of v(r) into the creeping zone; v(r) tracked over "
@@ -280,6 +286,87 @@ def what_would_settle(name: str, dt: xr.DataTree) -> str:
         "mu_s is set by where the flow turns from flowing to creeping; datasets per type "
         "at other wall stress ratios, or a more precise slow-run mu_s, would decide it"
     )
+
+
+def exponent_verdict(dt: xr.DataTree) -> dict | None:
+    """Judge the free exponent against Eq. 7's 1/2 by the ROPE rule; None if nu is not free.
+
+    Per particle type, ``d = log(nu / (1/2))``: **present** (nu departs from 1/2) when
+    ``P(|d| > log 1.1) >= DECISIVE``, **absent** (1/2 holds to within 10%) when ``P(|d|
+    <= log 1.1) >= DECISIVE``, else **undetermined**. The word over all types:
+    ``"present"`` if any type's departure is, ``"absent"`` if every type's 1/2 holds,
+    else ``"undetermined"``; the population value (the hierarchy's intercept) gets its
+    own state.
+
+    Returns
+    -------
+    dict or None
+        ``{"verdict", "rule", "particles": {type: {"state", "p_present", "p_absent",
+        "mean", "hdi_low", "hdi_high"}}, "population": {...} or None}``.
+    """
+    post = dt["posterior"]
+    if "nu" not in post.data_vars:
+        return None
+    rope = np.log1p(ROPE)
+
+    def judged(x) -> dict:
+        x = np.ravel(x)
+        d = np.abs(np.log(x / FIXED_EXPONENT))
+        p_present, p_absent = float(np.mean(d > rope)), float(np.mean(d <= rope))
+        lo, hi = _hdi(x)
+        return {
+            "state": effect_state(p_present, p_absent),
+            "p_present": p_present,
+            "p_absent": p_absent,
+            "mean": float(x.mean()),
+            "hdi_low": lo,
+            "hdi_high": hi,
+        }
+
+    particles = {
+        str(p): judged(post["nu"].sel(particle=p).values)
+        for p in post["nu"].coords["particle"].values
+    }
+    states = [row["state"] for row in particles.values()]
+    if "present" in states:
+        word = "present"
+    elif all(state == "absent" for state in states):
+        word = "absent"
+    else:
+        word = "undetermined"
+    population = judged(post["nu_population"].values) if "nu_population" in post else None
+    return {
+        "verdict": word,
+        "rule": (
+            f"nu against 1/2: present if it departs from 1/2 by more than {ROPE:.0%} with P >= "
+            f"{DECISIVE}; absent if it lies within {ROPE:.0%} of 1/2 with P >= {DECISIVE}; "
+            "otherwise undetermined"
+        ),
+        "particles": particles,
+        "population": population,
+    }
+
+
+def format_exponent_verdict(ev: dict) -> list[str]:
+    """Lines of :func:`exponent_verdict` for the text report."""
+    meaning = {
+        "present": "the data put nu away from 1/2",
+        "absent": "the data hold nu at 1/2",
+        "undetermined": "the data do not decide whether nu is 1/2",
+    }
+    lines = [f"exponent of the cooperative length ({ev['rule']}):"]
+    lines.append(f"  nu vs 1/2: {ev['verdict']} ({meaning[ev['verdict']]})")
+    rows = dict(ev["particles"])
+    if ev["population"] is not None:
+        rows = {"(population)": ev["population"], **rows}
+    for name, r in rows.items():
+        lines.append(
+            f"  {name:<22} nu {r['mean']:.3f} [{r['hdi_low']:.3f}, {r['hdi_high']:.3f}]  "
+            f"{r['state']} (P present {r['p_present']:.2f}, absent {r['p_absent']:.2f})"
+        )
+    if ev["verdict"] == "undetermined":
+        lines.append(f"  nu is undetermined against 1/2: {what_would_settle('nu', None)}")
+    return lines
 
 
 def format_verdict(v: dict[str, dict], dt: xr.DataTree | None = None) -> str:
@@ -401,6 +488,67 @@ def loo_comparison(results: dict[str, xr.DataTree]) -> dict:
             )
         out[level] = sorted(rows, key=lambda r: -r["elpd"])
     return out
+
+
+#: An elpd difference beyond this many of its standard errors is a preference.
+PREFERENCE_SE = 2.0
+
+
+def rheology_label(spec) -> str:
+    """Name the rheology a spec fits, in words."""
+    if spec.rheology == "local":
+        return "local"
+    return "cooperative, nu free" if spec.exponent == "free" else "cooperative (nu = 1/2)"
+
+
+def rheology_preference(fits: dict[str, xr.DataTree]) -> dict | None:
+    """Which rheology the data prefer by PSIS-LOO, and how sure, in a plain sentence.
+
+    One fit per rheology (:func:`rheology_label`), the first of ``fits`` that has it (the
+    fitted result comes first), compared by :func:`loo_comparison` among themselves. The
+    best is preferred over the next when their elpd differs by more than
+    ``PREFERENCE_SE`` standard errors of the difference; else the data cannot tell them
+    apart. Leaving out whole datasets is the level the sentence is read from (the rings
+    of a profile share its nuisance parameters); the ring level is reported beside it.
+    None when fewer than two rheologies are among ``fits``.
+
+    Returns
+    -------
+    dict or None
+        ``{"models": {label: fit name}, "loo": loo_comparison(...), "sentence": str}``.
+    """
+    chosen: dict[str, str] = {}
+    for name, dt in fits.items():
+        chosen.setdefault(rheology_label(FitResult.of(dt).spec), name)
+    if len(chosen) < 2:
+        return None
+    label_of = {name: label for label, name in chosen.items()}
+    loo = loo_comparison({label_of[name]: fits[name] for name in chosen.values()})
+
+    def clause(rows: list[dict]) -> str:
+        best, second = rows[0], rows[1]
+        diff, se = second["elpd_diff"], second["dse"]
+        if diff > PREFERENCE_SE * se:
+            return (
+                f"prefer {best['model']} over {second['model']} by {diff:.1f} +/- {se:.1f} "
+                f"in elpd ({diff / se:.1f} se)"
+            )
+        return (
+            f"cannot tell {best['model']} from {second['model']} apart ({diff:.1f} +/- "
+            f"{se:.1f} in elpd, within {PREFERENCE_SE:g} se)"
+        )
+
+    sentence = f"The data {clause(loo['datasets'])}, leaving out one dataset at a time"
+    sentence += f"; leaving out one ring at a time they {clause(loo['rings'])}."
+    bad = {r["model"]: r["n_bad_k"] for level in loo.values() for r in level if r["n_bad_k"]}
+    if bad:
+        sentence += (
+            " PSIS-LOO is unreliable for some points (Pareto k > "
+            f"{PARETO_K_MAX}: " + ", ".join(f"{m} {n}" for m, n in bad.items()) + ")."
+        )
+    if "cooperative, nu free" in chosen:
+        sentence += " Whether nu is 1/2 is the exponent verdict's (its posterior against 1/2)."
+    return {"models": chosen, "loo": loo, "sentence": sentence}
 
 
 def _stacking_weights(points: np.ndarray) -> np.ndarray:
@@ -528,6 +676,7 @@ def predict_new_type_speed(
         params = FlowParams(
             P=P, S0=nuisance["wall_ratio"][j] * mu_s * P, mu_s=mu_s, b=stacked["b"][j],
             A=stacked["A"][j] if "A" in stacked else np.nan, **at,  # no A: local rheology
+            nu=stacked["nu"][j] if "nu" in stacked else FIXED_EXPONENT,
         )  # fmt: skip
         sol = solve_draw(reference, grid, params, spec)
         rows.append(sol.speed_at(reference.r))
@@ -649,9 +798,17 @@ def report(
         "predictions": predictions,
         "loo": None,
     }
+    exponent = exponent_verdict(dt)
+    if exponent is not None:  # a fit with the cooperative length's exponent free
+        if not checked["converged"] and not force:
+            exponent["verdict"] = WITHHELD
+        out["exponent"] = exponent
     if others:
         name = dt.attrs.get("model_name", "result")
         out["loo"] = loo_comparison({name: dt, **others})
+        rheology = rheology_preference({name: dt, **others})
+        if rheology is not None:
+            out["rheology"] = rheology
     return out
 
 
@@ -680,6 +837,11 @@ def format_report(rep: dict) -> str:
     for name, why in rep["undetermined"].items():
         lines.append(f"  {name} is undetermined: {why}")
     lines.append("")
+    if rep.get("exponent"):
+        if rep["exponent"]["verdict"] == WITHHELD:
+            lines += ["exponent of the cooperative length: nu vs 1/2 withheld", ""]
+        else:
+            lines += [*format_exponent_verdict(rep["exponent"]), ""]
     if rep["group_scales"]:
         lines.append(f"{'param':<6} {'sigma_shape':>22} {'sigma_material':>22} {'P(s>m)':>7}")
         for r in rep["group_scales"]:
@@ -745,6 +907,10 @@ def format_report(rep: dict) -> str:
                     f"{r.get('elpd_diff', 0.0):>8.1f} {r.get('dse', 0.0):>7.1f} "
                     f"{r.get('weight', 1.0):>7.2f} {r['n_bad_k']:>3}/{r['n']}"
                 )
+    if rep.get("rheology"):
+        models = ", ".join(rep["rheology"]["models"])
+        lines += ["", f"which rheology (PSIS-LOO among {models}):"]
+        lines.append("  " + rep["rheology"]["sentence"])
     if rep["unreliable"] and not all(w == WITHHELD for w in rep["verdict"].values()):
         start = lines.index("verdict (" + rep["rule"] + "):")
         lines[start:] = [
