@@ -419,7 +419,8 @@ def cooperative_length(dt: xr.DataTree, datasets: Sequence[Dataset]):
     """xi^2(mu) / d^2 per dataset: kinematic (Eq. 6 solved for xi^2) against Eq. 7.
 
     Dash-dotted: the kinematic measurement from the Eq. 10 fit and the wall stresses.
-    Band: Eq. 7, ``(A d)^2 / |mu - mu_s|``, over the posterior of mu_s and A. Vertical
+    Band: Eq. 7, ``(A d)^2 / |mu - mu_s|``, over the posterior of mu_s and A (``(A d)^2
+    / |mu - mu_s|^(2 nu)`` over nu's too, where the fit has the exponent free). Vertical
     lines: mu_s from the divergence of the kinematic xi^2 (grey band: its bootstrap
     standard error), the posterior median of mu_s, and the slow-run value.
     """
@@ -429,6 +430,7 @@ def cooperative_length(dt: xr.DataTree, datasets: Sequence[Dataset]):
         colour = _dataset_colour(ds)
         mu_s = _draws(post, "mu_s", particle=ds.particle)
         A = _draws(post, "A", particle=ds.particle)
+        nu = _draws(post, "nu", particle=ds.particle) if "nu" in post else np.full_like(A, 0.5)
         try:
             kin = km.kinematic_length(ds)
         except (ValueError, RuntimeError) as exc:
@@ -436,7 +438,8 @@ def cooperative_length(dt: xr.DataTree, datasets: Sequence[Dataset]):
             continue
         mu = np.linspace(kin.mu.min(), max(kin.mu.max(), np.quantile(mu_s, 0.97)) * 1.05, 300)
         step = max(1, mu_s.size // 400)
-        theory = A[::step, None] ** 2 / np.abs(mu[None, :] - mu_s[::step, None])
+        excess = np.abs(mu[None, :] - mu_s[::step, None])
+        theory = A[::step, None] ** 2 / excess ** (2.0 * nu[::step, None])
         _band(ax, mu, theory, colour, label="Eq. 7 (posterior)", log=True)
         # xi^2 <= 0 (the flowing side, unresolved) is a gap in the line, not a jump
         xi2 = np.where(kin.xi2 > 0, kin.xi2, np.nan) / ds.d**2
