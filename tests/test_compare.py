@@ -229,8 +229,17 @@ def test_the_rheology_sentence_prefers_the_better_fit_and_says_when_it_cannot_te
     assert "cannot tell" in pref["sentence"] and "nu = 1/2" in pref["sentence"]
     assert "exponent verdict" in pref["sentence"]
     two = rheology_preference({k: fits[k] for k in ("cooperative", "local")})
-    assert two["sentence"].startswith("The data prefer cooperative (nu = 1/2) over local by")
+    assert "the data prefer cooperative (nu = 1/2) over local by" in two["sentence"]
     assert rheology_preference({k: fits[k] for k in ("cooperative", "pooled")}) is None
+    # six datasets left out whole from a heavy-tailed log-likelihood: PSIS cannot do it
+    spiky = good - 30.0 * (rng.random(good.shape) < 0.02)
+    rough = {
+        "cooperative": _fit_with_loglik("cooperative", spiky),
+        "local": _fit_with_loglik("local", spiky - 0.5),
+    }
+    sentence = rheology_preference(rough)["sentence"]
+    assert "dataset at a time, the data cannot be compared: PSIS-LOO is unreliable" in sentence
+    assert "not to be read as a preference" in sentence
 
 
 def test_dataset_log_likelihood_sums_every_measurement_of_a_dataset():

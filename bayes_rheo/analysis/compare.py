@@ -492,6 +492,8 @@ def loo_comparison(results: dict[str, xr.DataTree]) -> dict:
 
 #: An elpd difference beyond this many of its standard errors is a preference.
 PREFERENCE_SE = 2.0
+#: Share of a level's points with Pareto k > PARETO_K_MAX above which its LOO is not read.
+UNRELIABLE_SHARE = 0.01
 
 
 def rheology_label(spec) -> str:
@@ -508,7 +510,9 @@ def rheology_preference(fits: dict[str, xr.DataTree]) -> dict | None:
     fitted result comes first), compared by :func:`loo_comparison` among themselves. The
     best is preferred over the next when their elpd differs by more than
     ``PREFERENCE_SE`` standard errors of the difference; else the data cannot tell them
-    apart. Leaving out whole datasets is the level the sentence is read from (the rings
+    apart; a level where more than ``UNRELIABLE_SHARE`` of the points have Pareto k >
+    ``PARETO_K_MAX`` is not read as a preference (the eight bundled datasets, each
+    left out whole, are such a level). Leaving out whole datasets comes first (the rings
     of a profile share its nuisance parameters); the ring level is reported beside it.
     None when fewer than two rheologies are among ``fits``.
 
@@ -528,6 +532,14 @@ def rheology_preference(fits: dict[str, xr.DataTree]) -> dict | None:
     def clause(rows: list[dict]) -> str:
         best, second = rows[0], rows[1]
         diff, se = second["elpd_diff"], second["dse"]
+        bad = sum(r["n_bad_k"] for r in rows)
+        total = sum(r["n"] for r in rows)
+        if bad > UNRELIABLE_SHARE * total:
+            return (
+                f"cannot be compared: PSIS-LOO is unreliable there (Pareto k > {PARETO_K_MAX} "
+                f"for {bad} of {total} points; {best['model']} leads {second['model']} by "
+                f"{diff:.1f} +/- {se:.1f} in elpd, not to be read as a preference)"
+            )
         if diff > PREFERENCE_SE * se:
             return (
                 f"prefer {best['model']} over {second['model']} by {diff:.1f} +/- {se:.1f} "
@@ -538,14 +550,8 @@ def rheology_preference(fits: dict[str, xr.DataTree]) -> dict | None:
             f"{se:.1f} in elpd, within {PREFERENCE_SE:g} se)"
         )
 
-    sentence = f"The data {clause(loo['datasets'])}, leaving out one dataset at a time"
-    sentence += f"; leaving out one ring at a time they {clause(loo['rings'])}."
-    bad = {r["model"]: r["n_bad_k"] for level in loo.values() for r in level if r["n_bad_k"]}
-    if bad:
-        sentence += (
-            " PSIS-LOO is unreliable for some points (Pareto k > "
-            f"{PARETO_K_MAX}: " + ", ".join(f"{m} {n}" for m, n in bad.items()) + ")."
-        )
+    sentence = f"Leaving out one dataset at a time, the data {clause(loo['datasets'])}"
+    sentence += f"; leaving out one ring at a time, they {clause(loo['rings'])}."
     if "cooperative, nu free" in chosen:
         sentence += " Whether nu is 1/2 is the exponent verdict's (its posterior against 1/2)."
     return {"models": chosen, "loo": loo, "sentence": sentence}
@@ -908,7 +914,7 @@ def format_report(rep: dict) -> str:
                     f"{r.get('weight', 1.0):>7.2f} {r['n_bad_k']:>3}/{r['n']}"
                 )
     if rep.get("rheology"):
-        models = ", ".join(rep["rheology"]["models"])
+        models = "; ".join(rep["rheology"]["models"])
         lines += ["", f"which rheology (PSIS-LOO among {models}):"]
         lines.append("  " + rep["rheology"]["sentence"])
     if rep["unreliable"] and not all(w == WITHHELD for w in rep["verdict"].values()):
