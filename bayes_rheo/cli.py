@@ -285,7 +285,8 @@ def build_parser() -> argparse.ArgumentParser:
         chains=4,
         draws_help="draws per chain at most: "
         "sampling stops at the first check (every 100 draws) where every mu_s, A, b "
-        "and group scale has R-hat <= 1.01 and bulk and tail ESS >= 400 (default 3000)",
+        "(nu where free) and group scale has R-hat <= 1.01 and bulk and tail ESS >= 400 "
+        "(default 3000)",
     )
     p.add_argument("--fixed-draws", action="store_true", help="draw exactly --draws per chain")
     p.add_argument(

@@ -128,7 +128,7 @@ def convergence(dt: xr.DataTree) -> dict:
 
 
 def diagnostics(dt: xr.DataTree, group_scales: bool = False):
-    """R-hat and ESS of every mu_s, A, b (and group scale ``sigma_*``), one row each."""
+    """R-hat and ESS of every mu_s, A, b, nu (and group scale ``sigma_*``), one row each."""
     post = dt["posterior"]
     names = [p for p in PARAMETERS if p in post.data_vars]
     if group_scales:
