@@ -33,9 +33,9 @@ import numpy as np
 import xarray as xr
 
 from bayes_rheo.analysis.summary import convergence
-from bayes_rheo.forward.params import FlowParams
+from bayes_rheo.forward.params import FIXED_EXPONENT, FlowParams
 from bayes_rheo.io.results import FitResult, ParticleInfo, load, stored_metas
-from bayes_rheo.io.spec import FIXED_EXPONENT, PARAMETERS
+from bayes_rheo.io.spec import PARAMETERS
 
 #: Relative difference below which two particle types count as practically equal.
 ROPE = 0.10

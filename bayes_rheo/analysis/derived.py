@@ -12,10 +12,9 @@ import numpy as np
 import xarray as xr
 
 from bayes_rheo.forward import physics as ph
-from bayes_rheo.forward.params import FlowParams
+from bayes_rheo.forward.params import FIXED_EXPONENT, FlowParams
 from bayes_rheo.io.datasets import Dataset
 from bayes_rheo.io.results import FitResult
-from bayes_rheo.io.spec import FIXED_EXPONENT
 
 FIELDS = ("v", "gammadot", "I", "mu", "xi", "g", "g_loc")
 

@@ -57,11 +57,10 @@ import xarray as xr
 from bayes_rheo.errors import OptionError
 from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
-from bayes_rheo.forward.params import FLOW_PARAMS
+from bayes_rheo.forward.params import FIXED_EXPONENT, FLOW_PARAMS
 from bayes_rheo.io.candidates import Candidate, CandidateError
 from bayes_rheo.io.datasets import Dataset
 from bayes_rheo.io.results import FitResult
-from bayes_rheo.io.spec import FIXED_EXPONENT
 from bayes_rheo.problem.observation import (
     local_call_probability,
     regime_b_max,

@@ -12,6 +12,9 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+#: The exponent of the cooperative length in Eq. 7, ``xi = A d / sqrt(|mu - mu_s|)``.
+FIXED_EXPONENT = 0.5
+
 
 class FlowParams(NamedTuple):
     """One flow's parameters (SI units; floats, arrays or symbolic tensors alike).
@@ -35,7 +38,7 @@ class FlowParams(NamedTuple):
     b: object
     g_i: object
     g_o: object
-    nu: object = 0.5
+    nu: object = FIXED_EXPONENT
 
 
 #: Field names of :class:`FlowParams`, in the kernel's column order.

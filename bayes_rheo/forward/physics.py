@@ -1,9 +1,9 @@
 """Forward model of the cooperative nonlocal rheology in an annular Couette cell.
 
-This module depends on numpy and scipy only. The PyTensor likelihood reuses the
-array functions below by passing its own namespace as ``xp`` (``pytensor.tensor``
-provides the same names as numpy for everything used here), so the discretisation
-exists in exactly one place.
+This module depends on numpy and scipy only (and :mod:`.params` for Eq. 7's exponent).
+The PyTensor likelihood reuses the array functions below by passing its own namespace
+as ``xp`` (``pytensor.tensor`` provides the same names as numpy for everything used
+here), so the discretisation exists in exactly one place.
 
 Equations (numbers as in the LaTeX source of Fazelpour, Tang & Daniels):
 
@@ -59,6 +59,8 @@ from typing import Literal
 
 import numpy as np
 from scipy.linalg import solve_banded
+
+from bayes_rheo.forward.params import FIXED_EXPONENT
 
 BoundaryMode = Literal["dirichlet", "zero_flux"]
 
@@ -202,7 +204,7 @@ def local_fluidity(mu, *, mu_s, b, T, xp: ModuleType = np):
     return xp.where(yielded, (mu - mu_s) / (b * xp.where(yielded, mu, 1.0) * T), 0.0)
 
 
-def cooperative_length(mu, *, mu_s, A, d, nu=0.5):
+def cooperative_length(mu, *, mu_s, A, d, nu=FIXED_EXPONENT):
     """Cooperative length ``xi = A d / |mu - mu_s|^nu``, Eq. 7 (eq:k4) at ``nu = 1/2``.
 
     Parameters
@@ -433,14 +435,16 @@ def _excess_power(ad, nu):
 
 
 def _is_half(nu) -> bool:
-    return isinstance(nu, (int, float)) and nu == 0.5
+    return isinstance(nu, (int, float)) and nu == FIXED_EXPONENT
 
 
 _GAUSS_T = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
 _GAUSS_W = np.array([0.5, 0.5])
 
 
-def _source_loads(stress_ratio, *, grid: Grid, mu_s, A, b, T, d, nu=0.5, xp: ModuleType = np):
+def _source_loads(
+    stress_ratio, *, grid: Grid, mu_s, A, b, T, d, nu=FIXED_EXPONENT, xp: ModuleType = np
+):
     """Hat-function moments of the local source over each cell.
 
     The source ``S = r_s^2 kappa sqrt(P) g_loc`` is proportional to
@@ -513,7 +517,7 @@ def fluidity_system(
     g_o=0.0,
     inner: BoundaryMode = "dirichlet",
     outer: BoundaryMode = "dirichlet",
-    nu=0.5,
+    nu=FIXED_EXPONENT,
     xp: ModuleType = np,
 ):
     """Assemble the tridiagonal system for ``u = sqrt(P) g`` on ``grid``.
@@ -799,7 +803,7 @@ def fluidity_field(
     g_o,
     inner: BoundaryMode = "dirichlet",
     outer: BoundaryMode = "dirichlet",
-    nu=0.5,
+    nu=FIXED_EXPONENT,
     solve=solve_tridiagonal,
     xp: ModuleType = np,
 ):
@@ -871,7 +875,7 @@ def solve_flow(
     outer: BoundaryMode = "dirichlet",
     grid: Grid | None = None,
     rheology: str = "cooperative",
-    nu=0.5,
+    nu=FIXED_EXPONENT,
 ) -> FlowSolution:
     """Solve the cooperative model (or, with ``rheology="local"``, the local law) in the annulus.
 
@@ -973,7 +977,7 @@ def speed_profile(
     inner: BoundaryMode = "dirichlet",
     outer: BoundaryMode = "dirichlet",
     grid: Grid | None = None,
-    nu=0.5,
+    nu=FIXED_EXPONENT,
 ) -> np.ndarray:
     """Tangential speed of the cooperative model at radii ``r`` [m/s].
 

@@ -23,10 +23,10 @@ import pytensor.tensor as pt
 import xarray as xr
 from scipy.special import expit
 
-from bayes_rheo.forward.params import FLOW_PARAMS, STRESS_PARAMS
+from bayes_rheo.forward.params import FIXED_EXPONENT, FLOW_PARAMS, STRESS_PARAMS
 from bayes_rheo.inference.ops import log_speed_batch_op
 from bayes_rheo.io.datasets import Dataset
-from bayes_rheo.io.spec import FIXED_EXPONENT, PARAMETERS, ModelSpec, variance_prior
+from bayes_rheo.io.spec import PARAMETERS, ModelSpec, variance_prior
 from bayes_rheo.problem import FitProblem, GroupDesign
 from bayes_rheo.problem.observation import (
     WALL_DEPENDENT,

@@ -176,8 +176,6 @@ class Hierarchy(_Strict):
 #: A fit has the ones its spec samples: no ``A`` for the local rheology, ``nu`` only
 #: with the cooperative length's exponent free.
 PARAMETERS = ("mu_s", "A", "b", "nu")
-#: The exponent of the cooperative length in Eq. 7, ``xi = A d / sqrt(|mu - mu_s|)``.
-FIXED_EXPONENT = 0.5
 
 #: Shape a of the inverse-gamma prior of a group variance (``hierarchy.scales =
 #: "integrated"``). With ``beta = (a - 1) s^2`` an effect's marginal prior (Student-t,

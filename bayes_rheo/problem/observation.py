@@ -26,9 +26,9 @@ from scipy.special import ndtr
 
 from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
-from bayes_rheo.forward.params import FLOW_PARAMS, STRESS_PARAMS
+from bayes_rheo.forward.params import FIXED_EXPONENT, FLOW_PARAMS, STRESS_PARAMS
 from bayes_rheo.io.datasets import Dataset, data_error
-from bayes_rheo.io.spec import FIXED_EXPONENT, ModelSpec
+from bayes_rheo.io.spec import ModelSpec
 
 if TYPE_CHECKING:
     from bayes_rheo.problem.resolved import FitProblem
