@@ -77,7 +77,7 @@ def _simulate(args: argparse.Namespace) -> int:
     from bayes_rheo import simulate
     from bayes_rheo.io.datasets import load_datasets
 
-    sims = simulate.simulate_all(simulate.load_spec(args.spec or simulate.DEFAULT_SPEC))
+    sims = simulate.simulate_all(simulate.load_scenario(args.spec or simulate.DEFAULT_SPEC))
     out, source = Path(args.out), args.spec or simulate.DEFAULT_SPEC
     if args.check:
         stale = simulate.stale_datasets(sims, out)
@@ -87,7 +87,7 @@ def _simulate(args: argparse.Namespace) -> int:
             print(f"{len(sims)} datasets in {out} match a fresh simulation of {source}")
         return 1 if stale else 0
     for name, sim in sims.items():
-        simulate.write_dataset(out / name, sim)
+        sim.write(out / name)
         print(f"wrote {out / name}")
     if not args.no_figure:
         plots = _plots()

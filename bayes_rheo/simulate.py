@@ -50,6 +50,14 @@ class SimulatedDataset:
     profiles: pd.DataFrame
     truth: dict
 
+    def write(self, folder: Path | str) -> None:
+        """Check and write ``meta.toml`` and ``profiles.csv`` into ``folder``, atomically.
+
+        The checks and the atomic write are :func:`bayes_rheo.io.datasets.write_dataset`'s
+        (``folder`` is created if missing).
+        """
+        datasets.write_dataset(Path(folder), self.meta, self.profiles)
+
 
 def rate_controlled_S0(target_v, r_first, params, *, lo=0.5, hi=3.0):
     """Find ``S0`` [Pa] such that the speed at ``r_first`` is ``target_v`` [m/s].
@@ -248,8 +256,8 @@ def _stresses(r, S0, params, dataset_spec, common, rng) -> tuple[dict, dict]:
     return stress, {}
 
 
-def load_spec(path: Path | str = DEFAULT_SPEC) -> dict:
-    """Read a simulation spec (TOML).
+def load_scenario(path: Path | str = DEFAULT_SPEC) -> dict:
+    """Read a simulation scenario (TOML: the cell, the particle types and the runs).
 
     Parameters
     ----------
@@ -270,7 +278,7 @@ def simulate_all(spec: dict) -> dict[str, SimulatedDataset]:
     Parameters
     ----------
     spec : dict
-        As read by :func:`load_spec`.
+        As read by :func:`load_scenario`.
 
     Returns
     -------
@@ -288,23 +296,10 @@ def simulate_all(spec: dict) -> dict[str, SimulatedDataset]:
     return out
 
 
-def write_dataset(folder: Path, sim: SimulatedDataset) -> None:
-    """Check and write ``meta.toml`` and ``profiles.csv`` into ``folder``, each atomically.
-
-    Parameters
-    ----------
-    folder : path
-        Dataset folder (created if missing).
-    sim : SimulatedDataset
-        What to write (:func:`bayes_rheo.io.datasets.write_dataset`).
-    """
-    datasets.write_dataset(folder, sim.meta, sim.profiles)
-
-
 def stale_datasets(sims: dict[str, SimulatedDataset], out: Path) -> list[Path]:
     """Return the files under ``out`` that differ from the simulated datasets ``sims``.
 
-    Each dataset's files are compared as text with the files :func:`write_dataset`
+    Each dataset's files are compared as text with the files :meth:`SimulatedDataset.write`
     would write (a file missing counts as differing).
     """
     stale = []
@@ -352,7 +347,7 @@ def candidate_run(dt, candidate, *, draw: int, seed: int = 0, name: str | None =
             "found none for this draw either)"
         )
     flow = FlowParams(*op.params[0])
-    common = dict(load_spec()["common"])
+    common = dict(load_scenario()["common"])
     common |= {
         "slip": ref.slip,
         "g_i_per_wall_rate": flow.g_i * ds.d / U,

@@ -76,7 +76,7 @@ def main():
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)
             datasets = FitResult(dt).datasets
-            simulate.write_dataset(tmp / "new" / "candidate", sim)
+            sim.write(tmp / "new" / "candidate")
             datasets = [*datasets, *load_datasets([tmp / "new" / "candidate"])]
             t = time.perf_counter()
             refit = fit(

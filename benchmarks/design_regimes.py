@@ -71,7 +71,7 @@ def refit_with_run(
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         datasets = FitResult(dt).datasets
-        simulate.write_dataset(tmp / "new" / "candidate", sim)
+        sim.write(tmp / "new" / "candidate")
         new = load_datasets([tmp / "new" / "candidate"])
         called = {w.dataset: w for w in inner_wall_regimes(new, spec)}["candidate"]
         refit = fit(

@@ -72,8 +72,8 @@ def posterior_data(name, folder):
     if name == "bundled":
         return load_datasets([shipped("data")])
     out = folder / name
-    for ds_name, sim in simulate.simulate_all(simulate.load_spec(SIMULATED[name])).items():
-        simulate.write_dataset(out / ds_name, sim)
+    for ds_name, sim in simulate.simulate_all(simulate.load_scenario(SIMULATED[name])).items():
+        sim.write(out / ds_name)
     return load_datasets(sorted(out.iterdir()))
 
 

@@ -58,7 +58,7 @@ def main():
     args = parser.parse_args()
     nuts = {k: _number(v) for k, v in (item.split("=", 1) for item in args.nuts)}
     spec = load_spec(args.model)
-    sim_spec = simulate.load_spec(args.spec)
+    sim_spec = simulate.load_scenario(args.spec)
     print(
         f"{args.spec}; model {spec.name}; 4 x ({args.tune} + "
         f"{'' if args.fixed_draws else 'at most '}{args.draws})"
@@ -70,7 +70,7 @@ def main():
         folder = Path(tempfile.mkdtemp())
         realisation = {**sim_spec, "seed": sim_spec["seed"] + offset}
         for name, sim in simulate.simulate_all(realisation).items():
-            simulate.write_dataset(folder / name, sim)
+            sim.write(folder / name)
         return load_datasets(
             sorted(p for p in folder.iterdir() if not args.datasets or p.name in args.datasets)
         )

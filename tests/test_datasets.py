@@ -718,7 +718,12 @@ def test_validate_does_not_modify_files(folder):
 
 def test_content_hash_is_stable(tmp_path, folder):
     digest = load_dataset(folder).content_hash()
-    assert len(digest) == 64 and int(digest, 16) >= 0
+    # the documented scheme: each file's name, length and bytes, meta.toml first
+    expected = hashlib.sha256()
+    for name in ("meta.toml", "profiles.csv"):
+        data = (folder / name).read_bytes()
+        expected.update(f"{name}\0{len(data)}\0".encode() + data)
+    assert digest == expected.hexdigest()
     assert load_dataset(folder).content_hash() == digest
 
     # Independent of location and modification time: only the bytes count.

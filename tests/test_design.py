@@ -266,7 +266,7 @@ def test_a_candidate_run_simulates_at_the_designed_operating_point(result, tmp_p
 
     cand = Candidate("fast", "acrylic-circle", None, None, CELL, 5000.0, 30.0, "d/s")
     sim = simulate.candidate_run(result, cand, draw=7, seed=2, name="fast")
-    simulate.write_dataset(tmp_path / "fast", sim)
+    sim.write(tmp_path / "fast")
     ds = load_datasets([tmp_path / "fast"])[0]
     ref = load_datasets([BUNDLED_DATA / CELL])[0]
     assert ds.wall_speed == pytest.approx(30.0 * ref.d) and ds.P == pytest.approx(5000, rel=0.1)

@@ -33,7 +33,7 @@ def test_the_top_candidate_shrinks_b_as_predicted(tmp_path):
     realised = {}
     for cand in (repeat, fast):
         sim = simulate.candidate_run(dt, cand, draw=0, seed=1, name=cand.label)
-        simulate.write_dataset(tmp_path / cand.label, sim)
+        sim.write(tmp_path / cand.label)
         refit = fit([*datasets, *load_datasets([tmp_path / cand.label])], spec, **SETTINGS)
         realised[cand.label] = float(np.log(refit["posterior"]["b"]).std())
         print(cand.label, rows[cand.label]["sd_predicted_b"], realised[cand.label])

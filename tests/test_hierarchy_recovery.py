@@ -44,7 +44,7 @@ def test_bundled_data_reproduce_the_papers_conclusions():
 @pytest.mark.slow
 def test_a_known_structure_unlike_the_papers_is_named(tmp_path):
     # mu_s set by material only, A by shape only (log-linear in the composition), b shared
-    spec = simulate.load_spec()
+    spec = simulate.load_scenario()
     A_shape = {"circle": 0.30, "ellipse": 0.45, "pentagon": 0.15}
     mu_s_material = {"acrylic": 0.24, "ps3": 0.32, "psm4": 0.18}
     for p in spec["particle"].values():
@@ -53,7 +53,7 @@ def test_a_known_structure_unlike_the_papers_is_named(tmp_path):
         p["b"] = 1.1
     folders = []
     for name, sim in simulate.simulate_all(spec).items():
-        simulate.write_dataset(tmp_path / name, sim)
+        sim.write(tmp_path / name)
         folders.append(tmp_path / name)
     dt = fit(load_datasets(folders), load_spec(), posterior_predictive=False, **SETTINGS)
     assert _verdict(dt) == {"mu_s": "material", "A": "shape", "b": "undetermined"}
@@ -79,9 +79,9 @@ def test_b_by_material_is_named_where_the_walls_flow(tmp_path):
     # decides per dataset that these walls are local, so their speeds carry b.
     from bayes_rheo.problem.observation import inner_wall_regimes
 
-    spec = simulate.load_spec(BUNDLED_DATA / "flowing.toml")
+    spec = simulate.load_scenario(BUNDLED_DATA / "flowing.toml")
     for name, sim in simulate.simulate_all(spec).items():
-        simulate.write_dataset(tmp_path / name, sim)
+        sim.write(tmp_path / name)
     datasets = load_datasets(sorted(tmp_path.iterdir()))
     model = load_spec()
     assert {w.regime for w in inner_wall_regimes(datasets, model)} == {"local"}

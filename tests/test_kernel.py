@@ -77,7 +77,7 @@ def _reference_jacobian(n, inner, outer, rheology, cell=CELL, rings=RINGS):
         outer=outer,
         **_kind(rheology),
     )
-    jac = pytensor.gradient.jacobian(fg.log_v_at, theta)
+    jac = pytensor.gradient.jacobian(fg.log_v_at, theta, vectorize=True)  # no Scan: fast build
     return pytensor.function([theta], [fg.log_v_at, jac], mode="FAST_COMPILE")
 
 
@@ -205,11 +205,11 @@ def test_a_failed_solve_is_nan_for_its_own_dataset_only():
     )
 
 
-def test_constants_agree_with_the_reference():
-    assert (
-        K._Z_MAX == ph._Z_MAX and K._Z_SERIES == ph._Z_SERIES and K._WALL_CELLS == ph._WALL_CELLS
-    )
-    np.testing.assert_array_equal([K._GT0, K._GT1], ph._GAUSS_T)
+def test_the_scheme_constants_have_one_home_shared_with_the_reference():
+    # the reference solve uses the kernel's own objects, not copies kept equal by hand
+    for name in ("Z_MAX", "Z_SERIES", "WALL_CELLS"):
+        assert getattr(ph, name) is getattr(K, name), name
+    np.testing.assert_array_equal([K.GAUSS_T0, K.GAUSS_T1], ph._GAUSS_T)
 
 
 def test_layout_rejects_unknown_modes_and_bad_cells():
@@ -237,6 +237,37 @@ def test_op_gradient_is_the_jacobian_contracted_per_dataset():
         np.testing.assert_array_equal(value, ref_v)
         expected = np.stack([weights[:40] @ ref_j[:40], weights[40:] @ ref_j[40:]])
         np.testing.assert_allclose(grad, expected, rtol=1e-13)
+
+
+def test_the_ops_outputs_are_typed_from_the_kernels_parameters():
+    layout = np.array([K.layout(**CELL, n=120, exponent="free")])
+    offsets = np.array([0, RINGS.size])
+    node = log_speed_batch_op.make_node(pt.dmatrix("P"), layout, offsets, RINGS)
+    assert node.outputs[1].type.shape == (RINGS.size, K.NPAR)
+    shapes = log_speed_batch_op.infer_shape(node, [(1, K.NPAR), layout.shape, (2,), (40,)])
+    assert shapes == [(RINGS.size,), (RINGS.size, K.NPAR)]
+    logv, jac = K.log_speed_batch(_params(dict(FLOWING, nu=0.4))[None], layout, offsets, RINGS)
+    for out, value in zip(node.outputs, (logv, jac), strict=True):
+        out.type.filter(value, strict=True)  # the kernel's arrays fit the declared types
+
+
+def test_the_op_passes_verify_grad_with_the_exponent_free():
+    # in log parameters, so that every column (nu's included) moves by the same relative
+    # step; the nu column is non-zero only in a free-exponent layout
+    layout = np.array([K.layout(**CELL, n=120, exponent="free")] * 2)
+    offsets = np.array([0, 40, 70])
+    rings = np.concatenate([RINGS, RINGS[:30]])
+    log_theta = np.log([_params(dict(CREEPING, nu=0.4)), _params(dict(FLOWING, nu=0.6))])
+    weights = np.random.default_rng(5).normal(size=rings.size)
+    _, jac = K.log_speed_batch(np.exp(log_theta), layout, offsets, rings)
+    assert np.abs(jac[:, K.PARAMS.index("nu")]).max() > 1e-2
+
+    def cost(log_p):
+        return pt.dot(weights, log_speed_batch_op(pt.exp(log_p), layout, offsets, rings)[0])
+
+    pytensor.gradient.verify_grad(
+        cost, [log_theta], rng=np.random.default_rng(0), eps=1e-7, abs_tol=1e-4, rel_tol=1e-5
+    )
 
 
 @pytest.mark.filterwarnings("error")

@@ -22,7 +22,7 @@ from bayes_rheo.simulate import DEFAULT_SPEC
 matplotlib.use("Agg")
 DATA = DEFAULT_SPEC.parent
 NAMES = ["acrylic-circle-10kPa", "acrylic-pentagon-10kPa", "vi4-0.58kPa"]
-FLOW = ["mu_s", "A", "b", "P", "S0", "tau0", "r0", "g_i", "g_o", "v_floor", "log_v_extra_sd"]
+FLOW = ["mu_s", "A", "b", "nu", "P", "S0", "tau0", "r0", "g_i", "g_o", "v_floor", "log_v_extra_sd"]
 
 
 def prior_result(spec, names=NAMES):
@@ -185,3 +185,24 @@ def test_cli_plot_names_the_result_that_lacks_a_figures_input(result, tmp_path, 
     assert main(["plot", str(path), "--only", "prior_posterior"]) == 1
     err = capsys.readouterr().err
     assert f"bayes-rheo plot: {path}: this result has no prior group" in err
+
+
+def test_derived_xi_uses_each_draws_exponent():
+    from bayes_rheo.analysis.derived import posterior_fields
+    from bayes_rheo.forward import physics as ph
+
+    dt, datasets = prior_result(load_spec("free_exponent"), names=["acrylic-circle-10kPa"])
+    ds = datasets[0]
+    fields = posterior_fields(dt, datasets, n_draws=6)[ds.name]
+    post = dt["posterior"].to_dataset().stack(sample=("chain", "draw"))
+    nu = post["nu"].sel(particle=ds.particle).values[fields.sample.values]
+    assert np.ptp(nu) > 0.05 and np.all(np.abs(nu - 0.5) > 1e-3)  # the draws' own nu
+    mu_s = post["mu_s"].sel(particle=ds.particle).values[fields.sample.values]
+    A = post["A"].sel(particle=ds.particle).values[fields.sample.values]
+    mu = fields["mu"].values
+    for k in range(nu.size):
+        expected = ph.cooperative_length(mu[k], mu_s=mu_s[k], A=A[k], d=ds.d, nu=nu[k])
+        np.testing.assert_allclose(fields["xi"].values[k], expected, rtol=1e-12)
+        assert not np.allclose(
+            fields["xi"].values[k], ph.cooperative_length(mu[k], mu_s=mu_s[k], A=A[k], d=ds.d)
+        )

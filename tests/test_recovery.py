@@ -13,7 +13,7 @@ CELL = {"R_i": 0.15, "R_o": 0.30, "wall_speed": 0.02}
 
 
 def simulated_pair(tmp_path):
-    spec = simulate.load_spec()
+    spec = simulate.load_scenario()
     particle = {
         "material": "test",
         "shape": {"circle": 1.0},
@@ -31,7 +31,7 @@ def simulated_pair(tmp_path):
         entry = {"name": name, "particle": "test-circle", "P": P, "P_se": P_se, "S0_paper": 0.0}
         rng = np.random.default_rng(100 + k)
         sim = simulate.simulate_dataset(name, entry, particle, CELL, common, rng)
-        simulate.write_dataset(tmp_path / name, sim)
+        sim.write(tmp_path / name)
         folders.append(tmp_path / name)
     return load_datasets(folders)
 

@@ -52,8 +52,8 @@ def test_bundled_flows_are_rate_controlled_and_creeping(bundled):
 
 def test_simulation_is_deterministic_and_matches_the_committed_files(capsys):
     assert main(["simulate", "--check"]) == 0
-    a = simulate.simulate_all(simulate.load_spec())
-    b = simulate.simulate_all(simulate.load_spec())
+    a = simulate.simulate_all(simulate.load_scenario())
+    b = simulate.simulate_all(simulate.load_scenario())
     for name in a:
         assert a[name].profiles.equals(b[name].profiles)
 
@@ -145,7 +145,7 @@ def test_the_flowing_scenario_yields_at_the_wall_with_the_local_wall_fluidity(tm
     from bayes_rheo.forward import physics as ph
     from bayes_rheo.io.datasets import load_dataset
 
-    spec = simulate.load_spec(BUNDLED_DATA / "flowing.toml")
+    spec = simulate.load_scenario(BUNDLED_DATA / "flowing.toml")
     sims = simulate.simulate_all(spec)
     assert len(sims) == 8
     bs = {spec["particle"][p]["b"] for p in spec["particle"]}
@@ -163,7 +163,7 @@ def test_the_flowing_scenario_yields_at_the_wall_with_the_local_wall_fluidity(tm
         mu = ph.shear_stress(r, R_i=t["R_i"], S0=t["S0"], tau0=t["tau0"], r0=t["r0"]) / t["P"]
         width = (r[mu > t["mu_s"]].max() - t["R_i"]) / t["d"]
         assert 1.0 <= width <= 4.0, (name, width)
-        simulate.write_dataset(tmp_path / name, sim)
+        sim.write(tmp_path / name)
         load_dataset(tmp_path / name)  # valid
 
 
@@ -171,7 +171,7 @@ def test_the_mixed_design_has_a_creeping_and_a_flowing_wall_per_type(tmp_path):
     from bayes_rheo.forward import physics as ph
     from bayes_rheo.io.datasets import load_dataset
 
-    spec = simulate.load_spec(BUNDLED_DATA / "mixed.toml")
+    spec = simulate.load_scenario(BUNDLED_DATA / "mixed.toml")
     for name, sim in simulate.simulate_all(spec).items():
         t, entry = sim.truth, next(e for e in spec["dataset"] if e["name"] == name)
         U = entry.get("wall_speed", spec["cell"]["wall_speed"])
@@ -184,5 +184,5 @@ def test_the_mixed_design_has_a_creeping_and_a_flowing_wall_per_type(tmp_path):
         else:  # slow: rate controlled, the wall held far below its local fluidity
             assert t["g_i"] == pytest.approx(0.05 * U / t["d"])
             assert g_loc > 100 * t["g_i"]
-        simulate.write_dataset(tmp_path / name, sim)
+        sim.write(tmp_path / name)
         load_dataset(tmp_path / name)  # valid

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 import xarray as xr
 
-from bayes_rheo.analysis.summary import convergence
+from bayes_rheo.analysis.summary import HDI_PROB, convergence
 from bayes_rheo.forward.params import FIXED_EXPONENT, FlowParams
 from bayes_rheo.io.results import FitResult, ParticleInfo, load, stored_metas
 from bayes_rheo.io.spec import PARAMETERS
@@ -41,7 +41,6 @@ from bayes_rheo.io.spec import PARAMETERS
 ROPE = 0.10
 #: Posterior probability of a difference beyond the ROPE that counts as an effect.
 DECISIVE = 0.95
-HDI_PROB = 0.94
 #: The verdict of a fit that has not converged (``compare`` without ``--force``).
 WITHHELD = "withheld"
 #: Pareto k above which a PSIS-LOO term is unreliable (Vehtari et al.).

@@ -113,7 +113,7 @@ def posterior_fields(
             rows["gammadot"].append(sol.gammadot)
             rows["I"].append(sol.I)
             rows["mu"].append(sol.mu)
-            rows["xi"].append(ph.cooperative_length(sol.mu, mu_s=p.mu_s, A=p.A, d=ds.d))
+            rows["xi"].append(ph.cooperative_length(sol.mu, mu_s=p.mu_s, A=p.A, d=ds.d, nu=p.nu))
             rows["g"].append(sol.g)
             rows["g_loc"].append(sol.g_loc)
         v_rings = np.array(v_rings)

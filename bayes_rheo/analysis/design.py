@@ -70,9 +70,9 @@ from bayes_rheo.problem.observation import (
 
 #: The particle type's parameters a candidate run is ranked on. A fit with the
 #: cooperative length's exponent free is not ranked (:func:`design` says so).
-PARAMETERS = ("mu_s", "A", "b")
+RANKED = ("mu_s", "A", "b")
 #: Fisher coordinates (log scale), the type's three first.
-COORDS = (*PARAMETERS, *(name for name in FLOW_PARAMS if name not in (*PARAMETERS, "nu")))
+COORDS = (*RANKED, *(name for name in FLOW_PARAMS if name not in (*RANKED, "nu")))
 #: Rings whose predicted speed is within this factor of the tracking floor are left out.
 FLOOR_MARGIN = 3.0
 #: Prior sd of log tau0 for a new run (HalfNormal on tau0 / P: broad in log).
@@ -171,19 +171,19 @@ def type_draws(dt, post, cand: Candidate, idx) -> np.ndarray:
             flat_draws(post[p].sel(particle=cand.particle), idx)
             if p in post
             else np.ones(idx.size)
-            for p in PARAMETERS
+            for p in RANKED
         ]
         return np.column_stack(cols)
     from bayes_rheo.analysis.compare import predict_new_type
 
     pred = predict_new_type(dt, cand.shape, cand.material)
-    missing = [p for p in PARAMETERS if p in post and p not in pred]
+    missing = [p for p in RANKED if p in post and p not in pred]
     if missing:
         raise CandidateError(
             f"{cand.source}: candidate {cand.label!r}: a new shape x material needs a fit "
             f"with a hierarchy on {', '.join(missing)} (this one has none to predict from)"
         )
-    cols = [flat_draws(pred[p], idx) if p in pred else np.ones(idx.size) for p in PARAMETERS]
+    cols = [flat_draws(pred[p], idx) if p in pred else np.ones(idx.size) for p in RANKED]
     return np.column_stack(cols)
 
 
@@ -202,7 +202,7 @@ def _layout(ds: Dataset, spec, n: int, rings: np.ndarray):
 class _Run:
     """A candidate run's kernel inputs per draw, its wall stress still to be found."""
 
-    params: np.ndarray  # (n, 9): S0 and g_i are set per wall stress
+    params: np.ndarray  # (n, NPAR): S0 and g_i are set per wall stress
     g_lat: np.ndarray  # the latent wall fluidity per draw [1/s]; inf where the wall is local
     T: float  # microscopic time at P [s]
     floor: float  # fluidity of a local wall below yield [1/s]
@@ -351,10 +351,10 @@ def continuation_path(P_ref, U_ref, P, U):
 class OperatingPoint:
     """The operating point a candidate reaches, per draw, and what the choice rests on."""
 
-    params: np.ndarray  # (n, 9) kernel rows at the reached point
+    params: np.ndarray  # (n, NPAR) kernel rows at the reached point
     local: np.ndarray  # the wall sits at its local fluidity
     logv: np.ndarray  # (n, rings) at the reference rings
-    jac: np.ndarray  # (n, rings, 9)
+    jac: np.ndarray  # (n, rings, NPAR)
     solved: np.ndarray
     points: np.ndarray  # operating points per draw (stable and unstable)
     stable_points: np.ndarray  # stable ones
@@ -442,7 +442,7 @@ def _reference_ratio(theta, ref: Reference) -> np.ndarray:
 
 
 def sensitivities(params, local, jac) -> np.ndarray:
-    """``d log v / d log u`` (n, rings, 9) for the coordinates :data:`COORDS`.
+    """``d log v / d log u`` (n, rings, len(COORDS)) for the coordinates :data:`COORDS`.
 
     ``jac`` is the kernel's ``d log v / d params``. A local wall's fluidity is not a
     coordinate: ``g_i = g_loc(S0, P, mu_s, b)`` moves with them (``T ~ P^-1/2``).
@@ -460,7 +460,7 @@ def sensitivities(params, local, jac) -> np.ndarray:
 
 
 def fisher(params, local, logv, jac, ref: Reference, spec):
-    """Fisher information (n, 9, 9) of one run's measurements in log :data:`COORDS`.
+    """Fisher information (n, len(COORDS), len(COORDS)) of one run's measurements in log COORDS.
 
     Also returns the number of rings above the tracking floor per draw.
     """
@@ -640,9 +640,9 @@ def design(
         brought there would give), ``rings_used`` (median rings above the
         floor), ``draws_used``, ``rank``.
     """
-    bad = [t for t in target if t not in PARAMETERS]
+    bad = [t for t in target if t not in RANKED]
     if bad:
-        raise CandidateError(f"target: expected some of {', '.join(PARAMETERS)}, got {bad}")
+        raise CandidateError(f"target: expected some of {', '.join(RANKED)}, got {bad}")
     result = FitResult.of(dt)
     spec = result.spec
     if spec.exponent == "free":
@@ -653,7 +653,7 @@ def design(
     post = dt["posterior"]
     idx = _draw_index(post, n_draws, seed) if draw_index is None else np.asarray(draw_index)
     datasets = {ds.name: ds for ds in result.datasets}
-    t_idx = [PARAMETERS.index(t) for t in target]
+    t_idx = [RANKED.index(t) for t in target]
     rows = []
     for cand in candidates:
         theta = type_draws(dt, post, cand, idx)
@@ -716,7 +716,7 @@ def design(
             "b_max": regime_b_max(spec),
         }
         var = np.mean(pred_var[solved], axis=0) if any_solved else np.full(3, np.nan)
-        for j, p in enumerate(PARAMETERS):
+        for j, p in enumerate(RANKED):
             row[f"sd_now_{p}"] = float(np.sqrt(cov_now[j, j]))
             row[f"sd_predicted_{p}"] = float(np.sqrt(var[j])) if any_solved else None
         rows.append(row)
@@ -727,7 +727,7 @@ def design(
 
 def format_design(rows: list[dict], target: Sequence[str]) -> str:
     """Return the ranked table as text."""
-    sd_head = " ".join(f"{'sd log ' + p:>15}" for p in PARAMETERS)
+    sd_head = " ".join(f"{'sd log ' + p:>15}" for p in RANKED)
     hdr = (
         f"{'rank':>4} {'candidate':<40} {'U/d [1/s]':>9} {'pts':>4} {'2 st':>5} {'wall':>5} "
         f"{'fit':>5} {'EIG':>6} {'other':>6} "
@@ -746,7 +746,7 @@ def format_design(rows: list[dict], target: Sequence[str]) -> str:
         cells = [
             f"{r[f'sd_now_{p}']:.3f}->"
             + ("  -  " if r[f"sd_predicted_{p}"] is None else f"{r[f'sd_predicted_{p}']:.3f}")
-            for p in PARAMETERS
+            for p in RANKED
         ]
         eig = "-" if r["eig"] is None else f"{r['eig']:.2f}"
         pts = "-" if r["operating_points"] is None else f"{r['operating_points']:g}"

@@ -14,6 +14,7 @@ import xarray as xr
 from bayes_rheo.io.results import sampling_time, stored_metas
 from bayes_rheo.io.spec import PARAMETERS
 
+#: Probability mass of the highest-density intervals every report gives.
 HDI_PROB = 0.94
 #: Thresholds below which a plain warning is printed.
 R_HAT_MAX = 1.01

@@ -44,6 +44,8 @@ This module needs numpy and numba only (and :mod:`.params` for the parameters' n
 from __future__ import annotations
 
 import math
+from hashlib import sha256
+from pathlib import Path
 
 import numba
 import numpy as np
@@ -61,13 +63,20 @@ LAYOUT = ("R_i", "R_o", "d", "rho", "n", "inner", "outer", "rheology")
 DIRICHLET, ZERO_FLUX = 0, 1
 COOPERATIVE, LOCAL, FREE_EXPONENT = 0, 1, 2
 
-# The constants of bayes_rheo.forward.physics (repeated as literals for numba; a test checks
-# that they agree).
-_Z_MAX = 9.0e4
-_Z_SERIES = 1.0e-2
-_WALL_CELLS = 4
-_GT0 = 0.5 - 0.5 / math.sqrt(3.0)
-_GT1 = 0.5 + 0.5 / math.sqrt(3.0)
+# The scheme's constants, shared with the reference solve (bayes_rheo.forward.physics
+# imports them from here). They live in this file because numba freezes globals when it
+# compiles and its cache is keyed by this file alone: a constant defined elsewhere could
+# change without invalidating the cached kernel.
+#: Largest ``h^2 Q`` used in the fitted coefficients: beyond it the fluidity falls by more
+#: than e^-150 per cell and the exact value no longer matters (avoids overflow).
+Z_MAX = 9.0e4
+#: Below this ``h^2 Q`` the fitted coefficients are evaluated by their series.
+Z_SERIES = 1.0e-2
+#: Cells next to the outer wall interpolated in ``v`` rather than ``log v``.
+WALL_CELLS = 4
+#: The two-point Gauss-Legendre nodes on [0, 1] (the source integral).
+GAUSS_T0 = 0.5 - 0.5 / math.sqrt(3.0)
+GAUSS_T1 = 0.5 + 0.5 / math.sqrt(3.0)
 _TINY = 1e-300
 _LOG_TINY = math.log(_TINY)
 
@@ -122,18 +131,23 @@ N_W1, N_W2 = W1_U + 1, W2_RES + 1  # workspace rows (1-D and 2-D)
 _jit = numba.njit(cache=True, fastmath=False, error_model="numpy")
 
 
-def _source_version() -> int:
-    """Integer hash of this file: part of the PyTensor numba cache key of the Op."""
-    from hashlib import sha256
-    from pathlib import Path
+def source_version(path: Path | str) -> int:
+    """Integer hash of a module's source file, the salt of its compiled code's cache keys.
 
+    PyTensor's on-disk numba cache is keyed by the Op type, its props, the salt its numba
+    dispatch returns and ``config.numba__fastmath`` only: if a kernel or its jit options
+    changed without the salt changing, the stale compiled kernel would be loaded. Hashing
+    the whole module invalidates the cache on every edit of it.
+    """
     try:
-        return int(sha256(Path(__file__).read_bytes()).hexdigest()[:12], 16)
-    except OSError:
+        src = Path(path).read_bytes()
+    except OSError:  # source unavailable (e.g. zipped install): bump by hand
         return 1
+    return int(sha256(src).hexdigest()[:12], 16)
 
 
-KERNEL_VERSION = _source_version()
+#: This file's :func:`source_version`: part of the PyTensor numba cache key of the Op.
+KERNEL_VERSION = source_version(__file__)
 
 
 # Small helpers are inlined into the stage that calls them; the stages are `_jit`
@@ -165,10 +179,10 @@ def _fitted(z):
     """``(psi, sigma, dpsi/dz, dsigma/dz)`` of the fitted Numerov weights at ``z``.
 
     ``psi = 2 (cosh sqrt z - 1) / z`` and ``sigma = sinh(sqrt z) / sqrt z``, from their
-    Taylor series below ``_Z_SERIES`` (which covers the slightly negative ``z`` that the
+    Taylor series below ``Z_SERIES`` (which covers the slightly negative ``z`` that the
     cylindrical term gives where ``mu`` is near ``mu_s``), from one exponential above.
     """
-    if z < _Z_SERIES:
+    if z < Z_SERIES:
         psi = 1.0 + z * (1.0 / 12.0 + z * (1.0 / 360.0 + z / 20160.0))
         sigma = 1.0 + z * (1.0 / 6.0 + z * (1.0 / 120.0 + z / 5040.0))
         dpsi = 1.0 / 12.0 + z * (1.0 / 180.0 + z / 6720.0)
@@ -296,7 +310,7 @@ def _fitted_weights(p, d, L, n, r, mu, dmu, z, dz, psi, sig, dpsi, dsig, free):
     With ``u = sqrt(r / L) g`` and the unit coordinate ``t = (r - R_i) / L`` the
     fluidity equation reads ``u_tt = Q u - S`` with ``Q = L^2 (|mu - mu_s|^(2 nu) / (A
     d)^2 - 1 / (4 r^2))`` (``nu = 1/2`` unless the exponent is ``free``); ``z`` is
-    clipped at ``_Z_MAX`` (zero derivative there, as for the reference's minimum).
+    clipped at ``Z_MAX`` (zero derivative there, as for the reference's minimum).
     ``psi``, ``sig`` and their ``z`` derivatives come from :func:`_fitted`; ``dz`` (node
     x parameter) carries ``mu``'s partials, ``mu_s``, ``A`` and ``nu``.
     """
@@ -311,8 +325,8 @@ def _fitted_weights(p, d, L, n, r, mu, dmu, z, dz, psi, sig, dpsi, dsig, free):
         delta = mu[k] - mu_s
         pw, dpw, dpw_nu = _excess_power(abs(delta), nu, free)
         zk = c * pw - h2 * L2 / (4.0 * r[k] * r[k])
-        if zk > _Z_MAX:
-            zk = _Z_MAX  # derivative zero, as for the reference's minimum
+        if zk > Z_MAX:
+            zk = Z_MAX  # derivative zero, as for the reference's minimum
         else:
             cd = c * dpw
             cs = cd if delta > 0.0 else (-cd if delta < 0.0 else 0.0)
@@ -390,7 +404,7 @@ def _cell_moments(
     left = 0.0
     right = 0.0
     for qd in range(2):
-        tq = _GT0 if qd == 0 else _GT1
+        tq = GAUSS_T0 if qd == 0 else GAUSS_T1
         t = t_lo + width * tq
         x = R_i + L * (k * h + h * t)
         S, cF, cm, dS_nu, mq_x, d_P, d_S0, d_tau0, d_r0 = _source_at(
@@ -803,7 +817,7 @@ def _interpolate_rings(R_i, R_o, L, n, r, v, dv, sl, dsl, r_eval, logv, jac):
     Each ring's cell of the uniform grid is found by index, and the cubic Hermite basis
     in ``r`` (the slopes are d/dr) interpolates ``log(v / (R_o - r))``, smooth toward the
     fixed outer wall when the wall shear rate is finite, with the exact slope
-    ``(log v)' + 1 / (R_o - r)``, ``(log v)' = sl / v``. In the ``_WALL_CELLS`` cells next
+    ``(log v)' + 1 / (R_o - r)``, ``(log v)' = sl / v``. In the ``WALL_CELLS`` cells next
     to the outer wall (``v -> 0`` there, every logarithm is singular) and where a node
     speed is not positive it interpolates ``v`` itself. Both are floored at
     ``log(_TINY)``, where the Jacobian is zero.
@@ -814,7 +828,7 @@ def _interpolate_rings(R_i, R_o, L, n, r, v, dv, sl, dsl, r_eval, logv, jac):
         k = min(max(k, 0), n - 1)
         k1 = k + 1
         h00, h10, h01, h11 = _hermite_basis(ri, r[k], r[k1])
-        if k >= n - _WALL_CELLS or v[k] <= 0.0 or v[k1] <= 0.0:
+        if k >= n - WALL_CELLS or v[k] <= 0.0 or v[k1] <= 0.0:
             vi = h00 * v[k] + h10 * sl[k] + h01 * v[k1] + h11 * sl[k1]
             if vi > _TINY:
                 logv[i] = math.log(vi)

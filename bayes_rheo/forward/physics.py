@@ -1,6 +1,7 @@
 """Forward model of the cooperative nonlocal rheology in an annular Couette cell.
 
-This module depends on numpy and scipy only (and :mod:`.params` for Eq. 7's exponent).
+This module depends on numpy and scipy only (and :mod:`.params` for Eq. 7's exponent,
+:mod:`.kernel` for the scheme's constants, which the fused kernel shares).
 The PyTensor likelihood reuses the array functions below by passing its own namespace
 as ``xp`` (``pytensor.tensor`` provides the same names as numpy for everything used
 here), so the discretisation exists in exactly one place.
@@ -60,6 +61,7 @@ from typing import Literal
 import numpy as np
 from scipy.linalg import solve_banded
 
+from bayes_rheo.forward.kernel import GAUSS_T0, GAUSS_T1, WALL_CELLS, Z_MAX, Z_SERIES
 from bayes_rheo.forward.params import FIXED_EXPONENT
 
 BoundaryMode = Literal["dirichlet", "zero_flux"]
@@ -71,13 +73,6 @@ BoundaryMode = Literal["dirichlet", "zero_flux"]
 #: cell and a short cooperative length reach 4e-3 (use 24 or more per grain there).
 CELLS_PER_GRAIN = 16
 MIN_INTERVALS = 64
-
-# Largest h^2 Q used in the fitted coefficients: beyond it the fluidity falls by more
-# than e^-150 per cell and the exact value no longer matters (avoids overflow).
-_Z_MAX = 9.0e4
-_Z_SERIES = 1.0e-2
-# Cells next to the outer wall interpolated in v rather than log v.
-_WALL_CELLS = 4
 
 
 # --------------------------------------------------------------------------------------
@@ -358,7 +353,7 @@ class Grid:
         P_ss = -beta * P_s
         G = P_ss / (2.0 * P) - P_s**2 / (4.0 * P**2)
         c = P_s / (2.0 * P)
-        if np.min(G) / n**2 <= -_Z_SERIES:
+        if np.min(G) / n**2 <= -Z_SERIES:
             raise ValueError(
                 f"grid of {n} intervals is too coarse for a cell with R_i = {R_i} m: "
                 "the spacing must stay below a fifth of R_i"
@@ -411,12 +406,12 @@ class Grid:
 def _fitted_coefficients(z, xp: ModuleType = np):
     """Return ``phi(z) = 2 (cosh sqrt z - 1)``, ``psi = phi / z``, ``sigma = sinh(sqrt z)/sqrt z``.
 
-    Series below ``_Z_SERIES`` (which covers the slightly negative ``z`` that the
-    cylindrical term gives; :meth:`Grid.make` guarantees ``z > -_Z_SERIES``), one
+    Series below ``Z_SERIES`` (which covers the slightly negative ``z`` that the
+    cylindrical term gives; :meth:`Grid.make` guarantees ``z > -Z_SERIES``), one
     exponential above, finite gradients on both branches.
     """
-    z = xp.minimum(z, _Z_MAX)
-    small = z < _Z_SERIES
+    z = xp.minimum(z, Z_MAX)
+    small = z < Z_SERIES
     x = 0.5 * xp.sqrt(xp.where(small, 1.0, z))
     e = xp.exp(x)
     sh, ch = 0.5 * (e - 1.0 / e), 0.5 * (e + 1.0 / e)
@@ -438,7 +433,7 @@ def _is_half(nu) -> bool:
     return isinstance(nu, (int, float)) and nu == FIXED_EXPONENT
 
 
-_GAUSS_T = np.array([0.5 - 0.5 / np.sqrt(3.0), 0.5 + 0.5 / np.sqrt(3.0)])
+_GAUSS_T = np.array([GAUSS_T0, GAUSS_T1])
 _GAUSS_W = np.array([0.5, 0.5])
 
 
@@ -669,7 +664,7 @@ class HermiteInterpolator:
         self.h10 = t * (1 - t) ** 2
         self.h01 = t * t * (3 - 2 * t)
         self.h11 = t * t * (t - 1)
-        self.in_last = k >= grid.n - _WALL_CELLS
+        self.in_last = k >= grid.n - WALL_CELLS
         self.r = r
 
     def __call__(self, v, gammadot, *, grid: Grid, xp: ModuleType = np):

@@ -30,7 +30,7 @@ from bayes_rheo.io.datasets import Dataset
 from bayes_rheo.io.results import ResultAttrs, data_hash, datasets_group
 from bayes_rheo.io.spec import PARAMETERS, ModelSpec
 from bayes_rheo.problem import FitProblem, resolve
-from bayes_rheo.problem.observation import measurements, posterior_log_speed
+from bayes_rheo.problem.observation import measurements
 
 #: Deterministics left out of the stored posterior (recomputed on demand).
 UNSTORED = ("v_model",)
@@ -574,7 +574,7 @@ def add_observation_groups(
         for name in ("v_floor", "log_v_extra_sd", "P", "S0", "tau0", "r0", "phi0", "phi_i")
     }
     latent["mu_s"] = post["mu_s"].transpose("chain", "draw", "particle").to_numpy()
-    latent["log_v_at"] = posterior_log_speed(post, problem)
+    latent["log_v_at"] = problem.posterior_log_speed(post)
     coords = {"chain": post["chain"].to_numpy(), "draw": post["draw"].to_numpy()}
     loglik, predictive = {}, {}
     rng = np.random.default_rng(seed)

@@ -305,7 +305,7 @@ def wall_regime_draws(draws: xr.Dataset, seed: int) -> dict[str, xr.DataArray]:
 
 
 def kernel_log_speed(problem: FitProblem, params, rows):
-    """Symbolic ``log v`` at every ring of the datasets ``rows`` from a (D, 9) parameter matrix.
+    """Symbolic ``log v`` at the rings of the datasets ``rows`` from a (D, NPAR) parameter matrix.
 
     One :class:`bayes_rheo.inference.ops.LogSpeedBatch` call for all of them (a dataset may
     appear twice: the latent regime of a wall that may yield).
@@ -325,7 +325,7 @@ def build_model(problem: FitProblem, *, log_speed=kernel_log_speed) -> pm.Model:
         ``mu_s``, ``A``, ``b``.
     log_speed : callable
         ``log_speed(problem, params, rows)``: the likelihood's forward model, symbolic
-        ``log v`` at the rings of the datasets ``rows`` from their (D, 9) parameters
+        ``log v`` at the rings of the datasets ``rows`` from their (D, NPAR) parameters
         (default :func:`kernel_log_speed`, the fused kernel; the tests put the reference
         PyTensor graph here to check it against).
 

@@ -1,17 +1,15 @@
 """The fused likelihood kernel as a PyTensor Op, with its Jacobian as the gradient.
 
 :class:`LogSpeedBatch` wraps :func:`bayes_rheo.forward.kernel.log_speed_batch`: ``log v`` at
-every ring of every dataset and its Jacobian with respect to the nine flow parameters
-in one call. A numba implementation is registered with PyTensor's numba backend, so
-nutpie runs the kernel natively; the gradient contracts the Jacobian with the
-cotangent, adding no second solve to the graph.
+every ring of every dataset and its Jacobian with respect to the flow parameters
+(:data:`bayes_rheo.forward.kernel.PARAMS`) in one call. A numba implementation is
+registered with PyTensor's numba backend, so nutpie runs the kernel natively; the
+gradient contracts the Jacobian with the cotangent, adding no second solve to the graph.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from hashlib import sha256
-from pathlib import Path
 
 import numpy as np
 import pytensor.tensor as pt
@@ -24,7 +22,9 @@ from pytensor.link.numba.dispatch.basic import (
 )
 from pytensor.tensor.variable import TensorVariable
 
-__all__ = ["LogSpeedBatch", "log_speed_batch_op", "source_version"]
+from bayes_rheo.forward.kernel import NPAR, source_version
+
+__all__ = ["LogSpeedBatch", "log_speed_batch_op"]
 
 
 def _as_float64_vector(value: object, name: str) -> TensorVariable:
@@ -35,21 +35,6 @@ def _as_float64_vector(value: object, name: str) -> TensorVariable:
     if var.type.dtype != "float64":
         var = pt.cast(var, "float64")
     return var
-
-
-def source_version(path: Path | str) -> int:
-    """Integer hash of a module's source file, the salt of its Ops' numba cache keys.
-
-    PyTensor's on-disk numba cache is keyed by the Op type, its props, this salt and
-    ``config.numba__fastmath`` only: if a kernel or its jit options changed without
-    the salt changing, the stale compiled kernel would be loaded. Hashing the whole
-    module invalidates the cache on every edit of it.
-    """
-    try:
-        src = Path(path).read_bytes()
-    except OSError:  # source unavailable (e.g. zipped install): bump by hand
-        return 1
-    return int(sha256(src).hexdigest()[:12], 16)
 
 
 _CACHE_SALT = source_version(__file__)
@@ -63,12 +48,12 @@ _CACHE_SALT = source_version(__file__)
 class LogSpeedBatch(Op):
     """``log v`` at the rings of every dataset, and its Jacobian, in one kernel call.
 
-    Inputs: ``params`` (D, 9) float64 (columns :data:`bayes_rheo.forward.kernel.PARAMS`),
-    ``layout`` (D, 8) float64, ``offsets`` (D + 1,) int64 and ``r_eval`` (M,) float64, as
-    in :func:`bayes_rheo.forward.kernel.log_speed_batch`. Outputs: ``logv`` (M,) and ``jac``
-    (M, 9). Only ``params`` is differentiable; its gradient is the Jacobian contracted
-    with the cotangent of ``logv`` ring by ring and summed per dataset, so taking the
-    gradient adds no second solve to the graph.
+    Inputs: ``params`` (D, NPAR) float64 (columns :data:`bayes_rheo.forward.kernel.PARAMS`,
+    ``NPAR`` of them), ``layout`` (D, 8) float64, ``offsets`` (D + 1,) int64 and ``r_eval``
+    (M,) float64, as in :func:`bayes_rheo.forward.kernel.log_speed_batch`. Outputs:
+    ``logv`` (M,) and ``jac`` (M, NPAR). Only ``params`` is differentiable; its gradient
+    is the Jacobian contracted with the cotangent of ``logv`` ring by ring and summed per
+    dataset, so taking the gradient adds no second solve to the graph.
     """
 
     __props__ = ()
@@ -89,7 +74,7 @@ class LogSpeedBatch(Op):
         m = r_eval.type.shape[0]
         outputs = [
             pt.vector(dtype="float64", shape=(m,)),
-            pt.matrix(dtype="float64", shape=(m, 9)),
+            pt.matrix(dtype="float64", shape=(m, NPAR)),
         ]
         return Apply(self, [params, layout, offsets, r_eval], outputs)
 
@@ -105,9 +90,9 @@ class LogSpeedBatch(Op):
         output_storage[1][0] = jac
 
     def infer_shape(self, node, shapes) -> list[tuple]:
-        """Return ``[(M,), (M, 9)]``."""
+        """Return ``[(M,), (M, NPAR)]``."""
         (m,) = shapes[3]
-        return [(m,), (m, 9)]
+        return [(m,), (m, NPAR)]
 
     def connection_pattern(self, node) -> list[list[bool]]:
         """Only ``params`` is connected to the outputs."""

@@ -39,7 +39,7 @@ import re
 import shutil
 import tempfile
 import tomllib
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Self, get_args, get_origin
@@ -265,14 +265,20 @@ class Dataset:
         str
             Hexadecimal digest; empty for a dataset that holds no files (a resample).
         """
-        if not self.files:
-            return ""
-        digest = hashlib.sha256()
-        for name in (META, PROFILES):
-            data = self.files[name]
-            digest.update(f"{name}\0{len(data)}\0".encode())
-            digest.update(data)
-        return digest.hexdigest()
+        return files_hash(self.files) if self.files else ""
+
+
+def files_hash(files: Mapping[str, bytes]) -> str:
+    """SHA-256 of a dataset's two files: each file's name, length and bytes, in order.
+
+    The hash of :meth:`Dataset.content_hash`, and of a result's stored copy of the files.
+    """
+    digest = hashlib.sha256()
+    for name in (META, PROFILES):
+        data = files[name]
+        digest.update(f"{name}\0{len(data)}\0".encode())
+        digest.update(data)
+    return digest.hexdigest()
 
 
 # --------------------------------------------------------------------------- meta.toml

@@ -31,7 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from bayes_rheo.errors import ResultError
 from bayes_rheo.io._atomic import atomic_path, file_mode
-from bayes_rheo.io.datasets import META, PROFILES, Dataset, dataset_from_files
+from bayes_rheo.io.datasets import Dataset, dataset_from_files, files_hash
 from bayes_rheo.io.spec import ModelSpec, SpecError
 
 
@@ -259,23 +259,14 @@ def check_identity(dt: xr.DataTree, source: str = "result") -> ResultAttrs:
     if stored_data:
         found = hashlib.sha256()
         for files in stored_data.values():
-            found.update(_files_hash(files).encode())
+            encoded = {name: text.encode("utf-8") for name, text in files.items()}
+            found.update(files_hash(encoded).encode())
         if found.hexdigest() != attrs.data_hash:
             raise ResultError(
                 f"{source}: datasets: the stored datasets' files do not hash to data_hash "
                 f"({attrs.data_hash[:12]}...): they are not the data that were fitted"
             )
     return attrs
-
-
-def _files_hash(files: dict[str, str]) -> str:
-    """:meth:`Dataset.content_hash` of a dataset's stored files (text as stored)."""
-    digest = hashlib.sha256()
-    for name in (META, PROFILES):
-        data = files[name].encode("utf-8")
-        digest.update(f"{name}\0{len(data)}\0".encode())
-        digest.update(data)
-    return digest.hexdigest()
 
 
 @dataclass(frozen=True, eq=False)

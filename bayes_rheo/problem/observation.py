@@ -7,10 +7,11 @@
 - the walls: boundary modes as the solver sees them (:func:`wall_modes`), which wall
   fluidities are parameters (:func:`sampled_walls`) and the value used where not
   (:func:`unsampled_wall_fluidity`, from the data for a ``fixed`` wall), and whether
-  an inner wall flows at its local fluidity or creeps below it (:func:`inner_wall_regimes`);
-- the kernel's parameter matrix of posterior draws (:func:`flow_parameters`,
-  :func:`posterior_log_speed`; the kernel's constant inputs are the resolved
-  problem's, :meth:`bayes_rheo.problem.FitProblem.kernel_inputs`).
+  an inner wall flows at its local fluidity or creeps below it (:func:`inner_wall_regimes`).
+
+The kernel's inputs of posterior draws are the resolved problem's
+(:meth:`bayes_rheo.problem.FitProblem.flow_parameters`, ``kernel_inputs``), which builds
+on this module and not the other way round.
 """
 
 from __future__ import annotations
@@ -18,20 +19,14 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 from types import ModuleType
-from typing import TYPE_CHECKING
 
 import numpy as np
-import xarray as xr
 from scipy.special import ndtr
 
-from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
-from bayes_rheo.forward.params import FIXED_EXPONENT, FLOW_PARAMS, STRESS_PARAMS
+from bayes_rheo.forward.params import STRESS_PARAMS
 from bayes_rheo.io.datasets import Dataset, data_error
 from bayes_rheo.io.spec import ModelSpec
-
-if TYPE_CHECKING:
-    from bayes_rheo.problem.resolved import FitProblem
 
 
 def shear_rate_from_speed(dv_dr, v, r):
@@ -228,63 +223,6 @@ def wall_modes(spec: ModelSpec) -> tuple[str, str]:
     inner = "zero_flux" if spec.boundary.inner == "zero_flux" else "dirichlet"
     outer = "zero_flux" if spec.boundary.outer == "zero_flux" else "dirichlet"
     return inner, outer
-
-
-def flow_parameters(post: xr.Dataset, problem: FitProblem):
-    """Return the kernel's (..., dataset, 9) parameter array of every posterior draw.
-
-    Parameters
-    ----------
-    post : xarray.Dataset
-        Posterior (dims ``chain, draw``, and ``dataset`` / ``particle``).
-    problem : FitProblem
-        The fitted problem (a wall fluidity its spec does not sample comes from
-        :func:`unsampled_wall_fluidity`).
-
-    Returns
-    -------
-    ndarray, shape (chain, draw, dataset, 10)
-        Columns in the order of :data:`bayes_rheo.forward.params.FLOW_PARAMS`.
-    """
-    datasets, spec = problem.datasets, problem.spec
-
-    def per_dataset(name):
-        return (
-            post[name].sel(dataset=problem.names).transpose("chain", "draw", "dataset").to_numpy()
-        )
-
-    def per_particle(name):
-        values = post[name].sel(particle=[ds.particle for ds in datasets])
-        return values.transpose("chain", "draw", "particle").to_numpy()
-
-    shape = (post.sizes["chain"], post.sizes["draw"], len(datasets))
-    columns = {name: per_dataset(name) for name in STRESS_PARAMS}
-    columns |= {"mu_s": per_particle("mu_s"), "b": per_particle("b")}
-    columns["A"] = per_particle("A") if "A" in post else np.ones(shape)
-    columns["nu"] = per_particle("nu") if "nu" in post else np.full(shape, FIXED_EXPONENT)
-    for key in ("g_i", "g_o"):
-        if key in problem.sampled_walls:
-            columns[key] = per_dataset(key)
-        else:
-            values = [unsampled_wall_fluidity(ds, spec, key) for ds in datasets]
-            columns[key] = np.broadcast_to(np.array(values), shape)
-    return np.stack([columns[name] for name in FLOW_PARAMS], axis=-1)
-
-
-def posterior_log_speed(post: xr.Dataset, problem: FitProblem):
-    """Return the forward model's log v at every ring (``ring`` dim) for every draw.
-
-    Returns
-    -------
-    ndarray, shape (chain, draw, ring)
-    """
-    params = flow_parameters(post, problem)
-    layout, offsets, r_eval = problem.kernel_inputs()
-    flat = params.reshape(-1, *params.shape[2:])
-    out = np.empty((flat.shape[0], r_eval.size))
-    for i in range(flat.shape[0]):
-        out[i] = kernel.log_speed_batch(flat[i], layout, offsets, r_eval)[0]
-    return out.reshape(*params.shape[:2], r_eval.size)
 
 
 #: Measurements that depend on the inner wall's regime (its stress and fluidity).

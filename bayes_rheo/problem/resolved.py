@@ -6,10 +6,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import xarray as xr
 
 from bayes_rheo.errors import OptionError
 from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.params import FIXED_EXPONENT, FLOW_PARAMS, STRESS_PARAMS
 from bayes_rheo.io.datasets import Dataset, DatasetError, Problem, data_error
 from bayes_rheo.io.spec import ModelSpec
 from bayes_rheo.problem.observation import (
@@ -17,6 +19,7 @@ from bayes_rheo.problem.observation import (
     inner_wall_regimes,
     ring_mask,
     sampled_walls,
+    unsampled_wall_fluidity,
     wall_modes,
 )
 
@@ -129,6 +132,58 @@ class FitProblem:
         rings = [self.rings[j] for j in rows]
         offsets = np.concatenate([[0], np.cumsum([r.size for r in rings])]).astype(np.int64)
         return self.layout[rows], offsets, np.concatenate(rings)
+
+    def flow_parameters(self, post: xr.Dataset) -> np.ndarray:
+        """Return the kernel's parameter matrix of every posterior draw.
+
+        Parameters
+        ----------
+        post : xarray.Dataset
+            Posterior (dims ``chain, draw``, and ``dataset`` / ``particle``). A wall
+            fluidity the spec does not sample comes from
+            :func:`bayes_rheo.problem.observation.unsampled_wall_fluidity`.
+
+        Returns
+        -------
+        ndarray, shape (chain, draw, dataset, NPAR)
+            Columns in the order of :data:`bayes_rheo.forward.params.FLOW_PARAMS`.
+        """
+
+        def per_dataset(name):
+            values = post[name].sel(dataset=self.names)
+            return values.transpose("chain", "draw", "dataset").to_numpy()
+
+        def per_particle(name):
+            values = post[name].sel(particle=[ds.particle for ds in self.datasets])
+            return values.transpose("chain", "draw", "particle").to_numpy()
+
+        shape = (post.sizes["chain"], post.sizes["draw"], len(self.datasets))
+        columns = {name: per_dataset(name) for name in STRESS_PARAMS}
+        columns |= {"mu_s": per_particle("mu_s"), "b": per_particle("b")}
+        columns["A"] = per_particle("A") if "A" in post else np.ones(shape)
+        columns["nu"] = per_particle("nu") if "nu" in post else np.full(shape, FIXED_EXPONENT)
+        for key in ("g_i", "g_o"):
+            if key in self.sampled_walls:
+                columns[key] = per_dataset(key)
+            else:
+                values = [unsampled_wall_fluidity(ds, self.spec, key) for ds in self.datasets]
+                columns[key] = np.broadcast_to(np.array(values), shape)
+        return np.stack([columns[name] for name in FLOW_PARAMS], axis=-1)
+
+    def posterior_log_speed(self, post: xr.Dataset) -> np.ndarray:
+        """Return the forward model's ``log v`` at every ring for every posterior draw.
+
+        Returns
+        -------
+        ndarray, shape (chain, draw, ring)
+        """
+        params = self.flow_parameters(post)
+        layout, offsets, r_eval = self.kernel_inputs()
+        flat = params.reshape(-1, *params.shape[2:])
+        out = np.empty((flat.shape[0], r_eval.size))
+        for i in range(flat.shape[0]):
+            out[i] = kernel.log_speed_batch(flat[i], layout, offsets, r_eval)[0]
+        return out.reshape(*params.shape[:2], r_eval.size)
 
 
 def resolve(datasets: Sequence[Dataset], spec: ModelSpec) -> FitProblem:

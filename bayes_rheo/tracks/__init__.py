@@ -16,7 +16,7 @@ from bayes_rheo.tracks.profile import (
     make_profiles,
     ring_edges,
     ring_overlap,
-    write_dataset,
+    write_profiles,
 )
 from bayes_rheo.tracks.simulate import SimulatedTracks, simulate_tracks
 
@@ -36,5 +36,5 @@ __all__ = [
     "ring_edges",
     "ring_overlap",
     "simulate_tracks",
-    "write_dataset",
+    "write_profiles",
 ]

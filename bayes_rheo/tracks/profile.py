@@ -1228,7 +1228,7 @@ def ring_overlap(r, edges: np.ndarray, grain_area: float) -> tuple[np.ndarray, n
 # --------------------------------------------------------------------------- writing
 
 
-def write_dataset(out: Path | str, profiles: Profiles, cell: Cell, source: str = "") -> Path:
+def write_profiles(out: Path | str, profiles: Profiles, cell: Cell, source: str = "") -> Path:
     """Validate the dataset and write its folder atomically; return its path.
 
     :func:`bayes_rheo.io.datasets.write_dataset` checks the files before writing and
@@ -1288,7 +1288,7 @@ def dataset_from_tracks(
     prof = make_profiles(df, cell, linked=linked)
     for message in prof.messages:
         say(f"note: {message}")
-    written = write_dataset(out, prof, cell, source=Path(tracks).name)
+    written = write_profiles(out, prof, cell, source=Path(tracks).name)
     tr = prof.tracking
     return written, (
         f"wrote {written}: {len(prof.table)} rings of {tr['ring_width']:.3g} m, blocks of "

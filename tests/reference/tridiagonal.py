@@ -33,7 +33,7 @@ from pytensor.link.numba.dispatch.basic import (
 )
 from pytensor.tensor.variable import TensorVariable
 
-from bayes_rheo.inference.ops import source_version
+from bayes_rheo.forward.kernel import source_version
 
 __all__ = ["TridiagonalSolve", "adjoint_solve", "tridiagonal_solve", "tridiagonal_solve_op"]
 
