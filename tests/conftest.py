@@ -1,20 +1,38 @@
-"""Fixtures shared by the test modules."""
+"""Fixtures shared by the test modules.
 
+The suite's one sampled fit of the bundled data (:func:`small_fit`) is made once per
+session by ``bayes-rheo fit`` in a fresh process with empty compile caches, as on a new
+machine, and read by every test that only reads a result: the command line, the
+summaries, the derived fields, the post-processing checks and the tour notebook.
+``test_reproducible.py`` repeats the same command with the caches it filled. Under
+pytest-xdist the workers share it (a file lock); with pytest's cache on, it is kept
+between runs, keyed by everything it depends on (the package's source, the specs, the
+data, the locked versions and the command), so an edit of any of them makes it anew.
+"""
+
+import hashlib
 import json
 import os
 import shutil
 import subprocess
 import sys
-import tempfile
 import threading
+from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from filelock import FileLock
 
 from bayes_rheo.io.datasets import load_datasets
 from bayes_rheo.io.resources import BUNDLED_DATA
 
 HERE = Path(__file__).parent
+ROOT = HERE.parent
+
+#: The shared fit: two particle types of two materials, one with wall torques (the
+#: circles), one with photoelastic profiles and no torque (Vi4); one short chain.
+SMALL_FIT_DATA = ("acrylic-circle-10kPa", "vi4-0.58kPa")
+SMALL_FIT_SETTINGS = ("--draws", "30", "--tune", "30", "--chains", "1", "--seed", "5")
 
 
 @pytest.fixture(scope="session")
@@ -23,62 +41,121 @@ def bundled():
     return load_datasets([BUNDLED_DATA])
 
 
-class _FreshProcessFits(threading.Thread):
-    """``tests/seeded_fit.py`` in a fresh process with empty caches, then again warm."""
+@dataclass(frozen=True)
+class SmallFit:
+    """The shared fit's result file, what the command wrote on stderr, and its caches."""
 
-    def __init__(self):
-        super().__init__(daemon=True)
-        self.cache = Path(tempfile.mkdtemp(prefix="bayes-rheo-caches-"))
-        self.results, self.error = [], None
+    path: Path
+    stderr: str
+    caches: Path
 
-    def run(self):
+    def command(self, out: Path) -> list[str]:
+        """The ``bayes-rheo fit`` command that made it, writing to ``out``."""
+        data = [str(BUNDLED_DATA / name) for name in SMALL_FIT_DATA]
+        return ["fit", *data, *SMALL_FIT_SETTINGS, "--out", str(out), "--no-progress"]
+
+    def run_fresh(self, out: Path) -> subprocess.CompletedProcess:
+        """Run the command in a fresh process on this fit's compile caches."""
         env = {
             **os.environ,
-            "NUMBA_CACHE_DIR": str(self.cache / "numba"),
-            "PYTENSOR_FLAGS": f"base_compiledir={self.cache / 'pytensor'}",
+            "NUMBA_CACHE_DIR": str(self.caches / "numba"),
+            "PYTENSOR_FLAGS": f"base_compiledir={self.caches / 'pytensor'}",
         }
+        code = "import sys; from bayes_rheo.cli import main; sys.exit(main(sys.argv[1:]))"
+        return subprocess.run(
+            [sys.executable, "-c", code, *self.command(out)],
+            env=env, capture_output=True, text=True, timeout=1200,
+        )  # fmt: skip
+
+
+def _inputs_hash() -> str:
+    """Hash of everything the shared fit depends on."""
+    digest = hashlib.sha256(json.dumps([SMALL_FIT_DATA, SMALL_FIT_SETTINGS]).encode())
+    files = [
+        *sorted((ROOT / "bayes_rheo").rglob("*.py")),
+        *sorted((ROOT / "models").glob("*.toml")),
+        *(BUNDLED_DATA / name / part for name in SMALL_FIT_DATA for part in ("meta.toml",
+          "profiles.csv")),
+        ROOT / "uv.lock",
+    ]  # fmt: skip
+    for path in files:
+        digest.update(f"{path.relative_to(ROOT)}\0".encode() + path.read_bytes())
+    digest.update(sys.executable.encode())
+    return digest.hexdigest()[:16]
+
+
+def _shared_folder(config, tmp_path_factory, shared: bool = False) -> Path:
+    """pytest's cache (kept between runs) if on, else the run's temporary folder.
+
+    Under xdist the run's temporary folder is the parent of each worker's (``shared``:
+    the controller's own, which is that parent).
+    """
+    cache = getattr(config, "cache", None)
+    if cache is not None:
+        return Path(cache.mkdir("bayes_rheo_small_fit"))
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") and not shared else base
+
+
+def _make_small_fit(root: Path) -> SmallFit:
+    """Return the shared fit under ``root``, fitting it first if no one has (locked)."""
+    key = _inputs_hash()
+    folder = root / key
+    fit = SmallFit(folder / "new" / "fit.nc", "", folder / "caches")
+    with FileLock(str(root / "fit.lock")):
+        done = folder / "done.json"
+        if not done.exists():
+            for old in root.iterdir():  # an earlier source's fit: not needed again
+                if old.is_dir():
+                    shutil.rmtree(old, ignore_errors=True)
+            out = fit.run_fresh(fit.path)
+            if out.returncode:
+                raise RuntimeError(f"the shared fit failed:\n{out.stderr}")
+            done.write_text(json.dumps({"stderr": out.stderr}))
+        stderr = json.loads(done.read_text())["stderr"]
+    return SmallFit(fit.path, stderr, fit.caches)
+
+
+def _wants_small_fit(config) -> bool:
+    """Whether the test files this session was given use the shared fit."""
+    paths = [Path(a.split("::")[0]) for a in config.args] or [HERE]
+    files = [f for p in paths for f in ([p] if p.is_file() else sorted(p.rglob("test_*.py")))]
+    return any("small_fit" in f.read_text() for f in files if f.suffix == ".py")
+
+
+class _Prefetch(threading.Thread):
+    """The shared fit, made while the first tests run (on the core they leave idle)."""
+
+    def __init__(self, root: Path):
+        super().__init__(daemon=True)
+        self.root = root
+
+    def run(self):
         try:
-            for _ in ("cold", "warm"):
-                out = subprocess.run(
-                    [sys.executable, str(HERE / "seeded_fit.py"), str(BUNDLED_DATA)],
-                    env=env, capture_output=True, text=True, timeout=900,
-                )  # fmt: skip
-                if out.returncode:
-                    raise RuntimeError(out.stderr)
-                self.results.append(json.loads(out.stdout.splitlines()[-1]))
-        except Exception as exc:  # reported by the test that asks
-            self.error = exc
+            _make_small_fit(self.root)
+        except Exception:  # the fixture tries again and reports it
+            pass
 
 
-_FITS = pytest.StashKey[_FreshProcessFits]()
+@pytest.hookimpl(trylast=True)  # after pytest has set up its temporary folders
+def pytest_configure(config):
+    """Under xdist, the controller starts the shared fit before the workers start."""
+    if os.environ.get("PYTEST_XDIST_WORKER") or not getattr(config.option, "numprocesses", 0):
+        return
+    if _wants_small_fit(config):
+        _Prefetch(_shared_folder(config, config._tmp_path_factory, shared=True)).start()
 
 
 @pytest.hookimpl(trylast=True)  # after -m and -k have deselected
 def pytest_collection_modifyitems(session, config, items):
-    """Start the fresh-process fits when the session starts, if a test will use them."""
-    if any("fresh_process_fits" in getattr(item, "fixturenames", ()) for item in items):
-        fits = _FreshProcessFits()
-        fits.start()
-        config.stash[_FITS] = fits
+    """Without xdist, the shared fit starts as soon as the tests that use it are known."""
+    if os.environ.get("PYTEST_XDIST_WORKER") or getattr(config.option, "numprocesses", 0):
+        return
+    if any("small_fit" in getattr(item, "fixturenames", ()) for item in items):
+        _Prefetch(_shared_folder(config, config._tmp_path_factory)).start()
 
 
-def pytest_unconfigure(config):
-    fits = config.stash.get(_FITS, None)
-    if fits is not None:
-        fits.join(timeout=900)
-        shutil.rmtree(fits.cache, ignore_errors=True)
-
-
-@pytest.fixture
-def fresh_process_fits(request):
-    """Wait for the cold and the warm fresh-process fits: ``() -> (cache, cold, warm)``."""
-
-    def wait():
-        fits = request.config.stash[_FITS]
-        fits.join(timeout=900)
-        if fits.error is not None:
-            raise fits.error
-        cold, warm = fits.results
-        return fits.cache, cold, warm
-
-    return wait
+@pytest.fixture(scope="session")
+def small_fit(request, tmp_path_factory) -> SmallFit:
+    """The shared fit (made here, or by the prefetch, another worker or an earlier run)."""
+    return _make_small_fit(_shared_folder(request.config, tmp_path_factory))

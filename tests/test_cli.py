@@ -5,40 +5,20 @@ import json
 import pytest
 
 from bayes_rheo.cli import main
-from bayes_rheo.io.resources import BUNDLED_DATA
 
 
-def test_cli_fit_and_summary_end_to_end(tmp_path, capsys):
-    out = tmp_path / "new" / "fit.nc"
-    code = main(
-        [
-            "fit",
-            str(BUNDLED_DATA / "acrylic-pentagon-10kPa"),
-            str(BUNDLED_DATA / "acrylic-circle-10kPa"),
-            "--draws",
-            "30",
-            "--tune",
-            "30",
-            "--chains",
-            "1",
-            "--seed",
-            "5",
-            "--out",
-            str(out),
-            "--no-progress",
-        ]
-    )
-    assert code == 0 and out.exists()
+def test_cli_fit_and_summary_end_to_end(small_fit, capsys):
+    # the shared fit is `bayes-rheo fit` run into a folder that did not exist
+    out = small_fit.path
+    assert out.exists()
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
-    assert f"creating the folder {out.parent}" in capsys.readouterr().err
+    assert f"creating the folder {out.parent}" in small_fit.stderr
     assert main(["summary", str(out), "--format", "json"]) == 0
     captured = capsys.readouterr()
     summary = json.loads(captured.out)
     assert set(summary) == {"parameters", "diagnostics"}
     assert [(p["name"], p["particle"]) for p in summary["parameters"]] == [
-        (name, particle)
-        for name in ("mu_s", "A", "b")
-        for particle in ("acrylic-circle", "acrylic-pentagon")
+        (name, particle) for name in ("mu_s", "A", "b") for particle in ("acrylic-circle", "vi4")
     ]
     keys = {
         "name",
@@ -74,7 +54,7 @@ def test_cli_fit_and_summary_end_to_end(tmp_path, capsys):
         "neither",
         "undetermined",
     }
-    assert [c["contrast"] for c in rep["contrasts"]][:1] == ["pentagon - circle (acrylic)"]
+    assert {c["contrast"] for c in rep["contrasts"]} == {"vi4 - acrylic (1 acrylic-circle)"}
     assert main(["compare", str(out), "--against", str(out)]) == 0
     assert "PSIS-LOO over datasets" in capsys.readouterr().out
     assert "warning:" in captured.err  # 30 draws cannot reach ESS 400
@@ -87,7 +67,7 @@ def test_cli_fit_and_summary_end_to_end(tmp_path, capsys):
     for group in ("posterior", "log_likelihood", "posterior_predictive", "observed_data"):
         assert group in dt.children
     assert dt.attrs["model_name"] == "cooperative" and "datasets" not in dt.attrs
-    assert "acrylic-pentagon-10kPa" in dt["datasets"]["dataset"].values
+    assert list(dt["datasets"]["dataset"].values) == ["acrylic-circle-10kPa", "vi4-0.58kPa"]
     assert len(dt.attrs["data_hash"]) == 64
 
 

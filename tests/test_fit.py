@@ -5,7 +5,7 @@ import pymc as pm
 import pytensor
 import pytest
 
-from bayes_rheo.inference.fit import fit, laplace_starts
+from bayes_rheo.inference.fit import laplace_starts
 from bayes_rheo.inference.model import build_model
 from bayes_rheo.inference.progress import Phases
 from bayes_rheo.io.datasets import load_datasets
@@ -15,15 +15,16 @@ from bayes_rheo.problem import resolve
 
 
 @pytest.fixture(scope="module")
-def small_fit():
-    datasets = load_datasets([BUNDLED_DATA / "vi4-0.58kPa"])  # photoelastic profiles too
-    spec = load_spec()
-    dt = fit(datasets, spec, draws=40, tune=40, chains=1, seed=5, progress="quiet")
-    return dt, datasets, spec
+def shared(small_fit):
+    """The suite's shared fit (Vi4 has photoelastic profiles too), its datasets and spec."""
+    from bayes_rheo.io.results import FitResult, load
+
+    result = FitResult(load(small_fit.path))
+    return result.tree, list(result.datasets), result.spec
 
 
-def test_log_likelihood_equals_pymc(small_fit):
-    dt, datasets, spec = small_fit
+def test_log_likelihood_equals_pymc(shared):
+    dt, datasets, spec = shared
     reference = pm.compute_log_likelihood(
         dt.copy(),
         model=build_model(resolve(datasets, spec)),
@@ -37,14 +38,14 @@ def test_log_likelihood_equals_pymc(small_fit):
         np.testing.assert_allclose(ours[name].values, reference[name].values, rtol=1e-9, atol=1e-9)
 
 
-def test_the_prior_group_is_drawn_from_the_fitted_model_and_kept_on_saving(small_fit, tmp_path):
+def test_the_prior_group_is_drawn_from_the_fitted_model_and_kept_on_saving(shared, tmp_path):
     from bayes_rheo.inference.fit import PRIOR_DRAWS, prior_group
     from bayes_rheo.io.results import load, save
 
-    dt, datasets, spec = small_fit
+    dt, datasets, spec = shared
     prior = dt["prior"].to_dataset()
     assert set(prior.data_vars) == {"mu_s", "A", "b"}
-    assert dict(prior.sizes) == {"chain": 1, "draw": PRIOR_DRAWS, "particle": 1}
+    assert dict(prior.sizes) == {"chain": 1, "draw": PRIOR_DRAWS, "particle": 2}
     again = prior_group(build_model(resolve(datasets, spec)), seed=5)
     xr_equal = [np.array_equal(prior[n].values, again[n].values) for n in prior.data_vars]
     assert all(xr_equal)  # the fit's seed decides it, apart from the sampler's stream
@@ -54,8 +55,8 @@ def test_the_prior_group_is_drawn_from_the_fitted_model_and_kept_on_saving(small
     assert np.array_equal(loaded["prior"]["b"].values, prior["b"].values)
 
 
-def test_posterior_predictive_follows_the_models_observation_distributions(small_fit):
-    dt, datasets, spec = small_fit
+def test_posterior_predictive_follows_the_models_observation_distributions(shared):
+    dt, datasets, spec = shared
     model = build_model(resolve(datasets, spec))
     post = dt["posterior"].to_dataset()
     values = [model.rvs_to_values[rv] for rv in model.free_RVs]
@@ -124,12 +125,21 @@ def test_atomic_files_get_the_users_normal_permissions(tmp_path, umask, mode):
     assert [p.name for p in (tmp_path / "new").iterdir()] == ["result.nc"]
 
 
-def test_sampling_until_a_rule_holds_stops_at_a_check_and_equals_the_fixed_run():
-    from bayes_rheo.inference.fit import compile_model, sample_compiled
+@pytest.fixture(scope="module")
+def ellipses():
+    """One dataset's model, compiled once for the sampler tests (the sampler's settings
+    are the spec's ``[sampler]``, read when sampling, not when compiling)."""
+    from bayes_rheo.inference.fit import compile_model
 
-    datasets = load_datasets([BUNDLED_DATA / "acrylic-ellipse-10kPa"])
     spec = load_spec("cooperative")
-    _, compiled = compile_model(resolve(datasets, spec))
+    datasets = load_datasets([BUNDLED_DATA / "acrylic-ellipse-10kPa"])
+    return spec, compile_model(resolve(datasets, spec))[1]
+
+
+def test_sampling_until_a_rule_holds_stops_at_a_check_and_equals_the_fixed_run(ellipses):
+    from bayes_rheo.inference.fit import sample_compiled
+
+    spec, compiled = ellipses
     seen = []
 
     def until(dt):  # holds from the third check on: a rule of the draws only
@@ -154,13 +164,11 @@ def test_sampling_until_a_rule_holds_stops_at_a_check_and_equals_the_fixed_run()
     assert capped["sample_stats"].attrs["sampling_stopped"] == "cap"
 
 
-def test_the_specs_tree_depth_caps_the_sampler():
-    from bayes_rheo.inference.fit import compile_model, sample_compiled
+def test_the_specs_tree_depth_caps_the_sampler(ellipses):
+    from bayes_rheo.inference.fit import sample_compiled
 
-    datasets = load_datasets([BUNDLED_DATA / "acrylic-ellipse-10kPa"])
-    spec = load_spec("cooperative")
+    spec, compiled = ellipses
     shallow = spec.model_copy(update={"sampler": spec.sampler.model_copy(update={"maxdepth": 4})})
-    _, compiled = compile_model(resolve(datasets, shallow))
     dt = sample_compiled(compiled, shallow, draws=20, tune=20, chains=1, seed=2)
     depth = dt["sample_stats"]["depth"].to_numpy()
     assert depth.max() == 4 and dt["sample_stats"]["maxdepth_reached"].to_numpy().any()

@@ -5,7 +5,6 @@ import pymc as pm
 import pytest
 import xarray as xr
 
-from bayes_rheo.cli import main
 from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.inference.model import build_model
@@ -159,33 +158,15 @@ def test_fixed_boundary_takes_wall_fluidity_from_data(ellipses):
         build_model(resolve(vi4, parse_spec(text)))
 
 
-def test_derived_fields_from_a_result(tmp_path):
+def test_derived_fields_from_a_result(small_fit):
     from bayes_rheo.analysis.derived import posterior_fields
     from bayes_rheo.io.results import FitResult, load
 
-    result = tmp_path / "fit.nc"
-    assert (
-        main(
-            [
-                "fit",
-                str(BUNDLED_DATA / "acrylic-pentagon-7.5kPa"),
-                "--draws",
-                "20",
-                "--tune",
-                "20",
-                "--chains",
-                "1",
-                "--out",
-                str(result),
-                "--no-progress",
-            ]
-        )
-        == 0
-    )
+    result = small_fit.path
     dt = load(result)
     datasets = FitResult(dt).datasets
-    assert [ds.name for ds in datasets] == ["acrylic-pentagon-7.5kPa"]
-    fields = posterior_fields(dt, datasets, n_draws=10)["acrylic-pentagon-7.5kPa"]
+    assert [ds.name for ds in datasets] == ["acrylic-circle-10kPa", "vi4-0.58kPa"]
+    fields = posterior_fields(dt, datasets, n_draws=10)["acrylic-circle-10kPa"]
     assert fields.sizes["sample"] == 10
     v, gd, mu, g = (fields[k].values for k in ("v", "gammadot", "mu", "g"))
     np.testing.assert_allclose(gd, mu * g)
@@ -197,7 +178,8 @@ def test_derived_fields_from_a_result(tmp_path):
     v_model = pm.compute_deterministics(
         dt["posterior"].to_dataset(), var_names=["v_model"], model=m, progressbar=False
     )["v_model"]
-    v_model = v_model.stack(sample=("chain", "draw")).values.T
+    circle = [r for r in v_model["ring"].values if r.startswith(f"{datasets[0].name}/")]
+    v_model = v_model.sel(ring=circle).stack(sample=("chain", "draw")).values.T
     np.testing.assert_allclose(fields["v_rings"].values, v_model[fields.sample.values], rtol=1e-8)
 
 
@@ -229,9 +211,9 @@ def test_local_inner_wall_is_the_local_fluidity_at_the_wall(ellipses):
 def _simulated(tmp_path, name):
     from bayes_rheo import simulate
 
-    spec = simulate.load_spec(BUNDLED_DATA / f"{name}.toml")
+    spec = simulate.load_scenario(BUNDLED_DATA / f"{name}.toml")
     for ds_name, sim in simulate.simulate_all(spec).items():
-        simulate.write_dataset(tmp_path / ds_name, sim)
+        sim.write(tmp_path / ds_name)
     return spec, load_datasets(sorted(tmp_path.iterdir()))
 
 

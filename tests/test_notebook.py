@@ -1,4 +1,8 @@
-"""The notebooks run (fast mode) and are stored stripped: the tour and tracks to posterior."""
+"""The notebooks run (fast mode) and are stored stripped: the tour and tracks to posterior.
+
+The tour reads the suite's shared fit of its fast-mode data (``conftest.py``) instead of
+fitting them again; the tracks notebook fits its own dataset.
+"""
 
 import os
 from pathlib import Path
@@ -24,8 +28,10 @@ def test_notebook_is_stored_without_outputs(path):
 
 
 @pytest.mark.parametrize("path", PATHS, ids=[p.name for p in PATHS])
-def test_notebook_executes_in_fast_mode(path, monkeypatch):
+def test_notebook_executes_in_fast_mode(path, monkeypatch, request):
     monkeypatch.setenv("BAYES_RHEO_FAST", "1")
+    if path.name == "tour.ipynb":
+        monkeypatch.setenv("BAYES_RHEO_RESULT", str(request.getfixturevalue("small_fit").path))
     monkeypatch.setenv("OPENBLAS_NUM_THREADS", os.environ.get("OPENBLAS_NUM_THREADS", "1"))
     nb = nbformat.read(path, as_version=4)
     client = NotebookClient(
@@ -38,7 +44,7 @@ def test_notebook_executes_in_fast_mode(path, monkeypatch):
     assert "mode: fast" in text
     images = [o for o in outputs if "image/png" in o.get("data", {})]
     if path.name == "tour.ipynb":
-        assert "verdict" in text
+        assert "verdict" in text and "loaded " in text  # the shared fit, not a new one
         assert len(images) >= 9  # the data and the eight figures of bayes_rheo.plots
     if path.name == "from_tracks.ipynb":
         assert "[tracking]" not in text and "floor =" in text  # the profile's meta.toml

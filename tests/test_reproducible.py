@@ -1,36 +1,46 @@
 """A seeded fit gives the same draws whatever the compiled-code caches hold.
 
-Two fresh processes fit the same small problem: the first with empty numba and
-PyTensor caches (everything compiled afresh, as on a new machine), the second with
-those caches filled by the first (everything loaded from disk); and this process,
-whose caches are whatever the suite left. The draws must agree to the bit. The two
-processes start when the session does (``conftest.py``), on the core the rest of the
-suite leaves idle.
+The suite's shared fit (``conftest.py``) is ``bayes-rheo fit`` in a fresh process with
+empty numba and PyTensor caches (everything compiled afresh, as on a new machine). The
+same command runs here again in a fresh process with those caches filled (everything
+loaded from disk), and once in this process, whose caches are whatever the suite left.
+The draws must agree to the bit.
 """
 
+import hashlib
 import os
 import platform
 import subprocess
 import sys
-from pathlib import Path
 
+import numpy as np
 import pytest
 
-from bayes_rheo.io.resources import BUNDLED_DATA
+from bayes_rheo.cli import main
+from bayes_rheo.io.results import load
 
-HERE = Path(__file__).parent
+
+def digest(path) -> dict:
+    """Hashes of every stored posterior and prior variable, and the mode's log density."""
+    dt = load(path)
+    out = {}
+    for group in ("posterior", "prior"):
+        for name in sorted(dt[group].data_vars):
+            values = np.ascontiguousarray(dt[group][name].values)
+            out[f"{group}/{name}"] = hashlib.sha256(values.tobytes()).hexdigest()
+    out["start_logp"] = float(dt["sample_stats"].attrs["start_logp"]).hex()
+    return out
 
 
-def test_a_seeded_fit_is_the_same_with_cold_and_warm_caches(fresh_process_fits):
-    sys.path.insert(0, str(HERE))
-    import seeded_fit
-
-    here = seeded_fit.run(str(BUNDLED_DATA))
-    cache, cold, warm = fresh_process_fits()
-    assert any((cache / "numba").rglob("*.nbi")), "the cold run filled no numba cache"
-    assert any((cache / "pytensor").rglob("*.nbi")), "the cold run filled no PyTensor cache"
-    assert cold == warm, "a fresh compile and a cached load gave other draws"
-    assert here == cold, "this process gave other draws than a fresh one"
+def test_a_seeded_fit_is_the_same_with_cold_and_warm_caches(small_fit, tmp_path):
+    assert any((small_fit.caches / "numba").rglob("*.nbi")), "no numba cache was filled"
+    assert any((small_fit.caches / "pytensor").rglob("*.nbi")), "no PyTensor cache was filled"
+    warm = small_fit.run_fresh(tmp_path / "warm.nc")
+    assert warm.returncode == 0, warm.stderr
+    cold = digest(small_fit.path)
+    assert digest(tmp_path / "warm.nc") == cold, "a fresh compile and a cached load differ"
+    assert main(small_fit.command(tmp_path / "here.nc")) == 0
+    assert digest(tmp_path / "here.nc") == cold, "this process gave other draws"
 
 
 def test_openblas_kernels_are_pinned_where_numpy_comes_after_bayes_rheo():
