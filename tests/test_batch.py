@@ -10,13 +10,16 @@ import pytest
 
 from bayes_rheo.batch import Task, execute, run, sbc
 from bayes_rheo.io.resources import BUNDLED_DATA
+from bayes_rheo.io.spec import DEFAULT_MODEL
 
 DESIGN = [str(BUNDLED_DATA / "acrylic-ellipse-10kPa")]
 SETTINGS = dict(draws=30, tune=30, chains=1, thin_to=19, seed=5)
 
 
 def tiny_fits(n=4):
-    return sbc.tasks("cooperative", DESIGN, n, **SETTINGS)
+    # the spec as bayes-rheo sbc names it: the CLI's runs in this process reuse the model
+    # these compile and the prior draws they make
+    return sbc.tasks(str(DEFAULT_MODEL), DESIGN, n, **SETTINGS)
 
 
 @pytest.fixture(scope="module")
@@ -42,28 +45,30 @@ def dashboard_port_taken():
 def test_a_killed_worker_loses_nothing_and_results_equal_the_serial_run(
     serial, tmp_path, dashboard_port_taken
 ):
-    work = tiny_fits()
-    marker = tmp_path / "killed"
-    # the second fit kills its worker the first time it starts
-    work[1] = Task(
-        work[1].key,
+    # one fit on the cluster (its result must be the serial run's to the bit), one task
+    # that kills its worker the first time it starts, and one that fails
+    (fit,) = tiny_fits(1)
+    marker, log = tmp_path / "killed", tmp_path / "dies.log"
+    dies = Task(
+        "rep-dies",
         "bayes_rheo.batch.checks:die_once",
-        {"marker": str(marker), "func": work[1].func, "kwargs": work[1].kwargs},
+        {"marker": str(marker), "func": f"{CHECKS}:note_run", "kwargs": {"log": str(log)}},
     )
     failing = Task("rep-bad", "bayes_rheo.batch.checks:fail", {"message": "a broken fit"})
+    work = [fit, dies]
     lines = []
     report = run([*work, failing], tmp_path / "out", workers=2, progress=lines.append)
     print("\n".join(lines))
     print(report.line())
-    assert marker.exists()  # a worker did die mid-task
+    assert marker.exists()  # a worker did die mid-task ...
+    assert len(log.read_text().splitlines()) == 1  # ... and its task ran once, elsewhere
     assert sorted(report.finished) == sorted(t.key for t in work)
     assert report.failed == ["rep-bad"]
     assert "RuntimeError: a broken fit" in report.records["rep-bad"]["error"]
-    for key, result in serial.items():
-        assert report.records[key]["result"] == result, key
+    assert report.records[fit.key]["result"] == serial[fit.key]
     # each result is its own file, with its settings and seed
-    record = json.loads((tmp_path / "out" / "rep-0002.json").read_text())
-    assert record["kwargs"]["seed"] == 5 and record["kwargs"]["index"] == 2
+    record = json.loads((tmp_path / "out" / "rep-0000.json").read_text())
+    assert record["kwargs"]["seed"] == 5 and record["kwargs"]["index"] == 0
     # the same command again does no work (and reruns only the failed task)
     again = run([*work, failing], tmp_path / "out", workers=2)
     assert sorted(again.resumed) == sorted(t.key for t in work)
@@ -85,7 +90,7 @@ def test_sbc_summary_counts_ranks(serial, tmp_path):
 def test_a_rerun_with_other_settings_is_refused(serial, tmp_path):
     out = tmp_path / "sbc"
     run(tiny_fits(1), out, serial=True)
-    other = sbc.tasks("cooperative", DESIGN, 1, **{**SETTINGS, "draws": 40})
+    other = sbc.tasks(str(DEFAULT_MODEL), DESIGN, 1, **{**SETTINGS, "draws": 40})
     with pytest.raises(ValueError, match=r"rep-0000\.json.*draws = 30 there, 40 now"):
         run(other, out, serial=True)
 
@@ -120,15 +125,16 @@ def test_the_sbc_command_reports_resumes_and_refuses_other_settings(tmp_path, ca
     from bayes_rheo.cli import main
 
     out = tmp_path / "sbc"
-    args = ["sbc", "--design", *DESIGN, "--replications", "2", "--out", str(out), "--serial",
+    # four replications, as the serial fixture's: this process has their prior draws
+    args = ["sbc", "--design", *DESIGN, "--replications", "4", "--out", str(out), "--serial",
             "--draws", "30", "--tune", "30", "--thin-to", "19", "--seed", "5"]  # fmt: skip
     assert main(args) == 0
     first = capsys.readouterr().out
-    assert "2 finished, 0 resumed" in first and "b[acrylic-ellipse]" in first
+    assert "4 finished, 0 resumed" in first and "b[acrylic-ellipse]" in first
     assert "ESS median" in first
     assert (out / "report.json").exists() and (out / "ranks.png").exists()
     assert main(args) == 0
-    assert "0 finished, 2 resumed" in capsys.readouterr().out
+    assert "0 finished, 4 resumed" in capsys.readouterr().out
     other = list(args)
     other[other.index("--draws") + 1] = "40"
     assert main(other) == 1
