@@ -270,7 +270,9 @@ def hierarchical_prior():
     spec = load_spec()
     model = build_model(resolve(datasets, spec))
     with model:
-        prior = pm.sample_prior_predictive(draws=50, random_seed=5)
+        prior = pm.sample_prior_predictive(
+            draws=50, random_seed=5, compile_kwargs={"mode": "FAST_COMPILE"}
+        )
     return model, with_group_scales(prior, spec, 5, group="prior")
 
 

@@ -30,6 +30,7 @@ def test_log_likelihood_equals_pymc(shared):
         model=build_model(resolve(datasets, spec)),
         extend_inferencedata=False,
         progressbar=False,
+        compile_kwargs={"mode": "FAST_COMPILE"},
     )
     ours = dt["log_likelihood"]
     assert set(ours.data_vars) == set(reference.data_vars)

@@ -42,7 +42,7 @@ def test_gradient_of_log_speed_matches_finite_differences():
     fg = graph.flow_graph(RINGS[:20], grid=grid, d=0.0085, rho=1140.0, **params)
     weights = np.linspace(1.0, 2.0, 20)
     loss = pt.sum(weights * fg.log_v_at)
-    f = pytensor.function([x], [loss, pt.grad(loss, x)])
+    f = pytensor.function([x], [loss, pt.grad(loss, x)], mode="FAST_COMPILE")
     x0 = np.log(np.array(list(CASE.values())))
     _, g = f(x0)
     eps = 1e-6

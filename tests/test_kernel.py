@@ -266,8 +266,9 @@ def test_the_op_passes_verify_grad_with_the_exponent_free():
         return pt.dot(weights, log_speed_batch_op(pt.exp(log_p), layout, offsets, rings)[0])
 
     pytensor.gradient.verify_grad(
-        cost, [log_theta], rng=np.random.default_rng(0), eps=1e-7, abs_tol=1e-4, rel_tol=1e-5
-    )
+        cost, [log_theta], rng=np.random.default_rng(0), eps=1e-7, abs_tol=1e-4, rel_tol=1e-5,
+        mode="FAST_COMPILE",
+    )  # fmt: skip
 
 
 @pytest.mark.filterwarnings("error")

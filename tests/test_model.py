@@ -18,6 +18,10 @@ from bayes_rheo.io.spec import (
 )
 from bayes_rheo.problem import resolve
 
+# the model's functions here are compiled without numba (their values are the same, and
+# the kernel runs natively either way): the sampler's numba build is the fits' to test
+FAST = {"mode": "FAST_COMPILE"}
+
 
 @pytest.fixture(scope="module")
 def ellipses():
@@ -38,7 +42,7 @@ def model(ellipses, spec):
 
 def test_prior_predictive_is_finite_and_physical(model, ellipses):
     with model:
-        prior = pm.sample_prior_predictive(draws=200, random_seed=3)
+        prior = pm.sample_prior_predictive(draws=200, random_seed=3, compile_kwargs=FAST)
     v = prior["prior"]["v_model"].values.reshape(200, -1)
     assert np.all(np.isfinite(v)) and np.all(v > 0)
     first = [i for i, label in enumerate(model.coords["ring"]) if label.endswith("/0")]
@@ -90,7 +94,7 @@ def test_logp_gradient_matches_finite_differences(model):
 
 
 def test_failed_solve_is_a_rejected_point_not_nan(model):
-    logp = model.compile_logp()
+    logp = model.compile_logp(mode="FAST_COMPILE")
     point = model.initial_point()
     point["g_i_d_over_U_z"] = np.full_like(
         point["g_i_d_over_U_z"], 1e3
@@ -105,7 +109,7 @@ def test_other_boundary_modes_and_local_rheology_build(ellipses, inner, rheology
         'rheology = "cooperative"', f'rheology = "{rheology}"'
     )
     m = build_model(resolve(ellipses, parse_spec(text)))
-    assert np.isfinite(m.compile_logp()(m.initial_point()))
+    assert np.isfinite(m.compile_logp(mode="FAST_COMPILE")(m.initial_point()))
     assert ("A" in m.named_vars) == (rheology == "cooperative")
     # a wall fluidity the forward model does not use is not a parameter
     sampled = {"g_i": inner == "latent" and rheology == "cooperative"}
@@ -151,7 +155,7 @@ def test_a_free_exponent_model_is_the_reference_graphs_with_nu_per_type(bundled)
 def test_fixed_boundary_takes_wall_fluidity_from_data(ellipses):
     text = DEFAULT_MODEL.read_text().replace('inner = "auto"', 'inner = "fixed"')
     m = build_model(resolve(ellipses, parse_spec(text)))
-    assert np.isfinite(m.compile_logp()(m.initial_point()))
+    assert np.isfinite(m.compile_logp(mode="FAST_COMPILE")(m.initial_point()))
     assert "g_i" not in m.named_vars and "g_o" in m.named_vars
     vi4 = load_datasets([BUNDLED_DATA / "vi4-0.58kPa"])
     with pytest.raises(ValueError, match=r"meta.toml.*tau_i"):
@@ -176,7 +180,11 @@ def test_derived_fields_from_a_result(small_fit):
     assert "v_model" not in dt["posterior"]
     m = build_model(resolve(datasets, FitResult(dt).spec))
     v_model = pm.compute_deterministics(
-        dt["posterior"].to_dataset(), var_names=["v_model"], model=m, progressbar=False
+        dt["posterior"].to_dataset(),
+        var_names=["v_model"],
+        model=m,
+        progressbar=False,
+        compile_kwargs=FAST,
     )["v_model"]
     circle = [r for r in v_model["ring"].values if r.startswith(f"{datasets[0].name}/")]
     v_model = v_model.sel(ring=circle).stack(sample=("chain", "draw")).values.T
@@ -186,7 +194,7 @@ def test_derived_fields_from_a_result(small_fit):
 def _wall_values(m, point):
     names = ["g_i", "S0", "P", "mu_s", "b", "wall_inertial_number"]
     outs = m.replace_rvs_by_values([m[n] for n in names])
-    fn = m.compile_fn(outs, inputs=m.value_vars, point_fn=True, on_unused_input="ignore")
+    fn = m.compile_fn(outs, inputs=m.value_vars, point_fn=True, on_unused_input="ignore", **FAST)
     return (np.asarray(v) for v in fn(point))
 
 
@@ -196,7 +204,7 @@ def test_local_inner_wall_is_the_local_fluidity_at_the_wall(ellipses):
     assert "g_i_d_over_U_z" not in m.named_vars and "wall_ratio_z" not in m.named_vars
     point = m.initial_point()
     point["wall_inertial_number_z"] = np.array([0.7, -1.2])
-    assert np.isfinite(m.compile_logp()(point))
+    assert np.isfinite(m.compile_logp(mode="FAST_COMPILE")(point))
     g_i, S0, P, mu_s, b, I_w = _wall_values(m, point)
     k = [sorted({ds.particle for ds in ellipses}).index(ds.particle) for ds in ellipses]
     for j, ds in enumerate(ellipses):
@@ -239,7 +247,7 @@ def test_auto_inner_wall_tells_creeping_from_flowing_walls(tmp_path, bundled):
     assert list(m.coords["local_wall"]) == sorted(fast)
     assert len(m.coords["latent_wall"]) == len(mixed) - len(fast)
     point = m.initial_point()
-    assert np.isfinite(m.compile_logp()(point))
+    assert np.isfinite(m.compile_logp(mode="FAST_COMPILE")(point))
     g_i, S0, P, mu_s, b, I_w = _wall_values(m, point)
     names = [ds.name for ds in mixed]
     for name in m.coords["local_wall"]:
@@ -291,7 +299,7 @@ def test_a_wall_that_may_yield_is_a_mixture_of_its_two_regimes(tmp_path):
     names = ["v_floor", "log_v_extra_sd", "P", "S0", "tau0", "r0", "phi0", "phi_i", "mu_s",
              "A", "b", "g_i", "g_o", "S0_latent", "g_i_latent", "wall_local_log_odds"]  # fmt: skip
     outs = m.replace_rvs_by_values([m[n] for n in names] + [m.potentials[0]])
-    fn = m.compile_fn(outs, inputs=m.value_vars, point_fn=True, on_unused_input="ignore")
+    fn = m.compile_fn(outs, inputs=m.value_vars, point_fn=True, on_unused_input="ignore", **FAST)
     *values, potential = fn(point)
     values = dict(zip(names, (np.asarray(v) for v in values), strict=True))
 

@@ -31,7 +31,9 @@ def prior_result(spec, names=NAMES):
     model = build_model(resolve(datasets, spec))
     with model:
         flow = [n for n in FLOW if n in model.named_vars]
-        prior = pm.sample_prior_predictive(draws=40, var_names=flow, random_seed=2)
+        prior = pm.sample_prior_predictive(
+            draws=40, var_names=flow, random_seed=2, compile_kwargs={"mode": "FAST_COMPILE"}
+        )
     post = prior["prior"].to_dataset()
     # mu_s and A near the generating values, so the forward solves look like a posterior's
     rng = np.random.default_rng(0)
