@@ -4,7 +4,8 @@ The suite's one sampled fit of the bundled data (:func:`small_fit`) is made once
 session by ``bayes-rheo fit`` in a fresh process with empty compile caches, as on a new
 machine, and read by every test that only reads a result: the command line, the
 summaries, the derived fields, the post-processing checks and the tour notebook.
-``test_reproducible.py`` repeats the same command with the caches it filled. Under
+``test_reproducible.py`` compares it with the same command run again with the caches it
+filled (also made in the background, :func:`warm_rerun`). Under
 pytest-xdist the workers share it (a file lock); with pytest's cache on, it is kept
 between runs, keyed by everything it depends on (the package's source, the specs, the
 data, the locked versions and the command), so an edit of any of them makes it anew.
@@ -116,6 +117,20 @@ def _make_small_fit(root: Path) -> SmallFit:
     return SmallFit(fit.path, stderr, fit.caches)
 
 
+def warm_rerun(fit: SmallFit) -> tuple[Path, str]:
+    """The shared fit's command again in a fresh process, its caches filled (locked, once).
+
+    Returns the result file and the process's stderr (empty if it succeeded).
+    """
+    out = fit.path.parent.parent / "warm" / "fit.nc"
+    with FileLock(str(fit.path.parent.parent / "warm.lock")):
+        record = out.parent / "done.json"
+        if not record.exists():
+            run = fit.run_fresh(out)
+            record.write_text(json.dumps({"stderr": run.stderr if run.returncode else ""}))
+        return out, json.loads(record.read_text())["stderr"]
+
+
 def _wants_small_fit(config) -> bool:
     """Whether the test files this session was given use the shared fit."""
     paths = [Path(a.split("::")[0]) for a in config.args] or [HERE]
@@ -131,9 +146,9 @@ class _Prefetch(threading.Thread):
         self.root = root
 
     def run(self):
-        try:
-            _make_small_fit(self.root)
-        except Exception:  # the fixture tries again and reports it
+        try:  # the fit, then its warm rerun (test_reproducible.py)
+            warm_rerun(_make_small_fit(self.root))
+        except Exception:  # the fixture and the test try again and report it
             pass
 
 

@@ -2,8 +2,9 @@
 
 The suite's shared fit (``conftest.py``) is ``bayes-rheo fit`` in a fresh process with
 empty numba and PyTensor caches (everything compiled afresh, as on a new machine). The
-same command runs here again in a fresh process with those caches filled (everything
-loaded from disk), and once in this process, whose caches are whatever the suite left.
+same command runs again in a fresh process with those caches filled (everything loaded
+from disk; started in the background as soon as the first is done), and once in this
+process, whose caches are whatever the suite left.
 The draws must agree to the bit.
 """
 
@@ -15,6 +16,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import warm_rerun
 
 from bayes_rheo.cli import main
 from bayes_rheo.io.results import load
@@ -35,10 +37,10 @@ def digest(path) -> dict:
 def test_a_seeded_fit_is_the_same_with_cold_and_warm_caches(small_fit, tmp_path):
     assert any((small_fit.caches / "numba").rglob("*.nbi")), "no numba cache was filled"
     assert any((small_fit.caches / "pytensor").rglob("*.nbi")), "no PyTensor cache was filled"
-    warm = small_fit.run_fresh(tmp_path / "warm.nc")
-    assert warm.returncode == 0, warm.stderr
+    warm, failed = warm_rerun(small_fit)
+    assert not failed, failed
     cold = digest(small_fit.path)
-    assert digest(tmp_path / "warm.nc") == cold, "a fresh compile and a cached load differ"
+    assert digest(warm) == cold, "a fresh compile and a cached load differ"
     assert main(small_fit.command(tmp_path / "here.nc")) == 0
     assert digest(tmp_path / "here.nc") == cold, "this process gave other draws"
 
