@@ -161,19 +161,14 @@ def pytest_configure(config):
         _Prefetch(_shared_folder(config, config._tmp_path_factory, shared=True)).start()
 
 
-#: Test files by what they cost with cold caches, the longest first: two workers finish
-#: together when the long files do not come last.
-FIRST = ("test_batch.py", "test_kernel.py", "test_model.py", "test_compare.py")
-#: The files that read the shared fit go last (it is made while the others run), the
-#: longest of them first.
+#: The files that read the shared fit go last (it is made while the others run, so no
+#: worker waits on it), the longest of them first.
 LAST = ("test_reproducible.py", "test_notebook.py", "test_fit.py", "test_cli.py")
 
 
 def _file_rank(item) -> int:
     name = item.path.name
-    if name in FIRST:
-        return FIRST.index(name)
-    return len(FIRST) + 1 + LAST.index(name) if name in LAST else len(FIRST)
+    return 1 + LAST.index(name) if name in LAST else 0
 
 
 @pytest.hookimpl(trylast=True)  # after -m and -k have deselected
