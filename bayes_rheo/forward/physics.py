@@ -1,7 +1,8 @@
 """Forward model of the cooperative nonlocal rheology in an annular Couette cell.
 
-This module depends on numpy and scipy only (and :mod:`.params` for Eq. 7's exponent,
-:mod:`.kernel` for the scheme's constants, which the fused kernel shares).
+This module computes with numpy and scipy only; it takes Eq. 7's exponent from
+:mod:`.params` and the scheme's constants from :mod:`.kernel`, the fused kernel it is the
+reference of (importing it loads numba, compiling nothing).
 The PyTensor likelihood reuses the array functions below by passing its own namespace
 as ``xp`` (``pytensor.tensor`` provides the same names as numpy for everything used
 here), so the discretisation exists in exactly one place.
