@@ -117,18 +117,19 @@ def _make_small_fit(root: Path) -> SmallFit:
     return SmallFit(fit.path, stderr, fit.caches)
 
 
-def warm_rerun(fit: SmallFit) -> tuple[Path, str]:
+def warm_rerun(fit: SmallFit) -> tuple[Path, str, bool]:
     """The shared fit's command again in a fresh process, its caches filled (locked, once).
 
-    Returns the result file and the process's stderr (empty if it succeeded).
+    Returns the result file, the process's stderr and whether it failed.
     """
     out = fit.path.parent.parent / "warm" / "fit.nc"
     with FileLock(str(fit.path.parent.parent / "warm.lock")):
         record = out.parent / "done.json"
         if not record.exists():
             run = fit.run_fresh(out)
-            record.write_text(json.dumps({"stderr": run.stderr if run.returncode else ""}))
-        return out, json.loads(record.read_text())["stderr"]
+            record.write_text(json.dumps({"stderr": run.stderr, "failed": run.returncode != 0}))
+        done = json.loads(record.read_text())
+        return out, done["stderr"], done["failed"]
 
 
 def _wants_small_fit(config) -> bool:

@@ -4,6 +4,7 @@ import numpy as np
 import pytensor
 import pytensor.tensor as pt
 import pytest
+from reference import AS_WRITTEN
 from reference.graph import flow_graph
 
 from bayes_rheo.forward import kernel as K
@@ -78,7 +79,7 @@ def _reference_jacobian(n, inner, outer, rheology, cell=CELL, rings=RINGS):
         **_kind(rheology),
     )
     jac = pytensor.gradient.jacobian(fg.log_v_at, theta, vectorize=True)  # no Scan: fast build
-    return pytensor.function([theta], [fg.log_v_at, jac], mode="FAST_COMPILE")
+    return pytensor.function([theta], [fg.log_v_at, jac], mode=AS_WRITTEN)
 
 
 # the free exponent's wall modes are checked against the numpy model and finite

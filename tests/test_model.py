@@ -4,6 +4,7 @@ import numpy as np
 import pymc as pm
 import pytest
 import xarray as xr
+from reference import AS_WRITTEN
 
 from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
@@ -20,7 +21,7 @@ from bayes_rheo.problem import resolve
 
 # the model's functions here are compiled without numba (their values are the same, and
 # the kernel runs natively either way): the sampler's numba build is the fits' to test
-FAST = {"mode": "FAST_COMPILE"}
+FAST = {"mode": AS_WRITTEN}
 
 
 @pytest.fixture(scope="module")
@@ -65,8 +66,8 @@ def test_prior_predictive_is_finite_and_physical(model, ellipses):
 
 def test_logp_gradient_matches_finite_differences(model):
     # python mode: compiles in seconds; the numba kernel is checked in test_ops
-    logp = model.compile_logp(mode="FAST_COMPILE")
-    dlogp = model.compile_dlogp(mode="FAST_COMPILE")
+    logp = model.compile_logp(mode=AS_WRITTEN)
+    dlogp = model.compile_dlogp(mode=AS_WRITTEN)
     rng = np.random.default_rng(0)
     point = {
         k: v + 0.3 * rng.standard_normal(np.shape(v)) for k, v in model.initial_point().items()
@@ -94,7 +95,7 @@ def test_logp_gradient_matches_finite_differences(model):
 
 
 def test_failed_solve_is_a_rejected_point_not_nan(model):
-    logp = model.compile_logp(mode="FAST_COMPILE")
+    logp = model.compile_logp(mode=AS_WRITTEN)
     point = model.initial_point()
     point["g_i_d_over_U_z"] = np.full_like(
         point["g_i_d_over_U_z"], 1e3
@@ -109,7 +110,7 @@ def test_other_boundary_modes_and_local_rheology_build(ellipses, inner, rheology
         'rheology = "cooperative"', f'rheology = "{rheology}"'
     )
     m = build_model(resolve(ellipses, parse_spec(text)))
-    assert np.isfinite(m.compile_logp(mode="FAST_COMPILE")(m.initial_point()))
+    assert np.isfinite(m.compile_logp(mode=AS_WRITTEN)(m.initial_point()))
     assert ("A" in m.named_vars) == (rheology == "cooperative")
     # a wall fluidity the forward model does not use is not a parameter
     sampled = {"g_i": inner == "latent" and rheology == "cooperative"}
@@ -135,12 +136,12 @@ def test_a_free_exponent_model_is_the_reference_graphs_with_nu_per_type(bundled)
     rng = np.random.default_rng(5)
     start = fused.initial_point()
     point = {k: v + 0.3 * rng.standard_normal(np.shape(v)) for k, v in start.items()}
-    logp = fused.compile_logp(mode="FAST_COMPILE")
+    logp = fused.compile_logp(mode=AS_WRITTEN)
     value = logp(point)
     assert np.isfinite(value)
-    assert value == pytest.approx(reference.compile_logp(mode="FAST_COMPILE")(point), rel=1e-10)
+    assert value == pytest.approx(reference.compile_logp(mode=AS_WRITTEN)(point), rel=1e-10)
     # nu moves the likelihood, and the gradient along its intercept is the kernel's
-    grad = fused.compile_dlogp(mode="FAST_COMPILE")(point)
+    grad = fused.compile_dlogp(mode=AS_WRITTEN)(point)
     names = [v.name for v in fused.value_vars]
     at = sum(int(np.size(point[n])) for n in names[: names.index("nu_alpha_z")])
     eps = 1e-6
@@ -155,7 +156,7 @@ def test_a_free_exponent_model_is_the_reference_graphs_with_nu_per_type(bundled)
 def test_fixed_boundary_takes_wall_fluidity_from_data(ellipses):
     text = DEFAULT_MODEL.read_text().replace('inner = "auto"', 'inner = "fixed"')
     m = build_model(resolve(ellipses, parse_spec(text)))
-    assert np.isfinite(m.compile_logp(mode="FAST_COMPILE")(m.initial_point()))
+    assert np.isfinite(m.compile_logp(mode=AS_WRITTEN)(m.initial_point()))
     assert "g_i" not in m.named_vars and "g_o" in m.named_vars
     vi4 = load_datasets([BUNDLED_DATA / "vi4-0.58kPa"])
     with pytest.raises(ValueError, match=r"meta.toml.*tau_i"):
@@ -204,7 +205,7 @@ def test_local_inner_wall_is_the_local_fluidity_at_the_wall(ellipses):
     assert "g_i_d_over_U_z" not in m.named_vars and "wall_ratio_z" not in m.named_vars
     point = m.initial_point()
     point["wall_inertial_number_z"] = np.array([0.7, -1.2])
-    assert np.isfinite(m.compile_logp(mode="FAST_COMPILE")(point))
+    assert np.isfinite(m.compile_logp(mode=AS_WRITTEN)(point))
     g_i, S0, P, mu_s, b, I_w = _wall_values(m, point)
     k = [sorted({ds.particle for ds in ellipses}).index(ds.particle) for ds in ellipses]
     for j, ds in enumerate(ellipses):
@@ -247,7 +248,7 @@ def test_auto_inner_wall_tells_creeping_from_flowing_walls(tmp_path, bundled):
     assert list(m.coords["local_wall"]) == sorted(fast)
     assert len(m.coords["latent_wall"]) == len(mixed) - len(fast)
     point = m.initial_point()
-    assert np.isfinite(m.compile_logp(mode="FAST_COMPILE")(point))
+    assert np.isfinite(m.compile_logp(mode=AS_WRITTEN)(point))
     g_i, S0, P, mu_s, b, I_w = _wall_values(m, point)
     names = [ds.name for ds in mixed]
     for name in m.coords["local_wall"]:

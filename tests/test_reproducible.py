@@ -37,8 +37,11 @@ def digest(path) -> dict:
 def test_a_seeded_fit_is_the_same_with_cold_and_warm_caches(small_fit, tmp_path):
     assert any((small_fit.caches / "numba").rglob("*.nbi")), "no numba cache was filled"
     assert any((small_fit.caches / "pytensor").rglob("*.nbi")), "no PyTensor cache was filled"
-    warm, failed = warm_rerun(small_fit)
-    assert not failed, failed
+    warm, stderr, failed = warm_rerun(small_fit)
+    assert not failed, stderr
+    # the log density's wrappers are compiled in the cold process and loaded in the warm
+    assert "compiled and cached in" in small_fit.stderr, small_fit.stderr
+    assert "loaded from the compile cache in" in stderr, stderr
     cold = digest(small_fit.path)
     assert digest(warm) == cold, "a fresh compile and a cached load differ"
     assert main(small_fit.command(tmp_path / "here.nc")) == 0

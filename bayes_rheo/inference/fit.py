@@ -25,6 +25,7 @@ from bayes_rheo.inference.model import (
     initial_values,
     wall_regime_draws,
 )
+from bayes_rheo.inference.native import compile_pymc_model
 from bayes_rheo.inference.progress import Phases
 from bayes_rheo.io.datasets import Dataset
 from bayes_rheo.io.results import ResultAttrs, data_hash, datasets_group
@@ -389,13 +390,16 @@ def _compile(problem: FitProblem, phases: Phases):
     if spec.rheology == "cooperative" and spec.boundary.inner in ("auto", "local"):
         for wall in problem.regimes:
             phases.say(f"  inner wall of {wall.dataset}: {wall.regime}, {wall.reason}")
-    phases.say("compiling the log density (numba; cached on disk after the first run)")
+    phases.say("compiling the log density (numba)")
     # v_model is not stored (bayes_rheo.analysis.derived recomputes every field from the draws)
     keep = [v.name for v in model.free_RVs + model.deterministics if v.name not in UNSTORED]
+    start = time.perf_counter()
     with exact_arithmetic():
-        compiled = nutpie.compile_pymc_model(
+        compiled = compile_pymc_model(
             model, initial_points=initial_values(problem), jitter_rvs=set(), var_names=keep
         )
+    how = "loaded from the compile cache" if compiled.from_cache else "compiled and cached"
+    phases.say(f"  {how} in {time.perf_counter() - start:.1f} s")
     return model, compiled
 
 
