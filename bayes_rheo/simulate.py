@@ -102,7 +102,9 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
     dataset_spec : dict
         The ``[[dataset]]`` entry (P, P_se, particle, optional photoelastic; optional
         ``wall_speed`` [m/s] in place of the cell's, and ``wall_ratio`` for a
-        stress-controlled run).
+        stress-controlled run, with ``wall_local_fraction`` in (0, 1]: the inner
+        wall's fluidity over its local one, 1 unless given (a wall that yields; below
+        1 a transitional wall, past yield and sheared less than its stress asks)).
     particle : dict
         The particle type's entry (material, shape, d, rho, mu_s, A, b, phi_i, phi_rcp;
         optional ``nu``, the cooperative length's exponent, 1/2 unless given).
@@ -142,12 +144,19 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
     if "nu" in particle:  # xi = A d |mu - mu_s|^-nu; without it, Eq. 7's 1/2
         params["nu"] = float(particle["nu"])
     if "wall_ratio" in dataset_spec:
-        # stress controlled: S0 = wall_ratio mu_s P, and the inner wall at its local
-        # fluidity g_loc(R_i) (a wall that yields), as in a flowing layer
+        # stress controlled: S0 = wall_ratio mu_s P, and the inner wall at a fraction of
+        # its local fluidity g_loc(R_i): all of it for a wall that yields, as in a
+        # flowing layer; a few percent for a transitional wall
         S0 = dataset_spec["wall_ratio"] * particle["mu_s"] * P
         mu_w = ph.shear_stress(R_i, R_i=R_i, S0=S0, tau0=params["tau0"], r0=params["r0"]) / P
         T = ph.microscopic_time(d, rho, P)
-        params["g_i"] = float(ph.local_fluidity(mu_w, mu_s=particle["mu_s"], b=particle["b"], T=T))
+        fraction = float(dataset_spec.get("wall_local_fraction", 1.0))
+        if not 0.0 < fraction <= 1.0:
+            raise OptionError(
+                f"dataset {name}: wall_local_fraction = {fraction}, expected a number in (0, 1]"
+            )
+        g_loc = ph.local_fluidity(mu_w, mu_s=particle["mu_s"], b=particle["b"], T=T)
+        params["g_i"] = fraction * float(g_loc)
         params["g_o"] = common["g_o_over_g_i"] * params["g_i"]
     else:
         S0 = rate_controlled_S0(common["slip"] * U, r[0], params)
