@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import dataclasses
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -186,7 +187,9 @@ class FitProblem:
         return out.reshape(*params.shape[:2], r_eval.size)
 
 
-def resolve(datasets: Sequence[Dataset], spec: ModelSpec) -> FitProblem:
+def resolve(
+    datasets: Sequence[Dataset], spec: ModelSpec, walls: Mapping[str, str] | None = None
+) -> FitProblem:
     """Check ``datasets`` against each other and resolve ``spec`` on them, once.
 
     Parameters
@@ -195,6 +198,10 @@ def resolve(datasets: Sequence[Dataset], spec: ModelSpec) -> FitProblem:
         Datasets; those with the same ``particle`` share ``mu_s``, ``A``, ``b``.
     spec : ModelSpec
         The model spec.
+    walls : mapping of str to str, optional
+        Inner wall regimes set by dataset name, ``"local"`` or ``"latent"``, in place
+        of what the spec's boundary mode makes of them (a configuration whose evidence
+        is weighed against another's).
 
     Returns
     -------
@@ -211,6 +218,8 @@ def resolve(datasets: Sequence[Dataset], spec: ModelSpec) -> FitProblem:
     datasets = tuple(datasets)
     _check_datasets(datasets)
     regimes = inner_wall_regimes(datasets, spec)
+    if walls:
+        regimes = _set_regimes(regimes, walls)
     cooperative = spec.rheology == "cooperative"
     local = np.array([w.may_be_local for w in regimes]) & cooperative
     either = np.array([w.regime == "either" for w in regimes]) & local
@@ -237,6 +246,21 @@ def resolve(datasets: Sequence[Dataset], spec: ModelSpec) -> FitProblem:
         sampled_walls=sampled_walls(spec),
         rings=tuple(ds.r[ring_mask(ds)] for ds in datasets),
         layout=np.array(layout),
+    )
+
+
+def _set_regimes(regimes: tuple[WallRegime, ...], walls: Mapping[str, str]):
+    names = {w.dataset for w in regimes}
+    for name, regime in walls.items():
+        if name not in names:
+            raise OptionError(f"walls: no dataset {name!r} (datasets: {', '.join(sorted(names))})")
+        if regime not in ("local", "latent"):
+            raise OptionError(f"walls: {name} = {regime!r}, expected 'local' or 'latent'")
+    return tuple(
+        dataclasses.replace(w, regime=walls[w.dataset], reason=f"set {walls[w.dataset]}")
+        if w.dataset in walls
+        else w
+        for w in regimes
     )
 
 
