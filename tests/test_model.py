@@ -362,3 +362,24 @@ def test_a_wall_that_may_yield_is_a_mixture_of_its_two_regimes(tmp_path):
     np.testing.assert_array_equal(again["S0"].values, out["S0"].values)
     p = 1 / (1 + np.exp(-odds))
     assert abs(local.mean() - p.mean()) < 4 * np.sqrt(p.mean() * (1 - p.mean()) / local.size)
+
+
+def test_inner_wall_regimes_set_per_dataset_replace_the_rules_call(tmp_path):
+    from bayes_rheo.errors import OptionError
+
+    _, mixed = _simulated(tmp_path / "mixed", "mixed")
+    spec = parse_spec(DEFAULT_MODEL.read_text())
+    rule = resolve(mixed, spec)
+    local = [w.dataset for w in rule.regimes if w.regime == "local"]
+    assert local
+    walls = {local[0]: "latent"}
+    problem = resolve(mixed, spec, walls=walls)
+    regimes = {w.dataset: w for w in problem.regimes}
+    assert regimes[local[0]].regime == "latent" and regimes[local[0]].reason == "set latent"
+    assert problem.local.sum() == rule.local.sum() - 1
+    m = build_model(problem)
+    assert local[0] in list(m.coords["latent_wall"])
+    with pytest.raises(OptionError, match="walls: no dataset 'nope'"):
+        resolve(mixed, spec, walls={"nope": "local"})
+    with pytest.raises(OptionError, match="expected 'local' or 'latent'"):
+        resolve(mixed, spec, walls={local[0]: "either"})

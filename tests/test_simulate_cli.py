@@ -186,3 +186,36 @@ def test_the_mixed_design_has_a_creeping_and_a_flowing_wall_per_type(tmp_path):
             assert g_loc > 100 * t["g_i"]
         sim.write(tmp_path / name)
         load_dataset(tmp_path / name)  # valid
+
+
+def test_a_transitional_wall_sits_at_its_fraction_of_the_local_fluidity(tmp_path):
+    from bayes_rheo.errors import OptionError
+    from bayes_rheo.io.datasets import load_datasets
+    from bayes_rheo.io.spec import DEFAULT_MODEL, load_spec
+    from bayes_rheo.problem.observation import inner_wall_regimes
+
+    spec = simulate.load_scenario(BUNDLED_DATA / "transitional.toml")
+    sims = simulate.simulate_all(spec)
+    for entry in spec["dataset"]:
+        t = sims[entry["name"]].truth
+        if "wall_ratio" not in entry:
+            continue
+        mu_w = ph.shear_stress(t["R_i"], R_i=t["R_i"], S0=t["S0"], tau0=t["tau0"], r0=t["r0"])
+        T = ph.microscopic_time(t["d"], t["rho"], t["P"])
+        g_loc = float(ph.local_fluidity(mu_w / t["P"], mu_s=t["mu_s"], b=t["b"], T=T))
+        assert mu_w / t["P"] > t["mu_s"]  # past yield ...
+        assert t["g_i"] == pytest.approx(entry["wall_local_fraction"] * g_loc, rel=1e-12)
+    for name, sim in sims.items():
+        sim.write(tmp_path / name)
+    # ... and the default's rule calls both such walls local, with b several times the truth
+    regimes = inner_wall_regimes(
+        load_datasets(sorted(tmp_path.iterdir())), load_spec(DEFAULT_MODEL)
+    )
+    fast = [w for w in regimes if "transit" in w.dataset]
+    assert [w.regime for w in fast] == ["local", "local"]
+    assert all(w.b_needed > 3 * spec["particle"]["glass-disk"]["b"] for w in fast)
+    bad = dict(spec["dataset"][1], wall_local_fraction=1.5)
+    particle = spec["particle"]["glass-disk"]
+    with pytest.raises(OptionError, match=r"glass-transit-4kPa: wall_local_fraction = 1.5"):
+        simulate.simulate_dataset(bad["name"], bad, particle, spec["cell"], spec["common"],
+                                  np.random.default_rng(0))  # fmt: skip
