@@ -102,7 +102,9 @@ def main() -> None:
     for (walls, _), w in zip(rows, weight, strict=True):
         print(f"  {' '.join(f'{k}={v}' for k, v in walls.items())}: {w:.3g}")
     for name in candidates:
-        p_local = sum(w for (walls, _), w in zip(rows, weight, strict=True) if walls[name] == "local")
+        p_local = sum(
+            w for (walls, _), w in zip(rows, weight, strict=True) if walls[name] == "local"
+        )
         print(f"P(local) {name}: {p_local:.3g}")
 
 
