@@ -109,6 +109,9 @@ def test_summary_judges_nothing_from_an_unconverged_fit():
     # the type whose b the local wall carries is named, with the assumption it rests on
     (rests,) = [n for n in notes if "rests on" in n]
     assert "b of acrylic-circle " in rests and "wall_latent" in rests and "vi4" not in rests
+    # a wall below its local fluidity explains the same speeds with a smaller b (the
+    # local call's b is b_true over the wall's fraction of g_loc: test_simulate_cli)
+    assert "with a smaller b" in rests and "upper bound" in rests
     assert sum("prior-dominated" in n for n in notes) == len(PARTICLES)
     # one chain's b apart from the other's: R-hat >> 1.01
     b = dt["posterior"]["b"].values

@@ -268,13 +268,18 @@ def inner_wall_notes(dt) -> list[str]:
         )
         types = sorted({particle_of[n] for n in local if particle_of.get(n)})
         if types:
-            # The local wall is a model of the wall, not a measurement: a wall driven below
-            # its local fluidity (rate controlled near yield) fits as well with a larger b.
+            # The local wall is a model of the wall, not a measurement: a wall held below
+            # its local fluidity (transitional: past yield, sheared less than its stress
+            # asks) gives the same speeds with a smaller b, b_local * (g_wall / g_loc).
+            # The evidence of the two configurations does not tell them apart where the
+            # yielded layer is a few grains wide (BENCHMARKS, "Can each inner wall's
+            # evidence decide its regime?"): this b is an upper bound, not a measurement.
             notes.append(
                 "note: b of " + ", ".join(types) + " rests on those walls being at their "
-                "local fluidity; a wall held below it (rate controlled, near yield) would give "
-                "the same speeds with a larger b. `bayes-rheo compare RESULT --refit` fits "
-                "wall_latent, which does not assume it"
+                "local fluidity; a wall held below it (transitional: past yield but sheared "
+                "less than its stress asks) would give the same speeds with a smaller b, so "
+                "the b here is an upper bound unless the walls are known to yield. "
+                "`bayes-rheo compare RESULT --refit` fits wall_latent, which does not assume it"
             )
     if either and "wall_local_probability" in post:
         notes.append(_regime_note(post, either, particle_of))
