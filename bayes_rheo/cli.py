@@ -75,10 +75,14 @@ def _sbc(args: argparse.Namespace) -> int:
 
 def _simulate(args: argparse.Namespace) -> int:
     from bayes_rheo import simulate
+    from bayes_rheo.errors import OptionError
     from bayes_rheo.io.datasets import load_datasets
 
-    sims = simulate.simulate_all(simulate.load_scenario(args.spec or simulate.DEFAULT_SPEC))
     out, source = Path(args.out), args.spec or simulate.DEFAULT_SPEC
+    try:
+        sims = simulate.simulate_all(simulate.load_scenario(source))
+    except OptionError as exc:  # a value of the scenario: name its file
+        raise OptionError(f"{source}: {exc}") from None
     if args.check:
         stale = simulate.stale_datasets(sims, out)
         for path in stale:

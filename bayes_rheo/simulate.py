@@ -150,10 +150,11 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
         S0 = dataset_spec["wall_ratio"] * particle["mu_s"] * P
         mu_w = ph.shear_stress(R_i, R_i=R_i, S0=S0, tau0=params["tau0"], r0=params["r0"]) / P
         T = ph.microscopic_time(d, rho, P)
-        fraction = float(dataset_spec.get("wall_local_fraction", 1.0))
-        if not 0.0 < fraction <= 1.0:
+        fraction = dataset_spec.get("wall_local_fraction", 1.0)
+        number = isinstance(fraction, int | float) and not isinstance(fraction, bool)
+        if not (number and 0.0 < fraction <= 1.0):
             raise OptionError(
-                f"dataset {name}: wall_local_fraction = {fraction}, expected a number in (0, 1]"
+                f"dataset {name}: wall_local_fraction = {fraction!r}, expected a number in (0, 1]"
             )
         g_loc = ph.local_fluidity(mu_w, mu_s=particle["mu_s"], b=particle["b"], T=T)
         params["g_i"] = fraction * float(g_loc)

@@ -19,8 +19,9 @@ from bayes_rheo.io.spec import (
 )
 from bayes_rheo.problem import resolve
 
-# the model's functions here are compiled without numba (their values are the same, and
-# the kernel runs natively either way): the sampler's numba build is the fits' to test
+# the model's functions here are compiled as written (Python implementations, no rewrites:
+# the values are the same, and the kernel runs natively either way); the sampler's numba
+# build is the fits' to test
 FAST = {"mode": AS_WRITTEN}
 
 

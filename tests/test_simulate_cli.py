@@ -219,3 +219,15 @@ def test_a_transitional_wall_sits_at_its_fraction_of_the_local_fluidity(tmp_path
     with pytest.raises(OptionError, match=r"glass-transit-4kPa: wall_local_fraction = 1.5"):
         simulate.simulate_dataset(bad["name"], bad, particle, spec["cell"], spec["common"],
                                   np.random.default_rng(0))  # fmt: skip
+
+
+def test_a_bad_wall_fraction_names_the_scenario_file_and_writes_nothing(tmp_path, capsys):
+    text = (BUNDLED_DATA / "transitional.toml").read_text()
+    spec = tmp_path / "bad.toml"
+    spec.write_text(text.replace("wall_local_fraction = 0.2 ", 'wall_local_fraction = "x" '))
+    out = tmp_path / "out"
+    assert main(["simulate", "--spec", str(spec), "--out", str(out), "--no-figure"]) == 1
+    err = capsys.readouterr().err
+    assert f"{spec}: dataset glass-transit-4kPa: wall_local_fraction = 'x'" in err
+    assert "expected a number in (0, 1]" in err and "Traceback" not in err
+    assert not out.exists()
