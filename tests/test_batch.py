@@ -241,3 +241,18 @@ def test_refit_tasks_are_known_by_content_and_drop_records_of_fits_that_are_gone
     ident = task.fingerprint()
     assert ident["data_hash"] == "abc" and ident["spec_hash"] == spec.content_hash()
     assert not any(str(tmp_path) in str(v) for v in ident.values())
+
+
+def test_p_local_calibration_tells_a_calibrated_probability_from_an_overconfident_one():
+    rng = np.random.default_rng(5)
+    n = 4000
+    predicted = rng.uniform(size=n)
+    # calibrated: the truth is local as often as predicted (realised as 0 or 1 here)
+    realised = (rng.uniform(size=n) < predicted).astype(float)
+    rows = sbc.local_calibration(predicted, realised)
+    assert len(rows) == 5 and sum(r["walls"] for r in rows) == n
+    assert all(r["within"] for r in rows), rows
+    # overconfident: every wall called local with 0.9 that is local half the time
+    rows = sbc.local_calibration(np.full(n, 0.9), (rng.uniform(size=n) < 0.5).astype(float))
+    assert len(rows) == 1 and not rows[0]["within"]
+    assert rows[0]["error"] == pytest.approx(np.sqrt(0.09 / n))

@@ -218,6 +218,73 @@ def test_local_inner_wall_is_the_local_fluidity_at_the_wall(ellipses):
         assert g_i[j] == pytest.approx(float(g_loc), rel=1e-10)
 
 
+LAW = """
+[priors.wall_fluidity]
+local_probability = 0.3
+local_sd = 0.1
+shape = 2.0
+rate = 0.5
+why = "test"
+"""
+
+
+def test_a_wall_past_yield_sits_at_a_fraction_of_its_local_fluidity(ellipses):
+    from scipy import stats
+
+    text = DEFAULT_MODEL.read_text().replace('inner = "auto"', 'inner = "local"') + LAW
+    m = build_model(resolve(ellipses, parse_spec(text)))
+    point = m.initial_point()
+    point["wall_inertial_number_z"] = np.array([0.7, -1.2])
+    point["wall_b_log"] = np.log([2.5, 0.9])  # b is at its prior median, 1: s = log 2.5, log 0.9
+    names = ["g_i", "S0", "P", "mu_s", "b", "wall_inertial_number", "wall_fluidity_fraction",
+             "wall_local_probability"]  # fmt: skip
+    outs = m.replace_rvs_by_values([m[n] for n in names])
+    fn = m.compile_fn(outs, inputs=m.value_vars, point_fn=True, on_unused_input="ignore", **FAST)
+    g_i, S0, P, mu_s, b, I_w, f, p_local = (np.asarray(v) for v in fn(point))
+    assert b == pytest.approx(1.0)
+    np.testing.assert_allclose(f, [1 / 2.5, 1 / 0.9], rtol=1e-12)
+    for j, ds in enumerate(ellipses):
+        mu_w = S0[j] / P[j]
+        # the wall's stress is the local rheology's with b / f: g_i = f g_loc(mu_w)
+        assert mu_w == pytest.approx(mu_s[0] + b[0] / f[j] * I_w[j], rel=1e-12)
+        T = ph.microscopic_time(ds.d, ds.rho, P[j])
+        g_loc = ph.local_fluidity(mu_w, mu_s=mu_s[0], b=b[0], T=T)
+        assert g_i[j] == pytest.approx(f[j] * float(g_loc), rel=1e-10)
+    # the prior of s = -log f: local (Normal(0, 0.1)) with probability 0.3, else Gamma(2, 0.5)
+    s = -np.log(f)
+    local = 0.3 * stats.norm(0, 0.1).pdf(s)
+    slab = 0.7 * stats.gamma(2.0, scale=2.0).pdf(s)
+    np.testing.assert_allclose(p_local, local / (local + slab), rtol=1e-10)
+    assert p_local[1] > 0.999  # f = 1.11: past the local fluidity, only the local part has it
+    logp_fn = m.compile_fn(
+        m.logp(vars=[m["wall_b_log"]], sum=False), inputs=m.value_vars, point_fn=True,
+        on_unused_input="ignore", **FAST,
+    )  # fmt: skip
+    logp = logp_fn(point)[0]
+    np.testing.assert_allclose(logp, np.log(local + slab), rtol=1e-10)
+    # its prior draws are the same law: s's CDF, with b at its median (conditioned)
+    draws = pm.draw(m["wall_b_log"], draws=4000, givens={m["b_alpha_z"]: 0.0}, random_seed=1)
+    s_draws = draws.ravel()
+
+    def cdf(x):
+        return 0.3 * stats.norm(0, 0.1).cdf(x) + 0.7 * stats.gamma(2.0, scale=2.0).cdf(x)
+
+    assert stats.kstest(s_draws, cdf).pvalue > 1e-3
+
+
+def test_a_spec_gives_one_model_of_a_wall_past_yield():
+    from bayes_rheo.io.spec import SpecError
+
+    mixture = MODELS.joinpath("wall_mixture.toml").read_text()
+    both = (
+        DEFAULT_MODEL.read_text()
+        + LAW
+        + mixture.split("[priors.wall_offset]")[1].join(["[priors.wall_offset]", ""])
+    )
+    with pytest.raises(SpecError, match="two models of one wall"):
+        parse_spec(both)
+
+
 def _simulated(tmp_path, name):
     from bayes_rheo import simulate
 

@@ -121,6 +121,41 @@ def test_summary_judges_nothing_from_an_unconverged_fit():
     assert not any("prior-dominated" in n or "informed" in n for n in notes)
 
 
+def test_a_wall_past_yield_is_reported_with_its_probability_of_being_local():
+    from bayes_rheo.analysis.summary import judgements, summarize
+
+    spec = load_spec()
+    dt = grouped_result({"mu_s": 0.03, "A": 0.04, "b": 0.75}, spec)
+    post = dt["posterior"].to_dataset()
+    shape = (post.sizes["chain"], post.sizes["draw"])
+    rng = np.random.default_rng(4)
+    # one wall the data call local, one undecided: in half the draws it is at f = 0.2
+    p = np.stack([np.full(shape, 0.97), np.where(rng.random(shape) < 0.5, 0.95, 0.02)], -1)
+    f = np.where(p > 0.5, 1.0, 0.2)
+    walls = ["acrylic-circle-10kPa", "acrylic-circle-7.5kPa"]
+    b = post["b"].values
+    k = list(post.coords["particle"].values).index("acrylic-circle")
+    b[..., k] = np.where(p[..., 1] > 0.5, 1.6, 0.5)  # the wall's b / f pins b * (1 / f)
+    dims = ("chain", "draw", "local_wall")
+    dt["posterior"] = post.assign(
+        b=(post["b"].dims, b),
+        wall_local_probability=(dims, p),
+        wall_fluidity_fraction=(dims, f),
+    ).assign_coords(local_wall=walls, latent_wall=["vi4-0.58kPa"])
+    out = summarize(dt)["inner_walls"]
+    assert [w["dataset"] for w in out] == walls
+    np.testing.assert_allclose([w["p_local"] for w in out], p.mean((0, 1)))
+    (note,) = [n for n in judgements(dt) if "past yield" in n]
+    assert "acrylic-circle-10kPa P(local) = 0.97, local" in note
+    assert "acrylic-circle-7.5kPa P(local) = 0.48, undecided" in note
+    # b in each regime, each draw weighted by its probability of the wall being local
+    w = p[..., 1].ravel()
+    local_b = np.sum(w * b[..., k].ravel()) / w.sum()
+    assert f"{local_b:.3g} where it is local" in note
+    # a wall whose regime the fit weighs is not also called local, with b an upper bound
+    assert not any("rests on" in n for n in judgements(dt))
+
+
 def test_enough_draws_needs_every_parameter_and_group_scale_converged():
     from bayes_rheo.analysis.summary import enough_draws
 

@@ -86,9 +86,10 @@ def summarize(dt: xr.DataTree, hdi_prob: float = HDI_PROB) -> dict:
     }
     if "wall_local_probability" in post:
         p = post["wall_local_probability"].mean(("chain", "draw"))
+        (dim,) = p.dims
         out["inner_walls"] = [
-            {"dataset": str(name), "p_local": float(p.sel(either_wall=name))}
-            for name in p.coords["either_wall"].values
+            {"dataset": str(name), "p_local": float(p.sel({dim: name}))}
+            for name in p.coords[dim].values
         ]
     return out
 
@@ -256,7 +257,8 @@ def inner_wall_notes(dt) -> list[str]:
     def labels(dim):
         return [str(x) for x in post.coords[dim].values] if dim in post.coords else []
 
-    either = labels("either_wall")
+    weighed = "wall_local_probability" in post
+    either = labels(post["wall_local_probability"].dims[-1]) if weighed else []
     local = [n for n in labels("local_wall") if n not in either]
     latent = labels("latent_wall")
     notes = []
@@ -281,7 +283,7 @@ def inner_wall_notes(dt) -> list[str]:
                 "the b here is an upper bound unless the walls are known to yield. "
                 "`bayes-rheo compare RESULT --refit` fits wall_latent, which does not assume it"
             )
-    if either and "wall_local_probability" in post:
+    if either:
         notes.append(_regime_note(post, either, particle_of))
     if latent:
         notes.append(
@@ -292,28 +294,44 @@ def inner_wall_notes(dt) -> list[str]:
 
 
 def _regime_note(post, either: list[str], particle_of: dict) -> str:
-    """Each wall that may yield: P(local), what the data say, and b in each regime."""
-    p = post["wall_local_probability"].mean(("chain", "draw"))
+    """Each wall whose regime the fit weighs: P(local), what the data say, b in each regime.
+
+    b's mean in each regime weighs every draw by its conditional probability that the
+    wall is local (``wall_local_probability``), not by a drawn regime.
+    """
+    p_draws = post["wall_local_probability"]
+    dim = p_draws.dims[-1]
+    law = "wall_fluidity_fraction" in post
+    p = p_draws.mean(("chain", "draw"))
     parts = []
     for name in either:
-        prob = float(p.sel(either_wall=name))
+        prob = float(p.sel({dim: name}))
         if prob >= REGIME_DECIDED:
             word = "local"
         elif prob <= 1 - REGIME_DECIDED:
-            word = "latent (transitional or creeping)"
+            word = "transitional" if law else "latent (transitional or creeping)"
         else:
             word = "undecided"
         text = f"{name} P(local) = {prob:.2f}, {word}"
+        if law:
+            f = post["wall_fluidity_fraction"].sel({dim: name}).values.ravel()
+            text += f", f = g_wall / g_loc {np.median(f):.2g} (median)"
         particle = particle_of.get(name)
-        if particle and "wall_local" in post and "b" in post:
+        if particle and "b" in post:
             b = post["b"].sel(particle=particle).values.ravel()
-            at = post["wall_local"].sel(either_wall=name).values.ravel() == 1
-            if 0.05 <= at.mean() <= 0.95:
+            w = p_draws.sel({dim: name}).values.ravel()
+            if 0.05 <= w.mean() <= 0.95:
                 text += (
-                    f" (b of {particle}: {b[at].mean():.3g} where it is local, "
-                    f"{b[~at].mean():.3g} where latent)"
+                    f" (b of {particle}: {np.sum(w * b) / np.sum(w):.3g} where it is local, "
+                    f"{np.sum((1 - w) * b) / np.sum(1 - w):.3g} where not)"
                 )
         parts.append(text)
+    if law:
+        return (
+            "note: inner walls past yield, each at a fraction f of its local fluidity as the "
+            "fit weighs it (local: f = 1, its speeds carry b; transitional: f < 1, they "
+            "carry b / f): " + "; ".join(parts)
+        )
     return (
         "note: inner walls that may yield, each local (its speeds carry b) or latent "
         "(sheared less than the local rheology asks: b does not enter it) as the fit "

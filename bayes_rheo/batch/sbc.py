@@ -147,7 +147,20 @@ def replicate(
         jitter = np.random.default_rng([seed, index, zlib.crc32(key.encode())]).uniform()
         pit[key] = (rank + jitter) / (n + 1)
     ss = dt["sample_stats"]
+    walls = {}
+    if "wall_local_probability" in post:  # the wall law: predicted against realised P(local)
+        p_true = prior["prior"]["wall_local_probability"].isel(chain=0, draw=index)
+        predicted = post["wall_local_probability"].mean(("chain", "draw"))
+        (dim,) = predicted.dims
+        walls = {
+            str(w): {
+                "predicted": float(predicted.sel({dim: w})),
+                "realised": float(p_true.sel({dim: w})),
+            }
+            for w in predicted.coords[dim].values
+        }
     return {
+        "walls": walls,
         "ranks": ranks,
         "ranked_among": ranked,
         "ess_bulk": ess,
@@ -213,11 +226,45 @@ def summarize(out: Path | str, *, bins: int = 10, figure: bool = True) -> dict:
             # fewer than 9 effective draws: even the 9 ranked draws are correlated
             "ess_below_9": int((ess < 9).sum()),
         }
+    pairs = [
+        (w["predicted"], w["realised"])
+        for r in done
+        for w in r["result"].get("walls", {}).values()
+    ]
+    if pairs:
+        report["p_local"] = local_calibration(*np.array(pairs).T)
     with atomic_path(out / "report.json", suffix=".json") as tmp:
         tmp.write_text(json.dumps(report, indent=1))
     if figure:
         _figure(out, report, bins, lo, hi)
     return report
+
+
+def local_calibration(predicted: np.ndarray, realised: np.ndarray, bins: int = 5) -> list[dict]:
+    """Each wall's posterior P(local) against how often such walls were local, in bins.
+
+    ``realised`` is the true wall's own probability of being local given its true f
+    (the law's local part's share of the prior density there): the indicator of which
+    part the truth was drawn from has that mean, so per bin the mean prediction and the
+    mean realised value agree when P(local) is calibrated, within the binomial error
+    ``sqrt(sum p (1 - p)) / n`` of indicators drawn with the predicted ``p`` (``within``:
+    inside twice that).
+    """
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    which = np.clip(np.digitize(predicted, edges) - 1, 0, bins - 1)
+    rows = []
+    for k in range(bins):
+        at = which == k
+        if not at.any():
+            continue
+        p, q = realised[at], predicted[at]
+        error = float(np.sqrt(np.sum(q * (1 - q))) / at.sum())
+        rows.append({
+            "bin": [float(edges[k]), float(edges[k + 1])], "walls": int(at.sum()),
+            "predicted": float(q.mean()), "realised": float(p.mean()), "error": error,
+            "within": bool(abs(q.mean() - p.mean()) <= 2 * max(error, 1e-3)),
+        })  # fmt: skip
+    return rows
 
 
 def _figure(out: Path, report: dict, bins: int, lo: float, hi: float) -> None:
@@ -263,6 +310,13 @@ def summary_lines(summary: dict, out: Path | str) -> list[str]:
         lines.append(
             f"  {name:<28} {q['counts']}  chi2 p {q['chi2_p']:.3f}  KS p {q['ks_p']:.3f}"
             f"  ESS median {q['ess_bulk_median']:.0f}" + flag
+        )
+    for row in summary.get("p_local", []):
+        lo_p, hi_p = row["bin"]
+        lines.append(
+            f"  P(local) in [{lo_p:.1f}, {hi_p:.1f}): {row['walls']} wall(s), predicted "
+            f"{row['predicted']:.2f}, realised {row['realised']:.2f} +- {row['error']:.2f}"
+            + ("" if row["within"] else "  (off by more than 2 errors)")
         )
     lines.append(f"report: {Path(out) / 'report.json'}, figure: {Path(out) / 'ranks.png'}")
     return lines

@@ -21,7 +21,7 @@ import numpy as np
 import pymc as pm
 import pytensor.tensor as pt
 import xarray as xr
-from scipy.special import expit
+from scipy.special import expit, gammaln
 
 from bayes_rheo.forward.params import FIXED_EXPONENT, FLOW_PARAMS, STRESS_PARAMS
 from bayes_rheo.inference.ops import log_speed_batch_op
@@ -88,6 +88,8 @@ def initial_values(problem: FitProblem) -> dict[str, np.ndarray]:
         I_w = np.maximum(ratio[local] - 1.0, 0.02) * mu_s_local / pri.b.median
         prior = pri.wall_inertial_number
         start["wall_inertial_number_z"] = np.log(I_w / prior.median) / prior.sigma
+        if pri.wall_fluidity is not None:  # at its local fluidity, b at its prior median
+            start["wall_b_log"] = np.full(int(local.sum()), np.log(pri.b.median))
     if all(ds.has("phi") for ds in datasets):
         lo, hi = pri.phi_i.low, pri.phi_i.high
         inner = [_phi_at_wall(ds, "inner") for ds in datasets]
@@ -484,7 +486,8 @@ def _dataset_parameters(problem: FitProblem, mu_s, b) -> dict:
         idx = np.flatnonzero(local)
         prior = pri.wall_inertial_number
         I_w = _lognormal("wall_inertial_number", prior, dims="local_wall")
-        wall_ratio = pt.set_subtensor(wall_ratio[idx], 1.0 + b[idx] * I_w / mu_s[idx])
+        b_wall = b[idx] if pri.wall_fluidity is None else _wall_law(b[idx], pri.wall_fluidity)
+        wall_ratio = pt.set_subtensor(wall_ratio[idx], 1.0 + b_wall * I_w / mu_s[idx])
     wall_ratio = pm.Deterministic("wall_ratio", wall_ratio, dims="dataset")
     out = {"P": P, "S0": pm.Deterministic("S0", wall_ratio * mu_s * P, dims="dataset")}
     if either.any():
@@ -519,6 +522,53 @@ def _dataset_parameters(problem: FitProblem, mu_s, b) -> dict:
     else:
         out["g_o"] = np.array([unsampled_wall_fluidity(ds, spec, "g_o") for ds in datasets])
     return out
+
+
+def _wall_law_parts(s, prior):
+    """Log prior density of ``s = -log f`` from each part of the wall law: local, transitional."""
+    local = np.log(prior.local_probability) + _normal_logp(s, 0.0, prior.local_sd)
+    a, rate = prior.shape, prior.rate
+    positive = pt.maximum(s, 1e-300)
+    gamma = a * np.log(rate) - gammaln(a) + (a - 1.0) * pt.log(positive) - rate * s
+    slab = np.log1p(-prior.local_probability) + pt.switch(s > 0, gamma, -np.inf)
+    return local, slab
+
+
+def _wall_law(b, prior):
+    """Return the b that puts each wall past yield at its local fluidity, ``b / f``.
+
+    The sampled coordinate is ``wall_b_log = log(b / f)`` (what the wall's speeds and
+    torque pin), its prior that of ``s = -log f`` (:class:`WallFluidityPrior`) shifted by
+    ``log b`` (a unit Jacobian), so the regime moves along the ridge the data leave
+    open instead of across it. Kept: ``wall_fluidity_fraction`` f and
+    ``wall_local_probability``, each draw's conditional probability that the wall is
+    local (the local part's share of the prior density at its f).
+    """
+
+    def logp(value, log_b):
+        return pt.logaddexp(*_wall_law_parts(value - log_b, prior))
+
+    def dist(log_b, size):
+        local = pm.Bernoulli.dist(p=prior.local_probability, size=size)
+        s = pt.switch(
+            local,
+            pm.Normal.dist(0.0, prior.local_sd, size=size),
+            pm.Gamma.dist(alpha=prior.shape, beta=prior.rate, size=size),
+        )
+        return log_b + s
+
+    def at_local(rv, size, log_b):
+        return pt.full_like(rv, 0.0) + log_b
+
+    log_b = pt.log(b)
+    log_c = pm.CustomDist(
+        "wall_b_log", log_b, dist=dist, logp=logp, support_point=at_local, dims="local_wall"
+    )
+    s = log_c - log_b
+    pm.Deterministic("wall_fluidity_fraction", pt.exp(-s), dims="local_wall")
+    local, slab = _wall_law_parts(s, prior)
+    pm.Deterministic("wall_local_probability", pt.sigmoid(local - slab), dims="local_wall")
+    return pt.exp(log_c)
 
 
 def _latent_regime(datasets, spec, either, local, P, mu_s, b, I_w) -> tuple:

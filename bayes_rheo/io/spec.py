@@ -65,6 +65,25 @@ class WallOffsetPrior(_Strict):
     why: str = Field(min_length=1)
 
 
+class WallFluidityPrior(_Strict):
+    """How far below its local fluidity an inner wall past yield flows: the continuous wall law.
+
+    A wall the ``auto`` rule finds past yield has ``g_i = f g_loc(mu_w)``, so
+    ``mu_w = mu_s + (b / f) I_w`` with ``I_w = mu_w g_i T`` its inertial number. With
+    ``s = -log f``: local (``f = 1`` to within ``local_sd`` in log) with probability
+    ``local_probability``, else transitional, ``s ~ Gamma(shape, rate)`` (the wall
+    sheared less than its stress asks). The speeds pin ``I_w`` and the torque
+    ``mu_w``, so the data pin the wall's own ``b / f``; b's share of it is what the
+    type's bulk and other runs decide, and the fit samples ``log(b / f)`` directly.
+    """
+
+    local_probability: float = Field(gt=0, lt=1)
+    local_sd: float = Field(gt=0, le=0.2)
+    shape: float = Field(ge=1)
+    rate: float = Field(gt=0)
+    why: str = Field(min_length=1)
+
+
 class GroupScales(_Strict):
     """Scales s of the shape and material effects on log mu_s, log A, log b (and log nu).
 
@@ -105,6 +124,9 @@ class Priors(_Strict):
     #: inner "auto": the regime of a wall that may yield (:class:`WallOffsetPrior`);
     #: without it such a wall is taken local (the results of specs before it)
     wall_offset: WallOffsetPrior | None = None
+    #: inner "auto" or "local": a wall past yield at a fraction f of its local fluidity,
+    #: f weighed by the fit (:class:`WallFluidityPrior`); without it f = 1
+    wall_fluidity: WallFluidityPrior | None = None
     phi_i: UniformPrior
     phi0: RelativePrior
 
@@ -247,6 +269,11 @@ class ModelSpec(_Strict):
         if self.boundary.inner in ("local", "auto") and self.priors.wall_inertial_number is None:
             raise ValueError(
                 f'boundary.inner = "{self.boundary.inner}" needs [priors.wall_inertial_number]'
+            )
+        if self.priors.wall_fluidity is not None and self.priors.wall_offset is not None:
+            raise ValueError(
+                "[priors.wall_fluidity] (the continuous wall law) and [priors.wall_offset] "
+                "(the two-regime mixture) are two models of one wall: give one"
             )
 
         return self

@@ -418,7 +418,8 @@ def same_model_on(datasets: Sequence[Dataset], a: ModelSpec, b: ModelSpec) -> bo
     give every dataset's inner wall the same regime (:func:`inner_wall_regimes`): the
     default ``auto`` on data whose walls all creep is ``wall_latent``, and on data whose
     walls all flow, ``wall_local``. The prior of a wall's regime (``wall_offset``) counts
-    only where a wall may yield (``either``).
+    only where a wall may yield (``either``), the wall law's (``wall_fluidity``) only
+    where a wall is past yield (``local``).
     """
 
     def regimes(spec):
@@ -429,8 +430,13 @@ def same_model_on(datasets: Sequence[Dataset], a: ModelSpec, b: ModelSpec) -> bo
 
     ra, rb = regimes(a), regimes(b)
     ignore = {"name": True, "source": True, "boundary": {"inner"}}
+    unused = set()
     if "either" not in ra + rb:  # the regime's prior enters no wall
-        ignore["priors"] = {"wall_offset"}
+        unused.add("wall_offset")
+    if "local" not in ra + rb:  # nor the wall law's
+        unused.add("wall_fluidity")
+    if unused:
+        ignore["priors"] = unused
     if a.model_dump(exclude=ignore) != b.model_dump(exclude=ignore):
         return False
     if a.rheology != "cooperative":
