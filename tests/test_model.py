@@ -231,8 +231,9 @@ why = "test"
 def test_a_wall_past_yield_sits_at_a_fraction_of_its_local_fluidity(ellipses):
     from scipy import stats
 
-    text = DEFAULT_MODEL.read_text().replace('inner = "auto"', 'inner = "local"') + LAW
-    m = build_model(resolve(ellipses, parse_spec(text)))
+    spec = parse_spec(DEFAULT_MODEL.read_text() + LAW)
+    past_yield = {ds.name: "local" for ds in ellipses}  # as the rule calls a wall past yield
+    m = build_model(resolve(ellipses, spec, walls=past_yield))
     point = m.initial_point()
     point["wall_inertial_number_z"] = np.array([0.7, -1.2])
     point["wall_b_log"] = np.log([2.5, 0.9])  # b is at its prior median, 1: s = log 2.5, log 0.9
@@ -283,6 +284,12 @@ def test_a_spec_gives_one_model_of_a_wall_past_yield():
     )
     with pytest.raises(SpecError, match="two models of one wall"):
         parse_spec(both)
+    # inner = "local" is every wall at its local fluidity: the law's prior is not used
+    local = parse_spec(
+        DEFAULT_MODEL.read_text().replace('inner = "auto"', 'inner = "local"') + LAW
+    )
+    ellipses = load_datasets([BUNDLED_DATA / "acrylic-ellipse-10kPa"])
+    assert "wall_b_log" not in build_model(resolve(ellipses, local)).named_vars
 
 
 def _simulated(tmp_path, name):
@@ -348,6 +355,11 @@ def test_a_boundary_spec_that_gives_every_wall_the_same_regime_is_the_same_model
     mixture = load_spec("wall_mixture")
     assert not same_model_on(flowing, mixture, local)
     assert same_model_on(bundled, mixture, latent)
+    # the wall law weighs the walls past yield, which wall_local takes local; it enters
+    # no creeping wall
+    law = load_spec("wall_law")
+    assert not same_model_on(flowing, law, local) and not same_model_on(flowing, law, default)
+    assert same_model_on(bundled, law, latent)
 
 
 def test_a_wall_that_may_yield_is_a_mixture_of_its_two_regimes(tmp_path):

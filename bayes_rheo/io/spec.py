@@ -124,8 +124,8 @@ class Priors(_Strict):
     #: inner "auto": the regime of a wall that may yield (:class:`WallOffsetPrior`);
     #: without it such a wall is taken local (the results of specs before it)
     wall_offset: WallOffsetPrior | None = None
-    #: inner "auto" or "local": a wall past yield at a fraction f of its local fluidity,
-    #: f weighed by the fit (:class:`WallFluidityPrior`); without it f = 1
+    #: inner "auto": a wall past yield at a fraction f of its local fluidity, f weighed
+    #: by the fit (:class:`WallFluidityPrior`); without it (and with inner "local") f = 1
     wall_fluidity: WallFluidityPrior | None = None
     phi_i: UniformPrior
     phi0: RelativePrior

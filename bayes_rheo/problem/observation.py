@@ -411,6 +411,16 @@ def _slow_run(datasets, latent) -> list[Measurement]:
     ]  # fmt: skip
 
 
+def wall_law_enters(spec: ModelSpec, regimes: Sequence[str]) -> bool:
+    """Whether the wall law (``[priors.wall_fluidity]``) weighs any of these walls.
+
+    It does for a wall past yield (``local``) under the ``auto`` boundary mode; ``local``
+    (every wall at its local fluidity, f = 1) leaves it unused.
+    """
+    law = spec.priors.wall_fluidity is not None and spec.boundary.inner == "auto"
+    return law and "local" in regimes
+
+
 def same_model_on(datasets: Sequence[Dataset], a: ModelSpec, b: ModelSpec) -> bool:
     """Whether two specs make the same model of ``datasets``.
 
@@ -433,7 +443,10 @@ def same_model_on(datasets: Sequence[Dataset], a: ModelSpec, b: ModelSpec) -> bo
     unused = set()
     if "either" not in ra + rb:  # the regime's prior enters no wall
         unused.add("wall_offset")
-    if "local" not in ra + rb:  # nor the wall law's
+    law_a, law_b = wall_law_enters(a, ra), wall_law_enters(b, rb)
+    if law_a != law_b:  # one weighs a wall past yield that the other takes local
+        return False
+    if not law_a:
         unused.add("wall_fluidity")
     if unused:
         ignore["priors"] = unused
