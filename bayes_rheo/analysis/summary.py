@@ -304,6 +304,7 @@ def _regime_note(post, either: list[str], particle_of: dict) -> str:
     law = "wall_fluidity_fraction" in post
     p = p_draws.mean(("chain", "draw"))
     parts = []
+    open_types = {}
     for name in either:
         prob = float(p.sel({dim: name}))
         if prob >= REGIME_DECIDED:
@@ -312,6 +313,8 @@ def _regime_note(post, either: list[str], particle_of: dict) -> str:
             word = "transitional" if law else "latent (transitional or creeping)"
         else:
             word = "undecided"
+            if particle_of.get(name):
+                open_types.setdefault(particle_of[name], []).append(name)
         text = f"{name} P(local) = {prob:.2f}, {word}"
         if law:
             f = post["wall_fluidity_fraction"].sel({dim: name}).values.ravel()
@@ -327,11 +330,22 @@ def _regime_note(post, either: list[str], particle_of: dict) -> str:
                 )
         parts.append(text)
     if law:
-        return (
+        text = (
             "note: inner walls past yield, each at a fraction f of its local fluidity as the "
             "fit weighs it (local: f = 1, its speeds carry b; transitional: f < 1, they "
             "carry b / f): " + "; ".join(parts)
         )
+        for particle, walls in sorted(open_types.items()):
+            # a local wall and a transitional one with a smaller b give these speeds
+            # alike where the yielded layer is a few grains wide (BENCHMARKS, "The
+            # continuous wall law")
+            text += (
+                f". b of {particle} is not decided by these data: it rests on the regime of "
+                f"{', '.join(walls)}, which they leave open; a run whose yielded layer spans "
+                "several cooperative lengths (a higher wall stress), where the grains reach "
+                "their local fluidity away from the wall, would decide it"
+            )
+        return text
     return (
         "note: inner walls that may yield, each local (its speeds carry b) or latent "
         "(sheared less than the local rheology asks: b does not enter it) as the fit "
