@@ -99,6 +99,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenario", default=str(ROOT / "data" / "transitional.toml"))
     ap.add_argument("--realisations", type=int, default=10)
+    ap.add_argument("--only", type=int, nargs="*", help="these realisations of them only")
     ap.add_argument("--models", nargs="+", default=["cooperative", "wall_law"])
     ap.add_argument("--datasets", nargs="*", default=[])
     ap.add_argument("--out", required=True)
@@ -108,7 +109,7 @@ def main(argv=None) -> int:
     os.environ["PYTHONPATH"] = os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")])
     tasks = [
         Task(
-            key=f"{model}-{i}",
+            key=f"{Path(model).stem}-{i}",
             func=FUNC,
             kwargs={
                 "scenario": str(Path(args.scenario).resolve()),
@@ -119,12 +120,14 @@ def main(argv=None) -> int:
         )  # fmt: skip
         for i in range(args.realisations)
         for model in args.models
+        if not args.only or i in args.only
     ]
     run(tasks, args.out, workers=args.workers, progress=print)
     for model in args.models:
-        records = [read_record(Path(args.out), f"{model}-{i}") for i in range(args.realisations)]
+        indices = [i for i in range(args.realisations) if not args.only or i in args.only]
+        records = [read_record(Path(args.out), f"{Path(model).stem}-{i}") for i in indices]
         done = [r["result"] for r in records if r and r.get("status") == "done"]
-        print(f"\n{model}: {len(done)} of {args.realisations} realisations")
+        print(f"\n{model}: {len(done)} of {len(indices)} realisations")
         if not done:
             continue
         for p in done[0]["types"]:

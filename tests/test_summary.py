@@ -153,7 +153,7 @@ def test_a_wall_past_yield_is_reported_with_its_probability_of_being_local():
     local_b = np.sum(w * b[..., k].ravel()) / w.sum()
     assert f"{local_b:.3g} where it is local" in note
     # the undecided wall leaves its type's b open, and the note says what would decide it
-    assert "b of acrylic-circle is not decided" in note and "acrylic-circle-7.5kPa" in note
+    assert "b of acrylic-circle depends on the regime of acrylic-circle-7.5kPa" in note
     assert "yielded layer spans several cooperative lengths" in note
     # a wall whose regime the fit weighs is not also called local, with b an upper bound
     assert not any("upper bound" in n for n in judgements(dt))

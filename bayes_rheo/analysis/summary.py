@@ -340,8 +340,8 @@ def _regime_note(post, either: list[str], particle_of: dict) -> str:
             # alike where the yielded layer is a few grains wide (BENCHMARKS, "The
             # continuous wall law")
             text += (
-                f". b of {particle} is not decided by these data: it rests on the regime of "
-                f"{', '.join(walls)}, which they leave open; a run whose yielded layer spans "
+                f". b of {particle} depends on the regime of {', '.join(walls)}, which these "
+                "data leave open (its interval spans both); a run whose yielded layer spans "
                 "several cooperative lengths (a higher wall stress), where the grains reach "
                 "their local fluidity away from the wall, would decide it"
             )
