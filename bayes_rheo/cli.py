@@ -79,9 +79,10 @@ def _simulate(args: argparse.Namespace) -> int:
     from bayes_rheo.io.datasets import load_datasets
 
     out, source = Path(args.out), args.spec or simulate.DEFAULT_SPEC
+    scenario = simulate.load_scenario(source)  # its errors name the file
     try:
-        sims = simulate.simulate_all(simulate.load_scenario(source))
-    except OptionError as exc:  # a value of the scenario: name its file
+        sims = simulate.simulate_all(scenario)
+    except OptionError as exc:  # a flow the scenario asks for and cannot have: name its file
         raise OptionError(f"{source}: {exc}") from None
     if args.check:
         stale = simulate.stale_datasets(sims, out)

@@ -14,9 +14,11 @@ from __future__ import annotations
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
 import pandas as pd
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from scipy.optimize import brentq
 
 from bayes_rheo.errors import OptionError
@@ -266,8 +268,116 @@ def _stresses(r, S0, params, dataset_spec, common, rng) -> tuple[dict, dict]:
     return stress, {}
 
 
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+Positive = Annotated[float, Field(gt=0)]
+NonNegative = Annotated[float, Field(ge=0)]
+
+
+class _Cell(_Strict):
+    R_i: Positive
+    R_o: Positive
+    wall_speed: Positive
+
+
+class _Common(_Strict):
+    slip: Positive
+    g_i_per_wall_rate: Positive
+    g_o_over_g_i: Positive
+    tau0_over_P: NonNegative
+    r0_over_d: Positive
+    phi0: float
+    F_slope: Positive
+    v_rel_se: Positive
+    v_floor: Positive
+    phi_se: Positive
+    dv_rel_se: Positive
+    tau_i_rel_se: Positive
+    tau_o_rel_se: Positive
+    photo_rel_se: Positive
+    photo_margin_d: NonNegative
+
+
+class _Particle(_Strict):
+    material: str = Field(min_length=1)
+    shape: dict[str, Annotated[float, Field(gt=0, le=1)]] = Field(min_length=1)
+    d: Positive
+    rho: Positive
+    mu_s: Positive
+    mu_s_se: Positive
+    A: Positive
+    b: Positive
+    nu: Positive | None = None
+    phi_i: Annotated[float, Field(gt=0, lt=1)]
+    phi_rcp: Annotated[float, Field(gt=0, lt=1)]
+
+
+class _Run(_Strict):
+    name: str = Field(min_length=1)
+    particle: str = Field(min_length=1)
+    P: Positive
+    P_se: Positive
+    S0_paper: float
+    wall_speed: Positive | None = None
+    wall_ratio: Positive | None = None
+    wall_local_fraction: Annotated[float, Field(gt=0, le=1)] | None = None
+    photoelastic: bool = False
+
+
+class _Scenario(_Strict):
+    seed: int
+    cell: _Cell
+    common: _Common
+    particle: dict[str, _Particle] = Field(min_length=1)
+    dataset: list[_Run] = Field(min_length=1)
+
+
+def _field(loc: tuple, data: dict) -> str:
+    """Spell a pydantic location as the scenario file does: ``dataset glass-x: wall_ratio``."""
+    if len(loc) >= 2 and loc[0] == "dataset" and isinstance(loc[1], int):
+        runs = data.get("dataset") or []
+        entry = runs[loc[1]] if loc[1] < len(runs) else {}
+        name = entry.get("name") if isinstance(entry, dict) else None
+        rest = ".".join(str(x) for x in loc[2:])
+        return f"dataset {name or f'#{loc[1] + 1}'}: {rest or '(the entry)'}"
+    if len(loc) >= 2 and loc[0] == "particle":
+        return f"[particle.{loc[1]}] " + ".".join(str(x) for x in loc[2:])
+    return ".".join(str(x) for x in loc) or "(top level)"
+
+
+def check_scenario(data: dict) -> None:
+    """Check a scenario's keys and values; raise :class:`OptionError` listing every problem.
+
+    Each problem names the table or dataset, the key, what was expected and what was
+    given. The dataset names must be unique and their particle types defined.
+    """
+    problems = []
+    try:
+        _Scenario.model_validate(data)
+    except ValidationError as exc:
+        for err in exc.errors():
+            got = err.get("input")
+            given = "" if err["type"] == "missing" else f", got {got!r}"
+            problems.append(f"{_field(err['loc'], data)}: {err['msg'].lower()}{given}")
+    runs = [e for e in data.get("dataset") or [] if isinstance(e, dict)]
+    names = [e.get("name") for e in runs]
+    for name in sorted({n for n in names if n is not None and names.count(n) > 1}):
+        problems.append(f"dataset {name}: the name is used by {names.count(name)} datasets")
+    types = data.get("particle") if isinstance(data.get("particle"), dict) else {}
+    for e in runs:
+        if isinstance(e.get("particle"), str) and e["particle"] not in types:
+            problems.append(
+                f"dataset {e.get('name')}: particle = {e['particle']!r} has no "
+                f"[particle.{e['particle']}] table (defined: {', '.join(sorted(types)) or 'none'})"
+            )
+    if problems:
+        raise OptionError("; ".join(problems))
+
+
 def load_scenario(path: Path | str = DEFAULT_SPEC) -> dict:
-    """Read a simulation scenario (TOML: the cell, the particle types and the runs).
+    """Read and check a simulation scenario (TOML: the cell, the particle types and the runs).
 
     Parameters
     ----------
@@ -277,9 +387,23 @@ def load_scenario(path: Path | str = DEFAULT_SPEC) -> dict:
     Returns
     -------
     dict
+
+    Raises
+    ------
+    OptionError
+        Naming the file and every key that is missing, unknown or of the wrong kind
+        (:func:`check_scenario`), or where the file is not TOML.
     """
-    with open(path, "rb") as f:
-        return tomllib.load(f)
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except tomllib.TOMLDecodeError as exc:
+        raise OptionError(f"{path}: not a TOML file ({exc})") from None
+    try:
+        check_scenario(data)
+    except OptionError as exc:
+        raise OptionError(f"{path}: {exc}") from None
+    return data
 
 
 def simulate_all(spec: dict) -> dict[str, SimulatedDataset]:

@@ -228,6 +228,29 @@ def test_a_bad_wall_fraction_names_the_scenario_file_and_writes_nothing(tmp_path
     out = tmp_path / "out"
     assert main(["simulate", "--spec", str(spec), "--out", str(out), "--no-figure"]) == 1
     err = capsys.readouterr().err
-    assert f"{spec}: dataset glass-transit-4kPa: wall_local_fraction = 'x'" in err
-    assert "expected a number in (0, 1]" in err and "Traceback" not in err
+    assert f"{spec}: dataset glass-transit-4kPa: wall_local_fraction: " in err
+    assert "valid number, got 'x'" in err and "Traceback" not in err
+    assert err.count(str(spec)) == 1
     assert not out.exists()
+
+
+def test_a_scenario_with_missing_unknown_or_dangling_keys_names_each(tmp_path, capsys):
+    text = (BUNDLED_DATA / "transitional.toml").read_text()
+    text = text.replace("tau_o_rel_se = 0.10", "tau_o_rel_sd = 0.10")  # a misspelt key
+    text = text.replace("wall_local_fraction = 0.12", "wall_local_fraction = 1.5")
+    text = text.replace('name = "glass-creep-4kPa"\nparticle = "glass-disk"',
+                        'name = "glass-creep-4kPa"\nparticle = "glass-dsk"')  # fmt: skip
+    spec = tmp_path / "bad.toml"
+    spec.write_text(text)
+    out = tmp_path / "out"
+    assert main(["simulate", "--spec", str(spec), "--out", str(out), "--no-figure"]) == 1
+    err = capsys.readouterr().err
+    assert f"{spec}: " in err and "Traceback" not in err and not out.exists()
+    assert "common.tau_o_rel_se: field required" in err
+    assert "common.tau_o_rel_sd: extra inputs are not permitted" in err
+    assert "dataset glass-transit-8kPa: wall_local_fraction: input should be less than or " \
+        "equal to 1, got 1.5" in err  # fmt: skip
+    assert "dataset glass-creep-4kPa: particle = 'glass-dsk' has no [particle.glass-dsk]" in err
+    spec.write_text("seed = [")
+    assert main(["simulate", "--spec", str(spec), "--out", str(out), "--no-figure"]) == 1
+    assert f"{spec}: not a TOML file" in capsys.readouterr().err
