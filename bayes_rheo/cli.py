@@ -178,6 +178,12 @@ def _design(args: argparse.Namespace) -> int:
     from bayes_rheo.io.results import load
 
     dt, candidates, target = load(args.result), load_candidates(args.candidates), args.target
+    if "wall_fluidity_fraction" in dt["posterior"]:
+        _say(
+            f"note: {args.result} weighs its walls past yield with the wall law; the design "
+            "predicts a candidate's wall past yield at its local fluidity (f = 1), so a "
+            "transitional wall there gives less on b than predicted"
+        )
     rows = design(dt, candidates, target=tuple(target), n_draws=args.draws, seed=args.seed)
     if args.format == "json":
         print(json.dumps({"target": list(target), "candidates": rows}, indent=2))
