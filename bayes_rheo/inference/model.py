@@ -32,7 +32,6 @@ from bayes_rheo.problem.observation import (
     WALL_DEPENDENT,
     measurements,
     unsampled_wall_fluidity,
-    wall_law_enters,
 )
 
 
@@ -89,8 +88,7 @@ def initial_values(problem: FitProblem) -> dict[str, np.ndarray]:
         I_w = np.maximum(ratio[local] - 1.0, 0.02) * mu_s_local / pri.b.median
         prior = pri.wall_inertial_number
         start["wall_inertial_number_z"] = np.log(I_w / prior.median) / prior.sigma
-        if wall_law_enters(spec, [w.regime for w in problem.regimes]):
-            # at its local fluidity, b at its prior median
+        if problem.wall_law:  # at its local fluidity, b at its prior median
             start["wall_b_log"] = np.full(int(local.sum()), np.log(pri.b.median))
     if all(ds.has("phi") for ds in datasets):
         lo, hi = pri.phi_i.low, pri.phi_i.high
@@ -488,8 +486,7 @@ def _dataset_parameters(problem: FitProblem, mu_s, b) -> dict:
         idx = np.flatnonzero(local)
         prior = pri.wall_inertial_number
         I_w = _lognormal("wall_inertial_number", prior, dims="local_wall")
-        law = wall_law_enters(spec, [w.regime for w in problem.regimes])
-        b_wall = _wall_law(b[idx], pri.wall_fluidity) if law else b[idx]
+        b_wall = _wall_law(b[idx], pri.wall_fluidity) if problem.wall_law else b[idx]
         wall_ratio = pt.set_subtensor(wall_ratio[idx], 1.0 + b_wall * I_w / mu_s[idx])
     wall_ratio = pm.Deterministic("wall_ratio", wall_ratio, dims="dataset")
     out = {"P": P, "S0": pm.Deterministic("S0", wall_ratio * mu_s * P, dims="dataset")}

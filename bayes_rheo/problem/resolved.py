@@ -21,6 +21,7 @@ from bayes_rheo.problem.observation import (
     ring_mask,
     sampled_walls,
     unsampled_wall_fluidity,
+    wall_law_enters,
     wall_modes,
 )
 
@@ -73,6 +74,9 @@ class FitProblem:
         one (cooperative rheology only).
     either : ndarray of bool
         Those whose regime the fit weighs (a subset of ``local``).
+    wall_law : bool
+        Whether the ``local`` walls follow the wall law, each at a fraction f of its
+        local fluidity (:func:`bayes_rheo.problem.observation.wall_law_enters`).
     particles : list of str
         Particle types, sorted (the ``particle`` dim).
     particle_index : ndarray of int
@@ -94,6 +98,7 @@ class FitProblem:
     regimes: tuple[WallRegime, ...]
     local: np.ndarray
     either: np.ndarray
+    wall_law: bool
     particles: list[str]
     particle_index: np.ndarray
     design: GroupDesign
@@ -239,6 +244,7 @@ def resolve(
         regimes=regimes,
         local=local,
         either=either,
+        wall_law=bool(local.any()) and wall_law_enters(spec, [w.regime for w in regimes]),
         particles=particles,
         particle_index=np.array([particles.index(ds.particle) for ds in datasets]),
         design=GroupDesign.of(datasets, particles),
