@@ -451,7 +451,7 @@ def candidate_run(dt, candidate, *, draw: int, seed: int = 0, name: str | None =
     The run :func:`bayes_rheo.analysis.design.design` predicts, made real: the type's
     (mu_s, A, b) and the reference cell's basal friction, packing layer and wall
     fluidities from draw ``draw`` (flat index over chains and draws), the operating
-    point the design finds the cell reaches (:func:`bayes_rheo.analysis.design.operating_point`:
+    point the design finds the cell reaches (:func:`bayes_rheo.problem.operating.operating_point`:
     of a rate-controlled run's operating points, the one continuous with the reference
     run), and the measurement noise of ``data/simulation.toml``. A latent wall is
     simulated rate controlled (its point is the only one near the reached stress on its
@@ -462,19 +462,26 @@ def candidate_run(dt, candidate, *, draw: int, seed: int = 0, name: str | None =
     -------
     SimulatedDataset
     """
-    from bayes_rheo.analysis import design as dz
     from bayes_rheo.io.results import FitResult
+    from bayes_rheo.problem import operating
 
     result = FitResult.of(dt)
     spec = result.spec
     post = dt["posterior"]
     idx = np.array([draw])
     datasets = {ds.name: ds for ds in result.datasets}
-    ds = datasets[dz.candidate_cell(candidate, datasets)]
-    ref = dz.reference_cell(post, ds, idx)
-    theta = dz.type_draws(dt, post, candidate, idx)
-    U = dz.wall_speed(candidate, ds)
-    op = dz.operating_point(theta, ref, spec, candidate.P, U, wall_ratio=candidate.wall_ratio)
+    ds = datasets[operating.candidate_cell(candidate, datasets)]
+    ref = operating.reference_cell(post, ds, idx)
+    predicted = None
+    if candidate.particle is None:  # a new shape x material: the hierarchy's prediction
+        from bayes_rheo.analysis.compare import predict_new_type
+
+        predicted = predict_new_type(dt, candidate.shape, candidate.material)
+    theta = operating.type_draws(post, candidate, idx, predicted)
+    U = operating.wall_speed(candidate, ds)
+    op = operating.operating_point(
+        theta, ref, spec, candidate.P, U, wall_ratio=candidate.wall_ratio
+    )
     if not op.solved[0]:
         raise ValueError(
             f"candidate {candidate.label!r}: no operating point at draw {draw} (the design "

@@ -8,13 +8,7 @@ import numpy as np
 import pytest
 import xarray as xr
 
-from bayes_rheo.analysis.design import (
-    COORDS,
-    design,
-    operating_point,
-    reference_cell,
-    sensitivities,
-)
+from bayes_rheo.analysis.design import COORDS, design, sensitivities
 from bayes_rheo.cli import main
 from bayes_rheo.forward import kernel
 from bayes_rheo.inference.fit import _result_attrs
@@ -23,6 +17,7 @@ from bayes_rheo.io.datasets import load_datasets
 from bayes_rheo.io.resources import BUNDLED_DATA
 from bayes_rheo.io.results import datasets_group, save
 from bayes_rheo.io.spec import MODELS, load_spec
+from bayes_rheo.problem.operating import operating_point, reference_cell
 
 CELL = "acrylic-circle-10kPa"
 
@@ -116,8 +111,8 @@ def test_the_run_is_rate_controlled_and_its_sensitivities_match_finite_differenc
     assert local.all() if local_wall else not local.any()
     J = sensitivities(params, local, jac)
     # finite differences of log v at the rings in log coordinates, with the wall rule
-    from bayes_rheo.analysis.design import _layout
     from bayes_rheo.forward import physics as ph
+    from bayes_rheo.problem.operating import run_layout as _layout
 
     rings = ds.r[(ds.r > ds.R_i) & (ds.r < ds.R_o)]
     layout, offsets, r_eval = _layout(ds, spec, len(idx), rings)
@@ -141,13 +136,13 @@ def test_the_run_is_rate_controlled_and_its_sensitivities_match_finite_differenc
 
 
 def test_every_operating_point_is_found_and_the_cell_reaches_the_continuous_one(result):
-    from bayes_rheo.analysis.design import (
+    from bayes_rheo.problem.operating import (
         RATIO_SCAN,
-        _first_ring_misfit,
-        _run,
         continuation_path,
         operating_points,
     )
+    from bayes_rheo.problem.operating import first_ring_misfit as _first_ring_misfit
+    from bayes_rheo.problem.operating import run_inputs as _run
 
     spec = load_spec()
     post = result["posterior"]
@@ -291,3 +286,24 @@ def test_a_new_type_needs_a_hierarchy_to_predict_from(result):
     new = Candidate("new", None, {"pentagon": 1.0}, "acrylic", CELL, 5000.0, 1.0, "d/s", "c.toml")
     with pytest.raises(CandidateError, match=r"c.toml: candidate 'new': a new shape x material"):
         design(dt, [new])
+
+
+def test_the_inner_wall_follows_one_law_below_and_past_yield():
+    from bayes_rheo.forward import physics as ph
+    from bayes_rheo.problem.operating import inner_wall_fluidity
+
+    mu_s, b, T = 0.3, 1.2, 1e-3
+    mu_w = np.array([0.25, 0.33, 0.45, 0.45, 0.45])
+    g_lat = np.array([5.0, 1e9, 1e9, 1.0, np.inf])
+    g_loc = ph.local_fluidity(mu_w, mu_s=mu_s, b=b, T=T)
+    g, local = inner_wall_fluidity(mu_w, mu_s, b, T, g_lat)
+    # below yield: its latent fluidity; past yield: the local one where that is lower
+    assert list(local) == [False, True, True, False, True]
+    np.testing.assert_allclose(g, [5.0, g_loc[1], g_loc[2], 1.0, g_loc[4]])
+    # a transitional wall at a fraction f of its local fluidity, mu_w = mu_s + (b / f) I_w
+    f = 0.2
+    g_f, local_f = inner_wall_fluidity(mu_w, mu_s, b, T, np.inf, fraction=f)
+    np.testing.assert_allclose(g_f[1:], f * g_loc[1:])
+    I_w = mu_w * g_f * T
+    np.testing.assert_allclose(mu_w[1:], mu_s + b / f * I_w[1:], rtol=1e-10)
+    assert not local_f[0] and g_f[0] == np.inf

@@ -28,7 +28,7 @@ combination of their lists of ``P`` and wall speeds::
     wall_speed_over_d = 1.3              # optional: the cell's wall speed by default
 
 A rate-controlled run can have more than one operating point (a creeping and a yielded
-wall); :func:`bayes_rheo.analysis.design.operating_point` finds them all. A
+wall); :func:`bayes_rheo.problem.operating.operating_point` finds them all. A
 stress-controlled run has one, its wall at its local fluidity.
 
 Every problem in the file is reported at once, each naming the file and the entry's

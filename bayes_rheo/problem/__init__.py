@@ -5,7 +5,9 @@ every later stage asks of the pair (datasets, spec): each inner wall's regime, t
 boundary modes, the rings and the fused kernel's layout, the particle types and the
 group design. The model (:mod:`bayes_rheo.inference`), the post-processing and the
 analyses take the resulting :class:`FitProblem`. The observation model
-(:mod:`.observation`, numpy only) says what each measurement is a noisy reading of.
+(:mod:`.observation`, numpy only) says what each measurement is a noisy reading of;
+:mod:`.operating` where a new run in a fitted cell settles and the law its inner wall
+follows, for the design and the simulator alike.
 
 Layer: above the forward model and the file formats, below inference and analysis;
 never PyMC, PyTensor or nutpie.
