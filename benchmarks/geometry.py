@@ -1,18 +1,21 @@
 """What each geometry lever buys, on the three reference posteriors.
 
 Run: python3 -m uv run python benchmarks/geometry.py [--levers sampled integrated]
-     [--posteriors bundled flowing mixed] [--draws 1000] [--tune 1000] [--until]
+     [--posteriors bundled flowing mixed creeping] [--draws 1000] [--tune 1000] [--until]
+     [--seed N]
 
 The reference posteriors: the eight bundled datasets (sampler seed 1), the flowing
-2 x 2 scenario of ``data/flowing.toml`` (seed 3) and the creeping-and-flowing design of
-``data/mixed.toml`` (seed 2), each fitted with the default spec changed by one lever,
+2 x 2 scenario of ``data/flowing.toml`` (seed 3), the creeping-and-flowing design of
+``data/mixed.toml`` (seed 2) and the creeping hierarchy of ``data/creeping.toml`` (seed 4), each fitted with the default spec changed by one lever,
 4 chains x (tune + draws), fixed draws. Per fit: leapfrog steps per draw after warm-up,
 bulk ESS per 1000 gradient evaluations (warm-up included; the minimum over every
 type's mu_s, A, b), wall time, the worst R-hat over mu_s, A, b and the group scales,
 the smallest tail ESS, divergences. Levers: ``sampled``, half-normal group scales in the
 sampler with mu_s and A centred (the model until 2026-12-17); ``integrated``, the group
 variances integrated out (the default spec); ``acceptX``, integrated at target_accept X;
-``depthN``, trees of at most 2^N - 1 leapfrog steps (nutpie's default N = 10); ``tuneN``,
+``depthN``, trees of at most 2^N - 1 leapfrog steps (nutpie's default N = 10); ``stress``,
+a latent inner wall sampled in its log stress centred on mu_s P (``[sampler] latent_wall``)
+instead of its non-centred stress ratio; ``tuneN``,
 the default spec with N tuning draws per chain. With ``--until`` each fit runs as
 ``bayes-rheo fit`` does by default (until every mu_s, A, b and group scale has R-hat <= 1.01
 and bulk and tail ESS >= 400, checked every 100 draws; ``--draws`` is then the cap), and the
@@ -37,8 +40,12 @@ from bayes_rheo.io.datasets import load_datasets
 from bayes_rheo.io.resources import shipped
 from bayes_rheo.io.spec import load_spec
 
-SEEDS = {"bundled": 1, "flowing": 3, "mixed": 2}
-SIMULATED = {"flowing": "data/flowing.toml", "mixed": "data/mixed.toml"}
+SEEDS = {"bundled": 1, "flowing": 3, "mixed": 2, "creeping": 4}
+SIMULATED = {
+    "flowing": "data/flowing.toml",
+    "mixed": "data/mixed.toml",
+    "creeping": "data/creeping.toml",
+}
 
 
 def lever(spec, name):
@@ -57,6 +64,9 @@ def lever(spec, name):
         return lever(spec, "integrated").model_copy(update={"sampler": sampler})
     if name.startswith("tune"):  # the default spec; the tuning length is set by tune_of
         return lever(spec, "integrated")
+    if name == "stress":  # a latent wall's log stress as its coordinate (centred on mu_s P)
+        sampler = spec.sampler.model_copy(update={"latent_wall": "stress"})
+        return lever(spec, "integrated").model_copy(update={"sampler": sampler})
     if name.startswith("accept"):  # integrated scales at another target_accept
         sampler = spec.sampler.model_copy(update={"target_accept": float(name[6:])})
         return lever(spec, "integrated").model_copy(update={"sampler": sampler})
@@ -119,9 +129,16 @@ def main():
     parser.add_argument("--draws", type=int, default=1000)
     parser.add_argument("--tune", type=int, default=1000)
     parser.add_argument("--until", action="store_true", help="sample as `bayes-rheo fit` does")
+    parser.add_argument(
+        "--seed", type=int, help="sampler seed of every posterior (default: its own)"
+    )
     args = parser.parse_args()
     base = load_spec()
     folder = Path(tempfile.mkdtemp())
+
+    def seed_of(name):
+        return SEEDS[name] if args.seed is None else args.seed
+
     print(
         "| posterior | lever | steps per draw | bulk ESS per 1000 gradients | wall [s] "
         "(sampling) | R-hat max | bulk ESS min (rheology) | tail ESS min | divergences | "
@@ -132,11 +149,11 @@ def main():
         datasets = posterior_data(name, folder)
         for which in args.levers:
             m = measure(
-                datasets, lever(base, which), SEEDS[name], args.draws,
+                datasets, lever(base, which), seed_of(name), args.draws,
                 tune_of(which, args.tune), args.until,
             )  # fmt: skip
             print(
-                f"| {name} (seed {SEEDS[name]}) | {which} | {m['steps']:.0f} | "
+                f"| {name} (seed {seed_of(name)}) | {which} | {m['steps']:.0f} | "
                 f"{m['ess_per_1000']:.2f} | {m['wall']:.0f} ({m['sampling']:.0f}) | "
                 f"{m['rhat']:.3f} ({m['rhat_of']}) | {m['ess_bulk']:.0f} ({m['worst']}) | "
                 f"{m['ess_tail']:.0f} | {m['divergences']} | {m['draws']} | "
