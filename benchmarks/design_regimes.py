@@ -37,7 +37,7 @@ from bayes_rheo.analysis.design import design, format_design  # noqa: E402
 from bayes_rheo.batch.core import Task, read_record, run  # noqa: E402
 from bayes_rheo.io.candidates import Candidate, load_candidates  # noqa: E402
 from bayes_rheo.io.results import load  # noqa: E402
-from bayes_rheo.io.spec import PARAMETERS  # noqa: E402
+from bayes_rheo.problem.operating import RANKED  # noqa: E402
 
 FUNC = "design_regimes:refit_with_run"
 
@@ -95,7 +95,7 @@ def refit_with_run(
         and "candidate" in post["wall_local_probability"].coords["either_wall"].values
         else None,
     }
-    for p in PARAMETERS:
+    for p in RANKED:
         x = post[p].sel(particle=particle)
         lo, hi = (float(v) for v in np.asarray(az.hdi(x, prob=0.94)).ravel())
         out[p] = {
@@ -184,7 +184,7 @@ def main():
         refit = "/".join(
             f"{'ok' if r['converged'] else 'NOT converged'} {r['divergences']} div" for r in done
         )
-        for p in PARAMETERS:
+        for p in RANKED:
             realised = np.array([r[p]["realised_sd_log"] for r in done])
             at_draw = np.array([a[f"sd_predicted_{p}"] for a in at], dtype=float)
             ratio = at_draw / realised
