@@ -463,33 +463,3 @@ def test_inner_wall_regimes_set_per_dataset_replace_the_rules_call(tmp_path):
         resolve(mixed, spec, walls={"nope": "local"})
     with pytest.raises(OptionError, match="expected 'local' or 'latent'"):
         resolve(mixed, spec, walls={local[0]: "either"})
-
-
-def test_a_latent_wall_sampled_in_its_log_stress_has_the_same_posterior(ellipses, spec):
-    """``[sampler] latent_wall = "stress"`` moves the coordinate, not the density."""
-    stress = spec.model_copy(
-        update={"sampler": spec.sampler.model_copy(update={"latent_wall": "stress"})}
-    )
-    problem = resolve(ellipses, spec)
-    assert (~problem.local).all()  # both walls creep: latent
-    m_ratio, m_stress = build_model(problem), build_model(resolve(ellipses, stress))
-    assert "wall_log_stress" in m_stress.named_vars and "wall_ratio_z" not in m_stress.named_vars
-    ratio_fn = m_ratio.compile_fn(
-        [m_ratio.logp(), *m_ratio.replace_rvs_by_values([m_ratio["S0"]])],
-        inputs=m_ratio.value_vars, point_fn=True, on_unused_input="ignore", **FAST,
-    )  # fmt: skip
-    stress_logp = m_stress.compile_fn(m_stress.logp(), point_fn=True, **FAST)
-    sigma = spec.priors.wall_ratio.sigma
-    rng = np.random.default_rng(0)
-    gaps = []
-    for _ in range(3):
-        point = {
-            k: v + 0.3 * rng.standard_normal(np.shape(v))
-            for k, v in m_ratio.initial_point().items()
-        }
-        logp, S0 = ratio_fn(point)
-        moved = {k: v for k, v in point.items() if k != "wall_ratio_z"}
-        moved["wall_log_stress"] = np.log(S0)
-        # the same point: log S0 = log(median mu_s P) + sigma z, a density 1 / sigma per wall
-        gaps.append(stress_logp(moved) - logp)
-    np.testing.assert_allclose(gaps, -len(ellipses) * np.log(sigma), rtol=0, atol=1e-8)

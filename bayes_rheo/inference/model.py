@@ -80,12 +80,8 @@ def initial_values(problem: FitProblem) -> dict[str, np.ndarray]:
     local = problem.local
     start = {}
     if (~local).any():
-        if spec.sampler.latent_wall == "stress":
-            mu_P = np.array([mu_s[ds.particle] * ds.P for ds in datasets])[~local]
-            start["wall_log_stress"] = np.log(ratio[~local] * mu_P)
-        else:
-            z = np.log(ratio[~local] / pri.wall_ratio.median) / pri.wall_ratio.sigma
-            start["wall_ratio_z"] = z
+        z = np.log(ratio[~local] / pri.wall_ratio.median) / pri.wall_ratio.sigma
+        start["wall_ratio_z"] = z
     if local.any():
         # mu_w = mu_s + b I_w with b at its prior median
         mu_s_local = np.array([mu_s[ds.particle] for ds in datasets])[local]
@@ -483,18 +479,9 @@ def _dataset_parameters(problem: FitProblem, mu_s, b) -> dict:
     pm.modelcontext(None).add_coords({dim: v for dim, v in walls.items() if len(v)})
     wall_ratio = pt.zeros(len(datasets))
     if (~local).any():
-        lat = np.flatnonzero(~local)
-        if spec.sampler.latent_wall == "stress":  # log S0 ~ Normal(log(median mu_s P), sigma)
-            log_mu_P = pt.log(mu_s[lat]) + pt.log(P[lat])
-            log_S0 = pm.Normal(
-                "wall_log_stress", np.log(pri.wall_ratio.median) + log_mu_P,
-                pri.wall_ratio.sigma, dims="latent_wall",
-            )  # fmt: skip
-            ratio = pt.exp(log_S0 - log_mu_P)
-        else:
-            z = pm.Normal("wall_ratio_z", 0.0, 1.0, dims="latent_wall")
-            ratio = pri.wall_ratio.median * pt.exp(pri.wall_ratio.sigma * z)
-        wall_ratio = pt.set_subtensor(wall_ratio[lat], ratio)
+        z = pm.Normal("wall_ratio_z", 0.0, 1.0, dims="latent_wall")
+        ratio = pri.wall_ratio.median * pt.exp(pri.wall_ratio.sigma * z)
+        wall_ratio = pt.set_subtensor(wall_ratio[np.flatnonzero(~local)], ratio)
     if local.any():
         idx = np.flatnonzero(local)
         prior = pri.wall_inertial_number

@@ -153,10 +153,6 @@ class Sampler(_Strict):
     adaptation: Literal["diag", "draw_diag", "low_rank"] = "low_rank"
     target_accept: float = Field(default=0.9, gt=0.5, lt=1.0)
     maxdepth: int = Field(default=10, ge=4, le=12)  # tree depth at most: 2^maxdepth - 1 steps
-    #: the coordinate of a latent inner wall's stress: its ratio to yield, non-centred
-    #: (``wall_ratio_z``), or its log stress centred on mu_s P (``wall_log_stress``, what
-    #: the torque pins); the prior, hence the posterior, is the same
-    latent_wall: Literal["ratio", "stress"] = "ratio"
 
 
 class Likelihood(_Strict):
