@@ -13,8 +13,7 @@ type's mu_s, A, b), wall time, the worst R-hat over mu_s, A, b and the group sca
 the smallest tail ESS, divergences. Levers: ``sampled``, half-normal group scales in the
 sampler with mu_s and A centred (the model until 2026-12-17); ``integrated``, the group
 variances integrated out (the default spec); ``acceptX``, integrated at target_accept X;
-``depthN``, trees of at most 2^N - 1 leapfrog steps (nutpie's default N = 10); ``softplus``,
-a latent wall's fluidity in the softplus coordinate (``[sampler] wall_fluidity``); ``tuneN``,
+``depthN``, trees of at most 2^N - 1 leapfrog steps (nutpie's default N = 10); ``tuneN``,
 the default spec with N tuning draws per chain. With ``--until`` each fit runs as
 ``bayes-rheo fit`` does by default (until every mu_s, A, b and group scale has R-hat <= 1.01
 and bulk and tail ESS >= 400, checked every 100 draws; ``--draws`` is then the cap), and the
@@ -63,9 +62,6 @@ def lever(spec, name):
         return lever(spec, "integrated").model_copy(update={"sampler": sampler})
     if name.startswith("tune"):  # the default spec; the tuning length is set by tune_of
         return lever(spec, "integrated")
-    if name == "softplus":  # a latent wall's fluidity as median * softplus(v)
-        sampler = spec.sampler.model_copy(update={"wall_fluidity": "softplus"})
-        return lever(spec, "integrated").model_copy(update={"sampler": sampler})
     if name.startswith("accept"):  # integrated scales at another target_accept
         sampler = spec.sampler.model_copy(update={"target_accept": float(name[6:])})
         return lever(spec, "integrated").model_copy(update={"sampler": sampler})

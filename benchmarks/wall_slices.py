@@ -52,7 +52,7 @@ def main() -> None:
     print(
         f"mode: log density {found['logp']:.2f}; the drop at {', '.join(f'{g:+.1f}' for g in grid[::2])} sd"
     )
-    for name in ("g_i_d_over_U_z", "g_i_d_over_U_v", "wall_ratio_z"):
+    for name in ("g_i_d_over_U_z", "wall_ratio_z"):
         if name not in offsets:
             continue
         sl, _ = offsets[name]

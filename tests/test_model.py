@@ -463,33 +463,3 @@ def test_inner_wall_regimes_set_per_dataset_replace_the_rules_call(tmp_path):
         resolve(mixed, spec, walls={"nope": "local"})
     with pytest.raises(OptionError, match="expected 'local' or 'latent'"):
         resolve(mixed, spec, walls={local[0]: "either"})
-
-
-def test_a_latent_wall_fluidity_in_the_softplus_coordinate_keeps_its_lognormal_prior(
-    ellipses, spec
-):
-    from scipy import stats
-
-    soft = spec.model_copy(
-        update={"sampler": spec.sampler.model_copy(update={"wall_fluidity": "softplus"})}
-    )
-    m = build_model(resolve(ellipses, soft))
-    assert "g_i_d_over_U_v" in m.named_vars and "g_i_d_over_U_z" not in m.named_vars
-    prior = soft.priors.g_i_d_over_U
-    # prior draws of g_i d / U are the lognormal's
-    g = pm.draw(m["g_i_d_over_U"], draws=4000, random_seed=2).ravel()
-    ks = stats.kstest(np.log(g / prior.median), stats.norm(0, prior.sigma).cdf)
-    assert ks.pvalue > 1e-3
-    # the density of v is the lognormal's at g = median softplus(v), times the Jacobian
-    v = np.array([-40.0, -2.0, 0.3, 4.0, 60.0])
-    value_var = m.rvs_to_values[m["g_i_d_over_U_v"]]
-    logp = m.compile_fn(
-        m.logp(vars=[m["g_i_d_over_U_v"]], sum=False)[0], inputs=[value_var],
-        on_unused_input="ignore", point_fn=False, **FAST,
-    )  # fmt: skip
-    y = np.log(np.logaddexp(0.0, v))
-    y[0] = v[0]  # softplus(-40) = e^-40 to double precision
-    jac = -np.logaddexp(0.0, -v) - y  # log d y / d v
-    want = stats.norm(0, prior.sigma).logpdf(y) + jac
-    for value, expected in zip(v, want, strict=True):
-        np.testing.assert_allclose(logp(np.array([value, value])), [expected] * 2, rtol=1e-7)

@@ -41,34 +41,6 @@ def _lognormal(name, prior, dims=None):
     return pm.Deterministic(name, prior.median * pt.exp(prior.sigma * z), dims=dims)
 
 
-def _softplus_lognormal(name, prior, dims=None):
-    """Lognormal variable ``median * softplus(v)`` through the coordinate ``name_v``.
-
-    The prior is the lognormal's, carried over with its Jacobian: with ``y = log
-    softplus(v)``, ``log p(v) = log N(y; 0, sigma) + log sigmoid(v) - y``. Below the
-    median ``y ~ v`` (the lognormal's own coordinate); above it ``softplus(v) ~ v``,
-    so a likelihood that grows as a power of the variable is a power of ``v``.
-    """
-    sigma = prior.sigma
-
-    def log_ratio(v):  # y = log softplus(v), exact where softplus(v) underflows
-        return pt.switch(v < -30.0, v, pt.log(pt.softplus(v)))
-
-    def logp(value):
-        y = log_ratio(value)
-        return _normal_logp(y, 0.0, sigma) - pt.softplus(-value) - y
-
-    def dist(size):
-        ratio = pt.exp(pm.Normal.dist(0.0, sigma, size=size))
-        return pt.switch(ratio > 30.0, ratio, pt.log(pt.expm1(ratio)))
-
-    def at_median(rv, size):
-        return pt.full_like(rv, np.log(np.e - 1.0))
-
-    v = pm.CustomDist(f"{name}_v", dist=dist, logp=logp, support_point=at_median, dims=dims)
-    return pm.Deterministic(name, prior.median * pt.exp(log_ratio(v)), dims=dims)
-
-
 def initial_values(problem: FitProblem) -> dict[str, np.ndarray]:
     """Return a starting point for the sampler taken from the measurements (not a prior).
 
@@ -533,8 +505,7 @@ def _dataset_parameters(problem: FitProblem, mu_s, b) -> dict:
         g_i = pt.zeros(len(datasets))
         if (~local).any():
             idx = np.flatnonzero(~local)
-            make = _softplus_lognormal if spec.sampler.wall_fluidity == "softplus" else _lognormal
-            g_lat = make("g_i_d_over_U", pri.g_i_d_over_U, dims="latent_wall")
+            g_lat = _lognormal("g_i_d_over_U", pri.g_i_d_over_U, dims="latent_wall")
             g_i = pt.set_subtensor(g_i[idx], wall_rate[idx] * g_lat)
         if local.any():
             idx = np.flatnonzero(local)

@@ -153,9 +153,6 @@ class Sampler(_Strict):
     adaptation: Literal["diag", "draw_diag", "low_rank"] = "low_rank"
     target_accept: float = Field(default=0.9, gt=0.5, lt=1.0)
     maxdepth: int = Field(default=10, ge=4, le=12)  # tree depth at most: 2^maxdepth - 1 steps
-    #: the coordinate of a latent inner wall's fluidity (the same lognormal prior):
-    #: ``log``, its log (``g_i_d_over_U_z``); ``softplus``, ``median * softplus(v)``
-    wall_fluidity: Literal["log", "softplus"] = "log"
 
 
 class Likelihood(_Strict):
