@@ -76,9 +76,6 @@ from bayes_rheo.problem.operating import (
     wall_speed,
 )
 
-# RANKED: the particle type's parameters a candidate run is ranked on. A fit with the
-# cooperative length's exponent free is not ranked (:func:`design` says so).
-
 
 def candidate_draws(dt, post, cand: Candidate, idx) -> np.ndarray:
     """(n, 3) draws of (mu_s, A, b) of the candidate's type, a new one's predicted.

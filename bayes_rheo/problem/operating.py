@@ -104,7 +104,9 @@ def wall_speed(cand: Candidate, ds: Dataset) -> float:
     return cand.wall_speed if cand.speed_unit == "m/s" else cand.wall_speed * ds.d
 
 
-#: The particle type's parameters a run is made of (:func:`type_draws`).
+#: The particle type's parameters a run is made of (:func:`type_draws`) and a candidate
+#: is ranked on (a fit with the cooperative length's exponent free is not ranked:
+#: :func:`bayes_rheo.analysis.design.design` says so).
 RANKED = ("mu_s", "A", "b")
 
 
