@@ -13,7 +13,8 @@ type's mu_s, A, b), wall time, the worst R-hat over mu_s, A, b and the group sca
 the smallest tail ESS, divergences. Levers: ``sampled``, half-normal group scales in the
 sampler with mu_s and A centred (the model until 2026-12-17); ``integrated``, the group
 variances integrated out (the default spec); ``acceptX``, integrated at target_accept X;
-``depthN``, trees of at most 2^N - 1 leapfrog steps (nutpie's default N = 10); ``tuneN``,
+``depthN``, trees of at most 2^N - 1 leapfrog steps (nutpie's default N = 10); ``A+B``,
+levers A and B together (``depth7+accept0.95``); ``tuneN``,
 the default spec with N tuning draws per chain. With ``--until`` each fit runs as
 ``bayes-rheo fit`` does by default (until every mu_s, A, b and group scale has R-hat <= 1.01
 and bulk and tail ESS >= 400, checked every 100 draws; ``--draws`` is then the cap), and the
@@ -47,7 +48,11 @@ SIMULATED = {
 
 
 def lever(spec, name):
-    """The default spec with one lever set."""
+    """The default spec with one lever set (``A+B``: both, in that order)."""
+    if "+" in name:
+        for part in name.split("+"):
+            spec = lever(spec, part)
+        return spec
     if name == "integrated":
         return spec.model_copy(
             update={"hierarchy": spec.hierarchy.model_copy(update={"scales": "integrated"})}
