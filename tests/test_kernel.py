@@ -283,3 +283,31 @@ def test_zero_stress_at_the_inner_wall_is_finite_and_equals_the_reference():
     np.testing.assert_allclose(logv, ref_v, rtol=1e-12)
     scale = np.max(np.abs(ref_j), axis=1, keepdims=True)
     assert np.max(np.abs(jac - ref_j) / scale) < 1e-10
+
+
+def test_the_kernels_compiled_code_is_cached_by_content_outside_the_source_tree(tmp_path):
+    """A fresh clone finds the kernel a clone at another path compiled (same source)."""
+    import inspect
+    import shutil
+
+    from bayes_rheo.forward import _cache
+
+    entry = K.log_speed_batch
+    locator = entry._cache._impl.locator
+    assert isinstance(locator, _cache.KernelCacheLocator)
+    assert locator.get_cache_path() == _cache.cache_root()
+    assert "__pycache__" not in locator.get_cache_path()
+    # the same source elsewhere: the same cache directory, file names and stamp
+    copy = tmp_path / "clone" / "kernel.py"
+    copy.parent.mkdir()
+    shutil.copy(inspect.getfile(entry.py_func), copy)
+    elsewhere = _cache.KernelCacheLocator(entry.py_func, str(copy))
+    assert elsewhere.get_cache_path() == locator.get_cache_path()
+    assert elsewhere.get_disambiguator() == locator.get_disambiguator()
+    assert elsewhere.get_source_stamp() == locator.get_source_stamp()
+    copy.write_text(copy.read_text() + "\n# edited\n")
+    assert _cache.KernelCacheLocator(entry.py_func, str(copy)).get_source_stamp() != (
+        locator.get_source_stamp()
+    )
+    # functions of other modules keep numba's own locators
+    assert _cache.KernelCacheLocator.from_function(ph.microscopic_time, ph.__file__) is None

@@ -38,7 +38,8 @@ checks this kernel's values and Jacobian against it and against finite differenc
 A failed solve (a vanishing or non-finite pivot, a non-finite parameter) gives NaN for
 every ring of that dataset, which the model turns into a rejected point.
 
-This module needs numpy and numba only (and :mod:`.params` for the parameters' names).
+This module needs numpy and numba only (and :mod:`.params` for the parameters' names,
+:mod:`._cache` for where numba keeps its compiled code).
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ from pathlib import Path
 import numba
 import numpy as np
 
+from bayes_rheo.forward import _cache  # noqa: F401  (the kernel's numba cache, before any @_jit)
 from bayes_rheo.forward.params import FLOW_PARAMS
 
 #: Flow parameters, in the order of the columns of the parameter matrix and Jacobian.
