@@ -10,7 +10,8 @@ the post-processing calls the kernel directly.
 directory per user, independent of where the source lives. That is ``NUMBA_CACHE_DIR`` if
 set (as the tests set it to isolate their caches), else ``bayes_rheo/numba`` under the user
 cache directory. numba's own checks decide whether an entry is valid:
-- the source file's content hash (the stamp);
+- the content hash of the kernel's source and of ``params.py``, whose names it freezes
+  in (the stamp);
 - the function's bytecode;
 - numba's version;
 - the CPU (target and features).
@@ -21,14 +22,19 @@ own, and takes only this package's kernel module.
 
 from __future__ import annotations
 
+import hashlib
 import os
 
 import numba
 from numba.core.caching import CacheImpl, _CacheLocator, _SourceFileBackedLocatorMixin
 from numba.misc.appdirs import AppDirs
 
+_HERE = os.path.dirname(os.path.realpath(__file__))
 #: The module whose functions this locator caches.
-KERNEL_FILE = os.path.join(os.path.dirname(os.path.realpath(__file__)), "kernel.py")
+KERNEL_FILE = os.path.join(_HERE, "kernel.py")
+#: The sources its compiled code depends on: the kernel and the constants it freezes in
+#: (numba's index holds the bytecode, not the values of the globals it reads).
+SOURCES = (KERNEL_FILE, os.path.join(_HERE, "params.py"))
 
 
 def cache_root() -> str:
@@ -48,6 +54,14 @@ class KernelCacheLocator(_SourceFileBackedLocatorMixin, _CacheLocator):
 
     def get_cache_path(self) -> str:
         return self._cache_path
+
+    def get_source_stamp(self) -> str:
+        """Return the content hash of the kernel and of the parameters' names it reads."""
+        digest = hashlib.sha256()
+        for path in (self._py_file, *SOURCES[1:]):
+            with open(path, "rb") as f:
+                digest.update(f.read())
+        return digest.hexdigest()
 
     @classmethod
     def from_function(cls, py_func, py_file):
