@@ -463,3 +463,25 @@ def test_inner_wall_regimes_set_per_dataset_replace_the_rules_call(tmp_path):
         resolve(mixed, spec, walls={"nope": "local"})
     with pytest.raises(OptionError, match="expected 'local' or 'latent'"):
         resolve(mixed, spec, walls={local[0]: "either"})
+
+
+def test_the_kernels_numpy_calls_have_the_compiled_models_signature(bundled):
+    """Posterior and design calls pass the constants as the graph does: one compile."""
+    import numba
+    from pytensor.graph.traversal import ancestors
+
+    from bayes_rheo.inference.ops import LogSpeedBatch
+    from bayes_rheo.problem.operating import run_layout
+
+    problem = resolve(bundled[:2], load_spec())
+    model = build_model(problem)
+    (node,) = {
+        v.owner
+        for v in ancestors([model.logp()])
+        if v.owner is not None and isinstance(v.owner.op, LogSpeedBatch)
+    }
+    in_graph = [numba.typeof(x.data) for x in node.inputs[1:]]  # layout, offsets, r_eval
+    assert not any(t.mutable for t in in_graph)
+    assert [numba.typeof(x) for x in problem.kernel_inputs()] == in_graph
+    design = run_layout(bundled[0], problem.spec, 3, bundled[0].r[:2])
+    assert [numba.typeof(x) for x in design] == in_graph

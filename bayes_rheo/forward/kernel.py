@@ -963,6 +963,25 @@ def log_speed_batch(params, layout, offsets, r_eval):
     return logv, jac
 
 
+def constant_inputs(layout, offsets, r_eval):
+    """Return the constant inputs of :func:`log_speed_batch` as the compiled model holds them.
+
+    numba compiles a function once per signature, and the read-only flag of an array is
+    part of it. The PyTensor graph passes the layout, offsets and radii as read-only
+    constants. Calls from numpy pass them the same way (read-only, C-contiguous copies),
+    so a process that compiled or loaded the log density does not compile the kernel a
+    second time (4 s on 2 cores) for its posterior or design calls.
+    """
+    out = (
+        np.array(layout, dtype=np.float64, order="C"),
+        np.array(offsets, dtype=np.int64, order="C"),
+        np.array(r_eval, dtype=np.float64, order="C"),
+    )
+    for a in out:
+        a.setflags(write=False)
+    return out
+
+
 def layout(
     *,
     R_i: float,

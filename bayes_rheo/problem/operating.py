@@ -153,7 +153,7 @@ def run_layout(ds: Dataset, spec, n: int, rings: np.ndarray):
     )  # fmt: skip
     layout = np.repeat(np.asarray(row)[None, :], n, axis=0)
     offsets = (np.arange(n + 1) * rings.size).astype(np.int64)
-    return layout, offsets, np.tile(rings, n)
+    return kernel.constant_inputs(layout, offsets, np.tile(rings, n))
 
 
 @dataclass(frozen=True)

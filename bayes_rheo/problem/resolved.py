@@ -137,7 +137,7 @@ class FitProblem:
         rows = list(range(len(self.datasets))) if rows is None else list(rows)
         rings = [self.rings[j] for j in rows]
         offsets = np.concatenate([[0], np.cumsum([r.size for r in rings])]).astype(np.int64)
-        return self.layout[rows], offsets, np.concatenate(rings)
+        return kernel.constant_inputs(self.layout[rows], offsets, np.concatenate(rings))
 
     def flow_parameters(self, post: xr.Dataset) -> np.ndarray:
         """Return the kernel's parameter matrix of every posterior draw.
