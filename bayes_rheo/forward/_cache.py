@@ -7,9 +7,10 @@ compiles: PyTensor's cache of the log density lives outside the tree and is foun
 the post-processing calls the kernel directly.
 
 :class:`KernelCacheLocator` sends the functions of :mod:`bayes_rheo.forward.kernel` to one
-directory per user, independent of where the source lives. That is ``NUMBA_CACHE_DIR`` if
-set (as the tests set it to isolate their caches), else ``bayes_rheo/numba`` under the user
-cache directory. numba's own checks decide whether an entry is valid:
+directory per user, independent of where the source lives:
+``$NUMBA_CACHE_DIR/bayes_rheo-kernel`` if that variable is set (as the tests set it to
+isolate their caches), else ``bayes_rheo/numba`` under the user cache directory.
+numba's own checks decide whether an entry is valid:
 - the content hash of the kernel's source and of ``params.py``, whose names it freezes
   in (the stamp);
 - the function's bytecode;
