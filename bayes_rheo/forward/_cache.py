@@ -33,13 +33,13 @@ from numba.misc.appdirs import AppDirs
 _HERE = os.path.dirname(os.path.realpath(__file__))
 #: The module whose functions this locator caches.
 KERNEL_FILE = os.path.join(_HERE, "kernel.py")
-#: The sources its compiled code depends on: the kernel and the constants it freezes in
-#: (numba's index holds the bytecode, not the values of the globals it reads).
-SOURCES = (KERNEL_FILE, os.path.join(_HERE, "params.py"))
+#: The parameters' names, which the kernel freezes in as constants (numba's index holds
+#: the bytecode, not the values of the globals it reads): part of the stamp.
+PARAMS_FILE = os.path.join(_HERE, "params.py")
 
 
 def cache_root() -> str:
-    """Return the directory the kernel's compiled code goes to (``NUMBA_CACHE_DIR`` if set)."""
+    """Return the directory of the kernel's compiled code (under ``NUMBA_CACHE_DIR`` if set)."""
     if numba.config.CACHE_DIR:
         return os.path.join(numba.config.CACHE_DIR, "bayes_rheo-kernel")
     return os.path.join(AppDirs(appname="bayes_rheo", appauthor=False).user_cache_dir, "numba")
@@ -59,7 +59,7 @@ class KernelCacheLocator(_SourceFileBackedLocatorMixin, _CacheLocator):
     def get_source_stamp(self) -> str:
         """Return the content hash of the kernel and of the parameters' names it reads."""
         digest = hashlib.sha256()
-        for path in (self._py_file, *SOURCES[1:]):
+        for path in (self._py_file, PARAMS_FILE):
             with open(path, "rb") as f:
                 digest.update(f.read())
         return digest.hexdigest()
