@@ -1,13 +1,30 @@
-"""bayes_rheo: Bayesian inference of the nonlocal rheology of dense granular flows."""
+"""bayes_rheo: Bayesian inference of the nonlocal rheology of dense granular flows.
+
+``import bayes_rheo as br``: :func:`br.load_datasets`, :func:`br.load_spec`,
+:func:`br.fit` (returns a :class:`br.FitResult`), :func:`br.load` and :func:`br.validate`
+(:mod:`bayes_rheo.api`). They are imported on first use, so that ``import bayes_rheo``
+and the command line's quick subcommands do not load PyMC.
+"""
 
 import os
 import platform
 import sys
 import warnings
+from typing import TYPE_CHECKING
+
+from bayes_rheo._version import __version__
+
+if TYPE_CHECKING:
+    from bayes_rheo.api import FitResult, fit, load, load_datasets, load_spec, validate
 
 
 def _pin_blas_kernels() -> None:
     """Use OpenBLAS's AVX2 (Haswell) kernels on every x86-64 machine that has them.
+
+    This is the one thing ``import bayes_rheo`` does besides defining names, and it has
+    to happen at import: OpenBLAS reads ``OPENBLAS_CORETYPE`` once, when numpy loads it,
+    so it must be set before the first import of numpy, and bayes_rheo's own import is
+    the last point where a notebook's or a script's process can still do that.
 
     OpenBLAS picks its kernels by the CPU it finds (AVX-512 machines get others), and
     their rounding differs in the last bits: the posterior mode, its Hessian and so the
@@ -40,4 +57,18 @@ def _pin_blas_kernels() -> None:
 
 _pin_blas_kernels()
 
-__version__ = "0.1.0"
+
+__all__ = ["FitResult", "__version__", "fit", "load", "load_datasets", "load_spec", "validate"]
+
+
+def __getattr__(name: str):
+    """Import the Python API's names from :mod:`bayes_rheo.api` on first use."""
+    if name in __all__:
+        from bayes_rheo import api
+
+        return getattr(api, name)
+    raise AttributeError(f"module 'bayes_rheo' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from bayes_rheo import __version__
+from bayes_rheo._version import __version__
 from bayes_rheo.io.resources import BUNDLED_DATA
 
 #: The figures of ``bayes-rheo plot`` (bayes_rheo.plots.FIGURES, without importing matplotlib).
@@ -34,16 +33,15 @@ def _plots():
 
 
 def _validate(args: argparse.Namespace) -> int:
-    from bayes_rheo.io.datasets import load_datasets, validate
+    from bayes_rheo import api
 
-    paths = args.paths or [BUNDLED_DATA]
-    problems = validate(paths)
+    problems = api.validate(args.paths or None)
     for problem in problems:
         print(problem, file=sys.stderr)
     if problems:
         print(f"{len(problems)} problem(s) found", file=sys.stderr)
         return 1
-    for ds in load_datasets(paths):
+    for ds in api.load_datasets(args.paths or None):
         print(f"ok  {ds.name}  ({ds.particle}, {len(ds.r)} rings)  {ds.path}")
     return 0
 
@@ -122,43 +120,36 @@ def _print_summary(dt, fmt: str) -> None:
 
 
 def _fit(args: argparse.Namespace) -> int:
-    from bayes_rheo.analysis.summary import CHECK_EVERY, enough_draws
-    from bayes_rheo.inference.fit import fit
+    from bayes_rheo import api
     from bayes_rheo.inference.progress import Phases
-    from bayes_rheo.io.datasets import load_datasets
-    from bayes_rheo.io.results import save
-    from bayes_rheo.io.spec import DEFAULT_MODEL, load_spec
 
-    spec = load_spec(args.model or DEFAULT_MODEL)
-    datasets = load_datasets(args.datasets or [BUNDLED_DATA])
+    spec = api.load_spec(args.model)
+    datasets = api.load_datasets(args.datasets or None)
     print(
         f"fitting {spec.name} to {len(datasets)} dataset(s): "
         + ", ".join(ds.name for ds in datasets)
     )
     phases = Phases("quiet" if args.quiet else ("phases" if args.no_progress else "progress"))
-    until = {} if args.fixed_draws else {"until": enough_draws, "check_every": CHECK_EVERY}
-    dt = fit(
-        datasets, spec, draws=args.draws, tune=args.tune, chains=args.chains, seed=args.seed,
-        progress=phases, **until,
+    result = api.fit(
+        datasets, spec, seed=args.seed, draws=args.draws, tune=args.tune, chains=args.chains,
+        until_converged=not args.fixed_draws, progress=phases,
     )  # fmt: skip
     if not args.out.parent.exists():
         phases.say(f"creating the folder {args.out.parent}")
     phases.say(f"writing {args.out}")
-    out = save(dt, args.out)
+    out = result.save(args.out)
     phases.done()
     print(f"wrote {out}")
-    _print_summary(dt, "table")
+    _print_summary(result.tree, "table")
     return 0
 
 
 def _compare(args: argparse.Namespace) -> int:
-    from bayes_rheo.analysis import compare
-    from bayes_rheo.io.results import load_result
+    from bayes_rheo import api
+    from bayes_rheo.io.results import load_rivals
 
-    result = load_result(args.result)
-    for line in compare.pooling_notes(result, args.result):
-        _say(line)
-    others = compare.rival_fits(args.against, result)
+    result = api.load(args.result)
+    others = load_rivals(args.against, result)
     if args.refit:
         from bayes_rheo.batch.refit import comparison_fits
 
@@ -167,45 +158,40 @@ def _compare(args: argparse.Namespace) -> int:
             seed=args.seed, serial=args.serial, workers=args.workers, scheduler=args.scheduler,
             say=_say,
         )  # fmt: skip
-    rep = compare.report(result.tree, others or None, datasets=result.datasets, force=args.force)
-    print(json.dumps(rep, indent=2) if args.format == "json" else compare.format_report(rep))
+    rep = result.compare(others, force=args.force)
+    for line in rep.notes:
+        _say(line)
+    print(rep.to_json() if args.format == "json" else rep)
+    if not rep.converged and not args.force:
+        _say("note: --force gives the verdict of this unconverged fit, marked unreliable")
     return 0
 
 
 def _design(args: argparse.Namespace) -> int:
-    from bayes_rheo.analysis.design import design, format_design
-    from bayes_rheo.io.candidates import load_candidates
-    from bayes_rheo.io.results import load
+    from bayes_rheo import api
 
-    dt, candidates, target = load(args.result), load_candidates(args.candidates), args.target
-    if "wall_fluidity_fraction" in dt["posterior"]:
-        _say(
-            f"note: {args.result} weighs its walls past yield with the wall law; the design "
-            "predicts a candidate's wall past yield at its local fluidity (f = 1), so a "
-            "transitional wall there gives less on b than predicted"
-        )
-    rows = design(dt, candidates, target=tuple(target), n_draws=args.draws, seed=args.seed)
-    if args.format == "json":
-        print(json.dumps({"target": list(target), "candidates": rows}, indent=2))
-    else:
-        print(format_design(rows, tuple(target)))
+    result = api.load(args.result)
+    rep = result.design(args.candidates, args.target, draws=args.draws, seed=args.seed)
+    for line in rep.notes:
+        _say(line)
+    print(rep.to_json() if args.format == "json" else rep)
     if args.plot is not None:
         plots = _plots()
-        path = plots.save_figure(plots.design(rows, target[0]), args.plot, dpi=150, close=True)
-        _say(f"wrote {path}")
+        figure = plots.design(rep["candidates"], args.target[0])
+        _say(f"wrote {plots.save_figure(figure, args.plot, dpi=150, close=True)}")
     return 0
 
 
 def _plot(args: argparse.Namespace) -> int:
+    from bayes_rheo import api
     from bayes_rheo.errors import OptionError
-    from bayes_rheo.io.results import load_result
 
-    plots, result = _plots(), load_result(args.result)
+    plots, result = _plots(), api.load(args.result)
     out = args.out or args.result.with_name(f"{args.result.stem}-figures")
     if args.only is None and "prior" not in result.tree.children:
         _say(f"note: {args.result} has no prior group (an earlier fit): no prior_posterior")
     try:
-        figures = plots.figures(result.tree, result.datasets, n_draws=args.draws, names=args.only)
+        figures = result.figures(args.only, draws=args.draws)
     except OptionError as exc:
         raise OptionError(f"{args.result}: {exc}") from None
     if not out.exists():
@@ -216,9 +202,9 @@ def _plot(args: argparse.Namespace) -> int:
 
 
 def _summary(args: argparse.Namespace) -> int:
-    from bayes_rheo.io.results import load
+    from bayes_rheo import api
 
-    _print_summary(load(args.result), args.format)
+    _print_summary(api.load(args.result).tree, args.format)
     return 0
 
 
@@ -254,6 +240,7 @@ def _cluster_flags(p, what: str) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """Build the argument parser."""
+    from bayes_rheo import api
     from bayes_rheo.batch.refit import COMPARISON_SPECS
     from bayes_rheo.io.spec import DEFAULT_MODEL, shipped_specs
 
@@ -291,13 +278,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("results/fit.nc"), help="result file")
     _sampler_flags(
         p,
-        draws=3000,
-        tune=400,
-        chains=4,
+        draws=api.MAX_DRAWS,
+        tune=api.TUNE,
+        chains=api.CHAINS,
         draws_help="draws per chain at most: "
         "sampling stops at the first check (every 100 draws) where every mu_s, A, b "
         "(nu where free) and group scale has R-hat <= 1.01 and bulk and tail ESS >= 400 "
-        "(default 3000)",
+        f"(default {api.MAX_DRAWS})",
     )
     p.add_argument("--fixed-draws", action="store_true", help="draw exactly --draws per chain")
     p.add_argument(

@@ -462,10 +462,10 @@ def candidate_run(dt, candidate, *, draw: int, seed: int = 0, name: str | None =
     -------
     SimulatedDataset
     """
-    from bayes_rheo.io.results import FitResult
+    from bayes_rheo.io.results import StoredResult
     from bayes_rheo.problem import operating
 
-    result = FitResult.of(dt)
+    result = StoredResult.of(dt)
     spec = result.spec
     post = dt["posterior"]
     idx = np.array([draw])
@@ -474,7 +474,7 @@ def candidate_run(dt, candidate, *, draw: int, seed: int = 0, name: str | None =
     ref = operating.reference_cell(post, ds, idx)
     predicted = None
     if candidate.particle is None:  # a new shape x material: the hierarchy's prediction
-        from bayes_rheo.analysis.compare import predict_new_type
+        from bayes_rheo.analysis.new_types import predict_new_type
 
         predicted = predict_new_type(dt, candidate.shape, candidate.material)
     theta = operating.type_draws(post, candidate, idx, predicted)

@@ -32,7 +32,7 @@ from bayes_rheo.inference.fit import fit
 from bayes_rheo.io.candidates import load_candidates
 from bayes_rheo.io.datasets import load_datasets
 from bayes_rheo.io.resources import shipped
-from bayes_rheo.io.results import FitResult, load
+from bayes_rheo.io.results import StoredResult, load
 
 
 def main():
@@ -68,14 +68,14 @@ def main():
         )
     else:
         low = next(r for r in rows if r["label"] == args.low)
-    spec = FitResult(dt).spec
+    spec = StoredResult(dt).spec
     post = dt["posterior"]
     for row in (top, low):
         cand = by_label[row["label"]]
         sim = simulate.candidate_run(dt, cand, draw=args.draw, seed=args.seed, name="candidate")
         with tempfile.TemporaryDirectory() as tmp:
             tmp = Path(tmp)
-            datasets = FitResult(dt).datasets
+            datasets = StoredResult(dt).datasets
             sim.write(tmp / "new" / "candidate")
             datasets = [*datasets, *load_datasets([tmp / "new" / "candidate"])]
             t = time.perf_counter()

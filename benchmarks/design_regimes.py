@@ -56,12 +56,12 @@ def refit_with_run(
     from bayes_rheo.forward import physics as ph
     from bayes_rheo.inference.fit import fit
     from bayes_rheo.io.datasets import load_datasets
-    from bayes_rheo.io.results import FitResult
+    from bayes_rheo.io.results import StoredResult
     from bayes_rheo.io.spec import load_spec
     from bayes_rheo.problem.observation import inner_wall_regimes
 
     dt = load(result)
-    spec = FitResult(dt).spec if model is None else load_spec(model)
+    spec = StoredResult(dt).spec if model is None else load_spec(model)
     cand = Candidate(**candidate)
     sim = simulate.candidate_run(dt, cand, draw=draw, seed=seed, name="candidate")
     t = sim.truth
@@ -70,7 +70,7 @@ def refit_with_run(
         sim.meta["d"], sim.meta["rho"], t["P"])))  # fmt: skip
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        datasets = FitResult(dt).datasets
+        datasets = StoredResult(dt).datasets
         sim.write(tmp / "new" / "candidate")
         new = load_datasets([tmp / "new" / "candidate"])
         called = {w.dataset: w for w in inner_wall_regimes(new, spec)}["candidate"]

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import arviz as az
 
-from bayes_rheo.analysis.compare import format_report, report
+from bayes_rheo.analysis.reports import report
 from bayes_rheo.batch.refit import COMPARISON_SPECS
 from bayes_rheo.inference.fit import fit
 from bayes_rheo.io.datasets import load_datasets
@@ -76,7 +76,7 @@ def main():
             others[name], wall = timed_fit(datasets, load_spec(MODELS / f"{name}.toml"), args)
             total += wall
     t = time.perf_counter()
-    text = format_report(report(dt, others or None, datasets=datasets))
+    text = str(report(dt, others or None, datasets=datasets))
     total += time.perf_counter() - t
     print(text)
     print(f"whole comparison: {total:.0f} s wall")

@@ -14,20 +14,15 @@ import xarray as xr
 from bayes_rheo.analysis.compare import (
     contrast_pairs,
     contrasts,
-    dataset_log_likelihood,
     exponent_verdict,
-    format_report,
     particle_info,
-    predict_new_type,
-    predict_new_type_speed,
-    report,
-    rheology_preference,
-    unseen_types,
     verdict,
-    what_would_settle,
-    yielded_width,
 )
 from bayes_rheo.analysis.derived import posterior_fields
+from bayes_rheo.analysis.loo import dataset_log_likelihood, rheology_preference
+from bayes_rheo.analysis.new_types import predict_new_type, predict_new_type_speed, unseen_types
+from bayes_rheo.analysis.reports import report
+from bayes_rheo.analysis.undetermined import what_would_settle, yielded_width
 from bayes_rheo.inference.fit import with_group_scales
 from bayes_rheo.inference.model import (
     _effect_scale,
@@ -167,7 +162,7 @@ def test_the_report_says_what_would_settle_an_undetermined_parameter():
     rep = report(dt)
     assert rep["verdict"]["b"] == "undetermined"
     assert set(rep["undetermined"]) == {"mu_s", "b"}
-    text = format_report(rep)
+    text = str(rep)
     assert "b is undetermined: " in text and "flowing layer" in text
     assert json.loads(json.dumps(rep))["effects"]["b"]["shape"]["state"] == "undetermined"
 
@@ -188,9 +183,9 @@ def test_the_exponent_is_judged_against_one_half_by_the_rope_rule(nu, rel_sd, ex
     assert ev["population"] is None  # no intercept in these draws
     rep = report(dt)
     assert json.loads(json.dumps(rep))["exponent"]["verdict"] == expected
-    assert "nu vs 1/2: " + expected in format_report(rep)
+    assert "nu vs 1/2: " + expected in str(rep)
     if expected == "undetermined":
-        assert "nu is undetermined against 1/2" in format_report(rep)
+        assert "nu is undetermined against 1/2" in str(rep)
     # a fit whose exponent is fixed has no such verdict, and its report no such key
     assert exponent_verdict(with_attrs(fake_result({"mu_s": [0.24] * 5}))) is None
     assert "exponent" not in report(with_attrs(fake_result({"mu_s": [0.24] * 5})))
@@ -347,7 +342,7 @@ def test_report_is_json_ready():
 
 
 def test_stacking_weights_pick_the_better_model_and_survive_large_elpd():
-    from bayes_rheo.analysis.compare import _stacking_weights
+    from bayes_rheo.analysis.loo import _stacking_weights
 
     rng = np.random.default_rng(2)
     good = -800.0 + rng.normal(size=8)  # whole datasets: exp() would underflow
@@ -413,11 +408,11 @@ def test_an_unconverged_fit_gets_no_verdict_unless_forced():
     assert set(rep["verdict"].values()) == {"withheld"}
     assert any("b[vi4] R-hat" in r for r in rep["reasons"])
     assert any("50 divergent transitions" in r for r in rep["reasons"])
-    text = format_report(rep)
+    text = str(rep)
     assert "verdict withheld" in text and "R-hat" in text and "shape present" not in text
     assert json.loads(json.dumps(rep))["converged"] is False
     forced = report(dt, force=True)
     assert forced["verdict"]["mu_s"] == "shape" and forced["unreliable"]
-    lines = format_report(forced).splitlines()
+    lines = str(forced).splitlines()
     start = next(i for i, line in enumerate(lines) if "verdict (" in line)
     assert all(line.startswith("UNRELIABLE | ") for line in lines[start:] if line.strip())

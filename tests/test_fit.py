@@ -17,9 +17,9 @@ from bayes_rheo.problem import resolve
 @pytest.fixture(scope="module")
 def shared(small_fit):
     """The suite's shared fit (Vi4 has photoelastic profiles too), its datasets and spec."""
-    from bayes_rheo.io.results import FitResult, load
+    from bayes_rheo.io.results import StoredResult, load
 
-    result = FitResult(load(small_fit.path))
+    result = StoredResult(load(small_fit.path))
     return result.tree, list(result.datasets), result.spec
 
 

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from bayes_rheo import simulate
-from bayes_rheo.analysis.compare import format_report, predict_new_type, report
+from bayes_rheo.analysis.new_types import predict_new_type
+from bayes_rheo.analysis.reports import report
 from bayes_rheo.analysis.summary import CHECK_EVERY, enough_draws
 from bayes_rheo.inference.fit import fit
 from bayes_rheo.io.datasets import load_datasets
@@ -28,7 +29,7 @@ SETTINGS = dict(draws=3000, tune=400, chains=4, seed=0, progress="quiet",
 
 def _verdict(dt):
     rep = report(dt)  # compare's gate: no verdict from an unconverged fit
-    print(format_report(rep))  # the evidence, shown with pytest -s
+    print(str(rep))  # the evidence, shown with pytest -s
     assert rep["converged"], rep["reasons"]
     return rep["verdict"]
 

@@ -166,11 +166,11 @@ def test_fixed_boundary_takes_wall_fluidity_from_data(ellipses):
 
 def test_derived_fields_from_a_result(small_fit):
     from bayes_rheo.analysis.derived import posterior_fields
-    from bayes_rheo.io.results import FitResult, load
+    from bayes_rheo.io.results import StoredResult, load
 
     result = small_fit.path
     dt = load(result)
-    datasets = FitResult(dt).datasets
+    datasets = StoredResult(dt).datasets
     assert [ds.name for ds in datasets] == ["acrylic-circle-10kPa", "vi4-0.58kPa"]
     fields = posterior_fields(dt, datasets, n_draws=10)["acrylic-circle-10kPa"]
     assert fields.sizes["sample"] == 10
@@ -180,7 +180,7 @@ def test_derived_fields_from_a_result(small_fit):
     # the same draws through the numpy physics give the model's own v at the rings
     # (v_model is not stored by fit; the model recomputes it from the draws)
     assert "v_model" not in dt["posterior"]
-    m = build_model(resolve(datasets, FitResult(dt).spec))
+    m = build_model(resolve(datasets, StoredResult(dt).spec))
     v_model = pm.compute_deterministics(
         dt["posterior"].to_dataset(),
         var_names=["v_model"],

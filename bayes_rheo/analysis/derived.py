@@ -14,7 +14,7 @@ import xarray as xr
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.forward.params import FIXED_EXPONENT, FlowParams
 from bayes_rheo.io.datasets import Dataset
-from bayes_rheo.io.results import FitResult
+from bayes_rheo.io.results import StoredResult
 
 FIELDS = ("v", "gammadot", "I", "mu", "xi", "g", "g_loc")
 
@@ -95,7 +95,7 @@ def posterior_fields(
     from bayes_rheo.problem.observation import observed_log_speed
 
     post = dt["posterior"].to_dataset()
-    spec = FitResult.of(dt).spec
+    spec = StoredResult.of(dt).spec
     total = post.sizes["chain"] * post.sizes["draw"]
     rng = np.random.default_rng(seed)
     picks = rng.choice(total, size=min(n_draws, total), replace=False)

@@ -59,7 +59,7 @@ from bayes_rheo.forward import physics as ph
 from bayes_rheo.forward.params import FLOW_PARAMS
 from bayes_rheo.io.candidates import Candidate, CandidateError
 from bayes_rheo.io.datasets import Dataset
-from bayes_rheo.io.results import FitResult
+from bayes_rheo.io.results import StoredResult
 from bayes_rheo.problem.observation import (
     local_call_probability,
     regime_b_max,
@@ -81,11 +81,11 @@ def candidate_draws(dt, post, cand: Candidate, idx) -> np.ndarray:
     """(n, 3) draws of (mu_s, A, b) of the candidate's type, a new one's predicted.
 
     :func:`bayes_rheo.problem.operating.type_draws`, with the hierarchy's prediction
-    (:func:`bayes_rheo.analysis.compare.predict_new_type`) for a new shape x material.
+    (:func:`bayes_rheo.analysis.new_types.predict_new_type`) for a new shape x material.
     """
     predicted = None
     if cand.particle is None:
-        from bayes_rheo.analysis.compare import predict_new_type
+        from bayes_rheo.analysis.new_types import predict_new_type
 
         predicted = predict_new_type(dt, cand.shape, cand.material)
     return type_draws(post, cand, idx, predicted)
@@ -307,7 +307,7 @@ def design(
     bad = [t for t in target if t not in RANKED]
     if bad:
         raise CandidateError(f"target: expected some of {', '.join(RANKED)}, got {bad}")
-    result = FitResult.of(dt)
+    result = StoredResult.of(dt)
     spec = result.spec
     if spec.exponent == "free":
         raise OptionError(

@@ -280,8 +280,9 @@ def inner_wall_notes(dt) -> list[str]:
                 "note: b of " + ", ".join(types) + " rests on those walls being at their "
                 "local fluidity; a wall held below it (transitional: past yield but sheared "
                 "less than its stress asks) would give the same speeds with a smaller b, so "
-                "the b here is an upper bound unless the walls are known to yield. "
-                "`bayes-rheo compare RESULT --refit` fits wall_latent, which does not assume it"
+                "the b here is an upper bound unless the walls are known to yield. The "
+                "wall_latent spec, fitted to the same data for the comparison, does not "
+                "assume it"
             )
     if either:
         notes.append(_regime_note(post, either, particle_of))
@@ -365,7 +366,7 @@ def judgements(dt) -> list[str]:
     if not status["converged"]:
         return [
             "NOT CONVERGED: the numbers above are not a result, and what the data "
-            "identify is not judged; rerun with more --tune/--draws or another --seed. "
+            "identify is not judged; rerun with more warm-up or more draws, or another seed. "
             + "; ".join(status["reasons"])
         ] + walls
     return walls + identifiability(dt)
@@ -415,7 +416,7 @@ def render(dt: xr.DataTree, fmt: str = "table") -> tuple[str, list[str]]:
         The table, the JSON of :func:`summarize` or its parameter rows as CSV, ending
         in a newline.
     notes : list of str
-        :func:`warnings_for` and :func:`judgements`.
+        :func:`notes`.
     """
     summary = summarize(dt)
     if fmt == "json":
@@ -428,4 +429,9 @@ def render(dt: xr.DataTree, fmt: str = "table") -> tuple[str, list[str]]:
         text = buffer.getvalue()
     else:
         text = format_table(summary) + "\n"
-    return text, warnings_for(summary) + judgements(dt)
+    return text, notes(dt, summary)
+
+
+def notes(dt: xr.DataTree, summary: dict | None = None) -> list[str]:
+    """Return the notes printed under a summary: :func:`warnings_for`, :func:`judgements`."""
+    return warnings_for(summarize(dt) if summary is None else summary) + judgements(dt)

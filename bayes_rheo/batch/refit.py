@@ -9,7 +9,7 @@ import xarray as xr
 
 from bayes_rheo.batch.core import Task, result_path
 from bayes_rheo.errors import InputError
-from bayes_rheo.io.results import FitResult, is_fit_of, load, save
+from bayes_rheo.io.results import StoredResult, is_fit_of, load, save
 from bayes_rheo.io.spec import MODELS, load_spec
 from bayes_rheo.problem.observation import same_model_on
 
@@ -24,7 +24,7 @@ COMPARISON_SPECS = (
 
 
 def comparison_fits(
-    path: Path, result: FitResult, *, draws: int, tune: int, chains: int, seed: int,
+    path: Path, result: StoredResult, *, draws: int, tune: int, chains: int, seed: int,
     serial: bool = False, workers: int | None = None, scheduler: str | None = None,
     say: Callable[[str], None] = print,
 ) -> dict[str, xr.DataTree]:  # fmt: skip
@@ -83,7 +83,7 @@ def comparison_fits(
             errors = "; ".join(
                 f"{k}: {report.records[k].get('error', 'lost')}" for k in report.failed
             )
-            raise InputError(f"--refit: {len(report.failed)} fit(s) failed: {errors}")
+            raise InputError(f"refits: {len(report.failed)} fit(s) failed: {errors}")
         fits.update({name: load(target) for name, (target, _, _) in pending.items()})
     return fits
 

@@ -18,7 +18,7 @@ import xarray as xr
 from pymc.backends.arviz import patch_nutpie_idata
 from scipy.optimize import minimize
 
-from bayes_rheo import __version__
+from bayes_rheo._version import __version__
 from bayes_rheo.inference.model import (
     build_model,
     group_scale_draws,

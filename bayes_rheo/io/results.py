@@ -6,7 +6,7 @@ module reads and writes it without importing the sampler. Its attrs follow one s
 of the data, the seed and the wall time. The data themselves are its ``datasets``
 group (each dataset's ``meta.toml`` and ``profiles.csv``, the bytes that were fitted,
 as text, so a result file is self-contained). Readers hold a result as a
-:class:`FitResult`: its spec, its datasets (validated from the stored bytes), its
+:class:`StoredResult`: its spec, its datasets (validated from the stored bytes), its
 particle types; and ask whether a file is a fit of given data with a given spec through
 :func:`is_fit_of`.
 """
@@ -84,7 +84,7 @@ def result_attrs(dt: xr.DataTree, source: str = "result") -> ResultAttrs:
         problems = "; ".join(
             f"{'.'.join(map(str, e['loc'])) or 'attrs'}: {e['msg']}" for e in exc.errors()
         )
-        raise ResultError(f"{source}: not a result of bayes-rheo fit ({problems})") from None
+        raise ResultError(f"{source}: not a result of a bayes_rheo fit ({problems})") from None
 
 
 #: The files of a dataset a result stores, and their variables in its ``datasets`` group.
@@ -226,7 +226,7 @@ def load(path: Path | str, check: bool = True) -> xr.DataTree:
             raise ResultError(f"{path}: not a bayes_rheo result (NetCDF): {exc}") from None
     if check:
         attrs = check_identity(dt, str(path))
-        from bayes_rheo import __version__
+        from bayes_rheo._version import __version__
 
         if attrs.bayes_rheo_version != __version__:
             warnings.warn(
@@ -270,7 +270,7 @@ def check_identity(dt: xr.DataTree, source: str = "result") -> ResultAttrs:
 
 
 @dataclass(frozen=True, eq=False)
-class FitResult:
+class StoredResult:
     """A result and what every reader of it needs, each worked out once.
 
     Attributes
@@ -285,9 +285,9 @@ class FitResult:
     source: str = "result"
 
     @classmethod
-    def of(cls, result: FitResult | xr.DataTree) -> FitResult:
-        """Return ``result`` itself, or a :class:`FitResult` holding a DataTree."""
-        return result if isinstance(result, FitResult) else cls(result)
+    def of(cls, result: StoredResult | xr.DataTree) -> StoredResult:
+        """Return ``result`` itself, or a :class:`StoredResult` holding a DataTree."""
+        return result if isinstance(result, StoredResult) else cls(result)
 
     @cached_property
     def attrs(self) -> ResultAttrs:
@@ -330,9 +330,25 @@ class ParticleInfo:
     shape: dict[str, float]
 
 
-def load_result(path: Path | str, check: bool = True) -> FitResult:
-    """Read a result written by :func:`save` as a :class:`FitResult` (see :func:`load`)."""
-    return FitResult(load(path, check=check), str(path))
+def load_result(path: Path | str, check: bool = True) -> StoredResult:
+    """Read a result written by :func:`save` as a :class:`StoredResult` (see :func:`load`)."""
+    return StoredResult(load(path, check=check), str(path))
+
+
+def load_rivals(paths, result: StoredResult) -> dict[str, xr.DataTree]:
+    """Read fits of other specs to the same data as ``result``, by model name (for LOO).
+
+    A name the result or an earlier path already has is followed by the path.
+    """
+    taken = {result.tree.attrs.get("model_name")}
+    others = {}
+    for path in map(Path, paths):
+        other = load(path)
+        key = other.attrs.get("model_name", path.stem)
+        if key in others or key in taken:
+            key = f"{key} ({path})"
+        others[key] = other
+    return others
 
 
 def sampling_time(dt: xr.DataTree) -> float:

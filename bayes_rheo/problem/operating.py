@@ -114,7 +114,7 @@ def type_draws(post, cand: Candidate, idx, predicted=None) -> np.ndarray:
     """(n, 3) draws of (mu_s, A, b) of the candidate's type (every draw: ``idx=None``).
 
     A type of the fit: its posterior draws. A new shape x material: ``predicted``, the
-    hierarchy's draws for it (:func:`bayes_rheo.analysis.compare.predict_new_type`).
+    hierarchy's draws for it (:func:`bayes_rheo.analysis.new_types.predict_new_type`).
     """
     if idx is None:
         idx = np.arange(post.sizes["chain"] * post.sizes["draw"])

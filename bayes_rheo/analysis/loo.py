@@ -1,0 +1,207 @@
+"""Model comparison by PSIS-LOO across fits of the same data, and which rheology it prefers.
+
+Leaving out one ring at a time (pointwise) and one whole dataset at a time (its rings
+share the dataset's latent nuisance parameters, so the second is the honest count of
+independent evidence); ArviZ computes each fit's LOO, the differences and the stacking
+weights are computed here from the pointwise elpd.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import xarray as xr
+
+from bayes_rheo.io.results import StoredResult
+
+#: Pareto k above which a PSIS-LOO term is unreliable (Vehtari et al.).
+PARETO_K_MAX = 0.7
+
+#: Observed variables whose dimension is labelled "dataset/i" or by dataset name.
+_PER_DATASET = {
+    "log_v": "ring",
+    "phi_r_obs": "phi_ring",
+    "tau_r_obs": "tau_ring",
+    "P_r_obs": "P_ring",
+    "P_obs": "dataset",
+    "tau_i_obs": "dataset_tau_i",
+    "tau_o_obs": "dataset_tau_o",
+    "slow_mu_s_obs": "dataset_slow",
+}
+
+
+def dataset_log_likelihood(dt: xr.DataTree) -> xr.DataArray:
+    """Log-likelihood of each whole dataset per draw (every measurement of it summed).
+
+    PSIS-LOO over this leaves out one dataset at a time: the radial points of one
+    profile are correlated (they share the latent nuisance parameters), so pointwise
+    LOO over rings alone overstates how much independent evidence there is.
+    """
+    ll = dt["log_likelihood"]
+    names = list(dt["posterior"].coords["dataset"].values)
+    total = 0.0
+    for var, dim in _PER_DATASET.items():
+        if var not in ll.data_vars:
+            continue
+        labels = [str(x).split("/")[0] for x in ll[var].coords[dim].values]
+        da = ll[var].assign_coords({dim: labels}).groupby(dim).sum()
+        total = total + da.rename({dim: "dataset"}).reindex(dataset=names, fill_value=0.0)
+    return total.rename("dataset_log_lik")
+
+
+def loo_comparison(results: dict[str, xr.DataTree]) -> dict:
+    """PSIS-LOO across fits of the same data: rings pointwise and whole datasets.
+
+    ArviZ computes each fit's PSIS-LOO; the differences, their standard errors and the
+    stacking weights are computed here from the pointwise elpd (ArviZ's stacking
+    exponentiates raw pointwise elpd, which overflows for whole datasets).
+
+    Parameters
+    ----------
+    results : dict of str to DataTree
+        Fits by model name (each with a ``log_likelihood`` group).
+
+    Returns
+    -------
+    dict
+        ``{"rings": [...], "datasets": [...]}``, rows sorted best first with
+        ``model, elpd, se, elpd_diff, dse, weight, p_loo, pareto_k_max, n_bad_k``.
+    """
+    import arviz as az
+
+    out = {}
+    for level in ("rings", "datasets"):
+        data = {}
+        for name, dt in results.items():
+            if level == "rings":
+                data[name] = dt
+            else:
+                ll = dataset_log_likelihood(dt)
+                data[name] = xr.DataTree.from_dict(
+                    {
+                        "posterior": dt["posterior"].to_dataset(),
+                        "log_likelihood": xr.Dataset({"dataset_log_lik": ll}),
+                    }
+                )
+        var = "log_v" if level == "rings" else "dataset_log_lik"
+        loos = {}
+        with warnings.catch_warnings():
+            # the Pareto k of every point is reported (pareto_k_max, n_bad_k)
+            warnings.filterwarnings("ignore", "Estimated shape parameter of Pareto")
+            for name, d in data.items():
+                loos[name] = az.loo(d, var_name=var, pointwise=True)
+        rows = []
+        names = list(loos)
+        points = np.array([np.ravel(loos[n].elpd_i) for n in names])
+        best = int(np.argmax(points.sum(axis=1)))
+        weights = _stacking_weights(points)
+        for i, name in enumerate(names):
+            res = loos[name]
+            k = np.asarray(res.pareto_k)
+            diff = points[best] - points[i]
+            rows.append(
+                {
+                    "model": name,
+                    "elpd": float(res.elpd),
+                    "se": float(res.se),
+                    "elpd_diff": float(diff.sum()),
+                    "dse": float(np.sqrt(diff.size * np.var(diff))),
+                    "weight": float(weights[i]),
+                    "p_loo": float(res.p),
+                    "pareto_k_max": float(np.nanmax(k)),
+                    "n_bad_k": int(np.sum(k > PARETO_K_MAX)),
+                    "n": int(k.size),
+                }
+            )
+        out[level] = sorted(rows, key=lambda r: -r["elpd"])
+    return out
+
+
+#: An elpd difference beyond this many of its standard errors is a preference.
+PREFERENCE_SE = 2.0
+#: Share of a level's points with Pareto k > PARETO_K_MAX above which its LOO is not read.
+UNRELIABLE_SHARE = 0.01
+
+
+def rheology_label(spec) -> str:
+    """Name the rheology a spec fits, in words."""
+    if spec.rheology == "local":
+        return "local"
+    return "cooperative, nu free" if spec.exponent == "free" else "cooperative (nu = 1/2)"
+
+
+def rheology_preference(fits: dict[str, xr.DataTree]) -> dict | None:
+    """Which rheology the data prefer by PSIS-LOO, and how sure, in a plain sentence.
+
+    One fit per rheology (:func:`rheology_label`), the first of ``fits`` that has it (the
+    fitted result comes first), compared by :func:`loo_comparison` among themselves. The
+    best is preferred over the next when their elpd differs by more than
+    ``PREFERENCE_SE`` standard errors of the difference; else the data cannot tell them
+    apart; a level where more than ``UNRELIABLE_SHARE`` of the points have Pareto k >
+    ``PARETO_K_MAX`` is not read as a preference (the eight bundled datasets, each
+    left out whole, are such a level). Leaving out whole datasets comes first (the rings
+    of a profile share its nuisance parameters); the ring level is reported beside it.
+    None when fewer than two rheologies are among ``fits``.
+
+    Returns
+    -------
+    dict or None
+        ``{"models": {label: fit name}, "loo": loo_comparison(...), "sentence": str}``.
+    """
+    chosen: dict[str, str] = {}
+    for name, dt in fits.items():
+        chosen.setdefault(rheology_label(StoredResult.of(dt).spec), name)
+    if len(chosen) < 2:
+        return None
+    label_of = {name: label for label, name in chosen.items()}
+    loo = loo_comparison({label_of[name]: fits[name] for name in chosen.values()})
+
+    def clause(rows: list[dict]) -> str:
+        best, second = rows[0], rows[1]
+        diff, se = second["elpd_diff"], second["dse"]
+        bad = sum(r["n_bad_k"] for r in rows)
+        total = sum(r["n"] for r in rows)
+        if bad > UNRELIABLE_SHARE * total:
+            return (
+                f"cannot be compared: PSIS-LOO is unreliable there (Pareto k > {PARETO_K_MAX} "
+                f"for {bad} of {total} points; {best['model']} leads {second['model']} by "
+                f"{diff:.1f} +/- {se:.1f} in elpd, not to be read as a preference)"
+            )
+        if diff > PREFERENCE_SE * se:
+            return (
+                f"prefer {best['model']} over {second['model']} by {diff:.1f} +/- {se:.1f} "
+                f"in elpd ({diff / se:.1f} se)"
+            )
+        return (
+            f"cannot tell {best['model']} from {second['model']} apart ({diff:.1f} +/- "
+            f"{se:.1f} in elpd, within {PREFERENCE_SE:g} se)"
+        )
+
+    sentence = f"Leaving out one dataset at a time, the data {clause(loo['datasets'])}"
+    sentence += f"; leaving out one ring at a time, they {clause(loo['rings'])}."
+    if "cooperative, nu free" in chosen:
+        sentence += " Whether nu is 1/2 is the exponent verdict's (its posterior against 1/2)."
+    return {"models": chosen, "loo": loo, "sentence": sentence}
+
+
+def _stacking_weights(points: np.ndarray) -> np.ndarray:
+    """Stacking weights (Yao et al. 2018) from pointwise LOO elpd, shape (model, point).
+
+    Maximises ``sum_i log sum_k w_k exp(elpd_ki)`` over the simplex. Each point's
+    elpd is shifted by its maximum over models first (the weights do not change), so
+    whole-dataset elpds of hundreds do not overflow.
+    """
+    from scipy.optimize import minimize
+    from scipy.special import logsumexp, softmax
+
+    if points.shape[0] == 1:
+        return np.ones(1)
+    shifted = points - points.max(axis=0)
+
+    def loss(z):
+        w = softmax(np.append(z, 0.0))
+        return -np.sum(logsumexp(shifted, b=w[:, None], axis=0))
+
+    res = minimize(loss, np.zeros(points.shape[0] - 1), method="Nelder-Mead")
+    return softmax(np.append(res.x, 0.0))

@@ -1,0 +1,222 @@
+"""bayes_rheo from Python: read datasets and specs, fit, and ask the result.
+
+The main job in five lines, with the defaults of ``bayes-rheo fit`` (the hierarchical
+spec, 4 chains, 400 warm-up draws, then draws until converged)::
+
+    import bayes_rheo as br
+    result = br.fit(br.load_datasets(), seed=0)   # the bundled eight datasets
+    result.summary()                              # a pandas DataFrame, like az.summary
+    print(result.compare())                       # shape versus material: the verdict
+    result.save("results/fit.nc")
+
+``br.load(path)`` reads a saved fit back. The command line is calls of these functions,
+so a seeded fit gives the same draws from either.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Literal
+
+import pandas as pd
+import xarray as xr
+
+from bayes_rheo.io import datasets as _datasets
+from bayes_rheo.io import results as _results
+from bayes_rheo.io import spec as _spec
+from bayes_rheo.io.datasets import Dataset, Problem
+from bayes_rheo.io.resources import BUNDLED_DATA
+from bayes_rheo.io.spec import DEFAULT_MODEL, ModelSpec
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+    from bayes_rheo.analysis.reports import CompareReport, DesignReport
+    from bayes_rheo.inference.progress import Phases
+
+#: Draws per chain at most: a fit stops at the first check where it has converged.
+MAX_DRAWS = 3000
+#: Warm-up draws per chain.
+TUNE = 400
+#: Chains.
+CHAINS = 4
+
+PathLike = str | Path
+
+
+def load_datasets(paths: PathLike | Iterable[PathLike] | None = None) -> list[Dataset]:
+    """Read and validate datasets: folders, or folders of them (default: the bundled eight).
+
+    Raises
+    ------
+    bayes_rheo.io.datasets.DatasetError
+        Naming the file, the field or CSV row and what was expected, for every problem.
+    """
+    return _datasets.load_datasets(BUNDLED_DATA if paths is None else paths)
+
+
+def validate(paths: PathLike | Iterable[PathLike] | None = None) -> list[Problem]:
+    """Every problem of the datasets under ``paths`` (default: the bundled), none raised."""
+    return _datasets.validate(BUNDLED_DATA if paths is None else paths)
+
+
+def load_spec(model: PathLike | ModelSpec | None = None) -> ModelSpec:
+    """Read a model spec: a TOML file, a shipped spec's name (``"unpooled"``) or the default."""
+    if isinstance(model, ModelSpec):
+        return model
+    return _spec.load_spec(DEFAULT_MODEL if model is None else model)
+
+
+def fit(
+    datasets: Sequence[Dataset] | PathLike | Iterable[PathLike] | None = None,
+    model: PathLike | ModelSpec | None = None,
+    *,
+    seed: int = 0,
+    draws: int = MAX_DRAWS,
+    tune: int = TUNE,
+    chains: int = CHAINS,
+    until_converged: bool = True,
+    progress: Literal["progress", "phases", "quiet"] | Phases = "progress",
+) -> FitResult:
+    """Sample the posterior of ``model`` on ``datasets``, as ``bayes-rheo fit`` does.
+
+    Parameters
+    ----------
+    datasets : sequence of Dataset, or dataset folders, optional
+        The data (default: the bundled eight datasets).
+    model : path, shipped spec name or ModelSpec, optional
+        The model (default: the hierarchical spec).
+    seed : int
+        Random seed: the same seed, data, model and settings give the same draws, from
+        here or from the command line, whatever the compile caches hold.
+    draws : int
+        Draws per chain; with ``until_converged`` the most that are drawn.
+    tune, chains : int
+        Warm-up draws per chain, and chains.
+    until_converged : bool
+        Stop at the first check (every 100 draws per chain) where every mu_s, A, b (nu
+        where free) and group scale has R-hat <= 1.01 and bulk and tail ESS >= 400
+        (:func:`bayes_rheo.analysis.summary.enough_draws`); else draw exactly ``draws``.
+    progress : {"progress", "phases", "quiet"} or Phases
+        What goes to stderr: phase lines and the sampler's progress, phase lines only,
+        or nothing.
+
+    Returns
+    -------
+    FitResult
+    """
+    from bayes_rheo.analysis.summary import CHECK_EVERY, enough_draws
+    from bayes_rheo.inference.fit import fit as sample
+
+    if datasets is None or isinstance(datasets, str | Path):
+        datasets = load_datasets(datasets)
+    datasets = [ds if isinstance(ds, Dataset) else _datasets.load_dataset(ds) for ds in datasets]
+    until = {"until": enough_draws, "check_every": CHECK_EVERY} if until_converged else {}
+    tree = sample(
+        datasets, load_spec(model), draws=draws, tune=tune, chains=chains, seed=seed,
+        progress=progress, **until,
+    )  # fmt: skip
+    return FitResult(tree)
+
+
+def load(path: PathLike, check: bool = True) -> FitResult:
+    """Read a fit saved by :meth:`FitResult.save` (or ``bayes-rheo fit``).
+
+    With ``check`` the stored datasets are checked against the data hash they were
+    fitted with.
+    """
+    return FitResult(_results.load(path, check=check), str(path))
+
+
+class FitResult(_results.StoredResult):
+    """A fit: its DataTree (``.tree``, for every ArviZ function), data, spec, and answers.
+
+    Attributes
+    ----------
+    tree : xarray.DataTree
+        Groups posterior, sample_stats, log_likelihood, posterior_predictive,
+        observed_data, constant_data, prior, datasets.
+    source : str
+        Where it came from (a file name), for messages.
+    """
+
+    def summary(self, hdi_prob: float | None = None) -> pd.DataFrame:
+        """mu_s, A, b per particle type: mean, sd, HDI, R-hat, ESS (``bayes-rheo summary``).
+
+        Indexed by (parameter, particle). ``attrs["notes"]`` holds the notes printed
+        under the table (convergence, weakly identified parameters, inner walls) and
+        ``attrs["diagnostics"]`` the sampler's figures.
+        """
+        from bayes_rheo.analysis import summary as _summary
+
+        prob = _summary.HDI_PROB if hdi_prob is None else hdi_prob
+        summary = _summary.summarize(self.tree, hdi_prob=prob)
+        frame = pd.DataFrame(summary["parameters"]).set_index(["name", "particle"])
+        frame.index.names = ["parameter", "particle"]
+        frame.attrs["notes"] = _summary.notes(self.tree, summary)
+        frame.attrs["diagnostics"] = summary["diagnostics"]
+        return frame
+
+    def compare(
+        self,
+        against: Mapping[str, xr.DataTree | _results.StoredResult]
+        | Iterable[PathLike]
+        | None = None,
+        force: bool = False,
+    ) -> CompareReport:
+        """Shape versus material: the verdict, contrasts, group scales (``bayes-rheo compare``).
+
+        Parameters
+        ----------
+        against : fits by name, or their files, optional
+            Fits of other specs to the same data, for PSIS-LOO and which rheology the
+            data prefer.
+        force : bool
+            Give the verdict of an unconverged fit too, every line marked unreliable.
+        """
+        from bayes_rheo.analysis.reports import report
+
+        if against is None:
+            others = {}
+        elif isinstance(against, Mapping):
+            others = {k: _results.StoredResult.of(v).tree for k, v in against.items()}
+        else:
+            others = _results.load_rivals(against, self)
+        return report(self, others or None, datasets=self.datasets, force=force)
+
+    def design(
+        self,
+        candidates: PathLike | Sequence,
+        target: Sequence[str] = ("b",),
+        *,
+        draws: int = 100,
+        seed: int = 0,
+    ) -> DesignReport:
+        """Which run next: candidate runs ranked by what they would tell of ``target``.
+
+        ``candidates`` is a candidates file (``models/candidates.toml``'s format) or
+        its :class:`~bayes_rheo.io.candidates.Candidate` list.
+        """
+        from bayes_rheo.analysis.reports import design_report
+        from bayes_rheo.io.candidates import load_candidates
+
+        if isinstance(candidates, str | Path):
+            candidates = load_candidates(candidates)
+        return design_report(self.tree, candidates, tuple(target), draws=draws, seed=seed)
+
+    def figures(
+        self, names: Sequence[str] | None = None, *, draws: int = 200
+    ) -> dict[str, Figure]:
+        """Draw the fit's figures by name (default: all it supports), from ``draws`` solves."""
+        from bayes_rheo import plots
+
+        return plots.figures(self.tree, self.datasets, n_draws=draws, names=names)
+
+    def plot(self, name: str, *, draws: int = 200) -> Figure:
+        """Draw one figure (a name of :data:`bayes_rheo.plots.FIGURES`, e.g. ``"speed"``)."""
+        return self.figures([name], draws=draws)[name]
+
+    def save(self, path: PathLike) -> Path:
+        """Write the fit to ``path`` (netCDF, or Zarr for a ``.zarr`` path), atomically."""
+        return _results.save(self.tree, path)
