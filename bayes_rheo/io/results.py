@@ -84,7 +84,7 @@ def result_attrs(dt: xr.DataTree, source: str = "result") -> ResultAttrs:
         problems = "; ".join(
             f"{'.'.join(map(str, e['loc'])) or 'attrs'}: {e['msg']}" for e in exc.errors()
         )
-        raise ResultError(f"{source}: not a result of bayes-rheo fit ({problems})") from None
+        raise ResultError(f"{source}: not a result of a bayes_rheo fit ({problems})") from None
 
 
 #: The files of a dataset a result stores, and their variables in its ``datasets`` group.
@@ -299,7 +299,7 @@ class FitResult:
         """The model spec the result was fitted with."""
         if "model_spec" not in self.tree.attrs:
             raise SpecError(
-                f"{self.source}: no model_spec attribute (not written by bayes-rheo fit)"
+                f"{self.source}: no model_spec attribute (not a result of a bayes_rheo fit)"
             )
         return _spec_of(self.tree.attrs["model_spec"], self.source)
 
