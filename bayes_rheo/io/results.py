@@ -299,7 +299,7 @@ class StoredResult:
         """The model spec the result was fitted with."""
         if "model_spec" not in self.tree.attrs:
             raise SpecError(
-                f"{self.source}: no model_spec attribute (not written by bayes-rheo fit)"
+                f"{self.source}: no model_spec attribute (not a result of a bayes_rheo fit)"
             )
         return _spec_of(self.tree.attrs["model_spec"], self.source)
 
