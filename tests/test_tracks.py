@@ -206,9 +206,10 @@ def test_profiles_cli_writes_a_valid_dataset_atomically(sims, tmp_path, capsys):
     assert main(["validate", str(out)]) == 0
     # nothing is overwritten, and a wrong folder name is refused
     assert main(["profiles", str(tracks), "--cell", str(cell), "--out", str(out)]) == 1
-    assert "already exists" in capsys.readouterr().err
+    assert f"dataset folder {out}: already exists" in capsys.readouterr().err
     assert main(["profiles", str(tracks), "--cell", str(cell), "--out", str(tmp_path / "x")]) == 1
-    assert "named after the dataset" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "dataset folder" in err and "named after the dataset" in err and "--out" not in err
     assert sorted(p.name for p in (tmp_path / "data").iterdir()) == ["glass-from-tracks"]
 
 
@@ -398,7 +399,7 @@ def test_a_layered_simulation_keeps_its_rows_and_gives_phi(tmp_path):
 
 
 def test_the_fluctuations_correlation_time_is_seen_through_the_positional_noise():
-    from bayes_rheo.tracks.profile import _tau_signal
+    from bayes_rheo.tracks.blocks import _tau_signal
 
     # a ring's mean speed per frame: fluctuations correlated over tau_int = 10 frames and
     # a positional noise whose displacements telescope (-s^2/n at lag 1), its variance
@@ -495,7 +496,7 @@ def test_the_dataset_format_checks_the_tracking_table(sims, tmp_path):
 
 
 def test_block_means_read_a_correlated_series_short_by_the_share_expected():
-    from bayes_rheo.tracks.profile import _block_mean_se, _block_variance_share
+    from bayes_rheo.tracks.blocks import _block_mean_se, _block_variance_share
 
     # AR(1) series with an integrated autocorrelation time of 20 frames, cut into blocks
     # four of those long: the batch-means variance falls short of the mean's true variance
@@ -516,7 +517,7 @@ def test_block_means_read_a_correlated_series_short_by_the_share_expected():
 
 
 def test_delta_v_is_reported_at_the_rings_radius():
-    from bayes_rheo.tracks.profile import _fluctuation_at_ring_radius
+    from bayes_rheo.tracks.speeds import _fluctuation_at_ring_radius
 
     # delta_v = exp(k r): a ring's RMS over samples spread evenly across it reads high
     k, width = 300.0, 0.002

@@ -135,7 +135,8 @@ def load_cell(path: Path | str) -> Cell:
         lines += pydantic_problems(path, exc, ("profile",))
     if "tracking" in document:
         lines.append(
-            f"{path}: tracking: written by bayes-rheo profiles, not read from the cell file"
+            f"{path}: tracking: written with the dataset made from the tracks, not read from "
+            "the cell file"
         )
     values, problems = check_meta_document(document, path)
     lines += [str(p) for p in problems]

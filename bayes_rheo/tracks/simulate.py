@@ -53,9 +53,9 @@ class SimulatedTracks:
         """Return the realised packing fraction of rings with these edges [m], time-averaged.
 
         Each grain's area shared among the rings it overlaps
-        (:func:`bayes_rheo.tracks.profile.ring_overlap`), at its true radius in every frame.
+        (:func:`bayes_rheo.tracks.packing.ring_overlap`), at its true radius in every frame.
         """
-        from bayes_rheo.tracks.profile import ring_overlap
+        from bayes_rheo.tracks.packing import ring_overlap
 
         ring, share = ring_overlap(self.radii.ravel(), edges, self.grain_area)
         n = len(edges) - 1
