@@ -112,10 +112,10 @@ def fit(
     if datasets is None or isinstance(datasets, str | Path):
         datasets = load_datasets(datasets)
     datasets = [ds if isinstance(ds, Dataset) else _datasets.load_dataset(ds) for ds in datasets]
-    until = {"until": enough_draws, "check_every": CHECK_EVERY} if until_converged else {}
     tree = sample(
         datasets, load_spec(model), draws=draws, tune=tune, chains=chains, seed=seed,
-        progress=progress, **until,
+        progress=progress, until=enough_draws if until_converged else None,
+        check_every=CHECK_EVERY,
     )  # fmt: skip
     return FitResult(tree)
 

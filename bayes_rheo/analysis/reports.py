@@ -138,7 +138,7 @@ def report(
     predictions = []
     for shape, material in unseen_types(dt):
         draws = predict_new_type(dt, {shape: 1.0}, material)
-        row = {"shape": shape, "material": material}
+        row: dict[str, object] = {"shape": shape, "material": material}
         for name in draws.data_vars:
             x = draws[name].values
             lo, hi = hdi(x)
@@ -171,7 +171,7 @@ def report(
         rheology = rheology_preference({name: dt, **others})
         if rheology is not None:
             out["rheology"] = rheology
-    return CompareReport(out, notes=pooling_notes(result, result.source))
+    return CompareReport(out, notes=tuple(pooling_notes(result, result.source)))
 
 
 def _exponent_lines(ev: Mapping) -> list[str]:

@@ -46,12 +46,15 @@ def yielded_width(dt: xr.DataTree) -> dict[str, float]:
     return out
 
 
-def what_would_settle(name: str, dt: xr.DataTree) -> str:
-    """In words, what data would decide an undetermined parameter."""
+def what_would_settle(name: str, dt: xr.DataTree | None) -> str:
+    """In words, what data would decide an undetermined parameter.
+
+    Only b's answer reads the fit ``dt`` (how wide its layers past yield are).
+    """
     if name == "b":
-        widths = yielded_width(dt)
-        post = dt["posterior"]
-        local = "local_wall" in post.coords and post.sizes["local_wall"] > 0
+        widths = {} if dt is None else yielded_width(dt)
+        post = None if dt is None else dt["posterior"]
+        local = post is not None and post.sizes.get("local_wall", 0) > 0
         if widths and max(widths.values()) < 3.0 and not local:
             return (
                 "the flows are creeping: mu > mu_s over at most "

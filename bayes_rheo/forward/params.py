@@ -16,8 +16,10 @@ from typing import NamedTuple
 FIXED_EXPONENT = 0.5
 
 
-class FlowParams(NamedTuple):
-    """One flow's parameters (SI units; floats, arrays or symbolic tensors alike).
+class FlowParams[V](NamedTuple):
+    """One flow's parameters in SI units, each a ``V``: a float, an array or a tensor.
+
+    ``FlowParams[float]`` is one flow, ``FlowParams[np.ndarray]`` a flow per draw.
 
     Attributes
     ----------
@@ -29,16 +31,16 @@ class FlowParams(NamedTuple):
     nu : exponent of the cooperative length, ``xi = A d |mu - mu_s|^-nu`` [-]
     """
 
-    P: object
-    S0: object
-    tau0: object
-    r0: object
-    mu_s: object
-    A: object
-    b: object
-    g_i: object
-    g_o: object
-    nu: object = FIXED_EXPONENT
+    P: V
+    S0: V
+    tau0: V
+    r0: V
+    mu_s: V
+    A: V
+    b: V
+    g_i: V
+    g_o: V
+    nu: V | float = FIXED_EXPONENT
 
 
 #: Field names of :class:`FlowParams`, in the kernel's column order.

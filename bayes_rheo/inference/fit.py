@@ -284,8 +284,9 @@ def fit(
     compiled, found, laplace = _start_at_the_mode(compiled, phases)
     sampling_from = time.perf_counter()
     dt = _sample(
-        compiled, spec, phases, draws, tune, chains, seed, nuts, save_warmup, until, check_every
-    )
+        compiled, spec, phases, draws=draws, tune=tune, chains=chains, seed=seed, nuts=nuts,
+        save_warmup=save_warmup, until=until, every=check_every,
+    )  # fmt: skip
     sampled_at = time.perf_counter()
     patch_nutpie_idata(dt, model, sampling_time=sampled_at - sampling_from)
     ss = dt["sample_stats"]
@@ -380,8 +381,9 @@ def sample_compiled(
     quiet = Phases("quiet")
     compiled, _, _ = _start_at_the_mode(compiled, quiet)
     return _sample(
-        compiled, spec, quiet, draws, tune, chains, seed, None, False, until, check_every
-    )
+        compiled, spec, quiet, draws=draws, tune=tune, chains=chains, seed=seed, until=until,
+        every=check_every,
+    )  # fmt: skip
 
 
 def _compile(problem: FitProblem, phases: Phases):
@@ -423,8 +425,19 @@ def _start_at_the_mode(compiled, phases: Phases):
 
 
 def _sample(
-    compiled, spec, phases, draws, tune, chains, seed, nuts, save_warmup, until=None, every=100
-):
+    compiled,
+    spec: ModelSpec,
+    phases: Phases,
+    *,
+    draws: int,
+    tune: int,
+    chains: int,
+    seed: int,
+    nuts: dict | None = None,
+    save_warmup: bool = False,
+    until: Callable[[xr.DataTree], tuple[bool, str]] | None = None,
+    every: int = 100,
+) -> xr.DataTree:
     """Run nutpie's NUTS with the spec's sampler settings (``nuts`` overrides them)."""
     sampler = {
         "target_accept": spec.sampler.target_accept,
