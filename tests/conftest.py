@@ -21,6 +21,7 @@ import threading
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
 from filelock import FileLock
 
@@ -67,6 +68,20 @@ class SmallFit:
             [sys.executable, "-c", code, *self.command(out)],
             env=env, capture_output=True, text=True, timeout=1200,
         )  # fmt: skip
+
+
+def digest(path) -> dict:
+    """Hashes of every stored posterior and prior variable, and the mode's log density."""
+    from bayes_rheo.io.results import load
+
+    dt = load(path)
+    out = {}
+    for group in ("posterior", "prior"):
+        for name in sorted(dt[group].data_vars):
+            values = np.ascontiguousarray(dt[group][name].values)
+            out[f"{group}/{name}"] = hashlib.sha256(values.tobytes()).hexdigest()
+    out["start_logp"] = float(dt["sample_stats"].attrs["start_logp"]).hex()
+    return out
 
 
 def _inputs_hash() -> str:

@@ -3,38 +3,22 @@
 The suite's shared fit (``conftest.py``) is ``bayes-rheo fit`` in a fresh process with
 empty numba and PyTensor caches (everything compiled afresh, as on a new machine). The
 same command runs again in a fresh process with those caches filled (everything loaded
-from disk; started in the background as soon as the first is done), and once in this
-process, whose caches are whatever the suite left.
-The draws must agree to the bit.
+from disk; started in the background as soon as the first is done). The README's Python
+example fits the same data with the same settings through ``br.fit`` in a test process,
+whose caches are whatever the suite left (``test_readme.py``). The draws must agree to
+the bit.
 """
 
-import hashlib
 import os
 import platform
 import subprocess
 import sys
 
-import numpy as np
 import pytest
-from conftest import warm_rerun
-
-from bayes_rheo.cli import main
-from bayes_rheo.io.results import load
+from conftest import digest, warm_rerun
 
 
-def digest(path) -> dict:
-    """Hashes of every stored posterior and prior variable, and the mode's log density."""
-    dt = load(path)
-    out = {}
-    for group in ("posterior", "prior"):
-        for name in sorted(dt[group].data_vars):
-            values = np.ascontiguousarray(dt[group][name].values)
-            out[f"{group}/{name}"] = hashlib.sha256(values.tobytes()).hexdigest()
-    out["start_logp"] = float(dt["sample_stats"].attrs["start_logp"]).hex()
-    return out
-
-
-def test_a_seeded_fit_is_the_same_with_cold_and_warm_caches(small_fit, tmp_path):
+def test_a_seeded_fit_is_the_same_with_cold_and_warm_caches(small_fit):
     assert any((small_fit.caches / "numba").rglob("*.nbi")), "no numba cache was filled"
     assert any((small_fit.caches / "pytensor").rglob("*.nbi")), "no PyTensor cache was filled"
     warm, stderr, failed = warm_rerun(small_fit)
@@ -44,8 +28,7 @@ def test_a_seeded_fit_is_the_same_with_cold_and_warm_caches(small_fit, tmp_path)
     assert "loaded from the compile cache in" in stderr, stderr
     cold = digest(small_fit.path)
     assert digest(warm) == cold, "a fresh compile and a cached load differ"
-    assert main(small_fit.command(tmp_path / "here.nc")) == 0
-    assert digest(tmp_path / "here.nc") == cold, "this process gave other draws"
+    # the same fit in a test process, through the Python API: tests/test_readme.py
 
 
 def test_openblas_kernels_are_pinned_where_numpy_comes_after_bayes_rheo():
