@@ -23,6 +23,7 @@ from scipy.optimize import brentq
 
 from bayes_rheo.errors import OptionError
 from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.grid import Grid
 from bayes_rheo.forward.params import FlowParams
 from bayes_rheo.io import datasets
 from bayes_rheo.io.resources import shipped
@@ -127,7 +128,7 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
     P = dataset_spec["P"]
     r = np.arange(R_i + d / 4, R_o - d / 8, d / 2)  # rings of width d/2
     g_i = common["g_i_per_wall_rate"] * U / d
-    grid = ph.Grid.default(R_i, R_o, d, SIMULATION_CELLS_PER_GRAIN)
+    grid = Grid.default(R_i, R_o, d, SIMULATION_CELLS_PER_GRAIN)
     params = dict(
         grid=grid,
         R_i=R_i,

@@ -40,7 +40,7 @@ import pytensor
 import pytensor.tensor as pt
 
 from bayes_rheo.forward import kernel
-from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.grid import Grid
 from bayes_rheo.inference.fit import _native_logp, fit
 from bayes_rheo.inference.model import build_model, initial_values, kernel_log_speed
 from bayes_rheo.io.datasets import load_datasets
@@ -85,7 +85,7 @@ def per_dataset(datasets, spec):
             x = np.asarray(c.initial_point_func(0), dtype=float)
             f(x)
             row[forward] = median_time(lambda f=f, x=x: f(x))
-        n = ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain).n + 1
+        n = Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain).n + 1
         vecs = [pt.dvector(k) for k in "ldur"]
         solve = pytensor.function(vecs, tridiagonal_solve(*vecs), mode="NUMBA")
         solve.trust_input = True

@@ -16,6 +16,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from test_physics import independent_bvp, log_speed_error, rings, sweep_cases  # noqa: E402
 
 from bayes_rheo.forward import physics as ph  # noqa: E402
+from bayes_rheo.forward.grid import Grid  # noqa: E402
+from bayes_rheo.forward.numerov import solve_tridiagonal  # noqa: E402
 
 CASE = dict(
     R_i=0.1,
@@ -46,9 +48,9 @@ def median_time(fn, repeat=7, number=20):
 
 def main():
     r = rings(CASE["R_i"], CASE["R_o"], CASE["d"])
-    ref = ph.speed_profile(r, grid=ph.Grid.make(0.1, 0.27, 16000), **CASE)
+    ref = ph.speed_profile(r, grid=Grid.make(0.1, 0.27, 16000), **CASE)
     keep = ref >= 1e-6 * ref.max()
-    default = ph.Grid.default(0.1, 0.27, CASE["d"])
+    default = Grid.default(0.1, 0.27, CASE["d"])
     print(
         f"Grid convergence, acrylic ellipse 10 kPa truth ({keep.sum()} rings with v >= 1e-6 max)"
     )
@@ -58,7 +60,7 @@ def main():
     )
     prev = None
     for n in [40, 80, 160, default.n, 640, 1280]:
-        grid = ph.Grid.make(0.1, 0.27, n)
+        grid = Grid.make(0.1, 0.27, n)
         v = ph.speed_profile(r, grid=grid, **CASE)
         err = np.max(np.abs(np.log(v[keep] / ref[keep])))
         order = "" if prev is None else f"{np.log(prev[1] / err) / np.log(n / prev[0]):.2f}"
@@ -69,7 +71,7 @@ def main():
         diag = -2.5 * np.ones(n + 1)
         rhs = sol.g
         system = (lower, diag, upper, rhs)
-        tt = median_time(lambda system=system: ph.solve_tridiagonal(*system), number=200)
+        tt = median_time(lambda system=system: solve_tridiagonal(*system), number=200)
         mark = "  <- default" if n == default.n else ""
         print(
             f"{n:>6} {grid.h * (0.17) / CASE['d']:>7.3f} {err:>12.2e} {order:>6} {t * 1e6:>17.0f} {tt * 1e6:>18.1f}{mark}"

@@ -29,6 +29,7 @@ from pytensor.graph.op import Op
 from scipy.integrate import solve_bvp
 
 from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.grid import Grid
 from bayes_rheo.inference.fit import fit
 from bayes_rheo.inference.model import build_model
 from bayes_rheo.inference.ops import LogSpeedBatch
@@ -63,7 +64,7 @@ def per_dataset_cost(datasets, spec):
     x = np.concatenate([np.ravel(v) for v in m.initial_point().values()])
     logp_dlogp._pytensor_function.trust_input = True
     t_model = median_time(lambda: logp_dlogp._pytensor_function(x))
-    n = ph.Grid.default(datasets[0].R_i, datasets[0].R_o, datasets[0].d).n + 1
+    n = Grid.default(datasets[0].R_i, datasets[0].R_o, datasets[0].d).n + 1
     vecs = [pt.dvector(k) for k in "ldur"]
     f = pytensor.function(vecs, tridiagonal_solve(*vecs), mode="NUMBA")
     f.trust_input = True

@@ -29,6 +29,7 @@ from test_physics import ACRYLIC, R_I, R_O, independent_bvp, rings  # noqa: E402
 
 from bayes_rheo.forward import kernel  # noqa: E402
 from bayes_rheo.forward import physics as ph  # noqa: E402
+from bayes_rheo.forward.grid import Grid  # noqa: E402
 from bayes_rheo.io.datasets import load_datasets  # noqa: E402
 from bayes_rheo.io.resources import BUNDLED_DATA  # noqa: E402
 from bayes_rheo.io.spec import load_spec  # noqa: E402
@@ -50,7 +51,7 @@ def accuracy() -> None:
             r = rings(R_I, R_O, params["d"])
             v = {
                 c: ph.speed_profile(
-                    r, inner=inner, grid=ph.Grid.default(R_I, R_O, params["d"], c), **params
+                    r, inner=inner, grid=Grid.default(R_I, R_O, params["d"], c), **params
                 )
                 for c in (8, 16, 256)
             }

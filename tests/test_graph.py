@@ -7,6 +7,7 @@ import pytest
 from reference import graph
 
 from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.grid import Grid
 
 CELL = dict(R_i=0.1, R_o=0.27, d=0.0085, rho=1140.0)
 CASE = dict(
@@ -25,7 +26,7 @@ def test_compiled_graph_equals_numpy_physics(mode, inner):
 
 
 def test_local_rheology_has_no_flow_below_yield():
-    grid = ph.Grid.default(0.1, 0.27, 0.0085)
+    grid = Grid.default(0.1, 0.27, 0.0085)
     fg = graph.flow_graph(RINGS, grid=grid, d=0.0085, rho=1140.0, **CASE, rheology="local")
     v = fg.v_at.eval()
     mu = fg.mu.eval()
@@ -35,7 +36,7 @@ def test_local_rheology_has_no_flow_below_yield():
 
 
 def test_gradient_of_log_speed_matches_finite_differences():
-    grid = ph.Grid.default(0.1, 0.27, 0.0085)
+    grid = Grid.default(0.1, 0.27, 0.0085)
     names = list(CASE)
     x = pt.dvector("x")  # log parameters
     params = {k: pt.exp(x[i]) for i, k in enumerate(names)}

@@ -9,6 +9,8 @@ from reference.graph import flow_graph
 
 from bayes_rheo.forward import kernel as K
 from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.grid import Grid
+from bayes_rheo.forward.speed import HermiteInterpolator, angular_velocity
 from bayes_rheo.inference.ops import log_speed_batch_op
 
 CELL = dict(R_i=0.10, R_o=0.27, d=0.0085, rho=1140.0)
@@ -66,7 +68,7 @@ def _run(params, *, n, inner, outer, rheology, rings=RINGS, cell=CELL):
 
 def _reference_jacobian(n, inner, outer, rheology, cell=CELL, rings=RINGS):
     """Compiled log v and its Jacobian from the PyTensor reference graph."""
-    grid = ph.Grid.make(cell["R_i"], cell["R_o"], n)
+    grid = Grid.make(cell["R_i"], cell["R_o"], n)
     theta = pt.dvector("theta")
     fg = flow_graph(
         rings,
@@ -106,7 +108,7 @@ def test_values_and_jacobian_equal_the_reference_graph(inner, outer, rheology):
 
 @pytest.mark.parametrize(("inner", "outer", "rheology"), MODES)
 def test_values_equal_the_numpy_forward_model(inner, outer, rheology):
-    grid = ph.Grid.make(CELL["R_i"], CELL["R_o"], 200)
+    grid = Grid.make(CELL["R_i"], CELL["R_o"], 200)
     for theta in _sweep(2, 2):
         kw = dict(zip(K.PARAMS, theta, strict=True))
         if rheology == "local":
@@ -116,8 +118,8 @@ def test_values_equal_the_numpy_forward_model(inner, outer, rheology):
             mu = mu / kw["P"]
             T = ph.microscopic_time(CELL["d"], CELL["rho"], kw["P"])
             gd = mu * ph.local_fluidity(mu, mu_s=kw["mu_s"], b=kw["b"], T=T)
-            v = grid.r * ph.angular_velocity(gd, grid=grid)
-            ref = ph.HermiteInterpolator(grid, RINGS)(v, gd, grid=grid)
+            v = grid.r * angular_velocity(gd, grid=grid)
+            ref = HermiteInterpolator(grid, RINGS)(v, gd, grid=grid)
             # the numpy forward model's local mode is the same model
             sol = ph.solve_flow(**CELL, **kw, grid=grid, rheology="local")
             np.testing.assert_allclose(sol.speed_at(RINGS), ref, rtol=1e-14, atol=1e-300)
@@ -208,9 +210,12 @@ def test_a_failed_solve_is_nan_for_its_own_dataset_only():
 
 def test_the_scheme_constants_have_one_home_shared_with_the_reference():
     # the reference solve uses the kernel's own objects, not copies kept equal by hand
-    for name in ("Z_MAX", "Z_SERIES", "WALL_CELLS"):
-        assert getattr(ph, name) is getattr(K, name), name
-    np.testing.assert_array_equal([K.GAUSS_T0, K.GAUSS_T1], ph._GAUSS_T)
+    from bayes_rheo.forward import grid, numerov, speed
+
+    used = [(grid, "Z_SERIES"), (numerov, "Z_MAX"), (numerov, "Z_SERIES"), (speed, "WALL_CELLS")]
+    for module, name in used:
+        assert getattr(module, name) is getattr(K, name), (module.__name__, name)
+    np.testing.assert_array_equal([K.GAUSS_T0, K.GAUSS_T1], numerov._GAUSS_T)
 
 
 def test_layout_rejects_unknown_modes_and_bad_cells():

@@ -7,6 +7,7 @@ import pytest
 
 from bayes_rheo.analysis import kinematics as km
 from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.grid import Grid
 from bayes_rheo.io.datasets import DatasetError, load_dataset
 from bayes_rheo.simulate import DEFAULT_SPEC
 
@@ -29,7 +30,7 @@ def truth_solution(ds):
         b=t["b"],
         g_i=t["g_i"],
         g_o=t["g_o"],
-        grid=ph.Grid.default(ds.R_i, ds.R_o, ds.d),
+        grid=Grid.default(ds.R_i, ds.R_o, ds.d),
     )
 
 

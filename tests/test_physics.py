@@ -6,6 +6,8 @@ from scipy.integrate import solve_bvp
 from scipy.special import i0e, i1e, k0e, k1e
 
 from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.grid import Grid
+from bayes_rheo.forward.numerov import fluidity_system, solve_tridiagonal
 
 R_I, R_O = 0.1, 0.27
 TOL = 1e-6
@@ -18,8 +20,8 @@ def rings(R_i, R_o, d):
 
 
 def homogeneous(n, *, mu, mu_s, A, d, g_i, g_o, inner="dirichlet", nu=0.5):
-    grid = ph.Grid.make(R_I, R_O, n)
-    system = ph.fluidity_system(
+    grid = Grid.make(R_I, R_O, n)
+    system = fluidity_system(
         lambda r: mu + 0.0 * r,
         grid=grid,
         mu_s=mu_s,
@@ -32,7 +34,7 @@ def homogeneous(n, *, mu, mu_s, A, d, g_i, g_o, inner="dirichlet", nu=0.5):
         inner=inner,
         nu=nu,
     )
-    return grid, ph.solve_tridiagonal(*system) / grid.sqrtP
+    return grid, solve_tridiagonal(*system) / grid.sqrtP
 
 
 def bessel_solution(r, xi, g_i, g_o, inner="dirichlet"):
@@ -158,7 +160,7 @@ def test_no_flow_below_yield_with_static_walls():
 def test_small_A_approaches_the_local_law_away_from_walls():
     # strongly sheared: mu > mu_s over the inner half of the cell
     params = dict(ACRYLIC, tau0=0.0, S0=2.0 * 0.24e4, mu_s=0.24, b=1.0, g_i=0.0, g_o=0.0)
-    sol = ph.solve_flow(A=0.002, grid=ph.Grid.make(R_I, R_O, 2000), **params)
+    sol = ph.solve_flow(A=0.002, grid=Grid.make(R_I, R_O, 2000), **params)
     xi = ph.cooperative_length(sol.mu, mu_s=0.24, A=0.002, d=0.0085)
     r_c = R_I * np.sqrt(2.0)  # mu = mu_s
     far = (sol.r - R_I > 20 * xi) & (r_c - sol.r > 20 * xi) & (sol.mu > 0.24)
@@ -172,7 +174,7 @@ def test_small_A_approaches_the_local_law_away_from_walls():
 
 def test_zero_flux_wall_has_flat_fluidity():
     params = dict(ACRYLIC, S0=1.05 * 0.24e4, mu_s=0.24, A=0.3, b=1.0, g_i=123.0, g_o=0.0)
-    sol = ph.solve_flow(inner="zero_flux", grid=ph.Grid.make(R_I, R_O, 2000), **params)
+    sol = ph.solve_flow(inner="zero_flux", grid=Grid.make(R_I, R_O, 2000), **params)
     h = sol.r[1] - sol.r[0]
     slope_wall = (-3.0 * sol.g[0] + 4.0 * sol.g[1] - sol.g[2]) / (2.0 * h)  # second order
     slope_bulk = np.max(np.abs(np.diff(sol.g))) / h
@@ -218,9 +220,9 @@ def sweep_cases(n_cases, seed):
 
 def log_speed_error(params, refine=8):
     r = rings(params["R_i"], params["R_o"], params["d"])
-    grid = ph.Grid.default(params["R_i"], params["R_o"], params["d"])
+    grid = Grid.default(params["R_i"], params["R_o"], params["d"])
     v = ph.speed_profile(r, grid=grid, **params)
-    fine = ph.Grid.make(params["R_i"], params["R_o"], refine * grid.n)
+    fine = Grid.make(params["R_i"], params["R_o"], refine * grid.n)
     v_ref = ph.speed_profile(r, grid=fine, **params)
     if v_ref.max() <= 0:
         return 0.0
@@ -241,9 +243,9 @@ def test_default_resolution_accuracy_over_parameter_sweep():
 
 def test_grid_rejects_bad_geometry():
     with pytest.raises(ValueError, match="R_i < R_o"):
-        ph.Grid.make(0.3, 0.2, 100)
+        Grid.make(0.3, 0.2, 100)
     with pytest.raises(ValueError, match="at least 8"):
-        ph.Grid.make(0.1, 0.2, 4)
+        Grid.make(0.1, 0.2, 4)
     with pytest.raises(ValueError, match="radii must lie"):
         ph.speed_profile(
             np.array([0.5]), **dict(ACRYLIC, S0=2400.0, mu_s=0.24, A=0.3, b=1.0, g_i=1.0, g_o=0.0)
@@ -263,7 +265,7 @@ def test_zero_stress_ratio_is_no_local_flow_not_nan():
     # S0 = 0 and tau0 = 0: mu = 0 everywhere, a constant-mu case with a closed form:
     # g = c1 I0(r/xi) + c2 K0(r/xi) with xi = A d / sqrt(mu_s), and gammadot = mu g = 0
     params = dict(ACRYLIC, S0=0.0, tau0=0.0, mu_s=0.24, A=0.3, b=1.0, g_i=2.0, g_o=0.05)
-    sol = ph.solve_flow(**params, grid=ph.Grid.make(R_I, R_O, 320))
+    sol = ph.solve_flow(**params, grid=Grid.make(R_I, R_O, 320))
     xi = params["A"] * params["d"] / np.sqrt(params["mu_s"])
     np.testing.assert_allclose(sol.g, bessel_solution(sol.r, xi, 2.0, 0.05), rtol=1e-9)
     assert np.all(sol.g_loc == 0.0) and np.all(sol.gammadot == 0.0) and np.all(sol.v == 0.0)

@@ -9,6 +9,7 @@ import pytest
 from bayes_rheo import simulate
 from bayes_rheo.cli import main
 from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.grid import Grid
 from bayes_rheo.io.resources import BUNDLED_DATA
 
 TRUTH_KEYS = ("R_i", "R_o", "d", "rho", "P", "S0", "tau0", "r0", "mu_s", "A", "b", "g_i", "g_o")
@@ -37,7 +38,7 @@ def test_bundled_data_are_the_eight_of_table_1(bundled):
 def test_bundled_flows_are_rate_controlled_and_creeping(bundled):
     for ds in bundled:
         t = ds.truth
-        grid = ph.Grid.make(t["R_i"], t["R_o"], int(np.ceil(64 * (t["R_o"] - t["R_i"]) / t["d"])))
+        grid = Grid.make(t["R_i"], t["R_o"], int(np.ceil(64 * (t["R_o"] - t["R_i"]) / t["d"])))
         sol = ph.solve_flow(grid=grid, **{k: t[k] for k in TRUTH_KEYS})
         v_first = sol.speed_at(ds.r[:1])[0]
         assert v_first == pytest.approx(t["slip"] * ds.wall_speed, rel=1e-8)

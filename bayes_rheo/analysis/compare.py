@@ -660,7 +660,7 @@ def predict_new_type_speed(
         ``v`` [m/s] on dims (sample, ring_r) at the reference dataset's rings.
     """
     from bayes_rheo.analysis.derived import solve_draw
-    from bayes_rheo.forward import physics as ph
+    from bayes_rheo.forward.grid import Grid
 
     spec = FitResult.of(dt).spec
     rheology = predict_new_type(dt, shape, material, seed=seed)
@@ -673,7 +673,7 @@ def predict_new_type_speed(
     }
     total = stacked["mu_s"].size
     picks = np.random.default_rng(seed).choice(total, size=min(n_draws, total), replace=False)
-    grid = ph.Grid.default(reference.R_i, reference.R_o, reference.d, spec.solver.cells_per_grain)
+    grid = Grid.default(reference.R_i, reference.R_o, reference.d, spec.solver.cells_per_grain)
     rows = []
     for j in picks:
         mu_s, P = stacked["mu_s"][j], nuisance["P"][j]

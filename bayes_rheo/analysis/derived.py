@@ -12,6 +12,7 @@ import numpy as np
 import xarray as xr
 
 from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.grid import Grid
 from bayes_rheo.forward.params import FIXED_EXPONENT, FlowParams
 from bayes_rheo.io.datasets import Dataset
 from bayes_rheo.io.results import FitResult
@@ -41,7 +42,7 @@ def _draw_params(post: xr.Dataset, ds: Dataset, flat: int) -> FlowParams:
     )
 
 
-def solve_draw(ds: Dataset, grid: ph.Grid, params: FlowParams, spec) -> ph.FlowSolution:
+def solve_draw(ds: Dataset, grid: Grid, params: FlowParams, spec) -> ph.FlowSolution:
     """Forward solve of one posterior draw in ``ds``'s cell with the spec's boundary modes.
 
     A wall the model does not sample (boundary mode ``fixed``) takes its fluidity from the
@@ -102,7 +103,7 @@ def posterior_fields(
     stacked = post[["v_floor", "log_v_extra_sd"]].stack(sample=("chain", "draw"))
     out = {}
     for ds in datasets:
-        grid = ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
+        grid = Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
         rows = {f: [] for f in FIELDS}
         v_rings = []
         for flat in picks:

@@ -27,6 +27,7 @@ import xarray as xr
 
 from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.grid import Grid
 from bayes_rheo.forward.params import FIXED_EXPONENT
 from bayes_rheo.io.candidates import Candidate, CandidateError
 from bayes_rheo.io.datasets import Dataset
@@ -146,7 +147,7 @@ def type_draws(post, cand: Candidate, idx, predicted=None) -> np.ndarray:
 
 def run_layout(ds: Dataset, spec, n: int, rings: np.ndarray):
     """Kernel layout, offsets and evaluation radii of ``n`` runs of cell ``ds`` at ``rings``."""
-    grid = ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
+    grid = Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
     row = kernel.layout(
         R_i=ds.R_i, R_o=ds.R_o, d=ds.d, rho=ds.rho, n=grid.n,
         inner="dirichlet", outer="dirichlet", rheology=spec.rheology, exponent=spec.exponent,

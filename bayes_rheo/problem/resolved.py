@@ -11,7 +11,7 @@ import xarray as xr
 
 from bayes_rheo.errors import OptionError
 from bayes_rheo.forward import kernel
-from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.grid import Grid
 from bayes_rheo.forward.params import FIXED_EXPONENT, FLOW_PARAMS, STRESS_PARAMS
 from bayes_rheo.io.datasets import Dataset, DatasetError, Problem, data_error
 from bayes_rheo.io.spec import ModelSpec
@@ -233,7 +233,7 @@ def resolve(
     layout = [
         kernel.layout(
             R_i=ds.R_i, R_o=ds.R_o, d=ds.d, rho=ds.rho,
-            n=ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain).n,
+            n=Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain).n,
             inner=inner, outer=outer, rheology=spec.rheology, exponent=spec.exponent,
         )
         for ds in datasets

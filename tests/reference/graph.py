@@ -1,7 +1,8 @@
 """The forward model as a PyTensor graph (the layer between physics and the PyMC model).
 
-Nothing is re-derived here: the discretisation is :mod:`bayes_rheo.forward.physics`, called with
-``xp=pytensor.tensor``; the only new piece is the tridiagonal solve, a PyTensor Op with
+Nothing is re-derived here: the discretisation is :mod:`bayes_rheo.forward.physics` and the
+modules it solves with (:mod:`~bayes_rheo.forward.numerov`, :mod:`~bayes_rheo.forward.speed`),
+called with ``xp=pytensor.tensor``; the only new piece is the tridiagonal solve, a PyTensor Op with
 an adjoint gradient and a numba implementation (:mod:`bayes_rheo.inference.ops`).
 """
 
@@ -14,7 +15,10 @@ import pytensor
 import pytensor.tensor as pt
 
 from bayes_rheo.forward import physics as ph
+from bayes_rheo.forward.grid import Grid
+from bayes_rheo.forward.numerov import BoundaryMode
 from bayes_rheo.forward.params import FLOW_PARAMS
+from bayes_rheo.forward.speed import HermiteInterpolator, angular_velocity
 from reference.tridiagonal import tridiagonal_solve
 
 
@@ -43,7 +47,7 @@ class FlowGraph:
 def flow_graph(
     r_eval,
     *,
-    grid: ph.Grid,
+    grid: Grid,
     d,
     rho,
     P,
@@ -56,8 +60,8 @@ def flow_graph(
     g_i,
     g_o,
     nu=0.5,
-    inner: ph.BoundaryMode = "dirichlet",
-    outer: ph.BoundaryMode = "dirichlet",
+    inner: BoundaryMode = "dirichlet",
+    outer: BoundaryMode = "dirichlet",
     rheology: str = "cooperative",
     exponent: str = "fixed",
 ) -> FlowGraph:
@@ -115,8 +119,8 @@ def flow_graph(
 
 def _finish(r_eval, grid, mu, g) -> FlowGraph:
     gammadot = mu * g
-    v = grid.r * ph.angular_velocity(gammadot, grid=grid, xp=pt)
-    interp = ph.HermiteInterpolator(grid, r_eval)
+    v = grid.r * angular_velocity(gammadot, grid=grid, xp=pt)
+    interp = HermiteInterpolator(grid, r_eval)
     v_at = interp(v, gammadot, grid=grid, xp=pt)
     return FlowGraph(mu, g, gammadot, v, v_at, pt.log(pt.maximum(v_at, 1e-300)))
 
@@ -145,7 +149,7 @@ def compile_speed_profile(r_eval, *, R_i, R_o, d, rho, grid=None, mode=None, **m
     callable
         ``f(P, S0, tau0, r0, mu_s, A, b, g_i, g_o, nu) -> v`` [m/s].
     """
-    grid = grid or ph.Grid.default(R_i, R_o, d)
+    grid = grid or Grid.default(R_i, R_o, d)
     if not (np.isclose(grid.R_i, R_i) and np.isclose(grid.R_o, R_o)):
         raise ValueError("grid radii do not match R_i, R_o")
     args = [pt.dscalar(name) for name in _PARAMS]
@@ -171,7 +175,7 @@ def graph_log_speed(problem, params, rows):
     out = []
     for i, j in enumerate(rows):
         ds = problem.datasets[j]
-        grid = ph.Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
+        grid = Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
         fg = flow_graph(
             problem.rings[j],
             grid=grid,

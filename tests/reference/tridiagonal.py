@@ -9,7 +9,7 @@ so graphs compiled with ``mode="NUMBA"`` (the default in PyTensor 3) or sampled 
 nutpie run the kernel natively instead of falling back to object mode. The C backend
 (``mode="CVM"``) and the python linker (``mode="FAST_COMPILE"``) use `perform`.
 
-Convention (the same as `bayes_rheo.forward.physics.solve_tridiagonal`): row ``i`` of ``A``
+Convention (the same as `bayes_rheo.forward.numerov.solve_tridiagonal`): row ``i`` of ``A``
 reads ``lower[i] x[i-1] + diag[i] x[i] + upper[i] x[i+1] = rhs[i]``; ``lower[0]``
 and ``upper[M-1]`` are unused.
 
