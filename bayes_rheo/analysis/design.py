@@ -54,7 +54,6 @@ import numpy as np
 import xarray as xr
 
 from bayes_rheo.errors import OptionError
-from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.forward.params import FLOW_PARAMS
 from bayes_rheo.io.candidates import Candidate, CandidateError
@@ -67,6 +66,7 @@ from bayes_rheo.problem.observation import (
     shear_rate_from_speed,
 )
 from bayes_rheo.problem.operating import (
+    COLUMN,
     RANKED,
     Reference,
     candidate_cell,
@@ -93,6 +93,8 @@ def candidate_draws(dt, post, cand: Candidate, idx) -> np.ndarray:
 
 #: Fisher coordinates (log scale), the type's three first.
 COORDS = (*RANKED, *(name for name in FLOW_PARAMS if name not in (*RANKED, "nu")))
+#: The type's coordinates in :data:`COORDS`, and the run's own unknowns after them.
+TYPE_COORDS, RUN_COORDS = slice(0, len(RANKED)), slice(len(RANKED), None)
 #: Rings whose predicted speed is within this factor of the tracking floor are left out.
 FLOOR_MARGIN = 3.0
 #: Prior sd of log tau0 for a new run (HalfNormal on tau0 / P: broad in log).
@@ -111,11 +113,11 @@ def sensitivities(params, local, jac) -> np.ndarray:
     ``jac`` is the kernel's ``d log v / d params``. A local wall's fluidity is not a
     coordinate: ``g_i = g_loc(S0, P, mu_s, b)`` moves with them (``T ~ P^-1/2``).
     """
-    P, S0, mu_s = params[:, 0], params[:, 1], params[:, 4]
+    P, S0, mu_s = (params[:, COLUMN[name]] for name in ("P", "S0", "mu_s"))
     dlog = jac * params[:, None, :]
-    J = dlog[:, :, [kernel.PARAMS.index(c) for c in COORDS]]
+    J = dlog[:, :, [COLUMN[c] for c in COORDS]]
     excess = np.where(local, mu_s / np.maximum(S0 / P - mu_s, 1e-300), 0.0)
-    dg = dlog[:, :, kernel.PARAMS.index("g_i")]
+    dg = dlog[:, :, COLUMN["g_i"]]
     i = {c: k for k, c in enumerate(COORDS)}
     for coord, slope in (("S0", excess), ("mu_s", -excess), ("P", -excess + 0.5), ("b", -1.0)):
         J[:, :, i[coord]] += np.where(local, slope, 0.0)[:, None] * dg
@@ -130,7 +132,7 @@ def fisher(params, local, logv, jac, ref: Reference, spec):
     """
     ds = ref.ds
     n = params.shape[0]
-    S0, tau0, r0 = params[:, 1], params[:, 2], params[:, 3]
+    S0, tau0, r0 = (params[:, COLUMN[name]] for name in ("S0", "tau0", "r0"))
     J = sensitivities(params, local, jac)
     i = {c: k for k, c in enumerate(COORDS)}
     m = ring_mask(ds)
@@ -200,7 +202,7 @@ def fit_regime_local(params, logv, ref: Reference, spec) -> np.ndarray:
         return np.full(n, 1.0 if spec.boundary.inner == "local" else 0.0)
     if ds.tau_i is None:
         return np.zeros(n)
-    P, S0, mu_s = params[:, 0], params[:, 1], params[:, 4]
+    P, S0, mu_s = (params[:, COLUMN[name]] for name in ("P", "S0", "mu_s"))
     r = ds.r[ring_mask(ds)][:2]
     v = np.exp(logv[:, :2])
     gammadot = shear_rate_from_speed((v[:, 1] - v[:, 0]) / (r[1] - r[0]), v[:, 0], r[0])
@@ -212,17 +214,17 @@ def fit_regime_local(params, logv, ref: Reference, spec) -> np.ndarray:
 
 
 def _nuisance_prior_sd(spec, local: bool) -> np.ndarray:
+    """Prior sd of the run's own unknowns (log scale), in their order in :data:`COORDS`."""
     pri = spec.priors
-    return np.array(
-        [
-            pri.P.sigma,
-            pri.wall_ratio.sigma,
-            TAU0_LOG_SD,
-            pri.r0_over_d.sigma,
-            pri.g_i_d_over_U.sigma if not local else 1.0,
-            pri.g_o_d_over_U.sigma,
-        ]
-    )
+    sd = {
+        "P": pri.P.sigma,
+        "S0": pri.wall_ratio.sigma,
+        "tau0": TAU0_LOG_SD,
+        "r0": pri.r0_over_d.sigma,
+        "g_i": pri.g_i_d_over_U.sigma if not local else 1.0,
+        "g_o": pri.g_o_d_over_U.sigma,
+    }
+    return np.array([sd[name] for name in COORDS[RUN_COORDS]])
 
 
 def _predicted(point, ref, spec, cov_now, t_idx):
@@ -233,14 +235,14 @@ def _predicted(point, ref, spec, cov_now, t_idx):
     params, local, logv, jac, solved = point
     F = fisher(params, local, logv, jac, ref, spec)[0]
     prior = np.zeros((len(COORDS), len(COORDS)))
-    prior[:3, :3] = np.linalg.inv(cov_now)
+    prior[TYPE_COORDS, TYPE_COORDS] = np.linalg.inv(cov_now)
     n = params.shape[0]
-    pred_var, eig = np.full((n, 3), np.nan), np.full(n, np.nan)
+    pred_var, eig = np.full((n, len(RANKED)), np.nan), np.full(n, np.nan)
     now_t = cov_now[np.ix_(t_idx, t_idx)]
     for k in np.flatnonzero(solved):
         lam = prior.copy()
-        lam[3:, 3:] += np.diag(_nuisance_prior_sd(spec, bool(local[k])) ** -2.0)
-        cov = np.linalg.inv(lam + F[k])[:3, :3]
+        lam[RUN_COORDS, RUN_COORDS] += np.diag(_nuisance_prior_sd(spec, bool(local[k])) ** -2.0)
+        cov = np.linalg.inv(lam + F[k])[TYPE_COORDS, TYPE_COORDS]
         pred_var[k] = np.diag(cov)
         new_t = cov[np.ix_(t_idx, t_idx)]
         eig[k] = 0.5 * (np.linalg.slogdet(now_t)[1] - np.linalg.slogdet(new_t)[1])
@@ -353,6 +355,7 @@ def design(
         any_solved = bool(solved.any())
         share = partial(_share, solved)
         sd_in = partial(_sd_among, solved, pred_var[:, t_idx[0]])
+        S0, mu_s = params[:, COLUMN["S0"]], theta[:, RANKED.index("mu_s")]
 
         row = {
             "label": cand.label,
@@ -374,12 +377,12 @@ def design(
             f"sd_predicted_{target[0]}_other": sd_other,
             "rings_used": float(np.median(rings[solved])) if any_solved else None,
             "draws_used": int(solved.sum()),
-            "wall_ratio": float(np.median(params[solved, 1] / (theta[solved, 0] * cand.P)))
+            "wall_ratio": float(np.median(S0[solved] / (mu_s[solved] * cand.P)))
             if any_solved
             else None,
             "b_max": regime_b_max(spec),
         }
-        var = np.mean(pred_var[solved], axis=0) if any_solved else np.full(3, np.nan)
+        var = np.mean(pred_var[solved], axis=0) if any_solved else np.full(len(RANKED), np.nan)
         for j, p in enumerate(RANKED):
             row[f"sd_now_{p}"] = float(np.sqrt(cov_now[j, j]))
             row[f"sd_predicted_{p}"] = float(np.sqrt(var[j])) if any_solved else None

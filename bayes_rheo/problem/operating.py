@@ -28,11 +28,14 @@ import xarray as xr
 from bayes_rheo.forward import kernel
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.forward.grid import Grid
-from bayes_rheo.forward.params import FIXED_EXPONENT
+from bayes_rheo.forward.params import FIXED_EXPONENT, FLOW_PARAMS
 from bayes_rheo.io.candidates import Candidate, CandidateError
 from bayes_rheo.io.datasets import Dataset
 from bayes_rheo.problem.observation import ring_mask
 
+#: Column of each flow parameter in a kernel parameter matrix (``params[:, COLUMN["S0"]]``),
+#: in the order of :class:`bayes_rheo.forward.params.FlowParams`.
+COLUMN = {name: i for i, name in enumerate(FLOW_PARAMS)}
 #: Fluidity of a local wall below yield [U / d] (the reference wall was local).
 LOCAL_WALL_FLOOR = 1e-6
 #: Wall stress ratios S0 / (mu_s P) searched for a rate-controlled run's operating points.
@@ -173,12 +176,12 @@ def run_inputs(theta, ref: Reference, P: float, U: float) -> RunInputs:
     ds = ref.ds
     n = theta.shape[0]
     params = np.zeros((n, kernel.NPAR))
-    params[:, 0] = P
-    params[:, 2] = ref.draws["tau0_over_P"] * P
-    params[:, 3] = ref.draws["r0_over_d"] * ds.d
-    params[:, 4:7] = theta
-    params[:, kernel.PARAMS.index("nu")] = FIXED_EXPONENT
-    params[:, 8] = ref.draws["g_o_d_over_U"] * U / ds.d
+    params[:, COLUMN["P"]] = P
+    params[:, COLUMN["tau0"]] = ref.draws["tau0_over_P"] * P
+    params[:, COLUMN["r0"]] = ref.draws["r0_over_d"] * ds.d
+    params[:, [COLUMN[name] for name in RANKED]] = theta
+    params[:, COLUMN["nu"]] = FIXED_EXPONENT
+    params[:, COLUMN["g_o"]] = ref.draws["g_o_d_over_U"] * U / ds.d
     g_lat = (
         np.full(n, np.inf)
         if ref.draws["g_i_d_over_U"] is None
@@ -221,10 +224,11 @@ def wall_at(run: RunInputs, rows, ratio, *, local_only: bool = False):
     whose reference was local sits at g_loc, floored below yield.
     """
     p = run.params[rows].copy()
-    p[:, 1] = ratio * p[:, 4] * p[:, 0]
+    P, mu_s, b = (p[:, COLUMN[name]] for name in ("P", "mu_s", "b"))  # views of p
+    p[:, COLUMN["S0"]] = ratio * mu_s * P
     g_lat = np.inf if local_only else run.g_lat[rows]
-    g, local = inner_wall_fluidity(p[:, 1] / p[:, 0], p[:, 4], p[:, 6], run.T, g_lat)
-    p[:, 7] = np.where(np.isfinite(g) & (g > 0), g, run.floor)
+    g, local = inner_wall_fluidity(p[:, COLUMN["S0"]] / P, mu_s, b, run.T, g_lat)
+    p[:, COLUMN["g_i"]] = np.where(np.isfinite(g) & (g > 0), g, run.floor)
     return p, local
 
 
@@ -395,7 +399,7 @@ def operating_point(
         logv, jac = kernel.log_speed_batch(params, layout, offsets, r_eval)
         logv = logv.reshape(n, rings.size)
         jac = jac.reshape(n, rings.size, kernel.NPAR)
-        solved = np.isfinite(logv).all(axis=1) & (params[:, 7] > 0)
+        solved = np.isfinite(logv).all(axis=1) & (params[:, COLUMN["g_i"]] > 0)
         if wall_ratio is None:
             solved &= np.abs(logv[:, 0] - run.target) < ROOT_TOLERANCE
         return logv, jac, solved
@@ -421,4 +425,4 @@ def reference_ratio(theta, ref: Reference) -> np.ndarray:
         S0 = np.full(theta.shape[0], ds.tau_i)
     else:
         return np.ones(theta.shape[0])
-    return S0 / (theta[:, 0] * ds.P)
+    return S0 / (theta[:, RANKED.index("mu_s")] * ds.P)
