@@ -4,9 +4,9 @@ For every dataset of a fit, :func:`log_speed_batch` returns ``log v`` at the mea
 rings and its derivatives with respect to the ten flow parameters
 ``(P, S0, tau0, r0, mu_s, A, b, g_i, g_o, nu)`` (:data:`PARAMS`; ``nu``, the exponent
 of the cooperative length, is used only by the layout's ``FREE_EXPONENT`` rheology,
-else it is 1/2 and its column is zero). It is the same
-discretisation as :mod:`bayes_rheo.forward.physics` on the uniform grid the model uses
-(:meth:`bayes_rheo.forward.physics.Grid.default`), computed in one pass per dataset
+else it is 1/2 and its column is zero). It is the same discretisation as the
+reference solve (:mod:`bayes_rheo.forward.numerov`) on the uniform grid the model uses
+(:meth:`bayes_rheo.forward.grid.Grid.default`), computed in one pass per dataset
 (:func:`_dataset`), stage by stage, each stage with its derivatives by the chain rule
 written out by hand:
 
@@ -65,10 +65,10 @@ LAYOUT = ("R_i", "R_o", "d", "rho", "n", "inner", "outer", "rheology")
 DIRICHLET, ZERO_FLUX = 0, 1
 COOPERATIVE, LOCAL, FREE_EXPONENT = 0, 1, 2
 
-# The scheme's constants, shared with the reference solve (bayes_rheo.forward.physics
-# imports them from here). They live in this file because numba freezes globals when it
-# compiles and its cache is keyed by this file alone: a constant defined elsewhere could
-# change without invalidating the cached kernel.
+# The scheme's constants, shared with the reference solve (bayes_rheo.forward.grid,
+# numerov and speed import them from here). They live in this file because numba
+# freezes globals when it compiles and its cache is keyed by this file alone: a constant
+# defined elsewhere could change without invalidating the cached kernel.
 #: Largest ``h^2 Q`` used in the fitted coefficients: beyond it the fluidity falls by more
 #: than e^-150 per cell and the exact value no longer matters (avoids overflow).
 Z_MAX = 9.0e4
@@ -1005,7 +1005,7 @@ def layout(
     rho : float
         Grain density [kg/m^3].
     n : int
-        Grid intervals (uniform grid, as :meth:`bayes_rheo.forward.physics.Grid.default`).
+        Grid intervals (uniform grid, as :meth:`bayes_rheo.forward.grid.Grid.default`).
     inner, outer : {"dirichlet", "zero_flux"}
         Boundary modes.
     rheology : {"cooperative", "local"}
