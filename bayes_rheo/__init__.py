@@ -1,9 +1,10 @@
 """bayes_rheo: Bayesian inference of the nonlocal rheology of dense granular flows.
 
 ``import bayes_rheo as br``: :func:`br.load_datasets`, :func:`br.load_spec`,
-:func:`br.fit` (returns a :class:`br.FitResult`), :func:`br.load` and :func:`br.validate`
-(:mod:`bayes_rheo.api`). They are imported on first use, so that ``import bayes_rheo``
-and the command line's quick subcommands do not load PyMC.
+:func:`br.fit` (returns a :class:`br.FitResult`), :func:`br.load`, :func:`br.validate`,
+:func:`br.dataset_from_tracks` and the shipped folders ``br.BUNDLED_DATA`` and
+``br.MODELS`` (:mod:`bayes_rheo.api`). They are imported on first use, so that
+``import bayes_rheo`` and the command line's quick subcommands do not load PyMC.
 """
 
 import os
@@ -15,7 +16,17 @@ from typing import TYPE_CHECKING
 from bayes_rheo._version import __version__
 
 if TYPE_CHECKING:
-    from bayes_rheo.api import FitResult, fit, load, load_datasets, load_spec, validate
+    from bayes_rheo.api import (
+        BUNDLED_DATA,
+        MODELS,
+        FitResult,
+        dataset_from_tracks,
+        fit,
+        load,
+        load_datasets,
+        load_spec,
+        validate,
+    )
 
 
 def _pin_blas_kernels() -> None:
@@ -58,7 +69,10 @@ def _pin_blas_kernels() -> None:
 _pin_blas_kernels()
 
 
-__all__ = ["FitResult", "__version__", "fit", "load", "load_datasets", "load_spec", "validate"]
+__all__ = [
+    "BUNDLED_DATA", "MODELS", "FitResult", "__version__", "dataset_from_tracks", "fit", "load",
+    "load_datasets", "load_spec", "validate",
+]  # fmt: skip
 
 
 def __getattr__(name: str):

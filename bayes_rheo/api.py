@@ -26,7 +26,7 @@ from bayes_rheo.io import datasets as _datasets
 from bayes_rheo.io import results as _results
 from bayes_rheo.io import spec as _spec
 from bayes_rheo.io.datasets import Dataset, Problem
-from bayes_rheo.io.resources import BUNDLED_DATA
+from bayes_rheo.io.resources import BUNDLED_DATA, shipped
 from bayes_rheo.io.spec import DEFAULT_MODEL, ModelSpec
 
 if TYPE_CHECKING:
@@ -43,6 +43,12 @@ TUNE = 400
 CHAINS = 4
 
 PathLike = str | Path
+#: The shipped model specs and design candidates (``models/``, inside an installed wheel).
+MODELS = shipped("models")
+__all__ = [
+    "BUNDLED_DATA", "MODELS", "FitResult", "dataset_from_tracks", "fit", "load",
+    "load_datasets", "load_spec", "validate",
+]  # fmt: skip
 
 
 def load_datasets(paths: PathLike | Iterable[PathLike] | None = None) -> list[Dataset]:
@@ -59,6 +65,20 @@ def load_datasets(paths: PathLike | Iterable[PathLike] | None = None) -> list[Da
 def validate(paths: PathLike | Iterable[PathLike] | None = None) -> list[Problem]:
     """Every problem of the datasets under ``paths`` (default: the bundled), none raised."""
     return _datasets.validate(BUNDLED_DATA if paths is None else paths)
+
+
+def dataset_from_tracks(tracks: PathLike, cell: PathLike, out: PathLike, *, say=None) -> Dataset:
+    """Make a dataset folder ``out`` from particle positions per frame and a cell file.
+
+    ``tracks`` is trackpy's table (``frame, x, y[, particle]``; unlinked positions are
+    linked with trackpy), ``cell`` the cell file (TOML: the run's meta.toml and a
+    ``[tracks]`` table). ``say`` gets a line per stage (default: none). Returns the new
+    dataset, validated (``bayes-rheo profiles``).
+    """
+    from bayes_rheo import tracks as _tracks
+
+    written, _ = _tracks.dataset_from_tracks(tracks, cell, out, say=say or (lambda line: None))
+    return _datasets.load_dataset(written)
 
 
 def load_spec(model: PathLike | ModelSpec | None = None) -> ModelSpec:
@@ -140,6 +160,12 @@ class FitResult(_results.StoredResult):
     source : str
         Where it came from (a file name), for messages.
     """
+
+    def is_fit_of(
+        self, datasets: Sequence[Dataset], model: PathLike | ModelSpec | None = None
+    ) -> bool:
+        """Whether this is a fit of exactly ``datasets`` under ``model`` (default spec)."""
+        return _results.is_fit_of(self.tree, datasets, load_spec(model))
 
     def summary(self, hdi_prob: float | None = None) -> pd.DataFrame:
         """mu_s, A, b per particle type: mean, sd, HDI, R-hat, ESS (``bayes-rheo summary``).

@@ -5,9 +5,9 @@ import pymc as pm
 import pytensor
 import pytest
 
-from bayes_rheo.inference.fit import laplace_starts
 from bayes_rheo.inference.model import build_model
 from bayes_rheo.inference.progress import Phases
+from bayes_rheo.inference.start import laplace_starts
 from bayes_rheo.io.datasets import load_datasets
 from bayes_rheo.io.resources import BUNDLED_DATA
 from bayes_rheo.io.spec import load_spec

@@ -1,8 +1,8 @@
 """The wheel works outside the checkout: specs and bundled data are package data.
 
 Slow (opt-in: -m slow): builds the wheel, installs it into a fresh virtual environment
-in a temporary folder (uv, from its cache), and runs the CLI there with the working
-directory outside the repository.
+in a temporary folder (uv, from its cache), and runs the CLI and the tour notebook (fast
+mode, on the Python API) there with the working directory outside the repository.
 """
 
 import os
@@ -69,3 +69,20 @@ def test_the_wheel_runs_validate_simulate_and_fit_outside_the_checkout(tmp_path)
     )  # fmt: skip
     assert (work / "out" / "fit.nc").exists(), fit.stderr
     _run([cli, "summary", "out/fit.nc", "--format", "json"], cwd=work, env=env)
+    # the tour notebook, copied out of the checkout, on the installed package alone
+    _run([*uv, "pip", "install", "--python", str(python), "nbclient", "nbformat", "ipykernel"],
+         cwd=ROOT)  # fmt: skip
+    shutil.copy(ROOT / "notebooks" / "tour.ipynb", work / "tour.ipynb")
+    code = (
+        "import nbformat\n"
+        "from nbclient import NotebookClient\n"
+        "nb = nbformat.read('tour.ipynb', as_version=4)\n"
+        "NotebookClient(nb, timeout=1800, kernel_name='python3').execute()\n"
+        "text = ''.join(o.get('text', '') for c in nb.cells if c.cell_type == 'code'"
+        " for o in c.outputs)\n"
+        "assert 'mode: fast' in text and 'verdict' in text, text[-2000:]\n"
+        "import bayes_rheo\n"
+        "print(bayes_rheo.__file__)\n"
+    )
+    tour = _run([str(python), "-c", code], cwd=work, env={**env, "BAYES_RHEO_FAST": "1"})
+    assert "site-packages" in tour.stdout, tour.stdout

@@ -6,8 +6,8 @@ import numpy as np
 import nutpie
 import pymc as pm
 
-from bayes_rheo.inference.fit import _native_logp
 from bayes_rheo.inference.native import compile_pymc_model
+from bayes_rheo.inference.start import _native_logp
 
 
 def _model():

@@ -40,6 +40,13 @@ every ring of that dataset, which the model turns into a rejected point.
 
 This module needs numpy and numba only (and :mod:`.params` for the parameters' names,
 :mod:`._cache` for where numba keeps its compiled code).
+
+It is the one module of bayes_rheo over ~600 lines, on purpose: numba freezes the
+globals a jitted function reads when it compiles it, and keys its on-disk cache by the
+source file, so every stage and constant of the kernel lives in this file and an edit
+anywhere in it invalidates the cached machine code (:mod:`._cache` also stamps
+:mod:`.params`). Split over several files, a changed helper or constant could leave a
+stale kernel in the cache.
 """
 
 from __future__ import annotations

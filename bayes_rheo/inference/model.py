@@ -48,7 +48,7 @@ def initial_values(problem: FitProblem) -> dict[str, np.ndarray]:
     hierarchy: the intercept, and the centred effects by least squares), the wall
     stress ratio from the torque and pressure, the packing fraction at the wall and
     far from it from the profile; everything else at the prior median. It is where
-    :func:`bayes_rheo.inference.fit.optimise_start` starts looking for the posterior mode.
+    :func:`bayes_rheo.inference.start.optimise_start` starts looking for the posterior mode.
 
     Parameters
     ----------
