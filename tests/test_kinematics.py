@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from bayes_rheo.analysis import kinematics as km
+from bayes_rheo.analysis import stress_fit
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.forward.grid import Grid
 from bayes_rheo.io.datasets import DatasetError, load_dataset
@@ -36,7 +37,7 @@ def truth_solution(ds):
 
 def truth_stress(ds):
     t = ds.truth
-    return km.StressFit(
+    return stress_fit.StressFit(
         P=t["P"], S0=t["S0"], tau0=t["tau0"], S0_se=0.0, tau0_se=0.0, r0=t["r0"],
         phi_i=t["phi_i"], phi0=t["phi0"], R_i=ds.R_i,
     )  # fmt: skip
@@ -105,7 +106,7 @@ def test_fourier_shear_rate_needs_even_rings(bundled):
 
 def test_stress_fit_recovers_r0_and_eq9(bundled):
     for ds in bundled:
-        st = km.fit_stress(ds)
+        st = stress_fit.fit_stress(ds)
         t = ds.truth
         assert st.r0 == pytest.approx(t["r0"], rel=0.35), ds.name
         # within 3 standard errors of the wall (or profile) stresses that set them
@@ -159,7 +160,7 @@ def test_missing_columns_name_the_file(tmp_path):
     ds = load_dataset(DATA / "acrylic-circle-10kPa")
     bare = dataclasses.replace(ds, profiles=ds.profiles[["r", "v", "v_se"]])
     with pytest.raises(DatasetError, match=r"profiles\.csv: column phi: needed"):
-        km.fit_stress(bare)
+        stress_fit.fit_stress(bare)
     with pytest.raises(DatasetError, match=r"profiles\.csv: column phi: needed"):
         km.fluidity_function(bare)
     few = dataclasses.replace(ds, profiles=ds.profiles.iloc[:4])

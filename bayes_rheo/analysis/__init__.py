@@ -2,5 +2,6 @@
 
 Derived fields (:mod:`.derived`), summaries and identifiability (:mod:`.summary`),
 shape versus material (:mod:`.compare`), the model-free kinematic analyses
-(:mod:`.kinematics`).
+(:mod:`.kinematics`) with the stress and packing fits they divide by (:mod:`.stress_fit`)
+and their parametric bootstrap (:mod:`.bootstrap`).
 """

@@ -3,10 +3,6 @@
 These are the measurements the cooperative model is checked against, computed from
 the profiles and the boundary stresses alone:
 
-- the stress ratio ``mu(r) = tau(r) / P`` with ``tau`` from Eq. 9 (eq:tor2), its
-  ``S0`` and ``tau0`` fitted to every stress the dataset holds (the torque ``tau_i``,
-  the springs ``tau_o``, photoelastic ``tau(r)``) and ``r0`` to the packing fraction
-  (Eq. 8, eq:pf);
 - the shear rate by Fourier derivative of the ring speeds (``gammadot = |v' - v/r| / 2``);
 - the empirical speed fit of Eq. 10 (eq:fit_speed);
 - the kinematic cooperative length: the fluidity equation (Eq. 6, eq:k3) solved for
@@ -14,20 +10,21 @@ the profiles and the boundary stresses alone:
   from the Eq. 10 fit, and ``mu_s`` located at the divergence of ``xi^2``;
 - ``F(phi) = g d / delta_v`` (Eq. 11, eq:g_micro) at every ring.
 
-Everything here is a point estimate with a propagated standard error where one is
-cheap; the posterior of the Bayesian fit is the calibrated version of the same
-quantities (:mod:`bayes_rheo.analysis.derived`).
+The stress ratio ``mu(r) = tau(r) / P`` they divide by is fitted to the stresses and
+the packing fraction in :mod:`.stress_fit`. Everything here is a point estimate with a
+propagated standard error where one is cheap, else the spread over parametric
+resamples (:mod:`.bootstrap`); the posterior of the Bayesian fit is the calibrated
+version of the same quantities (:mod:`bayes_rheo.analysis.derived`).
 """
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import curve_fit
 
+from bayes_rheo.analysis.bootstrap import bootstrap
+from bayes_rheo.analysis.stress_fit import StressFit, fit_stress
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.io.datasets import Dataset, data_error
 from bayes_rheo.problem.observation import shear_rate_from_speed
@@ -49,142 +46,6 @@ def resolved_run(ds: Dataset, min_snr: float = MIN_SNR) -> int:
     """
     keep = resolved(ds, min_snr)
     return int(np.argmin(keep)) if not keep.all() else keep.size
-
-
-# --------------------------------------------------------------------------------------
-# Stresses
-# --------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class StressFit:
-    """Eq. 8 and Eq. 9 fitted to a dataset's packing fraction and stresses.
-
-    Attributes
-    ----------
-    P : float
-        Pressure [Pa]: the weighted mean of the reported ``P`` and any ``P(r)`` profile.
-    S0, tau0 : float
-        Geometric and basal-friction shear stress [Pa] (weighted least squares).
-    S0_se, tau0_se : float
-        Their standard errors [Pa], propagated from the stresses' standard errors
-        (``r0`` held fixed).
-    r0 : float
-        Decay length of the packing fraction and of the basal friction [m].
-    phi_i, phi0 : float
-        Packing fraction at the inner wall and its rise across the cell [-].
-    """
-
-    P: float
-    S0: float
-    tau0: float
-    S0_se: float
-    tau0_se: float
-    r0: float
-    phi_i: float
-    phi0: float
-    R_i: float
-
-    def tau(self, r) -> np.ndarray:
-        """Shear stress of Eq. 9 [Pa]."""
-        return ph.shear_stress(
-            np.asarray(r, float), R_i=self.R_i, S0=self.S0, tau0=self.tau0, r0=self.r0
-        )
-
-    def mu(self, r) -> np.ndarray:
-        """Stress ratio ``tau / P`` [-]."""
-        return self.tau(r) / self.P
-
-    def phi(self, r) -> np.ndarray:
-        """Packing fraction of Eq. 8 [-]."""
-        return ph.packing_fraction(
-            np.asarray(r, float), R_i=self.R_i, phi0=self.phi0, r0=self.r0, phi_i=self.phi_i
-        )
-
-
-def fit_packing(ds: Dataset) -> tuple[float, float, float]:
-    """Fit Eq. 8 to ``phi(r)``: return ``(phi_i, phi0, r0)``.
-
-    Raises
-    ------
-    ValueError
-        If the dataset has no ``phi`` column.
-    """
-    if not ds.has("phi"):
-        raise data_error(
-            ds.path / "profiles.csv",
-            "column phi",
-            "needed to fit r0 (Eq. 8); it is missing or empty",
-        )
-    prof = ds.profiles
-    ok = np.isfinite(prof["phi"].to_numpy(float))
-    r = ds.r[ok]
-    phi = prof["phi"].to_numpy(float)[ok]
-    se = prof["phi_se"].to_numpy(float)[ok] if ds.has("phi_se") else None
-
-    def model(r, phi_i, phi0, log_r0):
-        return ph.packing_fraction(r, R_i=ds.R_i, phi0=phi0, r0=np.exp(log_r0), phi_i=phi_i)
-
-    p0 = (phi[0], phi[-1] - phi[0], np.log(3 * ds.d))
-    (phi_i, phi0, log_r0), _ = curve_fit(model, r, phi, p0=p0, sigma=se, maxfev=10_000)
-    return float(phi_i), float(phi0), float(np.exp(log_r0))
-
-
-def fit_stress(ds: Dataset) -> StressFit:
-    """Fit Eq. 9 to every stress measurement of ``ds`` (linear in ``S0``, ``tau0``).
-
-    ``r0`` comes from the packing fraction (:func:`fit_packing`), as in the paper, where
-    one ``r0`` enters both Eq. 8 and Eq. 9. The observations are ``tau_i`` at ``R_i``,
-    ``tau_o`` at ``R_o`` and the photoelastic ``tau(r)`` rings, each weighted by its
-    standard error; ``P`` is the weighted mean of the reported pressure and, where
-    present, the photoelastic ``P(r)`` rings.
-
-    Raises
-    ------
-    ValueError
-        If the dataset has fewer than two stress measurements (no ``tau0``).
-    """
-    phi_i, phi0, r0 = fit_packing(ds)
-    radii, values, ses = [], [], []
-    if ds.tau_i is not None:
-        radii.append(ds.R_i), values.append(ds.tau_i), ses.append(ds.tau_i_se)
-    if ds.tau_o is not None:
-        radii.append(ds.R_o), values.append(ds.tau_o), ses.append(ds.tau_o_se)
-    prof = ds.profiles
-    if ds.has("tau"):
-        ok = np.isfinite(prof["tau"].to_numpy(float))
-        radii.extend(ds.r[ok])
-        values.extend(prof["tau"].to_numpy(float)[ok])
-        ses.extend(prof["tau_se"].to_numpy(float)[ok])
-    if len(values) < 2:
-        raise data_error(
-            ds.path / "meta.toml",
-            "stress",
-            "need at least two shear stresses (tau_i, tau_o or a tau(r) profile) to fit "
-            "S0 and tau0 of Eq. 9",
-        )
-    r = np.asarray(radii)
-    w = 1.0 / np.asarray(ses)
-    design = np.column_stack([(ds.R_i / r) ** 2, 1.0 - np.exp(-(r - ds.R_i) / r0)])
-    weighted = design * w[:, None]
-    coef, *_ = np.linalg.lstsq(weighted, np.asarray(values) * w, rcond=None)
-    se_s0, se_t0 = np.sqrt(np.diag(np.linalg.inv(weighted.T @ weighted)))
-    P, P_w = ds.P, ds.P_se**-2
-    if ds.has("P"):
-        ok = np.isfinite(prof["P"].to_numpy(float))
-        wp = prof["P_se"].to_numpy(float)[ok] ** -2
-        P = (P * P_w + np.sum(prof["P"].to_numpy(float)[ok] * wp)) / (P_w + wp.sum())
-    return StressFit(
-        P=float(P),
-        S0=float(coef[0]),
-        tau0=float(coef[1]),
-        S0_se=float(se_s0),
-        tau0_se=float(se_t0),
-        r0=r0,
-        phi_i=phi_i,
-        phi0=phi0,
-        R_i=ds.R_i,
-    )
 
 
 # --------------------------------------------------------------------------------------
@@ -369,7 +230,7 @@ class KinematicLength:
     r : ndarray
         Radii where it is evaluated (inside the fitted rings) [m].
     mu : ndarray
-        Stress ratio there (:class:`StressFit`) [-].
+        Stress ratio there (:class:`.stress_fit.StressFit`) [-].
     g : ndarray
         Fluidity ``gammadot / mu`` from the Eq. 10 fit [1/s].
     laplacian : ndarray
@@ -483,6 +344,32 @@ def mu_s_from_divergence(kin: KinematicLength) -> Divergence:
     )
 
 
+def divergence_estimate(ds: Dataset, n: int = 200, seed: int = 0) -> dict:
+    """Kinematic ``mu_s`` and ``A`` (:func:`mu_s_from_divergence`) with bootstrap errors.
+
+    Returns
+    -------
+    dict
+        ``mu_s``, ``A`` (from the data as measured), ``mu_s_sd``, ``A_sd`` (standard
+        deviation over ``n`` parametric resamples), ``n`` (resamples that gave a value).
+    """
+
+    def analysis(x):
+        return mu_s_from_divergence(kinematic_length(x))
+
+    best = analysis(ds)
+    draws = [d for d in bootstrap(ds, analysis, n, seed) if np.isfinite(d.mu_s)]
+    mu_s = np.array([d.mu_s for d in draws])
+    A = np.array([d.A for d in draws])
+    return {
+        "mu_s": best.mu_s,
+        "A": best.A,
+        "mu_s_sd": float(mu_s.std(ddof=1)) if mu_s.size > 1 else float("nan"),
+        "A_sd": float(A.std(ddof=1)) if A.size > 1 else float("nan"),
+        "n": int(mu_s.size),
+    }
+
+
 # --------------------------------------------------------------------------------------
 # F(phi), Eq. 11
 # --------------------------------------------------------------------------------------
@@ -498,9 +385,10 @@ def fluidity_function(ds: Dataset, n_boot: int = 200, seed: int = 0) -> dict:
     """``F(phi) = g d / delta_v`` at every ring (Eq. 11), with ``g = gammadot / mu``.
 
     ``gammadot`` is the Fourier shear rate (:func:`fourier_shear_rate`) and ``mu`` the
-    stress ratio of :func:`fit_stress`. The standard error of ``F`` is the spread of
-    ``log F`` over ``n_boot`` parametric resamples (:func:`bootstrap`): it carries the
-    noise of the derivative, of ``delta_v`` and of the stresses.
+    stress ratio of :func:`.stress_fit.fit_stress`. The standard error of ``F`` is the
+    spread of ``log F`` over ``n_boot`` parametric resamples
+    (:func:`.bootstrap.bootstrap`): it carries the noise of the derivative, of
+    ``delta_v`` and of the stresses.
 
     Parameters
     ----------
@@ -542,94 +430,13 @@ def fluidity_function(ds: Dataset, n_boot: int = 200, seed: int = 0) -> dict:
     return {"r": ds.r[ok], "phi": phi[ok], "F": F[ok], "F_se": F_se[ok]}
 
 
-# --------------------------------------------------------------------------------------
-# Uncertainty by parametric bootstrap
-# --------------------------------------------------------------------------------------
-
-
-def resample(ds: Dataset, rng: np.random.Generator) -> Dataset:
-    """Return a copy of ``ds`` with every measurement redrawn from its standard error.
-
-    Speeds and fluctuations are redrawn log-normally (``v * exp(N(0, v_se / v))``),
-    packing fractions, photoelastic profiles and wall stresses normally. The copy's
-    ``content_hash()`` is empty: it is not the content of any file.
-    """
-    prof = ds.profiles.copy()
-    n = len(prof)
-    for column, log in (("v", True), ("dv", True), ("phi", False), ("tau", False), ("P", False)):
-        if column not in prof.columns or f"{column}_se" not in prof.columns:
-            continue
-        x, se = prof[column].to_numpy(float), prof[f"{column}_se"].to_numpy(float)
-        z = rng.standard_normal(n)
-        prof[column] = x * np.exp(z * se / x) if log else x + z * se
-
-    def draw(value, se):
-        return None if value is None else float(value + se * rng.standard_normal())
-
-    return dataclasses.replace(
-        ds,
-        files={},  # not the content of any file
-        profiles=prof,
-        P=draw(ds.P, ds.P_se),
-        tau_i=draw(ds.tau_i, ds.tau_i_se),
-        tau_o=draw(ds.tau_o, ds.tau_o_se),
-    )
-
-
-def bootstrap(ds: Dataset, analysis: Callable[[Dataset], object], n: int = 200, seed: int = 0):
-    """Apply ``analysis`` to ``n`` parametric resamples of ``ds`` (:func:`resample`).
-
-    Resamples where the analysis fails (a fit that does not converge on that draw)
-    are skipped; the list returned may be shorter than ``n``.
-    """
-    rng = np.random.default_rng(seed)
-    out = []
-    for _ in range(n):
-        try:
-            out.append(analysis(resample(ds, rng)))
-        except (ValueError, RuntimeError, np.linalg.LinAlgError):
-            continue
-    return out
-
-
-def divergence_estimate(ds: Dataset, n: int = 200, seed: int = 0) -> dict:
-    """Kinematic ``mu_s`` and ``A`` (:func:`mu_s_from_divergence`) with bootstrap errors.
-
-    Returns
-    -------
-    dict
-        ``mu_s``, ``A`` (from the data as measured), ``mu_s_sd``, ``A_sd`` (standard
-        deviation over ``n`` parametric resamples), ``n`` (resamples that gave a value).
-    """
-
-    def analysis(x):
-        return mu_s_from_divergence(kinematic_length(x))
-
-    best = analysis(ds)
-    draws = [d for d in bootstrap(ds, analysis, n, seed) if np.isfinite(d.mu_s)]
-    mu_s = np.array([d.mu_s for d in draws])
-    A = np.array([d.A for d in draws])
-    return {
-        "mu_s": best.mu_s,
-        "A": best.A,
-        "mu_s_sd": float(mu_s.std(ddof=1)) if mu_s.size > 1 else float("nan"),
-        "A_sd": float(A.std(ddof=1)) if A.size > 1 else float("nan"),
-        "n": int(mu_s.size),
-    }
-
-
 __all__ = [
     "MIN_SNR",
-    "bootstrap",
     "divergence_estimate",
-    "resample",
     "Divergence",
     "KinematicLength",
     "SpeedFit",
-    "StressFit",
-    "fit_packing",
     "fit_speed",
-    "fit_stress",
     "fluidity_function",
     "fourier_derivative",
     "fourier_shear_rate",

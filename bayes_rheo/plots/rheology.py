@@ -12,6 +12,7 @@ import numpy as np
 import xarray as xr
 
 from bayes_rheo.analysis import kinematics as km
+from bayes_rheo.analysis import stress_fit
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.io.datasets import Dataset
 from bayes_rheo.plots._common import (
@@ -70,7 +71,7 @@ def flow_curve(dt: xr.DataTree, datasets: Sequence[Dataset], *, fields=None):
             ax.plot(I_med, mu_med, style, color=colour, lw=1.4, label=f"model {ds.name}")
             top = max(top, mu_med.max())
             try:
-                st = km.fit_stress(ds)
+                st = stress_fit.fit_stress(ds)
                 T = ph.microscopic_time(ds.d, ds.rho, st.P)
                 I_kin = km.fourier_shear_rate(ds) * T
                 marker = ("o", "s", "^")[j % 3]
