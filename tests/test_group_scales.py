@@ -6,7 +6,8 @@ import pytest
 import xarray as xr
 from scipy import stats
 
-from bayes_rheo.inference.model import build_model, group_scale_draws
+from bayes_rheo.inference.derived_draws import group_scale_draws
+from bayes_rheo.inference.model import build_model
 from bayes_rheo.io.datasets import load_datasets
 from bayes_rheo.io.spec import DEFAULT_MODEL, SpecError, load_spec, variance_prior
 from bayes_rheo.problem import resolve

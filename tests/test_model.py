@@ -365,8 +365,8 @@ def test_a_boundary_spec_that_gives_every_wall_the_same_regime_is_the_same_model
 def test_a_wall_that_may_yield_is_a_mixture_of_its_two_regimes(tmp_path):
     from scipy.special import logit
 
+    from bayes_rheo.inference.derived_draws import wall_regime_draws
     from bayes_rheo.inference.fit import add_observation_groups
-    from bayes_rheo.inference.model import wall_regime_draws
     from bayes_rheo.problem.observation import WALL_DEPENDENT
 
     _, flowing = _simulated(tmp_path / "flowing", "flowing")

@@ -19,12 +19,8 @@ from pymc.backends.arviz import patch_nutpie_idata
 from scipy.optimize import minimize
 
 from bayes_rheo._version import __version__
-from bayes_rheo.inference.model import (
-    build_model,
-    group_scale_draws,
-    initial_values,
-    wall_regime_draws,
-)
+from bayes_rheo.inference.derived_draws import group_scale_draws, wall_regime_draws
+from bayes_rheo.inference.model import build_model, initial_values
 from bayes_rheo.inference.native import compile_pymc_model
 from bayes_rheo.inference.progress import Phases
 from bayes_rheo.io.datasets import Dataset
@@ -480,8 +476,8 @@ def with_group_scales(
 ) -> xr.DataTree:
     """Add each draw's group scales and wall regimes (integrated out in the sampler).
 
-    :func:`bayes_rheo.inference.model.group_scale_draws` and
-    :func:`bayes_rheo.inference.model.wall_regime_draws`, into ``trace[group]``.
+    :func:`bayes_rheo.inference.derived_draws.group_scale_draws` and
+    :func:`bayes_rheo.inference.derived_draws.wall_regime_draws`, into ``trace[group]``.
     """
     draws = trace[group].to_dataset()
     extra = group_scale_draws(draws, spec, seed) | wall_regime_draws(draws, seed)
