@@ -35,7 +35,23 @@ from bayes_rheo.io.results import StoredResult
 from bayes_rheo.io.spec import PARAMETERS
 
 
-class CompareReport(dict):
+class _Report(dict):
+    """A JSON-ready dict as the command line prints it, with notes, text and HTML."""
+
+    def __init__(self, data: Mapping, notes: tuple[str, ...] = ()):
+        super().__init__(data)
+        self.notes = tuple(notes)
+
+    def to_json(self) -> str:
+        """Return the JSON the command line prints with ``--format json``."""
+        return json.dumps(self, indent=2)
+
+    def _repr_html_(self) -> str:
+        notes = "".join(f"<p>{html.escape(n)}</p>" for n in self.notes)
+        return f"<pre>{html.escape(str(self))}</pre>{notes}"
+
+
+class CompareReport(_Report):
     """The comparison of a hierarchical fit: which of mu_s, A, b shape and material set.
 
     A ``dict`` of JSON-ready values (keys ``converged``, ``reasons``, ``unreliable``,
@@ -49,10 +65,6 @@ class CompareReport(dict):
         What the reader needs beside the tables (e.g. a fit without a hierarchy on
         mu_s, whose contrasts are between independently fitted types).
     """
-
-    def __init__(self, data: Mapping, notes: tuple[str, ...] = ()):
-        super().__init__(data)
-        self.notes = tuple(notes)
 
     @property
     def verdict(self) -> dict[str, str]:
@@ -81,16 +93,8 @@ class CompareReport(dict):
             [{k: v for k, v in r.items() if k != "speed"} for r in self["predictions"]]
         )
 
-    def to_json(self) -> str:
-        """Return the JSON ``bayes-rheo compare --format json`` prints."""
-        return json.dumps(self, indent=2)
-
     def __str__(self) -> str:
         return _text(self)
-
-    def _repr_html_(self) -> str:
-        notes = "".join(f"<p>{html.escape(n)}</p>" for n in self.notes)
-        return f"<pre>{html.escape(str(self))}</pre>{notes}"
 
 
 def pooling_notes(result: StoredResult, where) -> list[str]:
@@ -303,7 +307,7 @@ def _text(rep: Mapping) -> str:
     return "\n".join(lines)
 
 
-class DesignReport(dict):
+class DesignReport(_Report):
     """Candidate runs ranked by the information they would give (``bayes-rheo design``).
 
     The dict ``bayes-rheo design --format json`` prints: ``target`` and ``candidates``
@@ -315,25 +319,13 @@ class DesignReport(dict):
         What the ranking assumes that the reader should know.
     """
 
-    def __init__(self, data: Mapping, notes: tuple[str, ...] = ()):
-        super().__init__(data)
-        self.notes = tuple(notes)
-
     @property
     def table(self) -> pd.DataFrame:
         """The candidates, one row each, best first."""
         return pd.DataFrame(self["candidates"])
 
-    def to_json(self) -> str:
-        """Return the JSON ``bayes-rheo design --format json`` prints."""
-        return json.dumps(self, indent=2)
-
     def __str__(self) -> str:
         return format_design(self["candidates"], tuple(self["target"]))
-
-    def _repr_html_(self) -> str:
-        notes = "".join(f"<p>{html.escape(n)}</p>" for n in self.notes)
-        return f"<pre>{html.escape(str(self))}</pre>{notes}"
 
 
 def design_report(
