@@ -26,8 +26,8 @@ from bayes_rheo.io import datasets as _datasets
 from bayes_rheo.io import results as _results
 from bayes_rheo.io import spec as _spec
 from bayes_rheo.io.datasets import Dataset, Problem
-from bayes_rheo.io.resources import BUNDLED_DATA, shipped
-from bayes_rheo.io.spec import DEFAULT_MODEL, ModelSpec
+from bayes_rheo.io.resources import BUNDLED_DATA
+from bayes_rheo.io.spec import DEFAULT_MODEL, MODELS, ModelSpec
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -42,9 +42,9 @@ TUNE = 400
 #: Chains.
 CHAINS = 4
 
+#: A file or folder, as this API takes it.
 PathLike = str | Path
-#: The shipped model specs and design candidates (``models/``, inside an installed wheel).
-MODELS = shipped("models")
+
 __all__ = [
     "BUNDLED_DATA", "MODELS", "FitResult", "dataset_from_tracks", "fit", "load",
     "load_datasets", "load_spec", "validate",

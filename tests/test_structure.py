@@ -8,9 +8,10 @@ from pathlib import Path
 import grimp
 
 PACKAGE = Path(__file__).resolve().parent.parent / "bayes_rheo"
-# the command line and the figures name their subcommands and figures after the library
-# functions they call; the batch layer's tasks are named by what they run
-FRONTS = ("cli.py", "plots/", "batch/")
+# the command line, the Python API and the figures name their subcommands, functions and
+# figures after the library functions they call; the batch layer's tasks are named by
+# what they run
+FRONTS = ("cli.py", "api.py", "plots/", "batch/")
 
 
 def _definitions(include_fronts: bool, public_only: bool = False) -> dict[str, list[str]]:
