@@ -1,6 +1,7 @@
 """The batch layer on a local Dask cluster: tiny fits, a killed worker, resume, failures."""
 
 import json
+import shutil
 import socket
 
 import arviz as az
@@ -23,10 +24,11 @@ def tiny_fits(n=4):
 
 @pytest.fixture(scope="module")
 def serial(tmp_path_factory):
+    """The four tiny fits run one after another here: their folder and results."""
     out = tmp_path_factory.mktemp("serial")
     report = run(tiny_fits(), out, serial=True)
     assert report.failed == [] and len(report.finished) == 4
-    return {k: r["result"] for k, r in report.records.items()}
+    return out, {k: r["result"] for k, r in report.records.items()}
 
 
 @pytest.fixture
@@ -64,7 +66,7 @@ def test_a_killed_worker_loses_nothing_and_results_equal_the_serial_run(
     assert sorted(report.finished) == sorted(t.key for t in work)
     assert report.failed == ["rep-bad"]
     assert "RuntimeError: a broken fit" in report.records["rep-bad"]["error"]
-    assert report.records[fit.key]["result"] == serial[fit.key]
+    assert report.records[fit.key]["result"] == serial[1][fit.key]
     # each result is its own file, with its settings and seed
     record = json.loads((tmp_path / "out" / "rep-0000.json").read_text())
     assert record["kwargs"]["seed"] == 5 and record["kwargs"]["index"] == 0
@@ -76,7 +78,7 @@ def test_a_killed_worker_loses_nothing_and_results_equal_the_serial_run(
 
 def test_sbc_summary_counts_ranks(serial, tmp_path):
     out = tmp_path / "sbc"
-    run(tiny_fits(), out, serial=True)
+    shutil.copytree(serial[0], out)  # the summary writes report.json beside the results
     report = sbc.summarize(out, figure=False)
     assert report["replications"] == 4
     names = set(report["quantities"])
@@ -88,7 +90,8 @@ def test_sbc_summary_counts_ranks(serial, tmp_path):
 
 def test_a_rerun_with_other_settings_is_refused(serial, tmp_path):
     out = tmp_path / "sbc"
-    run(tiny_fits(1), out, serial=True)
+    out.mkdir()
+    shutil.copy(serial[0] / "rep-0000.json", out / "rep-0000.json")
     other = sbc.tasks(str(DEFAULT_MODEL), DESIGN, 1, **{**SETTINGS, "draws": 40})
     with pytest.raises(ValueError, match=r"rep-0000\.json.*draws = 30 there, 40 now"):
         run(other, out, serial=True)
