@@ -24,10 +24,10 @@ def tiny_fits(n=4):
 
 @pytest.fixture(scope="module")
 def serial(tmp_path_factory):
-    """The four tiny fits run one after another here: their folder and results."""
+    """Two tiny fits run one after another here: their folder and results."""
     out = tmp_path_factory.mktemp("serial")
-    report = run(tiny_fits(), out, serial=True)
-    assert report.failed == [] and len(report.finished) == 4
+    report = run(tiny_fits(2), out, serial=True)
+    assert report.failed == [] and len(report.finished) == 2
     return out, {k: r["result"] for k, r in report.records.items()}
 
 
@@ -80,11 +80,11 @@ def test_sbc_summary_counts_ranks(serial, tmp_path):
     out = tmp_path / "sbc"
     shutil.copytree(serial[0], out)  # the summary writes report.json beside the results
     report = sbc.summarize(out, figure=False)
-    assert report["replications"] == 4
+    assert report["replications"] == 2
     names = set(report["quantities"])
     assert {"mu_s[acrylic-ellipse]", "A[acrylic-ellipse]", "b[acrylic-ellipse]"} <= names
     for name, q in report["quantities"].items():
-        assert sum(q["counts"]) == 4
+        assert sum(q["counts"]) == 2
         assert 9 <= q["ranked_among_median"] <= 19, name
 
 

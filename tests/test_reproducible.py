@@ -4,9 +4,9 @@ The suite's shared fit (``conftest.py``) is ``bayes-rheo fit`` in a fresh proces
 empty numba and PyTensor caches (everything compiled afresh, as on a new machine). The
 same command runs again in a fresh process with those caches filled (everything loaded
 from disk; started in the background as soon as the first is done). The README's Python
-example fits the same data with the same settings through ``br.fit`` in a test process,
-whose caches are whatever the suite left (``test_readme.py``). The draws must agree to
-the bit.
+example fits the same data with the same settings through ``br.fit``, as a script in a
+fresh process on those filled caches (``test_readme.py``). The draws must agree to the
+bit.
 """
 
 import os
@@ -28,7 +28,7 @@ def test_a_seeded_fit_is_the_same_with_cold_and_warm_caches(small_fit):
     assert "loaded from the compile cache in" in stderr, stderr
     cold = digest(small_fit.path)
     assert digest(warm) == cold, "a fresh compile and a cached load differ"
-    # the same fit in a test process, through the Python API: tests/test_readme.py
+    # the same fit through the Python API, as a script: tests/test_readme.py
 
 
 def test_openblas_kernels_are_pinned_where_numpy_comes_after_bayes_rheo():

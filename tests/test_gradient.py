@@ -1,0 +1,118 @@
+"""The gradient model's forward solve, checked where its equation can be checked.
+
+The equation rests on a transcription (bayes_rheo.forward.gradient), so the checks are
+the published properties and an independent solver: the uniform-stress limit, the two
+relaxation lengths diverging as |mu - mu_s|^(-1/2) on both sides of yield, and scipy's
+collocation solver (solve_bvp) on the same boundary-value problem.
+"""
+
+import numpy as np
+import pytest
+from scipy.integrate import cumulative_simpson, solve_bvp
+
+from bayes_rheo.forward.gradient import (
+    relaxation_lengths,
+    solve_gradient_flow,
+    solve_inertial_number,
+)
+from bayes_rheo.forward.grid import Grid
+
+#: A cell like the bundled acrylic runs: 6 mm grains, 6.35-19.05 cm.
+CELL = dict(R_i=0.0635, R_o=0.1905, d=0.006, rho=1200.0, P=1e4, tau0=500.0, r0=0.02)
+RHEOLOGY = dict(mu_s=0.25, A=0.3, b=1.0)
+#: The inner wall's stress ratio and I: creeping (a latent wall below yield), a
+#: transitional wall a grain past yield, a wall flowing over several grains.
+CASES = {
+    "creeping": dict(S0=2300.0, I_i=1e-4),
+    "transitional": dict(S0=2700.0, I_i=0.02),
+    "flowing": dict(S0=4000.0, I_i=0.15),
+}
+
+
+def _independent(case: dict, r_eval: np.ndarray) -> np.ndarray:
+    """log v at ``r_eval`` from solve_bvp on (u, u'), u = log I, and Simpson's rule."""
+    c, k = CELL, RHEOLOGY
+    a2 = (k["A"] * c["d"]) ** 2
+
+    def mu(r):
+        tau = case["S0"] * (c["R_i"] / r) ** 2 + c["tau0"] * (
+            1 - np.exp(-(r - c["R_i"]) / c["r0"])
+        )
+        return tau / c["P"]
+
+    def rhs(r, y):
+        u, q = y
+        source = 1.0 - mu(r) / (k["mu_s"] + k["b"] * np.exp(u))
+        return np.vstack([q, source / a2 - q * q - q / r])
+
+    u_i, u_o = np.log(case["I_i"]), np.log(1e-12)
+
+    def bc(ya, yb):
+        return np.array([ya[0] - u_i, yb[0] - u_o])
+
+    r = np.linspace(c["R_i"], c["R_o"], 400)
+    guess = np.vstack([u_i + (u_o - u_i) * (r - r[0]) / (r[-1] - r[0]), np.zeros_like(r)])
+    sol = solve_bvp(rhs, bc, r, guess, tol=1e-6, max_nodes=1_000_000)
+    assert sol.success, sol.message
+    fine = np.linspace(c["R_i"], c["R_o"], 200001)
+    gammadot = np.exp(sol.sol(fine)[0]) / (c["d"] / np.sqrt(c["P"] / c["rho"]))
+    # omega(r) = int_r^R_o 2 gammadot / s ds; v = r omega
+    outward = cumulative_simpson(2 * gammadot / fine, x=fine, initial=0.0)
+    omega = outward[-1] - outward
+    return np.log(np.interp(r_eval, fine, fine * omega))
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_the_solve_matches_an_independent_collocation_solver(name):
+    case = CASES[name]
+    sol = solve_gradient_flow(**CELL, **RHEOLOGY, **case, I_o=1e-12)
+    # the rings a tracked run resolves: from half a grain out to where v is ~1e-9 m/s
+    r = CELL["R_i"] + CELL["d"] * (0.5 + np.arange(30))
+    v = sol.speed_at(r)
+    keep = v > 1e-9
+    assert keep.sum() >= 5
+    err = np.max(np.abs(np.log(v[keep]) - _independent(case, r[keep])))
+    assert err <= 1e-3, f"{name}: max |d log v| = {err:.2e}"
+
+
+@pytest.mark.parametrize("walls", [("dirichlet", "dirichlet"), ("zero_flux", "zero_flux")])
+def test_under_uniform_stress_the_local_law_holds_exactly(walls):
+    grid = Grid.default(0.05, 0.1, 0.004, 16)
+    mu, local = 0.4, (0.4 - 0.25) / 1.0
+    inertial, _ = solve_inertial_number(
+        np.full(grid.r.shape, mu), grid=grid, d=0.004, mu_s=0.25, A=0.5, b=1.0,
+        I_i=local, I_o=local, inner=walls[0], outer=walls[1],
+    )  # fmt: skip
+    np.testing.assert_allclose(inertial, local, rtol=1e-10)
+
+
+def _measured_length(mu: float, *, below: bool) -> float:
+    """Decay length of a small wall disturbance of the uniform solution, on a flat cell."""
+    mu_s, A, b, d = 0.25, 0.4, 1.0, 1e-3
+    predicted = float(relaxation_lengths(mu, mu_s=mu_s, A=A, d=d))
+    R_i = 1e4 * predicted  # curvature negligible: the decay is that of the flat equation
+    grid = Grid.make(R_i, R_i + 40 * predicted, 4000)
+    local = (mu - mu_s) / b
+    base = 1e-8 if below else local  # below yield: I -> 0 linearly; above: I -> local
+    inertial, _ = solve_inertial_number(
+        np.full(grid.r.shape, mu), grid=grid, d=d, mu_s=mu_s, A=A, b=b,
+        I_i=base * (1e3 if below else 1 + 1e-4), I_o=base,
+        outer="dirichlet" if below else "zero_flux",
+    )  # fmt: skip
+    x = grid.r - R_i
+    excess = inertial - (0.0 if below else local)
+    window = (x > 5 * predicted) & (x < 15 * predicted)
+    slope = np.polyfit(x[window], np.log(excess[window]), 1)[0]
+    return -1.0 / slope / predicted
+
+
+@pytest.mark.parametrize("gap", [1e-3, 1e-2, 1e-1])
+@pytest.mark.parametrize("below", [True, False], ids=["below", "above"])
+def test_relaxation_lengths_diverge_as_the_inverse_root_of_the_distance_to_yield(gap, below):
+    ratio = _measured_length(0.25 - gap if below else 0.25 + gap, below=below)
+    assert abs(ratio - 1.0) <= 0.05, f"measured / predicted length {ratio:.4f}"
+
+
+def test_a_dirichlet_wall_needs_a_positive_inertial_number():
+    with pytest.raises(ValueError, match="inner wall"):
+        solve_gradient_flow(**CELL, **RHEOLOGY, S0=3000.0, I_i=0.0, I_o=1e-12)
