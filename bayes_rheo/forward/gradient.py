@@ -1,0 +1,251 @@
+"""Forward model of the gradient rheology (Bouzid et al., PRL 111, 238301, 2013) in the cell.
+
+What the equation rests on: the authors' abstracts (arXiv 1301.3308, 1312.4984,
+1510.06965) describe a nonlocal relation from a gradient expansion of the local rheology
+mu(I), whose relaxation length diverges as ``|mu - mu_s|^(-1/2)`` on both sides of yield
+and whose fluidity variable is I itself. Its written form here is a public transcription
+(a Basilisk sandbox code citing Bouzid 2013 and Lin & Yang 2021), not the paper's own
+text::
+
+    mu = mu_loc(I) (1 - nu d^2 lap(I) / I),    mu_loc(I) = mu_s + b I  (Eq. 4)
+
+It is checked against the published properties, not against the paper: the
+uniform-stress limit (``lap I = 0`` and ``mu = mu_loc(I)``), the two relaxation lengths
+of :func:`relaxation_lengths` (measured on the solve, ``tests/test_gradient.py``) and an
+independent solver (scipy's ``solve_bvp``). ``nu`` plays the part of the cooperative
+model's ``A^2``; this module takes ``A = sqrt(nu)``, so that the length below yield,
+``l = A d sqrt(mu_s / (mu_s - mu))``, reads like Eq. 7's ``xi = A d / sqrt(mu_s - mu)``.
+
+In the annulus, with ``u = log I`` (smooth where I falls over decades, as the creep
+does)::
+
+    A^2 d^2 (u'' + u'^2 + u'/r) = 1 - mu(r) / (mu_s + b e^u)
+
+with ``mu(r) = tau(r) / P`` from Eq. 9. Walls: a given I (``"dirichlet"``: a latent wall,
+or the local ``I_w = (mu_w - mu_s) / b`` of a wall past yield) or no flux (``I' = 0``).
+Discretised by second-order central differences on the uniform grid of
+:class:`~bayes_rheo.forward.grid.Grid` and solved by damped Newton steps on the
+tridiagonal Jacobian; ``gammadot = I / T`` and the speed follow as for the cooperative
+model (:mod:`.speed`). Measured accuracy: ``BENCHMARKS.md``, "The gradient model".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from bayes_rheo.forward.grid import Grid
+from bayes_rheo.forward.numerov import solve_tridiagonal
+from bayes_rheo.forward.speed import HermiteInterpolator, angular_velocity
+
+#: Wall conditions: the wall's inertial number given, or no flux of it.
+WALL_MODES = ("dirichlet", "zero_flux")
+
+
+def relaxation_lengths(mu, *, mu_s, A, d):
+    """Relaxation lengths of I about its uniform-stress solution [m], below and above yield.
+
+    Linearising ``A^2 d^2 lap(I) = I - mu I / (mu_s + b I)``: about ``I = 0`` below yield
+    a disturbance decays over ``l = A d sqrt(mu_s / (mu_s - mu))``; about the local
+    ``I = (mu - mu_s) / b`` above it over ``l = A d sqrt(mu / (mu - mu_s))``. Both diverge
+    as ``|mu - mu_s|^(-1/2)`` (Bouzid et al.'s property); b does not enter either.
+
+    Returns
+    -------
+    array
+        l [m]; ``inf`` at yield.
+    """
+    mu = np.asarray(mu, dtype=float)
+    gap = np.abs(mu - mu_s)
+    top = np.where(mu < mu_s, mu_s, mu)
+    with np.errstate(divide="ignore"):
+        return A * d * np.sqrt(top / gap)
+
+
+@dataclass(frozen=True)
+class GradientSolution:
+    """Fields of a gradient-model solve at the grid nodes (SI units).
+
+    Attributes
+    ----------
+    r, mu, I, gammadot, v : ndarray
+        Radii [m], stress ratio, inertial number, shear rate [1/s], speed [m/s].
+    grid : Grid
+        The (uniform) grid.
+    iterations : int
+        Newton steps taken.
+    """
+
+    r: np.ndarray
+    mu: np.ndarray
+    I: np.ndarray  # noqa: E741
+    gammadot: np.ndarray
+    v: np.ndarray
+    grid: Grid
+    iterations: int
+
+    def speed_at(self, r) -> np.ndarray:
+        """Return the speed at radii ``r`` in [R_i, R_o] [m/s]."""
+        r = np.asarray(r, dtype=float)
+        out = np.zeros(r.shape)
+        inside = r < self.grid.R_o
+        if np.any(inside):
+            interp = HermiteInterpolator(self.grid, r[inside])
+            out[inside] = interp(self.v, self.gammadot, grid=self.grid)
+        return out
+
+
+def _residual(u, mu, *, r, h, a2, mu_s, b, inner, outer, u_i, u_o):
+    """Residual of the discretised equation and its tridiagonal Jacobian in u."""
+    n = u.size - 1
+    # ghost nodes: a no-flux wall mirrors its neighbour, a Dirichlet wall is its value
+    left = u[1] if inner == "zero_flux" else 2 * u_i - u[1]
+    right = u[-2] if outer == "zero_flux" else 2 * u_o - u[-2]
+    ext = np.concatenate([[left], u, [right]])
+    um, uc, up = ext[:-2], ext[1:-1], ext[2:]
+    q = (up - um) / (2 * h)
+    e = np.exp(uc)
+    F = a2 * ((up - 2 * uc + um) / h**2 + q * q + q / r) - (1.0 - mu / (mu_s + b * e))
+    lower = a2 * (1 / h**2 - q / h - 1 / (2 * h * r))
+    upper = a2 * (1 / h**2 + q / h + 1 / (2 * h * r))
+    diag = -2 * a2 / h**2 - mu * b * e / (mu_s + b * e) ** 2
+    # walls: a Dirichlet node is its value; a no-flux node's mirror doubles its neighbour
+    if inner == "dirichlet":
+        F[0], diag[0], upper[0] = uc[0] - u_i, 1.0, 0.0
+    else:
+        upper[0] = upper[0] + lower[0]
+    if outer == "dirichlet":
+        F[n], diag[n], lower[n] = uc[n] - u_o, 1.0, 0.0
+    else:
+        lower[n] = lower[n] + upper[n]
+    return F, lower, diag, upper
+
+
+def _first_guess(mu, r, *, mu_s, A, b, d, inner, outer, u_i, u_o):
+    """Return Newton's start: the local I above yield, the linearised decay below it."""
+    length = relaxation_lengths(np.minimum(mu, mu_s * (1 - 1e-6)), mu_s=mu_s, A=A, d=d)
+    creep = np.concatenate([[0.0], np.cumsum(np.diff(r) / length[1:])])
+    start = u_i if inner == "dirichlet" else np.log(max((mu[0] - mu_s) / b, 1e-6))
+    u = start - creep
+    u = np.maximum(u, np.log(np.maximum((mu - mu_s) / b, 1e-300)))
+    if outer == "dirichlet":
+        u = u + (u_o - u[-1]) * (r - r[0]) / (r[-1] - r[0])
+    return u
+
+
+def solve_inertial_number(
+    mu,
+    *,
+    grid: Grid,
+    d: float,
+    mu_s: float,
+    A: float,
+    b: float,
+    I_i: float | None = None,
+    I_o: float | None = None,
+    inner: str = "dirichlet",
+    outer: str = "dirichlet",
+    tol: float = 1e-12,
+    max_steps: int = 200,
+) -> tuple[np.ndarray, int]:
+    """Solve ``A^2 d^2 lap(I) = I - mu I / (mu_s + b I)`` for I at the nodes of ``grid``.
+
+    ``mu`` is the stress ratio at the nodes (any profile). Returns I and the Newton
+    steps taken; see :func:`solve_gradient_flow` for the rest.
+    """
+    for name, mode, value in (("inner", inner, I_i), ("outer", outer, I_o)):
+        if mode not in WALL_MODES:
+            raise ValueError(f"{name} wall: expected one of {WALL_MODES}, got {mode!r}")
+        if mode == "dirichlet" and not (value is not None and value > 0):
+            raise ValueError(f"{name} wall: a dirichlet wall needs I > 0, got {value!r}")
+    if grid.beta != 0.0:
+        raise ValueError("the gradient model is discretised on a uniform grid (beta = 0)")
+    mu = np.broadcast_to(np.asarray(mu, dtype=float), grid.r.shape)
+    r, h = grid.r, (grid.R_o - grid.R_i) / grid.n
+    u_i = float(np.log(I_i)) if inner == "dirichlet" else 0.0
+    u_o = float(np.log(I_o)) if outer == "dirichlet" else 0.0
+    terms = dict(r=r, h=h, a2=(A * d) ** 2, mu_s=mu_s, b=b, inner=inner, outer=outer)
+    u = _first_guess(mu, r, mu_s=mu_s, A=A, b=b, d=d, inner=inner, outer=outer, u_i=u_i, u_o=u_o)
+    F, lower, diag, upper = _residual(u, mu, **terms, u_i=u_i, u_o=u_o)
+    step = 0
+    while step < max_steps:
+        step += 1
+        du = solve_tridiagonal(lower, diag, upper, -F)
+        size = float(np.max(np.abs(du)))
+        t, norm = 1.0, float(np.linalg.norm(F))
+        while True:  # damped: the step is halved until the residual falls
+            trial = u + t * du
+            F_t, lo_t, di_t, up_t = _residual(trial, mu, **terms, u_i=u_i, u_o=u_o)
+            if (np.all(np.isfinite(F_t)) and np.linalg.norm(F_t) < norm) or t < 1e-3:
+                break
+            t /= 2
+        u, F, lower, diag, upper = trial, F_t, lo_t, di_t, up_t
+        if t * size < tol:
+            break
+    if t * size >= tol:
+        raise ValueError(f"gradient model: Newton did not converge in {max_steps} steps")
+    if not np.all(np.isfinite(u)):
+        raise ValueError("gradient model: the solve failed (non-finite log I)")
+    return np.exp(u), step
+
+
+def solve_gradient_flow(
+    *,
+    R_i: float,
+    R_o: float,
+    d: float,
+    rho: float,
+    P: float,
+    S0: float,
+    tau0: float,
+    r0: float,
+    mu_s: float,
+    A: float,
+    b: float,
+    I_i: float | None = None,
+    I_o: float | None = None,
+    inner: str = "dirichlet",
+    outer: str = "dirichlet",
+    grid: Grid | None = None,
+    cells_per_grain: int = 32,
+    tol: float = 1e-12,
+) -> GradientSolution:
+    """Solve the gradient model's steady flow in the annulus.
+
+    Parameters
+    ----------
+    R_i, R_o, d, rho : float
+        Wall radii, grain diameter [m], grain density [kg/m^3].
+    P, S0, tau0, r0 : float
+        Pressure and the stress profile of Eq. 9 [Pa, Pa, Pa, m].
+    mu_s, A, b : float
+        Static friction, the gradient amplitude (``nu = A^2``), the slope of mu(I).
+    I_i, I_o : float, optional
+        The walls' inertial numbers (for a ``"dirichlet"`` wall; > 0).
+    inner, outer : {"dirichlet", "zero_flux"}
+        Wall conditions.
+    grid : Grid, optional
+        A uniform grid (default: ``cells_per_grain`` intervals per grain).
+    tol : float
+        Newton stops when no node's ``log I`` moves by more than this.
+
+    Returns
+    -------
+    GradientSolution
+
+    Raises
+    ------
+    ValueError
+        A bad wall mode or value, a stretched grid, or Newton not converging.
+    """
+    grid = Grid.default(R_i, R_o, d, cells_per_grain) if grid is None else grid
+    r = grid.r
+    mu = (S0 * (R_i / r) ** 2 + tau0 * (1.0 - np.exp(-(r - R_i) / r0))) / P
+    I, steps = solve_inertial_number(  # noqa: E741
+        mu, grid=grid, d=d, mu_s=mu_s, A=A, b=b, I_i=I_i, I_o=I_o, inner=inner, outer=outer,
+        tol=tol,
+    )  # fmt: skip
+    gammadot = I / (d / np.sqrt(P / rho))
+    v = r * angular_velocity(gammadot, grid=grid)
+    return GradientSolution(r, mu, I, gammadot, v, grid, steps)
