@@ -97,6 +97,7 @@ def fit(
     tune: int = TUNE,
     chains: int = CHAINS,
     until_converged: bool = True,
+    posterior_predictive: bool = True,
     progress: Literal["progress", "phases", "quiet"] | Phases = "progress",
 ) -> FitResult:
     """Sample the posterior of ``model`` on ``datasets``, as ``bayes-rheo fit`` does.
@@ -118,6 +119,9 @@ def fit(
         Stop at the first check (every 100 draws per chain) where every mu_s, A, b (nu
         where free) and group scale has R-hat <= 1.01 and bulk and tail ESS >= 400
         (:func:`bayes_rheo.analysis.summary.enough_draws`); else draw exactly ``draws``.
+    posterior_predictive : bool
+        Also draw the posterior predictive of every observed variable (the figures'
+        grey bars and the predictive checks need it).
     progress : {"progress", "phases", "quiet"} or Phases
         What goes to stderr: phase lines and the sampler's progress, phase lines only,
         or nothing.
@@ -135,7 +139,7 @@ def fit(
     tree = sample(
         datasets, load_spec(model), draws=draws, tune=tune, chains=chains, seed=seed,
         progress=progress, until=enough_draws if until_converged else None,
-        check_every=CHECK_EVERY,
+        check_every=CHECK_EVERY, posterior_predictive=posterior_predictive,
     )  # fmt: skip
     return FitResult(tree)
 
