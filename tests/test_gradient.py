@@ -11,6 +11,8 @@ import pytest
 from scipy.integrate import cumulative_simpson, solve_bvp
 
 from bayes_rheo.forward.gradient import (
+    JACOBIAN_PARAMS,
+    log_speed_jacobian,
     relaxation_lengths,
     solve_gradient_flow,
     solve_inertial_number,
@@ -116,3 +118,23 @@ def test_relaxation_lengths_diverge_as_the_inverse_root_of_the_distance_to_yield
 def test_a_dirichlet_wall_needs_a_positive_inertial_number():
     with pytest.raises(ValueError, match="inner wall"):
         solve_gradient_flow(**CELL, **RHEOLOGY, S0=3000.0, I_i=0.0, I_o=1e-12)
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_the_jacobian_of_log_v_is_the_finite_differences_of_the_solve(name):
+    flow = {**CELL, **RHEOLOGY, **CASES[name], "I_o": 1e-12, "tol": 1e-14}
+    r = CELL["R_i"] + CELL["d"] * (0.5 + np.arange(12))
+    log_v, jac = log_speed_jacobian(r, **flow)
+    assert jac.shape == (r.size, len(JACOBIAN_PARAMS))
+    for j, param in enumerate(JACOBIAN_PARAMS):
+        step = 1e-6 * flow[param]
+        up = np.log(solve_gradient_flow(**{**flow, param: flow[param] + step}).speed_at(r))
+        down = np.log(solve_gradient_flow(**{**flow, param: flow[param] - step}).speed_at(r))
+        fd = (up - down) / (2 * step)
+        # as elasticities, d log v / d log theta: every parameter on one scale
+        exact, numeric = flow[param] * jac[:, j], flow[param] * fd
+        err = np.max(np.abs(exact - numeric)) / (np.max(np.abs(numeric)) + 1.0)
+        assert err <= 1e-5, f"{name}: d log v / d log {param}: error {err:.1e}"
+    np.testing.assert_allclose(
+        log_v, np.log(solve_gradient_flow(**flow).speed_at(r)), rtol=0, atol=1e-12
+    )

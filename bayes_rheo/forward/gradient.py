@@ -249,3 +249,121 @@ def solve_gradient_flow(
     gammadot = I / (d / np.sqrt(P / rho))
     v = r * angular_velocity(gammadot, grid=grid)
     return GradientSolution(r, mu, I, gammadot, v, grid, steps)
+
+
+#: The parameters :func:`log_speed_jacobian` differentiates by, in its column order.
+JACOBIAN_PARAMS = ("P", "S0", "tau0", "r0", "mu_s", "A", "b", "I_i", "I_o")
+
+
+def _angular_velocity_tangent(gammadot, tangents, *, grid: Grid):
+    """``angular_velocity`` and its tangents (columns of ``tangents``), clip included."""
+    w = 2.0 * (grid.r_s / grid.r) * grid.h
+    F, T = w * gammadot, w[:, None] * tangents
+
+    def cells_of(x):
+        first = (9.0 * x[0:1] + 19.0 * x[1:2] - 5.0 * x[2:3] + x[3:4]) / 24.0
+        mid = (-x[:-3] + 13.0 * x[1:-2] + 13.0 * x[2:-1] - x[3:]) / 24.0
+        last = (x[-4:-3] - 5.0 * x[-3:-2] + 19.0 * x[-2:-1] + 9.0 * x[-1:]) / 24.0
+        return np.concatenate([first, mid, last])
+
+    cells, tcells = cells_of(F), cells_of(T)
+    lo, hi = np.minimum(F[:-1], F[1:]), np.maximum(F[:-1], F[1:])
+    left_low = F[:-1] <= F[1:]  # which end is the bracket's low one
+    t_lo = np.where(left_low[:, None], T[:-1], T[1:])
+    t_hi = np.where(left_low[:, None], T[1:], T[:-1])
+    tcells = np.where((cells < lo)[:, None], t_lo, np.where((cells > hi)[:, None], t_hi, tcells))
+    cells = np.clip(cells, lo, hi)
+    omega = np.append(np.cumsum(cells[::-1])[::-1], 0.0)
+    tomega = np.vstack([np.cumsum(tcells[::-1], axis=0)[::-1], np.zeros((1, T.shape[1]))])
+    return omega, tomega
+
+
+def _log_speed_tangent(interp: HermiteInterpolator, grid: Grid, v, g, tv, tg):
+    """``log`` of the interpolated speed at ``interp``'s radii, and its tangents."""
+    k, k1 = interp.k, interp.k + 1
+    r = grid.r[:, None]
+    dv, tdv = v / grid.r - 2.0 * g, tv / r - 2.0 * tg
+    gap = np.append(grid.R_o - grid.r[:-1], 1.0)
+    safe = np.where(v > 0, v, 1.0)  # the outer wall's v = 0 serves the linear branch only
+    logw, tlogw = np.log(safe) - np.log(gap), tv / safe[:, None]
+    dlogw = dv / safe + np.append(1.0 / gap[:-1], 0.0)
+    tdlogw = tdv / safe[:, None] - (dv / safe**2)[:, None] * tv
+    h00, h10, h01, h11 = (c[:, None] for c in (interp.h00, interp.h10, interp.h01, interp.h11))
+    dx = interp.dx[:, None]
+    lk = (
+        interp.h00 * logw[k] + interp.h10 * interp.dx * dlogw[k]
+        + interp.h01 * logw[k1] + interp.h11 * interp.dx * dlogw[k1]
+    ) + np.log(grid.R_o - interp.r)  # fmt: skip
+    tlk = h00 * tlogw[k] + h10 * dx * tdlogw[k] + h01 * tlogw[k1] + h11 * dx * tdlogw[k1]
+    lin = interp.h00 * v[k] + interp.h10 * interp.dx * dv[k] + interp.h01 * v[k1]
+    lin = lin + interp.h11 * interp.dx * dv[k1]
+    tlin = h00 * tv[k] + h10 * dx * tdv[k] + h01 * tv[k1] + h11 * dx * tdv[k1]
+    use_v = interp.in_last | (v[k] <= 0) | (v[k1] <= 0)
+    log_v = np.where(use_v, np.log(np.where(use_v, lin, 1.0)), lk)
+    return log_v, np.where(use_v[:, None], tlin / np.where(use_v, lin, 1.0)[:, None], tlk)
+
+
+def log_speed_jacobian(r_eval, **flow) -> tuple[np.ndarray, np.ndarray]:
+    """``log v`` at ``r_eval`` and its exact derivatives by :data:`JACOBIAN_PARAMS`.
+
+    ``flow`` holds :func:`solve_gradient_flow`'s arguments (Dirichlet walls at both
+    ends: ``I_i`` and ``I_o`` are parameters). The derivative of the converged solve is
+    the implicit one, ``du/dtheta = -J^-1 dF/dtheta`` with the Newton system's own
+    tridiagonal Jacobian; the angular velocity's quadrature (its bracketing clip
+    included) and the interpolation in ``log v`` are differentiated as written.
+
+    Returns
+    -------
+    log_v : ndarray, shape (R,)
+    jacobian : ndarray, shape (R, 9)
+        ``d log v / d theta`` in the order of :data:`JACOBIAN_PARAMS`.
+    """
+    if flow.get("inner", "dirichlet") != "dirichlet" or flow.get("outer", "dirichlet") != (
+        "dirichlet"
+    ):
+        raise ValueError("log_speed_jacobian: both walls must be dirichlet")
+    sol = solve_gradient_flow(**flow)
+    grid, r, mu, u = sol.grid, sol.r, sol.mu, np.log(sol.I)
+    R_i, P, d = flow["R_i"], flow["P"], flow["d"]
+    mu_s, A, b, tau0, r0 = flow["mu_s"], flow["A"], flow["b"], flow["tau0"], flow["r0"]
+    h, a2 = (grid.R_o - grid.R_i) / grid.n, (A * d) ** 2
+    terms = dict(r=r, h=h, a2=a2, mu_s=mu_s, b=b, inner="dirichlet", outer="dirichlet")
+    _, lower, diag, upper = _residual(
+        u, mu, **terms, u_i=np.log(flow["I_i"]), u_o=np.log(flow["I_o"])
+    )
+    # dF/dtheta at the interior nodes (the wall rows are u - log I_wall)
+    e = np.exp(u)
+    den = mu_s + b * e
+    x = r - R_i
+    decay = np.exp(-x / r0)
+    dmu = {
+        "P": -mu / P,
+        "S0": (R_i / r) ** 2 / P,
+        "tau0": (1.0 - decay) / P,
+        "r0": -tau0 * decay * x / r0**2 / P,
+    }
+    um, up = np.append(2 * u[0] - u[1], u[:-1]), np.append(u[1:], 2 * u[-1] - u[-2])
+    q = (up - um) / (2 * h)
+    scheme = (up - 2 * u + um) / h**2 + q * q + q / r
+    dF = np.zeros((u.size, len(JACOBIAN_PARAMS)))
+    for j, name in enumerate(("P", "S0", "tau0", "r0")):
+        dF[:, j] = dmu[name] / den
+    dF[:, 4] = -mu / den**2
+    dF[:, 5] = 2 * A * d**2 * scheme
+    dF[:, 6] = -mu * e / den**2
+    dF[[0, -1], :] = 0.0
+    dF[0, 7] = -1.0 / flow["I_i"]
+    dF[-1, 8] = -1.0 / flow["I_o"]
+    ab = np.zeros((3, u.size))
+    ab[0, 1:], ab[1], ab[2, :-1] = upper[:-1], diag, lower[1:]
+    from scipy.linalg import solve_banded
+
+    du = -solve_banded((1, 1), ab, dF)
+    # gammadot = e^u / T, T = d sqrt(rho / P): d log gammadot / dP gains 1 / (2 P)
+    g = sol.gammadot
+    tg = g[:, None] * du
+    tg[:, 0] += g / (2 * P)
+    omega, tomega = _angular_velocity_tangent(g, tg, grid=grid)
+    v, tv = r * omega, r[:, None] * tomega
+    interp = HermiteInterpolator(grid, r_eval)
+    return _log_speed_tangent(interp, grid, v, g, tv, tg)
