@@ -1,4 +1,4 @@
-"""Synthetic datasets from the cooperative model, in the bundled dataset format.
+"""Synthetic datasets from the cooperative model (or the gradient model), in the bundled format.
 
 The flows are rate controlled, as in the experiment: the motor sets the wall speed, and
 the shear-stress level ``S0`` is found by root finding so that the first ring of grains
@@ -7,6 +7,11 @@ sensors give: multiplicative noise on the time-averaged speed plus a tracking fl
 (speeds far below it come out as noise of the floor's size), noise on phi(r), on the
 velocity fluctuation, on the wall stresses and P, and photoelastic tau(r), P(r) profiles
 for photoelastic particles. Every generating value is written to ``[provenance.truth]``.
+
+A particle type with ``rheology = "gradient"`` flows by the gradient model instead
+(:mod:`bayes_rheo.forward.gradient`; its ``A`` is that model's ``sqrt(nu)``), with the
+same walls: the wall fluidity ``g_w`` sets the wall's inertial number
+``I_w = mu_w g_w T``. The data of a rival rheology, for model recovery.
 """
 
 from __future__ import annotations
@@ -14,7 +19,7 @@ from __future__ import annotations
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 import pandas as pd
@@ -22,6 +27,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from scipy.optimize import brentq
 
 from bayes_rheo.errors import OptionError
+from bayes_rheo.forward import gradient
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.forward.grid import Grid
 from bayes_rheo.forward.params import FlowParams
@@ -62,7 +68,27 @@ class SimulatedDataset:
         datasets.write_dataset(Path(folder), self.meta, self.profiles)
 
 
-def rate_controlled_S0(target_v, r_first, params, *, lo=0.5, hi=3.0):
+def _gradient_flow(S0: float, params: dict) -> gradient.GradientSolution:
+    """Solve the gradient model's flow at ``S0``, its walls at ``I_w = mu_w g_w T``."""
+    P, R_i, R_o = params["P"], params["R_i"], params["R_o"]
+    T = ph.microscopic_time(params["d"], params["rho"], P)
+    stress = dict(R_i=R_i, S0=S0, tau0=params["tau0"], r0=params["r0"])
+    walls = {
+        f"I_{side}": float(ph.shear_stress(r, **stress) / P * params[f"g_{side}"] * T)
+        for side, r in (("i", R_i), ("o", R_o))
+    }
+    keep = ("grid", "R_i", "R_o", "d", "rho", "P", "tau0", "r0", "mu_s", "A", "b")
+    return gradient.solve_gradient_flow(S0=S0, **{k: params[k] for k in keep}, **walls)
+
+
+def _speed_at(r, S0: float, params: dict, rheology: str) -> np.ndarray:
+    """Return the speed at ``r`` [m/s] of the flow at ``S0`` under ``rheology``."""
+    if rheology == "gradient":
+        return _gradient_flow(S0, params).speed_at(r)
+    return ph.speed_profile(r, S0=S0, **params)
+
+
+def rate_controlled_S0(target_v, r_first, params, *, lo=0.5, hi=3.0, rheology="cooperative"):
     """Find ``S0`` [Pa] such that the speed at ``r_first`` is ``target_v`` [m/s].
 
     Parameters
@@ -75,6 +101,8 @@ def rate_controlled_S0(target_v, r_first, params, *, lo=0.5, hi=3.0):
         Every argument of :func:`bayes_rheo.forward.physics.speed_profile` except ``S0``.
     lo, hi : float
         Search bracket for ``S0 / (mu_s P)``.
+    rheology : {"cooperative", "gradient"}
+        The flow's rheology.
 
     Returns
     -------
@@ -82,9 +110,14 @@ def rate_controlled_S0(target_v, r_first, params, *, lo=0.5, hi=3.0):
         S0 [Pa].
     """
     scale = params["mu_s"] * params["P"]
+    if rheology == "gradient":
+        # a wall past yield held at a rate-controlled run's small I is a boundary layer
+        # the log-I Newton solve does not converge on (bayes_rheo.forward.gradient): the
+        # gradient model's rate-controlled runs creep, their wall below yield
+        hi = min(hi, 1.0)
 
     def misfit(x):
-        v = ph.speed_profile(np.array([r_first]), S0=x * scale, **params)[0]
+        v = _speed_at(np.array([r_first]), x * scale, params, rheology)[0]
         return np.log(max(v, 1e-300)) - np.log(target_v)
 
     if misfit(lo) > 0 or misfit(hi) < 0:
@@ -110,7 +143,8 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
         1 a transitional wall, past yield and sheared less than its stress asks)).
     particle : dict
         The particle type's entry (material, shape, d, rho, mu_s, A, b, phi_i, phi_rcp;
-        optional ``nu``, the cooperative length's exponent, 1/2 unless given).
+        optional ``nu``, the cooperative length's exponent, 1/2 unless given; optional
+        ``rheology``, ``"cooperative"`` unless ``"gradient"``).
     cell : dict
         ``R_i``, ``R_o`` [m], ``wall_speed`` [m/s].
     common : dict
@@ -144,7 +178,11 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
         g_i=g_i,
         g_o=common["g_o_over_g_i"] * g_i,
     )
-    if "nu" in particle:  # xi = A d |mu - mu_s|^-nu; without it, Eq. 7's 1/2
+    rheology = particle.get("rheology") or "cooperative"
+    if "nu" in particle and particle["nu"] is not None:  # xi = A d |mu - mu_s|^-nu
+        if rheology == "gradient":
+            raise OptionError(f"dataset {name}: nu is the cooperative length's exponent; "
+                              "the gradient model has none")  # fmt: skip
         params["nu"] = float(particle["nu"])
     if "wall_ratio" in dataset_spec:
         # stress controlled: S0 = wall_ratio mu_s P, and the inner wall at a fraction of
@@ -163,24 +201,28 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
         params["g_i"] = fraction * float(g_loc)
         params["g_o"] = common["g_o_over_g_i"] * params["g_i"]
     else:
-        S0 = rate_controlled_S0(common["slip"] * U, r[0], params)
-    sol = ph.solve_flow(S0=S0, **params)
+        S0 = rate_controlled_S0(common["slip"] * U, r[0], params, rheology=rheology)
+    sol = _gradient_flow(S0, params) if rheology == "gradient" else ph.solve_flow(S0=S0, **params)
     # the random draws, in this order: kinematics, stresses, the slow run
     profiles = _kinematics(r, sol, params, particle, common, rng)
     stress, photo = _stresses(r, S0, params, dataset_spec, common, rng)
     profiles |= photo
-    truth = {k: float(v) for k, v in params.items() if k != "grid"} | {
-        "S0": float(S0),
-        "phi_i": particle["phi_i"],
-        "phi0": common["phi0"],
-        "phi_rcp": particle["phi_rcp"],
-        "F_slope": common["F_slope"],
-        "slip": common["slip"],
-        "v_floor": common["v_floor"],
-        "inner": "dirichlet",
-        "outer": "dirichlet",
-        "S0_paper_reference": dataset_spec["S0_paper"],
-    }
+    truth = (
+        {k: float(v) for k, v in params.items() if k != "grid"}
+        | {
+            "S0": float(S0),
+            "phi_i": particle["phi_i"],
+            "phi0": common["phi0"],
+            "phi_rcp": particle["phi_rcp"],
+            "F_slope": common["F_slope"],
+            "slip": common["slip"],
+            "v_floor": common["v_floor"],
+            "inner": "dirichlet",
+            "outer": "dirichlet",
+            "S0_paper_reference": dataset_spec["S0_paper"],
+        }
+        | ({"rheology": "gradient"} if rheology == "gradient" else {})
+    )
     meta = {
         "dataset": name,
         "particle": dataset_spec["particle"],
@@ -200,6 +242,9 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
                 "Synthetic: simulated by bayes_rheo from the cooperative model with the "
                 "rheology of Fazelpour, Tang & Daniels Table 2; rate controlled (S0 solved "
                 "so the first ring moves at slip * wall_speed); see data/README.md."
+                if rheology == "cooperative"
+                else "Synthetic: simulated by bayes_rheo from the gradient model (Bouzid et "
+                "al. 2013, as transcribed; A = sqrt(nu)); not the paper's rheology."
             ),
             "truth": truth,
         },
@@ -311,6 +356,7 @@ class _Particle(_Strict):
     A: Positive
     b: Positive
     nu: Positive | None = None
+    rheology: Literal["cooperative", "gradient"] = "cooperative"
     phi_i: Annotated[float, Field(gt=0, lt=1)]
     phi_rcp: Annotated[float, Field(gt=0, lt=1)]
 

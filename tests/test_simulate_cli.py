@@ -255,3 +255,33 @@ def test_a_scenario_with_missing_unknown_or_dangling_keys_names_each(tmp_path, c
     spec.write_text("seed = [")
     assert main(["simulate", "--spec", str(spec), "--out", str(out), "--no-figure"]) == 1
     assert f"{spec}: not a TOML file" in capsys.readouterr().err
+
+
+def test_a_gradient_scenario_flows_by_the_gradient_model_and_differs_from_the_cooperative(
+    tmp_path,
+):
+    from bayes_rheo.forward.gradient import solve_gradient_flow
+    from bayes_rheo.io.datasets import load_dataset
+
+    spec = simulate.load_scenario(BUNDLED_DATA / "gradient.toml")
+    sims = simulate.simulate_all(spec)
+    for name, sim in sims.items():
+        t = sim.truth
+        assert t["rheology"] == "gradient" and "gradient model" in sim.meta["provenance"]["note"]
+        stress = dict(R_i=t["R_i"], tau0=t["tau0"], r0=t["r0"], S0=t["S0"])
+        T = ph.microscopic_time(t["d"], t["rho"], t["P"])
+        walls = {
+            f"I_{s}": float(ph.shear_stress(r, **stress)) / t["P"] * t[f"g_{s}"] * T
+            for s, r in (("i", t["R_i"]), ("o", t["R_o"]))
+        }
+        flow = {k: t[k] for k in ("R_o", "d", "rho", "P", "mu_s", "A", "b")}
+        sol = solve_gradient_flow(**flow, **stress, **walls)
+        sim.write(tmp_path / name)
+        ds = load_dataset(tmp_path / name)  # valid
+        resolved = ds.v > 10 * t["v_floor"]
+        assert resolved.sum() >= 5
+        z = np.log(ds.v[resolved] / sol.speed_at(ds.r[resolved])) / (ds.v_se / ds.v)[resolved]
+        assert np.median(np.abs(z)) < 1.5, name  # the data are the gradient model's flow
+        # and not the cooperative model's with the same parameters
+        coop = ph.speed_profile(ds.r[resolved], **flow, **stress, g_i=t["g_i"], g_o=t["g_o"])
+        assert np.max(np.abs(np.log(coop / sol.speed_at(ds.r[resolved])))) > 0.1, name

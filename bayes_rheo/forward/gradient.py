@@ -25,8 +25,15 @@ with ``mu(r) = tau(r) / P`` from Eq. 9. Walls: a given I (``"dirichlet"``: a lat
 or the local ``I_w = (mu_w - mu_s) / b`` of a wall past yield) or no flux (``I' = 0``).
 Discretised by second-order central differences on the uniform grid of
 :class:`~bayes_rheo.forward.grid.Grid` and solved by damped Newton steps on the
-tridiagonal Jacobian; ``gammadot = I / T`` and the speed follow as for the cooperative
-model (:mod:`.speed`). Measured accuracy: ``BENCHMARKS.md``, "The gradient model".
+tridiagonal Jacobian, started from Newton on the equation in I itself (robust from a
+rough start; its solution differs by the discretisation error only);
+``gammadot = I / T`` and the speed follow as for the cooperative model (:mod:`.speed`).
+Measured accuracy: ``BENCHMARKS.md``, "The gradient model's forward solve".
+
+Not solved: a wall past yield held orders of magnitude below its local I (a rate-
+controlled run whose wall would yield). The log form's central differences are then
+stiff across the wall's boundary layer and Newton stalls; the solve says so
+(``ValueError``) rather than return an unconverged flow.
 """
 
 from __future__ import annotations
@@ -41,6 +48,8 @@ from bayes_rheo.forward.speed import HermiteInterpolator, angular_velocity
 
 #: Wall conditions: the wall's inertial number given, or no flux of it.
 WALL_MODES = ("dirichlet", "zero_flux")
+#: The largest Newton step in log I at any node (a factor e^4 in I).
+MAX_STEP = 4.0
 
 
 def relaxation_lengths(mu, *, mu_s, A, d):
@@ -85,6 +94,11 @@ class GradientSolution:
     grid: Grid
     iterations: int
 
+    @property
+    def g(self) -> np.ndarray:
+        """The fluidity ``gammadot / mu`` [1/s] (what Eq. 11 relates to delta_v)."""
+        return self.gammadot / self.mu
+
     def speed_at(self, r) -> np.ndarray:
         """Return the speed at radii ``r`` in [R_i, R_o] [m/s]."""
         r = np.asarray(r, dtype=float)
@@ -123,15 +137,70 @@ def _residual(u, mu, *, r, h, a2, mu_s, b, inner, outer, u_i, u_o):
 
 
 def _first_guess(mu, r, *, mu_s, A, b, d, inner, outer, u_i, u_o):
-    """Return Newton's start: the local I above yield, the linearised decay below it."""
-    length = relaxation_lengths(np.minimum(mu, mu_s * (1 - 1e-6)), mu_s=mu_s, A=A, d=d)
-    creep = np.concatenate([[0.0], np.cumsum(np.diff(r) / length[1:])])
-    start = u_i if inner == "dirichlet" else np.log(max((mu[0] - mu_s) / b, 1e-6))
-    u = start - creep
-    u = np.maximum(u, np.log(np.maximum((mu - mu_s) / b, 1e-300)))
+    """Return Newton's start: the linearised solution about the local one, then the creep.
+
+    Past yield next to the inner wall, a wall away from its local I relaxes to it over
+    the length above yield: ``I = I_loc + (I_w - I_loc(R_i)) exp(-x / l)``. Beyond the
+    yielded layer (or from a wall below yield) I decays over the length below yield.
+    """
+    local = np.maximum((mu - mu_s) / b, 0.0)
+    below = relaxation_lengths(np.minimum(mu, mu_s * (1 - 1e-6)), mu_s=mu_s, A=A, d=d)
+    creep = np.concatenate([[0.0], np.cumsum(np.diff(r) / below[1:])])
+    wall = np.exp(u_i) if inner == "dirichlet" else max(local[0], 1e-6)
+    if mu[0] <= mu_s:
+        u = np.log(wall) - creep
+    else:
+        above = relaxation_lengths(mu[0], mu_s=mu_s, A=A, d=d)
+        layer = np.maximum(local + (wall - local[0]) * np.exp(-(r - r[0]) / above), 1e-300)
+        yielded = np.flatnonzero(mu <= mu_s)
+        edge = yielded[0] - 1 if yielded.size else r.size - 1
+        u = np.log(layer)
+        decay = np.log(layer[edge]) - (creep - creep[edge])
+        u[edge:] = np.maximum(u[edge:], decay[edge:])
     if outer == "dirichlet":
         u = u + (u_o - u[-1]) * (r - r[0]) / (r[-1] - r[0])
+    if inner == "dirichlet":  # the wall rows hold from the start
+        u[0] = u_i
     return u
+
+
+def _linear_newton(inertial, mu, *, r, h, a2, mu_s, b, inner, outer, I_i, I_o, steps=50):
+    """Return I from Newton on the equation in I itself (robust from a rough start).
+
+    The operator is linear in I and the source mildly nonlinear, so this converges where
+    the log form, stiff next to a wall held far from its local I, would crawl. Its
+    solution differs from the log form's by the discretisation error only.
+    """
+    for _ in range(steps):
+        ext = np.concatenate(
+            [
+                [inertial[1] if inner == "zero_flux" else 2 * I_i - inertial[1]],
+                inertial,
+                [inertial[-2] if outer == "zero_flux" else 2 * I_o - inertial[-2]],
+            ]
+        )
+        lap = (ext[2:] - 2 * inertial + ext[:-2]) / h**2 + (ext[2:] - ext[:-2]) / (2 * h * r)
+        den = mu_s + b * inertial
+        F = a2 * lap - inertial * (1.0 - mu / den)
+        lower = a2 * (1 / h**2 - 1 / (2 * h * r))
+        upper = a2 * (1 / h**2 + 1 / (2 * h * r))
+        diag = -2 * a2 / h**2 - (1.0 - mu * mu_s / den**2)
+        if inner == "dirichlet":
+            F[0], diag[0], upper[0] = inertial[0] - I_i, 1.0, 0.0
+        else:
+            upper[0] = upper[0] + lower[0]
+        if outer == "dirichlet":
+            F[-1], diag[-1], lower[-1] = inertial[-1] - I_o, 1.0, 0.0
+        else:
+            lower[-1] = lower[-1] + upper[-1]
+        dI = solve_tridiagonal(lower, diag, upper, -F)
+        # a node may not lose more than nine tenths of its I in one step
+        shrink = np.where(dI < 0, -0.9 * inertial / np.where(dI < 0, dI, -1.0), np.inf)
+        t = min(1.0, float(np.min(shrink)))
+        inertial = inertial + t * dI
+        if np.max(np.abs(t * dI) / inertial) < 1e-6:
+            break
+    return inertial
 
 
 def solve_inertial_number(
@@ -167,23 +236,29 @@ def solve_inertial_number(
     u_o = float(np.log(I_o)) if outer == "dirichlet" else 0.0
     terms = dict(r=r, h=h, a2=(A * d) ** 2, mu_s=mu_s, b=b, inner=inner, outer=outer)
     u = _first_guess(mu, r, mu_s=mu_s, A=A, b=b, d=d, inner=inner, outer=outer, u_i=u_i, u_o=u_o)
+    start = _linear_newton(
+        np.exp(u), mu, **terms, I_i=np.exp(u_i), I_o=np.exp(u_o)
+    )  # the log form's start: its solution within the discretisation error
+    u = np.log(start)
     F, lower, diag, upper = _residual(u, mu, **terms, u_i=u_i, u_o=u_o)
     step = 0
     while step < max_steps:
         step += 1
         du = solve_tridiagonal(lower, diag, upper, -F)
         size = float(np.max(np.abs(du)))
-        t, norm = 1.0, float(np.linalg.norm(F))
-        while True:  # damped: the step is halved until the residual falls
+        # damped: at most MAX_STEP in log I at any node, then halved until the residual falls
+        t, norm = min(1.0, MAX_STEP / size) if size > 0 else 1.0, float(np.linalg.norm(F))
+        while True:
             trial = u + t * du
-            F_t, lo_t, di_t, up_t = _residual(trial, mu, **terms, u_i=u_i, u_o=u_o)
+            with np.errstate(over="ignore", invalid="ignore"):  # a wild trial is rejected
+                F_t, lo_t, di_t, up_t = _residual(trial, mu, **terms, u_i=u_i, u_o=u_o)
             if (np.all(np.isfinite(F_t)) and np.linalg.norm(F_t) < norm) or t < 1e-3:
                 break
             t /= 2
         u, F, lower, diag, upper = trial, F_t, lo_t, di_t, up_t
         if t * size < tol:
             break
-    if t * size >= tol:
+    if not t * size < tol:
         raise ValueError(f"gradient model: Newton did not converge in {max_steps} steps")
     if not np.all(np.isfinite(u)):
         raise ValueError("gradient model: the solve failed (non-finite log I)")
