@@ -21,7 +21,7 @@ from bayes_rheo.analysis.compare import (
 from bayes_rheo.analysis.derived import posterior_fields
 from bayes_rheo.analysis.loo import dataset_log_likelihood, rheology_preference
 from bayes_rheo.analysis.new_types import predict_new_type, predict_new_type_speed, unseen_types
-from bayes_rheo.analysis.reports import report
+from bayes_rheo.analysis.reports import CompareReport, report
 from bayes_rheo.analysis.undetermined import what_would_settle, yielded_width
 from bayes_rheo.inference.fit import with_group_scales
 from bayes_rheo.inference.model import (
@@ -191,6 +191,14 @@ def test_the_exponent_is_judged_against_one_half_by_the_rope_rule(nu, rel_sd, ex
     assert "exponent" not in report(with_attrs(fake_result({"mu_s": [0.24] * 5})))
 
 
+#: A report with nothing in it but what a test puts there.
+_EMPTY_REPORT = {
+    "converged": True, "reasons": [], "unreliable": False, "verdict": {}, "effects": {},
+    "undetermined": {}, "rule": "", "group_scales": [], "contrasts": [], "predictions": [],
+    "loo": None,
+}  # fmt: skip
+
+
 def _fit_with_loglik(spec_name: str, ll: np.ndarray) -> xr.DataTree:
     """A fit of spec ``spec_name`` with the given pointwise log-likelihood (draw, ring)."""
     n_ds, n_ring = 6, ll.shape[1] // 6
@@ -235,6 +243,13 @@ def test_the_rheology_sentence_prefers_the_better_fit_and_says_when_it_cannot_te
     sentence = rheology_preference(rough)["sentence"]
     assert "dataset at a time, the data cannot be compared: PSIS-LOO is unreliable" in sentence
     assert "not to be read as a preference" in sentence
+    # and no stacking weights are given where PSIS is unreliable; where it is, they are
+    loo = rheology_preference(rough)["loo"]
+    assert all(r["weight"] is None and not r["reliable"] for r in loo["datasets"])
+    weights = [r["weight"] for r in pref["loo"]["rings"]]
+    assert all(r["reliable"] for r in pref["loo"]["rings"]) and sum(weights) == pytest.approx(1)
+    text = str(CompareReport({**_EMPTY_REPORT, "loo": loo}))
+    assert "no stacking weights" in text and "unreliable here" in text
 
 
 def test_dataset_log_likelihood_sums_every_measurement_of_a_dataset():

@@ -17,6 +17,10 @@ from bayes_rheo.io.results import StoredResult
 
 #: Pareto k above which a PSIS-LOO term is unreliable (Vehtari et al.).
 PARETO_K_MAX = 0.7
+#: Share of a level's points with Pareto k > PARETO_K_MAX above which its LOO is not read.
+UNRELIABLE_SHARE = 0.01
+#: An elpd difference beyond this many of its standard errors is a preference.
+PREFERENCE_SE = 2.0
 
 #: Observed variables whose dimension is labelled "dataset/i" or by dataset name.
 _PER_DATASET = {
@@ -66,7 +70,10 @@ def loo_comparison(results: dict[str, xr.DataTree]) -> dict:
     -------
     dict
         ``{"rings": [...], "datasets": [...]}``, rows sorted best first with
-        ``model, elpd, se, elpd_diff, dse, weight, p_loo, pareto_k_max, n_bad_k``.
+        ``model, elpd, se, elpd_diff, dse, weight, p_loo, pareto_k_max, n_bad_k, n,
+        reliable``; at a level where more than ``UNRELIABLE_SHARE`` of the points have
+        Pareto k > ``PARETO_K_MAX``, ``reliable`` is false and ``weight`` is None (no
+        stacking weights from a PSIS that cannot leave those points out).
     """
     import arviz as az
 
@@ -114,14 +121,14 @@ def loo_comparison(results: dict[str, xr.DataTree]) -> dict:
                     "n": int(k.size),
                 }
             )
+        # where PSIS cannot leave the points out, its weights are not printed as if usable
+        reliable = sum(r["n_bad_k"] for r in rows) <= UNRELIABLE_SHARE * sum(r["n"] for r in rows)
+        for row in rows:
+            row["reliable"] = reliable
+            if not reliable:
+                row["weight"] = None
         out[level] = sorted(rows, key=lambda r: -r["elpd"])
     return out
-
-
-#: An elpd difference beyond this many of its standard errors is a preference.
-PREFERENCE_SE = 2.0
-#: Share of a level's points with Pareto k > PARETO_K_MAX above which its LOO is not read.
-UNRELIABLE_SHARE = 0.01
 
 
 def rheology_label(spec) -> str:

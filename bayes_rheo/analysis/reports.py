@@ -290,10 +290,18 @@ def _text(rep: Mapping) -> str:
                 f"{f'k>{PARETO_K_MAX}':>6}"
             )
             for r in rows:
+                weight = r.get("weight", 1.0)
                 lines.append(
                     f"  {r['model']:<{w}} {r['elpd']:>10.1f} {r['se']:>7.1f} "
                     f"{r.get('elpd_diff', 0.0):>8.1f} {r.get('dse', 0.0):>7.1f} "
-                    f"{r.get('weight', 1.0):>7.2f} {r['n_bad_k']:>3}/{r['n']}"
+                    f"{'-' if weight is None else f'{weight:.2f}':>7} {r['n_bad_k']:>3}/{r['n']}"
+                )
+            if not rows[0].get("reliable", True):
+                bad, total = sum(r["n_bad_k"] for r in rows), sum(r["n"] for r in rows)
+                lines.append(
+                    f"  PSIS-LOO is unreliable here (Pareto k > {PARETO_K_MAX} for {bad} of "
+                    f"{total} points): no stacking weights, and the elpd differences are not "
+                    "a preference"
                 )
     if rep.get("rheology"):
         models = "; ".join(rep["rheology"]["models"])
