@@ -1,7 +1,8 @@
 """bayes_rheo from Python: read datasets and specs, fit, and ask the result.
 
-The main job in five lines, with the defaults of ``bayes-rheo fit`` (the hierarchical
-spec, 4 chains, 400 warm-up draws, then draws until converged)::
+The main job in five lines, with the defaults of ``bayes-rheo fit`` (the default spec,
+``models/cooperative.toml``, hierarchical over shape and material; 4 chains, 400 warm-up
+draws, then draws until converged)::
 
     import bayes_rheo as br
     result = br.fit(br.load_datasets(), seed=0)   # the bundled eight datasets
@@ -107,7 +108,7 @@ def fit(
     datasets : sequence of Dataset, or dataset folders, optional
         The data (default: the bundled eight datasets).
     model : path, shipped spec name or ModelSpec, optional
-        The model (default: the hierarchical spec).
+        The model (default: ``models/cooperative.toml``, hierarchical over shape and material).
     seed : int
         Random seed: the same seed, data, model and settings give the same draws, from
         here or from the command line, whatever the compile caches hold.
