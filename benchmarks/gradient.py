@@ -1,0 +1,95 @@
+"""The gradient model's forward solve: grid convergence, the independent solver, the
+relaxation lengths, the Jacobian and the cost, as BENCHMARKS.md quotes them.
+
+Run: python3 -m uv run python benchmarks/gradient.py
+"""
+
+import bayes_rheo  # noqa: F401  first, before numpy: it pins OpenBLAS's kernels
+
+# isort: split
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
+from test_gradient import CASES, CELL, RHEOLOGY, _independent, _measured_length  # noqa: E402
+
+from bayes_rheo.forward.gradient import (  # noqa: E402
+    JACOBIAN_PARAMS,
+    log_speed_jacobian,
+    solve_gradient_flow,
+)
+
+RINGS = CELL["R_i"] + CELL["d"] * (0.5 + np.arange(30))
+
+
+def speeds(case, cells_per_grain=32, **extra):
+    """v at the rings, the solve at ``cells_per_grain`` intervals per grain."""
+    sol = solve_gradient_flow(
+        **CELL, **RHEOLOGY, **case, I_o=1e-12, cells_per_grain=cells_per_grain, **extra
+    )
+    return sol.speed_at(RINGS)
+
+
+def main():
+    print("self-convergence: max |d log v| at the rings with v > 1e-9 m/s, against 256 per grain")
+    print(f"{'case':<13}" + "".join(f"{n:>10}" for n in (8, 16, 32, 64)))
+    for name, case in CASES.items():
+        ref = speeds(case, 256)
+        keep = ref > 1e-9
+        errs = [np.max(np.abs(np.log(speeds(case, n)[keep] / ref[keep]))) for n in (8, 16, 32, 64)]
+        print(f"{name:<13}" + "".join(f"{e:>10.1e}" for e in errs))
+
+    print("\nagainst scipy solve_bvp (tol 1e-6), 32 per grain: max |d log v|")
+    for name, case in CASES.items():
+        v = speeds(case)
+        keep = v > 1e-9
+        print(
+            f"  {name:<13}{np.max(np.abs(np.log(v[keep]) - _independent(case, RINGS[keep]))):.1e}"
+        )
+
+    print("\nrelaxation length measured / predicted, at |mu - mu_s|:")
+    gaps = (1e-3, 3e-3, 1e-2, 3e-2, 1e-1)
+    print(f"{'':<8}" + "".join(f"{g:>9.0e}" for g in gaps))
+    for below in (True, False):
+        ratios = [_measured_length(0.25 - g if below else 0.25 + g, below=below) for g in gaps]
+        print(f"{'below' if below else 'above':<8}" + "".join(f"{x:>9.4f}" for x in ratios))
+
+    print("\nJacobian against central differences (elasticities), worst over 12 rings x 9 params")
+    r = RINGS[:12]
+    for name, case in CASES.items():
+        flow = {**CELL, **RHEOLOGY, **case, "I_o": 1e-12, "tol": 1e-14}
+        _, jac = log_speed_jacobian(r, **flow)
+        worst = 0.0
+        for j, p in enumerate(JACOBIAN_PARAMS):
+            step = 1e-6 * flow[p]
+            up = np.log(solve_gradient_flow(**{**flow, p: flow[p] + step}).speed_at(r))
+            down = np.log(solve_gradient_flow(**{**flow, p: flow[p] - step}).speed_at(r))
+            numeric = flow[p] * (up - down) / (2 * step)
+            worst = max(
+                worst,
+                np.max(np.abs(flow[p] * jac[:, j] - numeric)) / (np.max(np.abs(numeric)) + 1),
+            )
+        print(f"  {name:<13}{worst:.1e}")
+
+    print("\none solve at 32 per grain, median of 20 [ms]; and with the Jacobian")
+    for name, case in CASES.items():
+        flow = {**CELL, **RHEOLOGY, **case, "I_o": 1e-12}
+        solve, jacobian = [], []
+        for _ in range(20):
+            t = time.perf_counter()
+            solve_gradient_flow(**flow)
+            solve.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            log_speed_jacobian(RINGS[:12], **flow)
+            jacobian.append(time.perf_counter() - t)
+        print(
+            f"  {name:<13}{1e3 * statistics.median(solve):6.2f} {1e3 * statistics.median(jacobian):6.2f}"
+        )
+
+
+if __name__ == "__main__":
+    main()
