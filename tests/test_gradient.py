@@ -138,3 +138,14 @@ def test_the_jacobian_of_log_v_is_the_finite_differences_of_the_solve(name):
     np.testing.assert_allclose(
         log_v, np.log(solve_gradient_flow(**flow).speed_at(r)), rtol=0, atol=1e-12
     )
+
+
+def test_a_wall_far_below_its_local_inertial_number_fails_loudly_not_silently():
+    # a wall past yield (mu_w = 0.84 against mu_s = 0.28) held at I = 1e-4, 5000 times
+    # below its local I: the log form's Newton stalls there, and says so
+    cell = dict(R_i=0.06, R_o=0.16, d=0.004, rho=2500.0, P=4000.0, tau0=120.0, r0=0.012)
+    with pytest.raises(ValueError, match="did not converge"):
+        solve_gradient_flow(
+            **cell, S0=3 * 0.28 * 4000.0, mu_s=0.28, A=0.6, b=0.9, I_i=1.3e-4, I_o=2e-9,
+            cells_per_grain=64,
+        )  # fmt: skip
