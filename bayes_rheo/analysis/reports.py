@@ -207,8 +207,8 @@ def _text(rep: Mapping) -> str:
         lines += ["the fit has not converged:"] + [f"  {r}" for r in rep["reasons"]]
         withheld = all(w == WITHHELD for w in rep["verdict"].values())
         lines.append(
-            "verdict withheld: refit with longer chains (or ask for it anyway, forced: "
-            "every line is then marked unreliable)"
+            "verdict withheld: refit with longer chains (a forced verdict is given with "
+            "every line marked unreliable)"
             if withheld
             else "UNRELIABLE: every line below comes from an unconverged fit"
         )
