@@ -44,7 +44,7 @@ import numpy as np
 
 from bayes_rheo.forward.grid import Grid
 from bayes_rheo.forward.numerov import solve_tridiagonal
-from bayes_rheo.forward.speed import HermiteInterpolator, angular_velocity
+from bayes_rheo.forward.speed import HermiteInterpolator, angular_velocity, speed_at
 
 #: Wall conditions: the wall's inertial number given, or no flux of it.
 WALL_MODES = ("dirichlet", "zero_flux")
@@ -101,18 +101,27 @@ class GradientSolution:
 
     def speed_at(self, r) -> np.ndarray:
         """Return the speed at radii ``r`` in [R_i, R_o] [m/s]."""
-        r = np.asarray(r, dtype=float)
-        out = np.zeros(r.shape)
-        inside = r < self.grid.R_o
-        if np.any(inside):
-            interp = HermiteInterpolator(self.grid, r[inside])
-            out[inside] = interp(self.v, self.gammadot, grid=self.grid)
-        return out
+        return speed_at(r, self.v, self.gammadot, grid=self.grid)
+
+
+def _wall_rows(F, lower, diag, upper, x, *, inner, outer, x_i, x_o):
+    """Set a Newton system's wall rows (in place).
+
+    A Dirichlet node is its value ``x_i`` / ``x_o``; a no-flux node's mirror doubles its
+    neighbour's coefficient.
+    """
+    if inner == "dirichlet":
+        F[0], diag[0], upper[0] = x[0] - x_i, 1.0, 0.0
+    else:
+        upper[0] = upper[0] + lower[0]
+    if outer == "dirichlet":
+        F[-1], diag[-1], lower[-1] = x[-1] - x_o, 1.0, 0.0
+    else:
+        lower[-1] = lower[-1] + upper[-1]
 
 
 def _residual(u, mu, *, r, h, a2, mu_s, b, inner, outer, u_i, u_o):
     """Residual of the discretised equation and its tridiagonal Jacobian in u."""
-    n = u.size - 1
     # ghost nodes: a no-flux wall mirrors its neighbour, a Dirichlet wall is its value
     left = u[1] if inner == "zero_flux" else 2 * u_i - u[1]
     right = u[-2] if outer == "zero_flux" else 2 * u_o - u[-2]
@@ -124,15 +133,7 @@ def _residual(u, mu, *, r, h, a2, mu_s, b, inner, outer, u_i, u_o):
     lower = a2 * (1 / h**2 - q / h - 1 / (2 * h * r))
     upper = a2 * (1 / h**2 + q / h + 1 / (2 * h * r))
     diag = -2 * a2 / h**2 - mu * b * e / (mu_s + b * e) ** 2
-    # walls: a Dirichlet node is its value; a no-flux node's mirror doubles its neighbour
-    if inner == "dirichlet":
-        F[0], diag[0], upper[0] = uc[0] - u_i, 1.0, 0.0
-    else:
-        upper[0] = upper[0] + lower[0]
-    if outer == "dirichlet":
-        F[n], diag[n], lower[n] = uc[n] - u_o, 1.0, 0.0
-    else:
-        lower[n] = lower[n] + upper[n]
+    _wall_rows(F, lower, diag, upper, uc, inner=inner, outer=outer, x_i=u_i, x_o=u_o)
     return F, lower, diag, upper
 
 
@@ -185,14 +186,7 @@ def _linear_newton(inertial, mu, *, r, h, a2, mu_s, b, inner, outer, I_i, I_o, s
         lower = a2 * (1 / h**2 - 1 / (2 * h * r))
         upper = a2 * (1 / h**2 + 1 / (2 * h * r))
         diag = -2 * a2 / h**2 - (1.0 - mu * mu_s / den**2)
-        if inner == "dirichlet":
-            F[0], diag[0], upper[0] = inertial[0] - I_i, 1.0, 0.0
-        else:
-            upper[0] = upper[0] + lower[0]
-        if outer == "dirichlet":
-            F[-1], diag[-1], lower[-1] = inertial[-1] - I_o, 1.0, 0.0
-        else:
-            lower[-1] = lower[-1] + upper[-1]
+        _wall_rows(F, lower, diag, upper, inertial, inner=inner, outer=outer, x_i=I_i, x_o=I_o)
         dI = solve_tridiagonal(lower, diag, upper, -F)
         # a node may not lose more than nine tenths of its I in one step
         shrink = np.where(dI < 0, -0.9 * inertial / np.where(dI < 0, dI, -1.0), np.inf)
@@ -403,12 +397,13 @@ def log_speed_jacobian(r_eval, **flow) -> tuple[np.ndarray, np.ndarray]:
     mu_s, A, b, tau0, r0 = flow["mu_s"], flow["A"], flow["b"], flow["tau0"], flow["r0"]
     h, a2 = (grid.R_o - grid.R_i) / grid.n, (A * d) ** 2
     terms = dict(r=r, h=h, a2=a2, mu_s=mu_s, b=b, inner="dirichlet", outer="dirichlet")
-    _, lower, diag, upper = _residual(
+    F, lower, diag, upper = _residual(
         u, mu, **terms, u_i=np.log(flow["I_i"]), u_o=np.log(flow["I_o"])
     )
     # dF/dtheta at the interior nodes (the wall rows are u - log I_wall)
     e = np.exp(u)
     den = mu_s + b * e
+    scheme = (F + 1.0 - mu / den) / a2  # the residual's own differences of u''+u'^2+u'/r
     x = r - R_i
     decay = np.exp(-x / r0)
     dmu = {
@@ -417,9 +412,6 @@ def log_speed_jacobian(r_eval, **flow) -> tuple[np.ndarray, np.ndarray]:
         "tau0": (1.0 - decay) / P,
         "r0": -tau0 * decay * x / r0**2 / P,
     }
-    um, up = np.append(2 * u[0] - u[1], u[:-1]), np.append(u[1:], 2 * u[-1] - u[-2])
-    q = (up - um) / (2 * h)
-    scheme = (up - 2 * u + um) / h**2 + q * q + q / r
     dF = np.zeros((u.size, len(JACOBIAN_PARAMS)))
     for j, name in enumerate(("P", "S0", "tau0", "r0")):
         dF[:, j] = dmu[name] / den
@@ -429,11 +421,7 @@ def log_speed_jacobian(r_eval, **flow) -> tuple[np.ndarray, np.ndarray]:
     dF[[0, -1], :] = 0.0
     dF[0, 7] = -1.0 / flow["I_i"]
     dF[-1, 8] = -1.0 / flow["I_o"]
-    ab = np.zeros((3, u.size))
-    ab[0, 1:], ab[1], ab[2, :-1] = upper[:-1], diag, lower[1:]
-    from scipy.linalg import solve_banded
-
-    du = -solve_banded((1, 1), ab, dF)
+    du = -solve_tridiagonal(lower, diag, upper, dF)
     # gammadot = e^u / T, T = d sqrt(rho / P): d log gammadot / dP gains 1 / (2 P)
     g = sol.gammadot
     tg = g[:, None] * du

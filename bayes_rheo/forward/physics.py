@@ -42,7 +42,7 @@ from bayes_rheo.forward.numerov import (
     solve_tridiagonal,
 )
 from bayes_rheo.forward.params import FIXED_EXPONENT
-from bayes_rheo.forward.speed import HermiteInterpolator, angular_velocity
+from bayes_rheo.forward.speed import angular_velocity, speed_at
 
 # --------------------------------------------------------------------------------------
 # Closed-form constitutive pieces (Eqs. 1-5, 7-10)
@@ -277,13 +277,7 @@ class FlowSolution:
 
     def speed_at(self, r) -> np.ndarray:
         """Return the speed at radii ``r`` in [R_i, R_o] [m/s]."""
-        r = np.asarray(r, dtype=float)
-        out = np.zeros(r.shape)
-        inside = r < self.grid.R_o
-        if np.any(inside):
-            interp = HermiteInterpolator(self.grid, r[inside])
-            out[inside] = interp(self.v, self.gammadot, grid=self.grid)
-        return out
+        return speed_at(r, self.v, self.gammadot, grid=self.grid)
 
 
 def fluidity_field(

@@ -127,3 +127,16 @@ class HermiteInterpolator:
         )
         use_v = self.in_last | (v[k] <= 0) | (v[k1] <= 0)
         return xp.where(use_v, lin, xp.exp(xp.where(use_v, 0.0, lk)))
+
+
+def speed_at(r, v, gammadot, *, grid: Grid) -> np.ndarray:
+    """Speed [m/s] at radii ``r`` in [R_i, R_o] from its values and the shear rate at the nodes.
+
+    Interpolated by :class:`HermiteInterpolator`; zero at the outer wall (fixed).
+    """
+    r = np.asarray(r, dtype=float)
+    out = np.zeros(r.shape)
+    inside = r < grid.R_o
+    if np.any(inside):
+        out[inside] = HermiteInterpolator(grid, r[inside])(v, gammadot, grid=grid)
+    return out
