@@ -1,5 +1,7 @@
 """The gradient model's forward solve: grid convergence, the independent solver, the
-relaxation lengths, the Jacobian and the cost, as BENCHMARKS.md quotes them.
+relaxation lengths, the Jacobian and the cost, as BENCHMARKS.md quotes them; then the
+fused kernel's gradient rheology against that solve, and its cost against the
+cooperative rheology's in the same kernel.
 
 Run: python3 -m uv run python benchmarks/gradient.py
 """
@@ -15,8 +17,16 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
-from test_gradient import CASES, CELL, RHEOLOGY, _independent, _measured_length  # noqa: E402
+from test_gradient import (  # noqa: E402
+    CASES,
+    CELL,
+    RHEOLOGY,
+    _independent,
+    _kernel_inputs,
+    _measured_length,
+)
 
+from bayes_rheo.forward import kernel  # noqa: E402
 from bayes_rheo.forward.gradient import (  # noqa: E402
     JACOBIAN_PARAMS,
     log_speed_jacobian,
@@ -88,6 +98,54 @@ def main():
             jacobian.append(time.perf_counter() - t)
         print(
             f"  {name:<13}{1e3 * statistics.median(solve):6.2f} {1e3 * statistics.median(jacobian):6.2f}"
+        )
+
+    print("\nfused kernel (8 per grain, the fit's grid), 12 rings: |log v - numpy solve|, worst")
+    print("Jacobian error (elasticities, against its own central differences), median of 200")
+    print("calls [ms] of the gradient and the cooperative rheology on the same inputs, ratio")
+    for name in CASES:
+        params, layout, offsets, r, grid, row = _kernel_inputs(name)
+        log_v, jac = kernel.log_speed_batch(params, layout, offsets, r)
+        T = CELL["d"] / np.sqrt(CELL["P"] / CELL["rho"])
+        mu_o = (row["S0"] * (CELL["R_i"] / CELL["R_o"]) ** 2 + CELL["tau0"] * (
+            1 - np.exp(-(CELL["R_o"] - CELL["R_i"]) / CELL["r0"])
+        )) / CELL["P"]  # fmt: skip
+        ref = solve_gradient_flow(
+            **CELL, **RHEOLOGY, S0=row["S0"], I_i=CASES[name]["I_i"],
+            I_o=row["g_o"] * mu_o * T, grid=grid,
+        )  # fmt: skip
+        gap = np.max(np.abs(log_v - np.log(ref.speed_at(r))))
+        worst = 0.0
+        for j in range(kernel.NPAR - 1):
+            step = 1e-6 * params[0, j]
+            up, down = params.copy(), params.copy()
+            up[0, j] += step
+            down[0, j] -= step
+            numeric = (
+                params[0, j]
+                * (
+                    kernel.log_speed_batch(up, layout, offsets, r)[0]
+                    - kernel.log_speed_batch(down, layout, offsets, r)[0]
+                )
+                / (2 * step)
+            )
+            err = np.max(np.abs(params[0, j] * jac[:, j] - numeric)) / (
+                np.max(np.abs(numeric)) + 1
+            )
+            worst = max(worst, err)
+        cooperative = layout.copy()
+        cooperative[0, 7] = kernel.COOPERATIVE
+        times = {}
+        for label, lay in (("gradient", layout), ("cooperative", cooperative)):
+            runs = []
+            for _ in range(200):
+                t = time.perf_counter()
+                kernel.log_speed_batch(params, lay, offsets, r)
+                runs.append(time.perf_counter() - t)
+            times[label] = statistics.median(runs)
+        print(
+            f"  {name:<13}{gap:9.1e}{worst:9.1e}{1e3 * times['gradient']:8.3f}"
+            f"{1e3 * times['cooperative']:8.3f}{times['gradient'] / times['cooperative']:7.1f}x"
         )
 
 

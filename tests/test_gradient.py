@@ -149,3 +149,66 @@ def test_a_wall_far_below_its_local_inertial_number_fails_loudly_not_silently():
             **cell, S0=3 * 0.28 * 4000.0, mu_s=0.28, A=0.6, b=0.9, I_i=1.3e-4, I_o=2e-9,
             cells_per_grain=64,
         )  # fmt: skip
+
+
+def _kernel_inputs(name: str, *, inner: str = "dirichlet"):
+    """One dataset's kernel inputs for a case: the walls' I as fluidities ``I / (mu_w T)``."""
+    from bayes_rheo.forward import kernel
+
+    c, k, case = CELL, RHEOLOGY, CASES[name]
+    T = c["d"] / np.sqrt(c["P"] / c["rho"])
+    grid = Grid.default(c["R_i"], c["R_o"], c["d"], 8)
+    mu = (case["S0"] * (c["R_i"] / grid.r) ** 2 + c["tau0"] * (
+        1 - np.exp(-(grid.r - c["R_i"]) / c["r0"])
+    )) / c["P"]  # fmt: skip
+    g_i, g_o = case["I_i"] / (mu[0] * T), 1e-12 / (mu[-1] * T)
+    row = dict(P=c["P"], S0=case["S0"], tau0=c["tau0"], r0=c["r0"], **k, g_i=g_i, g_o=g_o, nu=0.5)
+    params = np.array([[row[p] for p in kernel.PARAMS]])
+    layout = kernel.layout(
+        R_i=c["R_i"], R_o=c["R_o"], d=c["d"], rho=c["rho"], n=grid.n, inner=inner,
+        rheology="gradient",
+    )[None]  # fmt: skip
+    r = c["R_i"] + c["d"] * (0.5 + np.arange(12))
+    return params, layout, np.array([0, r.size]), r, grid, row
+
+
+@pytest.mark.parametrize("name", CASES)
+def test_the_kernel_is_the_reference_solve_and_its_jacobian_the_finite_differences(name):
+    from bayes_rheo.forward import kernel
+
+    params, layout, offsets, r, grid, row = _kernel_inputs(name)
+    log_v, jac = kernel.log_speed_batch(params, layout, offsets, r)
+    T = CELL["d"] / np.sqrt(CELL["P"] / CELL["rho"])
+    ref = solve_gradient_flow(
+        **CELL, **RHEOLOGY, S0=row["S0"], I_i=CASES[name]["I_i"],
+        I_o=row["g_o"] * (row["S0"] * (CELL["R_i"] / CELL["R_o"]) ** 2 + CELL["tau0"] * (
+            1 - np.exp(-(CELL["R_o"] - CELL["R_i"]) / CELL["r0"])
+        )) / CELL["P"] * T, grid=grid,
+    )  # fmt: skip
+    np.testing.assert_allclose(log_v, np.log(ref.speed_at(r)), rtol=0, atol=1e-10)
+    assert np.all(jac[:, kernel.PARAMS.index("nu")] == 0.0)
+    for j, param in enumerate(kernel.PARAMS[:-1]):
+        step = 1e-6 * params[0, j]
+        up, down = params.copy(), params.copy()
+        up[0, j] += step
+        down[0, j] -= step
+        fd = (
+            kernel.log_speed_batch(up, layout, offsets, r)[0]
+            - kernel.log_speed_batch(down, layout, offsets, r)[0]
+        ) / (2 * step)
+        exact, numeric = params[0, j] * jac[:, j], params[0, j] * fd
+        err = np.max(np.abs(exact - numeric)) / (np.max(np.abs(numeric)) + 1.0)
+        assert err <= 1e-5, f"{name}: d log v / d log {param}: error {err:.1e}"
+
+
+def test_the_kernel_fails_a_solve_with_nan_not_a_wrong_flow():
+    from bayes_rheo.forward import kernel
+
+    params, layout, offsets, r, _, _ = _kernel_inputs("flowing")
+    bad = params.copy()
+    bad[0, kernel.PARAMS.index("g_i")] = 0.0  # a Dirichlet wall needs I > 0
+    assert np.all(np.isnan(kernel.log_speed_batch(bad, layout, offsets, r)[0]))
+    # a no-flux inner wall needs no I: the same flow solves
+    free = kernel.layout(**{k: layout[0, i] for i, k in enumerate(kernel.LAYOUT[:4])},
+                         n=int(layout[0, 4]), inner="zero_flux", rheology="gradient")  # fmt: skip
+    assert np.all(np.isfinite(kernel.log_speed_batch(bad, free[None], offsets, r)[0]))

@@ -121,6 +121,60 @@ def test_other_boundary_modes_and_local_rheology_build(ellipses, inner, rheology
         assert (f"{key}_d_over_U" in m.named_vars) == expected
 
 
+def test_a_gradient_model_is_the_gradient_solve_and_its_gradient_the_finite_differences(
+    ellipses,
+):
+    # the wiring of the gradient rheology: the kernel's layout code, A sampled per type, the
+    # walls' fluidities as the field equation's conditions; v against the numpy solve
+    from bayes_rheo.analysis.derived import solve_draw
+    from bayes_rheo.forward.grid import Grid
+    from bayes_rheo.forward.params import FlowParams
+
+    spec = load_spec("gradient")
+    problem = resolve(ellipses, spec)
+    m = build_model(problem)
+    assert {"A", "g_o"} <= set(m.named_vars) and "nu" not in m.named_vars
+    assert np.all(problem.layout[:, 7] == kernel.GRADIENT)
+    point = m.initial_point()
+    names = [*kernel.PARAMS[:-1], "v_model"]
+    values = dict(
+        zip(
+            names,
+            m.compile_fn(
+                [m[n] for n in names],
+                mode=AS_WRITTEN,
+                inputs=m.value_vars,
+                on_unused_input="ignore",
+            )(point),
+            strict=True,
+        )
+    )
+    rings = np.cumsum([0, *(len(r) for r in problem.rings)])
+    for k, ds in enumerate(ellipses):
+        on_p = problem.particle_index[k]
+        params = FlowParams(
+            **{n: values[n][on_p] if n in ("mu_s", "A", "b") else values[n][k]
+               for n in kernel.PARAMS[:-1]}, nu=0.5,
+        )  # fmt: skip
+        grid = Grid.default(ds.R_i, ds.R_o, ds.d, spec.solver.cells_per_grain)
+        v = solve_draw(ds, grid, params, spec).speed_at(problem.rings[k])
+        np.testing.assert_allclose(values["v_model"][rings[k] : rings[k + 1]], v, rtol=1e-9)
+    logp, dlogp = m.compile_logp(mode=AS_WRITTEN), m.compile_dlogp(mode=AS_WRITTEN)
+    flat = {k: np.asarray(v, dtype=float) for k, v in point.items()}
+    grad = dlogp(flat)
+    rng = np.random.default_rng(1)
+    keys = list(flat)
+    sizes = [flat[k].size for k in keys]
+    for _ in range(3):
+        direction = rng.standard_normal(sum(sizes))
+        direction /= np.linalg.norm(direction)
+        parts = np.split(direction, np.cumsum(sizes)[:-1])
+        step = {k: p.reshape(flat[k].shape) for k, p in zip(keys, parts, strict=True)}
+        up = logp({k: flat[k] + 1e-6 * step[k] for k in keys})
+        down = logp({k: flat[k] - 1e-6 * step[k] for k in keys})
+        assert grad @ direction == pytest.approx((up - down) / 2e-6, rel=1e-4, abs=1e-3)
+
+
 def test_a_free_exponent_model_is_the_reference_graphs_with_nu_per_type(bundled):
     # the wiring of nu (one per type, its hierarchy, the kernel's layout code) against
     # the reference graph's logp; the kernel's own Jacobian is test_kernel's

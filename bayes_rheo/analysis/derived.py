@@ -66,6 +66,15 @@ def solve_draw(ds: Dataset, grid: Grid, params: FlowParams, spec) -> ph.FlowSolu
     )  # fmt: skip
 
 
+def _length(mu, p: FlowParams, d: float, rheology: str) -> np.ndarray:
+    """The nonlocal length [m]: Eq. 7's cooperative length, or the gradient model's."""
+    if rheology == "gradient":
+        from bayes_rheo.forward.gradient import relaxation_lengths
+
+        return relaxation_lengths(mu, mu_s=p.mu_s, A=p.A, d=d)
+    return ph.cooperative_length(mu, mu_s=p.mu_s, A=p.A, d=d, nu=p.nu)
+
+
 def posterior_fields(
     dt: xr.DataTree, datasets: Sequence[Dataset], *, n_draws: int = 200, seed: int = 0
 ) -> dict[str, xr.Dataset]:
@@ -114,7 +123,7 @@ def posterior_fields(
             rows["gammadot"].append(sol.gammadot)
             rows["I"].append(sol.I)
             rows["mu"].append(sol.mu)
-            rows["xi"].append(ph.cooperative_length(sol.mu, mu_s=p.mu_s, A=p.A, d=ds.d, nu=p.nu))
+            rows["xi"].append(_length(sol.mu, p, ds.d, spec.rheology))
             rows["g"].append(sol.g)
             rows["g_loc"].append(sol.g_loc)
         v_rings = np.array(v_rings)

@@ -133,8 +133,8 @@ def loo_comparison(results: dict[str, xr.DataTree]) -> dict:
 
 def rheology_label(spec) -> str:
     """Name the rheology a spec fits, in words."""
-    if spec.rheology == "local":
-        return "local"
+    if spec.rheology in ("local", "gradient"):
+        return spec.rheology
     return "cooperative, nu free" if spec.exponent == "free" else "cooperative (nu = 1/2)"
 
 

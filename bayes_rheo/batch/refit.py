@@ -16,10 +16,11 @@ from bayes_rheo.problem.observation import same_model_on
 FUNC = "bayes_rheo.batch.refit:fit_spec"
 
 #: Specs fitted by ``compare --refit``: the hierarchy structures, the rival rheologies
-#: (local, and the cooperative length's exponent free) and the inner-wall boundary models.
+#: (local, the cooperative length's exponent free, the gradient model) and the inner-wall
+#: boundary models.
 COMPARISON_SPECS = (
-    "pooled", "shape", "material", "paper", "local", "free_exponent", "wall_local",
-    "wall_latent",
+    "pooled", "shape", "material", "paper", "local", "free_exponent", "gradient",
+    "wall_local", "wall_latent",
 )  # fmt: skip
 
 

@@ -70,7 +70,7 @@ _P, _S0, _TAU0, _R0, _MUS, _A, _B, _GI, _GO, _NU = range(NPAR)
 LAYOUT = ("R_i", "R_o", "d", "rho", "n", "inner", "outer", "rheology")
 #: Boundary and rheology codes in the layout matrix.
 DIRICHLET, ZERO_FLUX = 0, 1
-COOPERATIVE, LOCAL, FREE_EXPONENT = 0, 1, 2
+COOPERATIVE, LOCAL, FREE_EXPONENT, GRADIENT = 0, 1, 2, 3
 
 # The scheme's constants, shared with the reference solve (bayes_rheo.forward.grid,
 # numerov and speed import them from here). They live in this file because numba
@@ -88,6 +88,15 @@ GAUSS_T0 = 0.5 - 0.5 / math.sqrt(3.0)
 GAUSS_T1 = 0.5 + 0.5 / math.sqrt(3.0)
 _TINY = 1e-300
 _LOG_TINY = math.log(_TINY)
+# The gradient rheology's Newton solve (as bayes_rheo.forward.gradient, its reference):
+#: the largest Newton step in ``log I`` at any node (a factor e^4 in I);
+GRADIENT_MAX_STEP = 4.0
+#: Newton stops when no node's ``log I`` moves by more than this;
+GRADIENT_TOL = 1e-12
+#: and fails (the dataset's rings NaN) after this many steps of the log form;
+GRADIENT_STEPS = 200
+#: the start's Newton steps on the equation in I itself.
+GRADIENT_LINEAR_STEPS = 50
 
 # Rows of the kernel's workspaces, one per array a stage fills: W1 holds vectors over
 # the grid's nodes (or the ten parameters), W2 their derivatives (node x parameter).
@@ -713,6 +722,220 @@ def _cooperative(p, R_i, L, d, T, n, inner, outer, free, r, mu, dmu, g, dg, W1, 
     return True
 
 
+# ---- stage 2c: the gradient rheology (bayes_rheo.forward.gradient) ----------------------
+
+
+@_jit
+def _gradient_rows(n, hp, a2, mu_s, b, inner, outer, u_i, u_o, r, mu, u, F, lo, di, upr):
+    """Residual of the gradient model's equation in ``u = log I`` and its tridiagonal Jacobian.
+
+    ``A^2 d^2 (u'' + u'^2 + u'/r) - 1 + mu / (mu_s + b e^u)`` by central differences on
+    the uniform grid (step ``hp`` [m]); a Dirichlet wall's row is ``u - u_w``, a no-flux
+    wall mirrors its neighbour. Returns the residual's squared norm (``inf`` if any entry
+    is not finite).
+    """
+    ih2 = 1.0 / (hp * hp)
+    norm = 0.0
+    for k in range(n + 1):
+        um = u[k - 1] if k > 0 else (u[1] if inner == ZERO_FLUX else 2.0 * u_i - u[1])
+        up = u[k + 1] if k < n else (u[n - 1] if outer == ZERO_FLUX else 2.0 * u_o - u[n - 1])
+        uc = u[k]
+        q = (up - um) / (2.0 * hp)
+        e = math.exp(uc)
+        den = mu_s + b * e
+        F[k] = a2 * ((up - 2.0 * uc + um) * ih2 + q * q + q / r[k]) - (1.0 - mu[k] / den)
+        lo[k] = a2 * (ih2 - q / hp - 0.5 / (hp * r[k]))
+        upr[k] = a2 * (ih2 + q / hp + 0.5 / (hp * r[k]))
+        di[k] = -2.0 * a2 * ih2 - mu[k] * b * e / (den * den)
+    _gradient_walls(n, inner, outer, u, u_i, u_o, F, lo, di, upr)
+    for k in range(n + 1):
+        if not math.isfinite(F[k]):
+            return math.inf
+        norm += F[k] * F[k]
+    return norm
+
+
+@_inline
+def _gradient_walls(n, inner, outer, x, x_i, x_o, F, lo, di, upr):
+    """Set a Newton system's wall rows: a Dirichlet node is its value, a mirror doubles."""
+    if inner == DIRICHLET:
+        F[0], di[0], upr[0] = x[0] - x_i, 1.0, 0.0
+    else:
+        upr[0] += lo[0]
+    if outer == DIRICHLET:
+        F[n], di[n], lo[n] = x[n] - x_o, 1.0, 0.0
+    else:
+        lo[n] += upr[n]
+
+
+@_jit
+def _gradient_start(n, hp, Ad, a2, mu_s, b, inner, outer, u_i, u_o, r, mu, x, F, lo, di, upr, cp,
+                    ipiv, dx):  # fmt: skip
+    """Newton's start ``x`` for the log form, in I (see ``forward.gradient._first_guess``).
+
+    The linearised solution about the local one next to a yielded inner wall, the creep's
+    decay over the length below yield beyond it, then Newton on the equation in I itself
+    (linear operator, mild source: robust from this rough start). Returns False if a
+    solve fails.
+    """
+    # the first guess, as log I, in I
+    wall = math.exp(u_i) if inner == DIRICHLET else max((mu[0] - mu_s) / b, 1e-6)
+    edge = n
+    for k in range(n + 1):
+        if mu[k] <= mu_s:
+            edge = k - 1
+            break
+    above = Ad * math.sqrt(mu[0] / (mu[0] - mu_s)) if mu[0] > mu_s else 1.0
+    loc0 = max((mu[0] - mu_s) / b, 0.0)
+    creep = creep_edge = u_edge = 0.0
+    for k in range(n + 1):
+        if k > 0:
+            m = min(mu[k], mu_s * (1.0 - 1e-6))
+            creep += (r[k] - r[k - 1]) / (Ad * math.sqrt(mu_s / (mu_s - m)))
+        if mu[0] <= mu_s:
+            x[k] = math.log(wall) - creep
+            continue
+        local = max((mu[k] - mu_s) / b, 0.0)
+        x[k] = math.log(max(local + (wall - loc0) * math.exp(-(r[k] - r[0]) / above), _TINY))
+        if k == edge:
+            creep_edge, u_edge = creep, x[k]
+        if k > edge:
+            x[k] = max(x[k], u_edge - (creep - creep_edge))
+    span = r[n] - r[0]
+    shift = u_o - x[n]
+    for k in range(n + 1):
+        if outer == DIRICHLET:
+            x[k] += shift * (r[k] - r[0]) / span
+        x[k] = math.exp(x[k])
+    if inner == DIRICHLET:
+        x[0] = math.exp(u_i)
+    # Newton on the equation in I
+    I_i, I_o = math.exp(u_i), math.exp(u_o)
+    ih2 = 1.0 / (hp * hp)
+    for _ in range(GRADIENT_LINEAR_STEPS):
+        for k in range(n + 1):
+            im = x[k - 1] if k > 0 else x[1]
+            ip = x[k + 1] if k < n else x[n - 1]
+            den = mu_s + b * x[k]
+            lap = (ip - 2.0 * x[k] + im) * ih2 + (ip - im) / (2.0 * hp * r[k])
+            F[k] = -(a2 * lap - x[k] * (1.0 - mu[k] / den))
+            lo[k] = a2 * (ih2 - 0.5 / (hp * r[k]))
+            upr[k] = a2 * (ih2 + 0.5 / (hp * r[k]))
+            di[k] = -2.0 * a2 * ih2 - (1.0 - mu[k] * mu_s / (den * den))
+        _gradient_walls(n, inner, outer, x, I_i, I_o, F, lo, di, upr)
+        if inner == DIRICHLET:
+            F[0] = -F[0]
+        if outer == DIRICHLET:
+            F[n] = -F[n]
+        if not _thomas_solve(n, lo, di, upr, F, cp, ipiv, dx):
+            return False
+        t = 1.0  # a node may not lose more than nine tenths of its I in one step
+        for k in range(n + 1):
+            if dx[k] < 0.0:
+                t = min(t, -0.9 * x[k] / dx[k])
+        change = 0.0
+        for k in range(n + 1):
+            x[k] += t * dx[k]
+            change = max(change, abs(t * dx[k]) / x[k])
+        if change < 1e-6:
+            break
+    return True
+
+
+@_jit
+def _gradient(p, L, d, T, n, inner, outer, r, mu, dmu, g, dg, W1, W2):
+    """Fluidity ``g = I / (mu T)`` and ``dg`` of the gradient rheology; False if it fails.
+
+    ``A^2 d^2 lap(I) = I - mu I / (mu_s + b I)`` for the inertial number (A plays
+    ``sqrt(nu)``), the walls at ``I_w = g_w mu_w T`` (Dirichlet) or without flux, solved
+    as :func:`bayes_rheo.forward.gradient.solve_inertial_number` does: a start from Newton
+    in I (:func:`_gradient_start`), then damped Newton steps in ``u = log I`` (at most
+    ``GRADIENT_MAX_STEP`` per node, halved until the residual falls). The tangents are the
+    implicit derivative of the converged solve, ``du = -J^-1 dF``, with the Newton
+    system's own factorised Jacobian. A wall past yield held far below its local I makes
+    Newton stall: the solve fails there (NaN), as the reference says.
+    """
+    N1 = n + 1
+    mu_s, A, b = p[_MUS], p[_A], p[_B]
+    if A <= 0.0:
+        return False
+    if (inner == DIRICHLET and not p[_GI] > 0.0) or (outer == DIRICHLET and not p[_GO] > 0.0):
+        return False
+    hp = L / n
+    Ad = A * d
+    a2 = Ad * Ad
+    u_i = math.log(p[_GI] * mu[0] * T) if inner == DIRICHLET else 0.0
+    u_o = math.log(p[_GO] * mu[n] * T) if outer == DIRICHLET else 0.0
+    u, trial, du = W1[W1_U, :N1], W1[W1_Z, :N1], W1[W1_RHS, :N1]
+    F, lo, di, upr = W1[W1_PSI, :N1], W1[W1_LO, :N1], W1[W1_DI, :N1], W1[W1_UPR, :N1]
+    Ft, lot, dit, uprt = W1[W1_SIG, :N1], W1[W1_DPSI, :N1], W1[W1_DSIG, :N1], W1[W1_WGT, :N1]
+    cp, ipiv = W1[W1_CP, :N1], W1[W1_IPIV, :N1]
+    if not _gradient_start(
+        n, hp, Ad, a2, mu_s, b, inner, outer, u_i, u_o, r, mu, u, F, lo, di, upr, cp, ipiv, du
+    ):
+        return False
+    for k in range(N1):
+        if not u[k] > 0.0:
+            return False
+        u[k] = math.log(u[k])
+    norm = _gradient_rows(n, hp, a2, mu_s, b, inner, outer, u_i, u_o, r, mu, u, F, lo, di, upr)
+    converged = False
+    for _ in range(GRADIENT_STEPS):
+        for k in range(N1):
+            Ft[k] = -F[k]
+        if not _thomas_solve(n, lo, di, upr, Ft, cp, ipiv, du):
+            return False
+        size = 0.0
+        for k in range(N1):
+            size = max(size, abs(du[k]))
+        t = min(1.0, GRADIENT_MAX_STEP / size) if size > 0.0 else 1.0
+        while True:
+            for k in range(N1):
+                trial[k] = u[k] + t * du[k]
+            nt = _gradient_rows(
+                n, hp, a2, mu_s, b, inner, outer, u_i, u_o, r, mu, trial, Ft, lot, dit, uprt
+            )
+            if nt < norm or t < 1e-3:
+                break
+            t *= 0.5
+        for k in range(N1):
+            u[k], F[k], lo[k], di[k], upr[k] = trial[k], Ft[k], lot[k], dit[k], uprt[k]
+        norm = nt
+        if t * size < GRADIENT_TOL:
+            converged = True
+            break
+    if not converged or not math.isfinite(norm):
+        return False
+    # the implicit derivative: J du = -dF, J factorised once for the ten tangents
+    if not _thomas_solve(n, lo, di, upr, F, cp, ipiv, du):
+        return False
+    res = W2[W2_RES, :N1]
+    res[:] = 0.0
+    for k in range(N1):
+        e = math.exp(u[k])
+        den = mu_s + b * e
+        scheme = (F[k] + 1.0 - mu[k] / den) / a2  # u'' + u'^2 + u'/r, as the residual has it
+        for j in range(NPAR):
+            res[k, j] = -dmu[k, j] / den
+        res[k, _MUS] = mu[k] / (den * den)
+        res[k, _A] = -2.0 * A * d * d * scheme
+        res[k, _B] = mu[k] * e / (den * den)
+    for row, mode, col in ((0, inner, _GI), (n, outer, _GO)):
+        if mode == DIRICHLET:  # F = u - log(g_w mu_w T): -dF = d log(g_w mu_w T)
+            for j in range(NPAR):
+                res[row, j] = dmu[row, j] / mu[row]
+            res[row, col] += 1.0 / p[col]
+            res[row, _P] -= 0.5 / p[_P]
+    _thomas_resolve(n, lo, cp, ipiv, res)
+    # g = e^u / (mu T), T = d sqrt(rho / P): d log g = du - dmu / mu + dP / (2 P)
+    for k in range(N1):
+        g[k] = math.exp(u[k]) / (mu[k] * T)
+        for j in range(NPAR):
+            dg[k, j] = g[k] * (res[k, j] - dmu[k, j] / mu[k])
+        dg[k, _P] += g[k] * 0.5 / p[_P]
+    return True
+
+
 # ---- stage 3: shear rate, angular velocity and speeds at the nodes ----------------------
 
 
@@ -897,6 +1120,10 @@ def _dataset(p, R_i, R_o, d, rho, n, inner, outer, local, r_eval, logv, jac, W1,
     g, dg = W1[W1_G, :N1], W2[W2_DG, :N1]
     if local == LOCAL:
         _local_fluidity(p, T, mu, dmu, g, dg)
+    elif local == GRADIENT:
+        if not _gradient(p, L, d, T, n, inner, outer, r, mu, dmu, g, dg, W1, W2):
+            _fail(logv, jac)
+            return
     elif not _cooperative(
         p, R_i, L, d, T, n, inner, outer, local == FREE_EXPONENT, r, mu, dmu, g, dg, W1, W2
     ):
@@ -1015,8 +1242,8 @@ def layout(
         Grid intervals (uniform grid, as :meth:`bayes_rheo.forward.grid.Grid.default`).
     inner, outer : {"dirichlet", "zero_flux"}
         Boundary modes.
-    rheology : {"cooperative", "local"}
-        Rheology.
+    rheology : {"cooperative", "local", "gradient"}
+        Rheology (the gradient one's amplitude ``nu`` is the ``A`` column squared).
     exponent : {"fixed", "free"}
         Cooperative rheology: the exponent of the cooperative length, 1/2 or the
         parameter ``nu``.
@@ -1026,7 +1253,7 @@ def layout(
     ndarray, shape (8,)
     """
     codes = {"dirichlet": DIRICHLET, "zero_flux": ZERO_FLUX}
-    kinds = {"cooperative": COOPERATIVE, "local": LOCAL}
+    kinds = {"cooperative": COOPERATIVE, "local": LOCAL, "gradient": GRADIENT}
     for name, value, allowed in (
         ("inner", inner, codes),
         ("outer", outer, codes),

@@ -404,8 +404,9 @@ def solve_flow(
         Boundary condition at each wall.
     grid : Grid, optional
         Grid to use; default ``Grid.default(R_i, R_o, d)``.
-    rheology : {"cooperative", "local"}
-        The rheology.
+    rheology : {"cooperative", "local", "gradient"}
+        The rheology. The gradient one (:mod:`bayes_rheo.forward.gradient`) takes ``A`` as
+        its amplitude's square root and its Dirichlet walls at ``I_w = g_w mu_w T``.
     nu : float
         Exponent of the cooperative length, ``xi = A d |mu - mu_s|^-nu`` (1/2: Eq. 7).
 
@@ -418,8 +419,15 @@ def solve_flow(
     elif not (np.isclose(grid.R_i, R_i) and np.isclose(grid.R_o, R_o)):
         raise ValueError("grid radii do not match R_i, R_o")
     r = grid.r
-    if rheology not in ("cooperative", "local"):
-        raise ValueError(f"rheology: expected 'cooperative' or 'local', got {rheology!r}")
+    if rheology not in ("cooperative", "local", "gradient"):
+        raise ValueError(
+            f"rheology: expected 'cooperative', 'local' or 'gradient', got {rheology!r}"
+        )
+    if rheology == "gradient":
+        return _gradient_flow(
+            grid, d=d, rho=rho, P=P, S0=S0, tau0=tau0, r0=r0, mu_s=mu_s, A=A, b=b, g_i=g_i,
+            g_o=g_o, inner=inner, outer=outer,
+        )  # fmt: skip
     if rheology == "local":
         T = microscopic_time(d, rho, P)
         mu = shear_stress(r, R_i=R_i, S0=S0, tau0=tau0, r0=r0) / P
@@ -449,6 +457,24 @@ def solve_flow(
     gammadot = mu * g
     v = r * angular_velocity(gammadot, grid=grid)
     return FlowSolution(r, tau, mu, g, g_loc, gammadot, v, gammadot * T, grid)
+
+
+def _gradient_flow(grid, *, d, rho, P, S0, tau0, r0, mu_s, A, b, g_i, g_o, inner, outer):
+    """Solve the gradient rheology's flow as a :class:`FlowSolution` (``g = I / (mu T)``)."""
+    from bayes_rheo.forward.gradient import solve_inertial_number
+
+    r = grid.r
+    T = microscopic_time(d, rho, P)
+    mu = shear_stress(r, R_i=grid.R_i, S0=S0, tau0=tau0, r0=r0) / P
+    I, _ = solve_inertial_number(  # noqa: E741
+        mu, grid=grid, d=d, mu_s=mu_s, A=A, b=b, I_i=g_i * mu[0] * T, I_o=g_o * mu[-1] * T,
+        inner=inner, outer=outer,
+    )  # fmt: skip
+    gammadot = I / T
+    g = gammadot / mu
+    v = r * angular_velocity(gammadot, grid=grid)
+    g_loc = local_fluidity(mu, mu_s=mu_s, b=b, T=T)
+    return FlowSolution(r, mu * P, mu, g, g_loc, gammadot, v, I, grid)
 
 
 def speed_profile(

@@ -234,7 +234,7 @@ def _compile(problem: FitProblem, phases: Phases):
         f"{len(problem.particles)} particle type(s)"
     )
     model = build_model(problem)
-    if spec.rheology == "cooperative" and spec.boundary.inner in ("auto", "local"):
+    if spec.nonlocal_rheology and spec.boundary.inner in ("auto", "local"):
         for wall in problem.regimes:
             phases.say(f"  inner wall of {wall.dataset}: {wall.regime}, {wall.reason}")
     phases.say("compiling the log density (numba)")

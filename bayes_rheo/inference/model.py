@@ -251,9 +251,7 @@ def build_model(problem: FitProblem, *, log_speed=kernel_log_speed) -> pm.Model:
             model.add_coords({"shape": design.shapes, "material": design.materials})
         rheology = {
             "mu_s": _particle_parameter("mu_s", spec, design),
-            "A": _particle_parameter("A", spec, design)
-            if spec.rheology == "cooperative"
-            else None,
+            "A": _particle_parameter("A", spec, design) if spec.nonlocal_rheology else None,
             "b": _particle_parameter("b", spec, design),
             "nu": _particle_parameter("nu", spec, design) if spec.exponent == "free" else None,
         }

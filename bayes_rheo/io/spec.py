@@ -211,11 +211,18 @@ def variance_prior(s: float) -> tuple[float, float]:
     return VARIANCE_SHAPE, (VARIANCE_SHAPE - 1.0) * s**2
 
 
+#: Rheologies with a field equation (the fluidity's, or the inertial number's): their walls
+#: are conditions of it, latent, local or without flux, and they sample ``A``.
+NONLOCAL = ("cooperative", "gradient")
+
+
 class ModelSpec(_Strict):
     """A validated model spec."""
 
     name: str
-    rheology: Literal["cooperative", "local"] = "cooperative"
+    #: ``cooperative`` (Eq. 6), ``local`` (Eq. 5, no nonlocal term) or ``gradient`` (Bouzid
+    #: et al. 2013, :mod:`bayes_rheo.forward.gradient`: ``A`` is its amplitude's square root)
+    rheology: Literal["cooperative", "local", "gradient"] = "cooperative"
     #: the cooperative length's exponent: ``fixed`` at 1/2 (Eq. 7) or ``free``, ``xi = A
     #: d |mu - mu_s|^-nu`` with nu inferred per particle type ([priors.nu], hierarchy.nu)
     exponent: Literal["fixed", "free"] = "fixed"
@@ -226,6 +233,11 @@ class ModelSpec(_Strict):
     likelihood: Likelihood = Likelihood()
     priors: Priors
     source: str = ""
+
+    @property
+    def nonlocal_rheology(self) -> bool:
+        """Whether the rheology has a field equation, with wall conditions and an ``A``."""
+        return self.rheology in NONLOCAL
 
     def content_hash(self) -> str:
         """Return the hash of what the spec sets [hex]: its resolved values, not its text.

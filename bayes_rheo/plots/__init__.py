@@ -30,6 +30,7 @@ import xarray as xr
 from bayes_rheo.errors import OptionError
 from bayes_rheo.io._atomic import atomic_path
 from bayes_rheo.io.datasets import Dataset
+from bayes_rheo.io.results import StoredResult
 from bayes_rheo.plots._common import _fields
 from bayes_rheo.plots.candidates import design
 from bayes_rheo.plots.parameters import forest, pair, prior_posterior
@@ -51,6 +52,8 @@ FIGURES = {
 
 #: Figures that need the cooperative amplitude A (not drawn for a local-rheology fit).
 NEEDS_A = {"pair", "cooperative_length"}
+#: Figures of the cooperative model's own laws (not drawn for a gradient-rheology fit).
+COOPERATIVE_ONLY = {"cooperative_length"}
 
 
 def figures(
@@ -64,7 +67,8 @@ def figures(
     """Draw the figures of :data:`FIGURES` (or ``names``), sharing one set of forward solves.
 
     By default every figure the result supports: a local-rheology fit (no ``A``) has
-    no :data:`NEEDS_A` figures, a result without a ``prior`` group no prior-posterior.
+    no :data:`NEEDS_A` figures, a gradient-rheology fit no :data:`COOPERATIVE_ONLY` ones,
+    a result without a ``prior`` group no prior-posterior.
 
     Raises
     ------
@@ -72,11 +76,14 @@ def figures(
         For a name not in :data:`FIGURES`.
     """
     has_A, has_prior = "A" in dt["posterior"], "prior" in dt.children
+    gradient = StoredResult.of(dt).spec.rheology == "gradient"
     if names is None:
         names = [
             n
             for n in FIGURES
-            if (has_A or n not in NEEDS_A) and (has_prior or n != "prior_posterior")
+            if (has_A or n not in NEEDS_A)
+            and (has_prior or n != "prior_posterior")
+            and not (gradient and n in COOPERATIVE_ONLY)
         ]
     names = list(names)
     unknown = [n for n in names if n not in FIGURES]
@@ -86,6 +93,11 @@ def figures(
         raise OptionError(
             f"figure {sorted(NEEDS_A & set(names))[0]!r} needs A, and this result "
             f"({dt.attrs.get('model_name', 'a local-rheology fit')}) has none"
+        )
+    if gradient and COOPERATIVE_ONLY & set(names):
+        raise OptionError(
+            f"figure {sorted(COOPERATIVE_ONLY & set(names))[0]!r} sets the cooperative model's "
+            "Eq. 7 against the kinematics; this result fits the gradient rheology"
         )
     needs_fields = {"speed", "flow_curve", "shear_rate", "fluidity_function"}
     fields = _fields(dt, datasets, None, n_draws=n_draws) if needs_fields & set(names) else None

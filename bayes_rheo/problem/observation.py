@@ -86,14 +86,14 @@ def ring_mask(ds: Dataset) -> np.ndarray:
 
 
 def sampled_walls(spec: ModelSpec) -> tuple[str, ...]:
-    """Wall fluidities that are model quantities: ``g_i``, ``g_o`` of cooperative walls.
+    """Wall fluidities that are model quantities: ``g_i``, ``g_o`` of a field equation's walls.
 
     A ``latent`` wall is sampled; a ``local`` inner wall is a function of the parameters
     (``g_loc(R_i)``); ``auto`` is one or the other per dataset. A ``fixed`` wall
     takes its fluidity from the data, a ``zero_flux`` wall has none, and
     the local rheology has no fluidity equation: none of these is a parameter.
     """
-    if spec.rheology != "cooperative":
+    if not spec.nonlocal_rheology:
         return ()
     walls = (("g_i", spec.boundary.inner), ("g_o", spec.boundary.outer))
     return tuple(key for key, mode in walls if mode in ("latent", "local", "auto"))
@@ -105,7 +105,7 @@ def unsampled_wall_fluidity(ds: Dataset, spec: ModelSpec, key: str) -> float:
     From the data for a ``fixed`` wall; 0 where the forward model does not use it.
     """
     wall = "inner" if key == "g_i" else "outer"
-    if spec.rheology == "cooperative" and getattr(spec.boundary, wall) == "fixed":
+    if spec.nonlocal_rheology and getattr(spec.boundary, wall) == "fixed":
         return wall_fluidity_from_data(ds, wall)
     return 0.0
 

@@ -71,7 +71,7 @@ class FitProblem:
         (:func:`bayes_rheo.problem.observation.inner_wall_regimes`).
     local : ndarray of bool
         Datasets whose inner wall has a local regime, alone or weighed against the latent
-        one (cooperative rheology only).
+        one (rheologies with a field equation only).
     either : ndarray of bool
         Those whose regime the fit weighs (a subset of ``local``).
     wall_law : bool
@@ -225,8 +225,7 @@ def resolve(
     regimes = inner_wall_regimes(datasets, spec)
     if walls:
         regimes = _set_regimes(regimes, walls)
-    cooperative = spec.rheology == "cooperative"
-    local = np.array([w.may_be_local for w in regimes]) & cooperative
+    local = np.array([w.may_be_local for w in regimes]) & spec.nonlocal_rheology
     either = np.array([w.regime == "either" for w in regimes]) & local
     particles = sorted({ds.particle for ds in datasets})
     inner, outer = wall_modes(spec)
