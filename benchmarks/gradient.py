@@ -100,11 +100,12 @@ def main():
             f"  {name:<13}{1e3 * statistics.median(solve):6.2f} {1e3 * statistics.median(jacobian):6.2f}"
         )
 
-    print("\nfused kernel (8 per grain, the fit's grid), 12 rings: |log v - numpy solve|, worst")
+    print("\nfused kernel (16 per grain, models/gradient.toml's grid), 12 rings: |log v - numpy")
+    print("solve|, worst")
     print("Jacobian error (elasticities, against its own central differences), median of 200")
     print("calls [ms] of the gradient and the cooperative rheology on the same inputs, ratio")
     for name in CASES:
-        params, layout, offsets, r, grid, row = _kernel_inputs(name)
+        params, layout, offsets, r, grid, row = _kernel_inputs(name, cells=16)
         log_v, jac = kernel.log_speed_batch(params, layout, offsets, r)
         T = CELL["d"] / np.sqrt(CELL["P"] / CELL["rho"])
         mu_o = (row["S0"] * (CELL["R_i"] / CELL["R_o"]) ** 2 + CELL["tau0"] * (

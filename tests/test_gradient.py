@@ -140,24 +140,41 @@ def test_the_jacobian_of_log_v_is_the_finite_differences_of_the_solve(name):
     )
 
 
-def test_a_wall_far_below_its_local_inertial_number_fails_loudly_not_silently():
-    # a wall past yield (mu_w = 0.84 against mu_s = 0.28) held at I = 1e-4, 5000 times
-    # below its local I: the log form's Newton stalls there, and says so
+def test_a_wall_far_below_its_local_inertial_number_converges_with_the_grid():
+    # a wall past yield (mu_w = 0.84 against mu_s = 0.28) held at I = 1.3e-4, 5000 times
+    # below its local I: Newton overshoots its boundary layer at 8 intervals per grain and
+    # the continuation solves it; second order against 256 per grain
     cell = dict(R_i=0.06, R_o=0.16, d=0.004, rho=2500.0, P=4000.0, tau0=120.0, r0=0.012)
-    with pytest.raises(ValueError, match="did not converge"):
-        solve_gradient_flow(
-            **cell, S0=3 * 0.28 * 4000.0, mu_s=0.28, A=0.6, b=0.9, I_i=1.3e-4, I_o=2e-9,
-            cells_per_grain=64,
-        )  # fmt: skip
+    flow = dict(**cell, S0=3 * 0.28 * 4000.0, mu_s=0.28, A=0.6, b=0.9, I_i=1.3e-4, I_o=2e-9)
+    r = cell["R_i"] + cell["d"] * (0.5 + np.arange(24))
+    ref = np.log(solve_gradient_flow(**flow, cells_per_grain=256).speed_at(r))
+    errors = []
+    for cells in (8, 16, 32):
+        sol = solve_gradient_flow(**flow, cells_per_grain=cells)
+        errors.append(np.max(np.abs(np.log(sol.speed_at(r)) - ref)))
+        assert sol.attempt == (2 if cells == 8 else 1)  # which of the two solved
+    assert errors[0] < 5e-3 and errors[2] < 2e-4
+    assert 3.5 < errors[0] / errors[1] < 4.5 and 3.5 < errors[1] / errors[2] < 4.5
 
 
-def _kernel_inputs(name: str, *, inner: str = "dirichlet"):
+#: The wall past yield held far below its local I (see the test above), for the kernel.
+HELD = dict(
+    cell=dict(R_i=0.06, R_o=0.16, d=0.004, rho=2500.0, P=4000.0, tau0=120.0, r0=0.012),
+    rheology=dict(mu_s=0.28, A=0.6, b=0.9),
+    case=dict(S0=3 * 0.28 * 4000.0, I_i=1.3e-4),
+)
+
+
+def _kernel_inputs(name: str, *, inner: str = "dirichlet", cells: int = 8):
     """One dataset's kernel inputs for a case: the walls' I as fluidities ``I / (mu_w T)``."""
     from bayes_rheo.forward import kernel
 
-    c, k, case = CELL, RHEOLOGY, CASES[name]
+    if name == "held":
+        c, k, case = HELD["cell"], HELD["rheology"], HELD["case"]
+    else:
+        c, k, case = CELL, RHEOLOGY, CASES[name]
     T = c["d"] / np.sqrt(c["P"] / c["rho"])
-    grid = Grid.default(c["R_i"], c["R_o"], c["d"], 8)
+    grid = Grid.default(c["R_i"], c["R_o"], c["d"], cells)
     mu = (case["S0"] * (c["R_i"] / grid.r) ** 2 + c["tau0"] * (
         1 - np.exp(-(grid.r - c["R_i"]) / c["r0"])
     )) / c["P"]  # fmt: skip
@@ -172,19 +189,22 @@ def _kernel_inputs(name: str, *, inner: str = "dirichlet"):
     return params, layout, np.array([0, r.size]), r, grid, row
 
 
-@pytest.mark.parametrize("name", CASES)
+@pytest.mark.parametrize("name", [*CASES, "held"])
 def test_the_kernel_is_the_reference_solve_and_its_jacobian_the_finite_differences(name):
+    # "held": the reference's Newton fails at 8 per grain, its continuation solves it
     from bayes_rheo.forward import kernel
 
     params, layout, offsets, r, grid, row = _kernel_inputs(name)
     log_v, jac = kernel.log_speed_batch(params, layout, offsets, r)
-    T = CELL["d"] / np.sqrt(CELL["P"] / CELL["rho"])
+    cell, rheology = (HELD["cell"], HELD["rheology"]) if name == "held" else (CELL, RHEOLOGY)
+    T = cell["d"] / np.sqrt(cell["P"] / cell["rho"])
     ref = solve_gradient_flow(
-        **CELL, **RHEOLOGY, S0=row["S0"], I_i=CASES[name]["I_i"],
-        I_o=row["g_o"] * (row["S0"] * (CELL["R_i"] / CELL["R_o"]) ** 2 + CELL["tau0"] * (
-            1 - np.exp(-(CELL["R_o"] - CELL["R_i"]) / CELL["r0"])
-        )) / CELL["P"] * T, grid=grid,
+        **cell, **rheology, S0=row["S0"], I_i=row["g_i"] * row["S0"] / cell["P"] * T,
+        I_o=row["g_o"] * (row["S0"] * (cell["R_i"] / cell["R_o"]) ** 2 + cell["tau0"] * (
+            1 - np.exp(-(cell["R_o"] - cell["R_i"]) / cell["r0"])
+        )) / cell["P"] * T, grid=grid,
     )  # fmt: skip
+    assert ref.attempt == (2 if name == "held" else 1)
     np.testing.assert_allclose(log_v, np.log(ref.speed_at(r)), rtol=0, atol=1e-10)
     assert np.all(jac[:, kernel.PARAMS.index("nu")] == 0.0)
     for j, param in enumerate(kernel.PARAMS[:-1]):

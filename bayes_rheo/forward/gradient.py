@@ -16,24 +16,28 @@ independent solver (scipy's ``solve_bvp``). ``nu`` plays the part of the coopera
 model's ``A^2``; this module takes ``A = sqrt(nu)``, so that the length below yield,
 ``l = A d sqrt(mu_s / (mu_s - mu))``, reads like Eq. 7's ``xi = A d / sqrt(mu_s - mu)``.
 
-In the annulus, with ``u = log I`` (smooth where I falls over decades, as the creep
-does)::
+In the annulus::
 
-    A^2 d^2 (u'' + u'^2 + u'/r) = 1 - mu(r) / (mu_s + b e^u)
+    A^2 d^2 (I'' + I'/r) = I (1 - mu(r) / (mu_s + b I))
 
-with ``mu(r) = tau(r) / P`` from Eq. 9. Walls: a given I (``"dirichlet"``: a latent wall,
-or the local ``I_w = (mu_w - mu_s) / b`` of a wall past yield) or no flux (``I' = 0``).
-Discretised by second-order central differences on the uniform grid of
-:class:`~bayes_rheo.forward.grid.Grid` and solved by damped Newton steps on the
-tridiagonal Jacobian, started from Newton on the equation in I itself (robust from a
-rough start; its solution differs by the discretisation error only);
-``gammadot = I / T`` and the speed follow as for the cooperative model (:mod:`.speed`).
-Measured accuracy: ``BENCHMARKS.md``, "The gradient model's forward solve".
-
-Not solved: a wall past yield held orders of magnitude below its local I (a rate-
-controlled run whose wall would yield). The log form's central differences are then
-stiff across the wall's boundary layer and Newton stalls; the solve says so
-(``ValueError``) rather than return an unconverged flow.
+with ``mu(r) = tau(r) / P`` from Eq. 9, which may cross yield anywhere (the basal
+friction can lift it past yield near the outer wall). Walls: a given I
+(``"dirichlet"``: a latent wall, or the local ``I_w = (mu_w - mu_s) / b`` of a wall past
+yield) or no flux (``I' = 0``). Discretised on the uniform grid of
+:class:`~bayes_rheo.forward.grid.Grid` by an exponentially fitted scheme (as
+:mod:`.numerov` fits the fluidity's): the second difference divided by ``psi(z)``,
+``z = h^2 sigma / (A d)^2`` with ``sigma`` the source's slope in I, is exact for the
+creep's exponential decay below yield and for the relaxation to the local I above it,
+where plain central differences lose accuracy over decades of creep; second order
+otherwise. In I rather than ``log I``, a wall past yield held orders of magnitude below
+its local I (a rate-controlled run whose wall would yield) is a boundary layer the scheme
+resolves; in ``log I`` it has no discrete solution at a few intervals per grain. Solved by
+Newton on the tridiagonal Jacobian from the linearised start, and where Newton fails (such
+a wall's layer, overshot) by pseudo-transient continuation of ``I_t = A^2 d^2 lap(I) -
+I (1 - mu / (mu_s + b I))`` (the relaxation whose steady state the flow is) to the same
+discrete solution. ``gammadot = I / T`` and the speed follow as for the cooperative model
+(:mod:`.speed`). Measured accuracy, robustness and cost: ``BENCHMARKS.md``, "The gradient
+model's forward solve".
 """
 
 from __future__ import annotations
@@ -43,13 +47,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from bayes_rheo.forward.grid import Grid
+from bayes_rheo.forward.kernel import GRADIENT_STEPS, Z_LOW, Z_MAX, Z_SERIES
 from bayes_rheo.forward.numerov import solve_tridiagonal
 from bayes_rheo.forward.speed import HermiteInterpolator, angular_velocity, speed_at
 
 #: Wall conditions: the wall's inertial number given, or no flux of it.
 WALL_MODES = ("dirichlet", "zero_flux")
-#: The largest Newton step in log I at any node (a factor e^4 in I).
-MAX_STEP = 4.0
 
 
 def relaxation_lengths(mu, *, mu_s, A, d):
@@ -82,8 +85,8 @@ class GradientSolution:
         Radii [m], stress ratio, inertial number, shear rate [1/s], speed [m/s].
     grid : Grid
         The (uniform) grid.
-    iterations : int
-        Newton steps taken.
+    attempt : int
+        1 if Newton solved it, 2 if the pseudo-transient continuation did.
     """
 
     r: np.ndarray
@@ -92,7 +95,7 @@ class GradientSolution:
     gammadot: np.ndarray
     v: np.ndarray
     grid: Grid
-    iterations: int
+    attempt: int
 
     @property
     def g(self) -> np.ndarray:
@@ -120,25 +123,75 @@ def _wall_rows(F, lower, diag, upper, x, *, inner, outer, x_i, x_o):
         lower[-1] = lower[-1] + upper[-1]
 
 
-def _residual(u, mu, *, r, h, a2, mu_s, b, inner, outer, u_i, u_o):
-    """Residual of the discretised equation and its tridiagonal Jacobian in u."""
-    # ghost nodes: a no-flux wall mirrors its neighbour, a Dirichlet wall is its value
-    left = u[1] if inner == "zero_flux" else 2 * u_i - u[1]
-    right = u[-2] if outer == "zero_flux" else 2 * u_o - u[-2]
-    ext = np.concatenate([[left], u, [right]])
-    um, uc, up = ext[:-2], ext[1:-1], ext[2:]
-    q = (up - um) / (2 * h)
-    e = np.exp(uc)
-    F = a2 * ((up - 2 * uc + um) / h**2 + q * q + q / r) - (1.0 - mu / (mu_s + b * e))
-    lower = a2 * (1 / h**2 - q / h - 1 / (2 * h * r))
-    upper = a2 * (1 / h**2 + q / h + 1 / (2 * h * r))
-    diag = -2 * a2 / h**2 - mu * b * e / (mu_s + b * e) ** 2
-    _wall_rows(F, lower, diag, upper, uc, inner=inner, outer=outer, x_i=u_i, x_o=u_o)
-    return F, lower, diag, upper
+def fitted_weight(z):
+    """``psi(z) = 2 (cosh sqrt z - 1) / z`` and ``dpsi/dz``, ``z`` clipped to ``[Z_LOW, Z_MAX]``.
+
+    ``Delta^2 I / (h^2 psi(z))`` is exact for ``I = exp(+-k x)`` with ``z = (k h)^2``; a
+    series below ``Z_SERIES`` (exact to 1e-12 down to ``Z_LOW``, where ``psi = 0.92``),
+    zero slope where clipped.
+    """
+    z = np.asarray(z, dtype=float)
+    clipped = (z <= Z_LOW) | (z >= Z_MAX)
+    z = np.clip(z, Z_LOW, Z_MAX)
+    small = z < Z_SERIES
+    x = 0.5 * np.sqrt(np.where(small, 1.0, z))
+    e = np.exp(x)
+    sh, ch = 0.5 * (e - 1.0 / e), 0.5 * (e + 1.0 / e)
+    psi = np.where(small, 1.0 + z * (1.0 / 12.0 + z * (1.0 / 360.0 + z / 20160.0)), (sh / x) ** 2)
+    dpsi = np.where(
+        small,
+        1.0 / 12.0 + z * (1.0 / 180.0 + z / 6720.0),
+        2.0 * (sh / x) * (ch / x - sh / (x * x)) * (0.125 / x),
+    )
+    return psi, np.where(clipped, 0.0, dpsi)
+
+
+@dataclass(frozen=True)
+class _Terms:
+    """The discretised equation's pieces at one I (what the Jacobians are built from)."""
+
+    F: np.ndarray  # the residual
+    lower: np.ndarray
+    diag: np.ndarray
+    upper: np.ndarray
+    second: np.ndarray  # Delta^2 I, the second difference (ghost nodes at the walls)
+    operator: np.ndarray  # Delta^2 I / (h^2 psi) + (I_+ - I_-) / (2 h r)
+    psi: np.ndarray
+    dpsi: np.ndarray
+    den: np.ndarray  # mu_s + b I
+    z: np.ndarray
+
+
+def _residual(inertial, mu, *, r, h, a2, mu_s, b, inner, outer, I_i, I_o) -> _Terms:
+    """Residual of the fitted scheme in I and its tridiagonal Jacobian.
+
+    ``a2 (Delta^2 I / (h^2 psi(z)) + (I_+ - I_-) / (2 h r)) - I (1 - mu / (mu_s + b I))``
+    with ``z = h^2 sigma / a2`` and ``sigma = 1 - mu mu_s / (mu_s + b I)^2``, the source's
+    slope: exact for the exponential decay of the creep below yield and for the
+    relaxation to the local I above it (constant coefficients), second order otherwise.
+    Ghost nodes: a no-flux wall mirrors its neighbour; a Dirichlet row is ``I - I_w``.
+    """
+    left = inertial[1] if inner == "zero_flux" else 2 * I_i - inertial[1]
+    right = inertial[-2] if outer == "zero_flux" else 2 * I_o - inertial[-2]
+    ext = np.concatenate([[left], inertial, [right]])
+    im, ic, ip = ext[:-2], ext[1:-1], ext[2:]
+    den = mu_s + b * ic
+    sigma = 1.0 - mu * mu_s / den**2
+    z = h * h * sigma / a2
+    psi, dpsi = fitted_weight(z)
+    second = ip - 2 * ic + im
+    operator = second / (h * h * psi) + (ip - im) / (2 * h * r)
+    F = a2 * operator - ic * (1.0 - mu / den)
+    lower = a2 * (1 / (h * h * psi) - 1 / (2 * h * r))
+    upper = a2 * (1 / (h * h * psi) + 1 / (2 * h * r))
+    dsigma = 2 * mu * mu_s * b / den**3
+    diag = -2 * a2 / (h * h * psi) - second * dpsi * dsigma / psi**2 - sigma
+    _wall_rows(F, lower, diag, upper, ic, inner=inner, outer=outer, x_i=I_i, x_o=I_o)
+    return _Terms(F, lower, diag, upper, second, operator, psi, dpsi, den, z)
 
 
 def _first_guess(mu, r, *, mu_s, A, b, d, inner, outer, u_i, u_o):
-    """Return Newton's start: the linearised solution about the local one, then the creep.
+    """Return Newton's start (as log I): the linearised solution, then the creep.
 
     Past yield next to the inner wall, a wall away from its local I relaxes to it over
     the length above yield: ``I = I_loc + (I_w - I_loc(R_i)) exp(-x / l)``. Beyond the
@@ -165,36 +218,43 @@ def _first_guess(mu, r, *, mu_s, A, b, d, inner, outer, u_i, u_o):
     return u
 
 
-def _linear_newton(inertial, mu, *, r, h, a2, mu_s, b, inner, outer, I_i, I_o, steps=50):
-    """Return I from Newton on the equation in I itself (robust from a rough start).
+def _iterate(inertial, terms, residual, *, pseudo_time, tol, max_steps):
+    """Newton steps on the fitted scheme, or pseudo-transient continuation; I or None.
 
-    The operator is linear in I and the source mildly nonlinear, so this converges where
-    the log form, stiff next to a wall held far from its local I, would crawl. Its
-    solution differs from the log form's by the discretisation error only.
+    Each step solves ``(J - D / dt) dI = -F`` (``D`` one at the free nodes, zero at a
+    Dirichlet wall's) and takes it whole unless a node would lose more than nine tenths
+    of its I. Newton (``pseudo_time`` false) is ``dt = inf``; the continuation starts at
+    ``dt = 1`` (the source's time scale: the parabolic relaxation ``I_t = F(I)`` of which
+    the flow is the steady state) and grows ``dt`` as the residual falls (switched
+    evolution relaxation), ending in Newton's own steps. Converged when no node's I moves
+    by more than ``tol`` of itself.
     """
-    for _ in range(steps):
-        ext = np.concatenate(
-            [
-                [inertial[1] if inner == "zero_flux" else 2 * I_i - inertial[1]],
-                inertial,
-                [inertial[-2] if outer == "zero_flux" else 2 * I_o - inertial[-2]],
-            ]
-        )
-        lap = (ext[2:] - 2 * inertial + ext[:-2]) / h**2 + (ext[2:] - ext[:-2]) / (2 * h * r)
-        den = mu_s + b * inertial
-        F = a2 * lap - inertial * (1.0 - mu / den)
-        lower = a2 * (1 / h**2 - 1 / (2 * h * r))
-        upper = a2 * (1 / h**2 + 1 / (2 * h * r))
-        diag = -2 * a2 / h**2 - (1.0 - mu * mu_s / den**2)
-        _wall_rows(F, lower, diag, upper, inertial, inner=inner, outer=outer, x_i=I_i, x_o=I_o)
-        dI = solve_tridiagonal(lower, diag, upper, -F)
-        # a node may not lose more than nine tenths of its I in one step
-        shrink = np.where(dI < 0, -0.9 * inertial / np.where(dI < 0, dI, -1.0), np.inf)
-        t = min(1.0, float(np.min(shrink)))
-        inertial = inertial + t * dI
-        if np.max(np.abs(t * dI) / inertial) < 1e-6:
-            break
-    return inertial
+    free = np.ones(inertial.size)
+    free[0] = 0.0 if terms.diag[0] == 1.0 and terms.upper[0] == 0.0 else 1.0
+    free[-1] = 0.0 if terms.diag[-1] == 1.0 and terms.lower[-1] == 0.0 else 1.0
+    dt = 1.0 if pseudo_time else np.inf
+    norm = np.linalg.norm(terms.F / inertial)
+    for _ in range(max_steps):
+        dI = solve_tridiagonal(terms.lower, terms.diag - free / dt, terms.upper, -terms.F)
+        losing = dI < 0
+        t = min(1.0, float(np.min(-0.9 * inertial[losing] / dI[losing], initial=np.inf)))
+        trial = inertial + t * dI
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            trial_terms = residual(trial)
+            trial_norm = np.linalg.norm(trial_terms.F / trial)
+        if not (np.isfinite(trial_norm) and np.all(trial > 0)):
+            if not pseudo_time:
+                return None
+            dt /= 4.0
+            continue
+        change = float(np.max(np.abs(t * dI) / trial))
+        inertial, terms = trial, trial_terms
+        if pseudo_time:
+            dt = min(dt * float(np.clip(norm / max(trial_norm, 1e-300), 0.1, 10.0)), 1e15)
+        norm = trial_norm
+        if change < tol:
+            return inertial
+    return None
 
 
 def solve_inertial_number(
@@ -210,12 +270,16 @@ def solve_inertial_number(
     inner: str = "dirichlet",
     outer: str = "dirichlet",
     tol: float = 1e-12,
-    max_steps: int = 200,
+    max_steps: int = GRADIENT_STEPS,
 ) -> tuple[np.ndarray, int]:
     """Solve ``A^2 d^2 lap(I) = I - mu I / (mu_s + b I)`` for I at the nodes of ``grid``.
 
-    ``mu`` is the stress ratio at the nodes (any profile). Returns I and the Newton
-    steps taken; see :func:`solve_gradient_flow` for the rest.
+    ``mu`` is the stress ratio at the nodes (any profile: it may cross yield anywhere).
+    Newton from the linearised start; where that fails (a wall past yield held orders
+    of magnitude below its local I, whose boundary layer Newton overshoots),
+    pseudo-transient continuation from the same start, which the relaxation dynamics
+    carry to the same discrete solution. Returns I and 1 or 2 (which of the two solved);
+    see :func:`solve_gradient_flow` for the rest.
     """
     for name, mode, value in (("inner", inner, I_i), ("outer", outer, I_o)):
         if mode not in WALL_MODES:
@@ -226,37 +290,27 @@ def solve_inertial_number(
         raise ValueError("the gradient model is discretised on a uniform grid (beta = 0)")
     mu = np.broadcast_to(np.asarray(mu, dtype=float), grid.r.shape)
     r, h = grid.r, (grid.R_o - grid.R_i) / grid.n
-    u_i = float(np.log(I_i)) if inner == "dirichlet" else 0.0
-    u_o = float(np.log(I_o)) if outer == "dirichlet" else 0.0
+    I_i = float(I_i) if inner == "dirichlet" else 0.0
+    I_o = float(I_o) if outer == "dirichlet" else 0.0
     terms = dict(r=r, h=h, a2=(A * d) ** 2, mu_s=mu_s, b=b, inner=inner, outer=outer)
-    u = _first_guess(mu, r, mu_s=mu_s, A=A, b=b, d=d, inner=inner, outer=outer, u_i=u_i, u_o=u_o)
-    start = _linear_newton(
-        np.exp(u), mu, **terms, I_i=np.exp(u_i), I_o=np.exp(u_o)
-    )  # the log form's start: its solution within the discretisation error
-    u = np.log(start)
-    F, lower, diag, upper = _residual(u, mu, **terms, u_i=u_i, u_o=u_o)
-    step = 0
-    while step < max_steps:
-        step += 1
-        du = solve_tridiagonal(lower, diag, upper, -F)
-        size = float(np.max(np.abs(du)))
-        # damped: at most MAX_STEP in log I at any node, then halved until the residual falls
-        t, norm = min(1.0, MAX_STEP / size) if size > 0 else 1.0, float(np.linalg.norm(F))
-        while True:
-            trial = u + t * du
-            with np.errstate(over="ignore", invalid="ignore"):  # a wild trial is rejected
-                F_t, lo_t, di_t, up_t = _residual(trial, mu, **terms, u_i=u_i, u_o=u_o)
-            if (np.all(np.isfinite(F_t)) and np.linalg.norm(F_t) < norm) or t < 1e-3:
-                break
-            t /= 2
-        u, F, lower, diag, upper = trial, F_t, lo_t, di_t, up_t
-        if t * size < tol:
-            break
-    if not t * size < tol:
-        raise ValueError(f"gradient model: Newton did not converge in {max_steps} steps")
-    if not np.all(np.isfinite(u)):
-        raise ValueError("gradient model: the solve failed (non-finite log I)")
-    return np.exp(u), step
+    u = _first_guess(
+        mu, r, mu_s=mu_s, A=A, b=b, d=d, inner=inner, outer=outer,
+        u_i=np.log(I_i) if I_i > 0 else 0.0, u_o=np.log(I_o) if I_o > 0 else 0.0,
+    )  # fmt: skip
+    start = np.maximum(np.exp(u), 1e-300)  # a deep creep's start would underflow to 0
+
+    def residual(x):
+        return _residual(x, mu, **terms, I_i=I_i, I_o=I_o)
+
+    for attempt, pseudo_time in enumerate((False, True), start=1):
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            solved = _iterate(
+                start, residual(start), residual, pseudo_time=pseudo_time, tol=tol,
+                max_steps=max_steps,
+            )  # fmt: skip
+        if solved is not None:
+            return solved, attempt
+    raise ValueError(f"gradient model: the solve did not converge in {max_steps} steps")
 
 
 def solve_gradient_flow(
@@ -311,13 +365,13 @@ def solve_gradient_flow(
     grid = Grid.default(R_i, R_o, d, cells_per_grain) if grid is None else grid
     r = grid.r
     mu = (S0 * (R_i / r) ** 2 + tau0 * (1.0 - np.exp(-(r - R_i) / r0))) / P
-    I, steps = solve_inertial_number(  # noqa: E741
+    I, attempt = solve_inertial_number(  # noqa: E741
         mu, grid=grid, d=d, mu_s=mu_s, A=A, b=b, I_i=I_i, I_o=I_o, inner=inner, outer=outer,
         tol=tol,
     )  # fmt: skip
     gammadot = I / (d / np.sqrt(P / rho))
     v = r * angular_velocity(gammadot, grid=grid)
-    return GradientSolution(r, mu, I, gammadot, v, grid, steps)
+    return GradientSolution(r, mu, I, gammadot, v, grid, attempt)
 
 
 #: The parameters :func:`log_speed_jacobian` differentiates by, in its column order.
@@ -392,18 +446,14 @@ def log_speed_jacobian(r_eval, **flow) -> tuple[np.ndarray, np.ndarray]:
     ):
         raise ValueError("log_speed_jacobian: both walls must be dirichlet")
     sol = solve_gradient_flow(**flow)
-    grid, r, mu, u = sol.grid, sol.r, sol.mu, np.log(sol.I)
+    grid, r, mu, inertial = sol.grid, sol.r, sol.mu, sol.I
     R_i, P, d = flow["R_i"], flow["P"], flow["d"]
     mu_s, A, b, tau0, r0 = flow["mu_s"], flow["A"], flow["b"], flow["tau0"], flow["r0"]
     h, a2 = (grid.R_o - grid.R_i) / grid.n, (A * d) ** 2
-    terms = dict(r=r, h=h, a2=a2, mu_s=mu_s, b=b, inner="dirichlet", outer="dirichlet")
-    F, lower, diag, upper = _residual(
-        u, mu, **terms, u_i=np.log(flow["I_i"]), u_o=np.log(flow["I_o"])
-    )
-    # dF/dtheta at the interior nodes (the wall rows are u - log I_wall)
-    e = np.exp(u)
-    den = mu_s + b * e
-    scheme = (F + 1.0 - mu / den) / a2  # the residual's own differences of u''+u'^2+u'/r
+    t = _residual(
+        inertial, mu, r=r, h=h, a2=a2, mu_s=mu_s, b=b, inner="dirichlet", outer="dirichlet",
+        I_i=flow["I_i"], I_o=flow["I_o"],
+    )  # fmt: skip
     x = r - R_i
     decay = np.exp(-x / r0)
     dmu = {
@@ -412,19 +462,24 @@ def log_speed_jacobian(r_eval, **flow) -> tuple[np.ndarray, np.ndarray]:
         "tau0": (1.0 - decay) / P,
         "r0": -tau0 * decay * x / r0**2 / P,
     }
-    dF = np.zeros((u.size, len(JACOBIAN_PARAMS)))
+    # dF/dtheta at fixed I: through the source and through psi(z), z = h^2 sigma / a2
+    weight = -t.second * t.dpsi / t.psi**2  # dF / dsigma
+    den2, den3 = t.den**2, t.den**3
+    dF = np.zeros((inertial.size, len(JACOBIAN_PARAMS)))
+    by_mu = weight * (-mu_s / den2) + inertial / t.den
     for j, name in enumerate(("P", "S0", "tau0", "r0")):
-        dF[:, j] = dmu[name] / den
-    dF[:, 4] = -mu / den**2
-    dF[:, 5] = 2 * A * d**2 * scheme
-    dF[:, 6] = -mu * e / den**2
-    dF[[0, -1], :] = 0.0
-    dF[0, 7] = -1.0 / flow["I_i"]
-    dF[-1, 8] = -1.0 / flow["I_o"]
-    du = -solve_tridiagonal(lower, diag, upper, dF)
-    # gammadot = e^u / T, T = d sqrt(rho / P): d log gammadot / dP gains 1 / (2 P)
+        dF[:, j] = by_mu * dmu[name]
+    dF[:, 4] = weight * (-mu / den2 + 2 * mu * mu_s / den3) - inertial * mu / den2
+    dF[:, 5] = 2 * A * d**2 * (t.operator + t.second * t.dpsi * t.z / (h * h * t.psi**2))
+    dF[:, 6] = weight * (2 * mu * mu_s * inertial / den3) - mu * inertial**2 / den2
+    dF[[0, -1], :] = 0.0  # the wall rows are I - I_wall
+    dF[0, 7] = -1.0
+    dF[-1, 8] = -1.0
+    dI = -solve_tridiagonal(t.lower, t.diag, t.upper, dF)
+    # gammadot = I / T, T = d sqrt(rho / P): d gammadot / dP gains gammadot / (2 P)
     g = sol.gammadot
-    tg = g[:, None] * du
+    T = d / np.sqrt(P / flow["rho"])
+    tg = dI / T
     tg[:, 0] += g / (2 * P)
     omega, tomega = _angular_velocity_tangent(g, tg, grid=grid)
     v, tv = r * omega, r[:, None] * tomega

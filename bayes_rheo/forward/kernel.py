@@ -81,6 +81,9 @@ COOPERATIVE, LOCAL, FREE_EXPONENT, GRADIENT = 0, 1, 2, 3
 Z_MAX = 9.0e4
 #: Below this ``h^2 Q`` the fitted coefficients are evaluated by their series.
 Z_SERIES = 1.0e-2
+#: The gradient rheology's fitted weight is taken at ``z >= Z_LOW`` (where the source
+#: grows, past yield below the local I; the series is exact to 1e-12 there).
+Z_LOW = -1.0
 #: Cells next to the outer wall interpolated in ``v`` rather than ``log v``.
 WALL_CELLS = 4
 #: The two-point Gauss-Legendre nodes on [0, 1] (the source integral).
@@ -88,15 +91,11 @@ GAUSS_T0 = 0.5 - 0.5 / math.sqrt(3.0)
 GAUSS_T1 = 0.5 + 0.5 / math.sqrt(3.0)
 _TINY = 1e-300
 _LOG_TINY = math.log(_TINY)
-# The gradient rheology's Newton solve (as bayes_rheo.forward.gradient, its reference):
-#: the largest Newton step in ``log I`` at any node (a factor e^4 in I);
-GRADIENT_MAX_STEP = 4.0
-#: Newton stops when no node's ``log I`` moves by more than this;
+# The gradient rheology's solve (as bayes_rheo.forward.gradient, its reference):
+#: Newton or the continuation stops when no node's I moves by more than this of itself,
 GRADIENT_TOL = 1e-12
-#: and fails (the dataset's rings NaN) after this many steps of the log form;
+#: and fails (the dataset's rings NaN) after this many steps.
 GRADIENT_STEPS = 200
-#: the start's Newton steps on the equation in I itself.
-GRADIENT_LINEAR_STEPS = 50
 
 # Rows of the kernel's workspaces, one per array a stage fills: W1 holds vectors over
 # the grid's nodes (or the ten parameters), W2 their derivatives (node x parameter).
@@ -725,33 +724,62 @@ def _cooperative(p, R_i, L, d, T, n, inner, outer, free, r, mu, dmu, g, dg, W1, 
 # ---- stage 2c: the gradient rheology (bayes_rheo.forward.gradient) ----------------------
 
 
-@_jit
-def _gradient_rows(n, hp, a2, mu_s, b, inner, outer, u_i, u_o, r, mu, u, F, lo, di, upr):
-    """Residual of the gradient model's equation in ``u = log I`` and its tridiagonal Jacobian.
+@_inline
+def _gradient_weight(z):
+    """Return the fitted weight ``psi(z)`` and ``dpsi/dz``, ``z`` clipped to ``[Z_LOW, Z_MAX]``."""
+    if z <= Z_LOW:
+        psi, _, _, _ = _fitted(Z_LOW)
+        return psi, 0.0
+    if z >= Z_MAX:
+        psi, _, _, _ = _fitted(Z_MAX)
+        return psi, 0.0
+    psi, _, dpsi, _ = _fitted(z)
+    return psi, dpsi
 
-    ``A^2 d^2 (u'' + u'^2 + u'/r) - 1 + mu / (mu_s + b e^u)`` by central differences on
-    the uniform grid (step ``hp`` [m]); a Dirichlet wall's row is ``u - u_w``, a no-flux
-    wall mirrors its neighbour. Returns the residual's squared norm (``inf`` if any entry
-    is not finite).
+
+@_inline
+def _gradient_node(k, n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, x):
+    """Return the fitted scheme's pieces at node ``k`` (see ``forward.gradient._residual``).
+
+    Returns the residual, the three Jacobian entries, the second difference, the
+    operator, psi, dpsi, ``mu_s + b I`` and z.
     """
-    ih2 = 1.0 / (hp * hp)
+    xm = x[k - 1] if k > 0 else (x[1] if inner == ZERO_FLUX else 2.0 * I_i - x[1])
+    xp = x[k + 1] if k < n else (x[n - 1] if outer == ZERO_FLUX else 2.0 * I_o - x[n - 1])
+    xc = x[k]
+    den = mu_s + b * xc
+    sigma = 1.0 - mu[k] * mu_s / (den * den)
+    z = hp * hp * sigma / a2
+    psi, dpsi = _gradient_weight(z)
+    second = xp - 2.0 * xc + xm
+    ih2p = 1.0 / (hp * hp * psi)
+    cyl = 0.5 / (hp * r[k])
+    operator = second * ih2p + (xp - xm) * cyl
+    F = a2 * operator - xc * (1.0 - mu[k] / den)
+    lo = a2 * (ih2p - cyl)
+    up = a2 * (ih2p + cyl)
+    dsigma = 2.0 * mu[k] * mu_s * b / (den * den * den)
+    di = -2.0 * a2 * ih2p - second * dpsi * dsigma / (psi * psi) - sigma
+    return F, lo, di, up, second, operator, psi, dpsi, den, z
+
+
+@_jit
+def _gradient_rows(n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, x, F, lo, di, upr):
+    """Residual of the gradient model's fitted scheme in I and its tridiagonal Jacobian.
+
+    Returns the norm of ``F / I`` squared (``inf`` if any entry is not finite).
+    """
+    for k in range(n + 1):
+        F[k], lo[k], di[k], upr[k], _, _, _, _, _, _ = _gradient_node(
+            k, n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, x
+        )
+    _gradient_walls(n, inner, outer, x, I_i, I_o, F, lo, di, upr)
     norm = 0.0
     for k in range(n + 1):
-        um = u[k - 1] if k > 0 else (u[1] if inner == ZERO_FLUX else 2.0 * u_i - u[1])
-        up = u[k + 1] if k < n else (u[n - 1] if outer == ZERO_FLUX else 2.0 * u_o - u[n - 1])
-        uc = u[k]
-        q = (up - um) / (2.0 * hp)
-        e = math.exp(uc)
-        den = mu_s + b * e
-        F[k] = a2 * ((up - 2.0 * uc + um) * ih2 + q * q + q / r[k]) - (1.0 - mu[k] / den)
-        lo[k] = a2 * (ih2 - q / hp - 0.5 / (hp * r[k]))
-        upr[k] = a2 * (ih2 + q / hp + 0.5 / (hp * r[k]))
-        di[k] = -2.0 * a2 * ih2 - mu[k] * b * e / (den * den)
-    _gradient_walls(n, inner, outer, u, u_i, u_o, F, lo, di, upr)
-    for k in range(n + 1):
-        if not math.isfinite(F[k]):
+        q = F[k] / x[k]
+        if not math.isfinite(q):
             return math.inf
-        norm += F[k] * F[k]
+        norm += q * q
     return norm
 
 
@@ -769,17 +797,13 @@ def _gradient_walls(n, inner, outer, x, x_i, x_o, F, lo, di, upr):
 
 
 @_jit
-def _gradient_start(n, hp, Ad, a2, mu_s, b, inner, outer, u_i, u_o, r, mu, x, F, lo, di, upr, cp,
-                    ipiv, dx):  # fmt: skip
-    """Newton's start ``x`` for the log form, in I (see ``forward.gradient._first_guess``).
+def _gradient_start(n, Ad, mu_s, b, inner, outer, I_i, I_o, r, mu, x):
+    """Newton's start ``x`` (I): see ``forward.gradient._first_guess``.
 
     The linearised solution about the local one next to a yielded inner wall, the creep's
-    decay over the length below yield beyond it, then Newton on the equation in I itself
-    (linear operator, mild source: robust from this rough start). Returns False if a
-    solve fails.
+    decay over the length below yield beyond it, shifted in log I to the outer wall's.
     """
-    # the first guess, as log I, in I
-    wall = math.exp(u_i) if inner == DIRICHLET else max((mu[0] - mu_s) / b, 1e-6)
+    wall = I_i if inner == DIRICHLET else max((mu[0] - mu_s) / b, 1e-6)
     edge = n
     for k in range(n + 1):
         if mu[k] <= mu_s:
@@ -801,45 +825,75 @@ def _gradient_start(n, hp, Ad, a2, mu_s, b, inner, outer, u_i, u_o, r, mu, x, F,
             creep_edge, u_edge = creep, x[k]
         if k > edge:
             x[k] = max(x[k], u_edge - (creep - creep_edge))
-    span = r[n] - r[0]
-    shift = u_o - x[n]
+    shift = math.log(I_o) - x[n] if outer == DIRICHLET else 0.0
     for k in range(n + 1):
-        if outer == DIRICHLET:
-            x[k] += shift * (r[k] - r[0]) / span
-        x[k] = math.exp(x[k])
+        x[k] = max(math.exp(x[k] + shift * (r[k] - r[0]) / (r[n] - r[0])), _TINY)
     if inner == DIRICHLET:
-        x[0] = math.exp(u_i)
-    # Newton on the equation in I
-    I_i, I_o = math.exp(u_i), math.exp(u_o)
-    ih2 = 1.0 / (hp * hp)
-    for _ in range(GRADIENT_LINEAR_STEPS):
-        for k in range(n + 1):
-            im = x[k - 1] if k > 0 else x[1]
-            ip = x[k + 1] if k < n else x[n - 1]
-            den = mu_s + b * x[k]
-            lap = (ip - 2.0 * x[k] + im) * ih2 + (ip - im) / (2.0 * hp * r[k])
-            F[k] = -(a2 * lap - x[k] * (1.0 - mu[k] / den))
-            lo[k] = a2 * (ih2 - 0.5 / (hp * r[k]))
-            upr[k] = a2 * (ih2 + 0.5 / (hp * r[k]))
-            di[k] = -2.0 * a2 * ih2 - (1.0 - mu[k] * mu_s / (den * den))
-        _gradient_walls(n, inner, outer, x, I_i, I_o, F, lo, di, upr)
+        x[0] = I_i
+    if outer == DIRICHLET:
+        x[n] = I_o
+
+
+@_jit
+def _gradient_iterate(n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, pseudo_time, W1):
+    """Newton (``pseudo_time`` false) or pseudo-transient continuation; True if converged.
+
+    As ``forward.gradient._iterate``: ``(J - D / dt) dI = -F``, no node losing more than
+    nine tenths of its I in a step, ``dt`` from 1 growing as the residual falls. Starts
+    from and leaves the solution in ``W1[W1_U]``, its Newton system in ``W1_PSI`` (F),
+    ``W1_LO``, ``W1_DI``, ``W1_UPR``.
+    """
+    N1 = n + 1
+    x, trial, dx = W1[W1_U, :N1], W1[W1_Z, :N1], W1[W1_RHS, :N1]
+    F, lo, di, upr = W1[W1_PSI, :N1], W1[W1_LO, :N1], W1[W1_DI, :N1], W1[W1_UPR, :N1]
+    Ft, lot, dit, uprt = W1[W1_SIG, :N1], W1[W1_DPSI, :N1], W1[W1_DSIG, :N1], W1[W1_WGT, :N1]
+    shifted, cp, ipiv = W1[W1_COEF, :N1], W1[W1_CP, :N1], W1[W1_IPIV, :N1]
+    # (the start's norm may overflow where its creep is deep: only the trials' must be finite)
+    norm = _gradient_rows(n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, x, F, lo, di, upr)
+    dt = 1.0 if pseudo_time else math.inf
+    for _ in range(GRADIENT_STEPS):
+        for k in range(N1):
+            Ft[k] = -F[k]
+            shifted[k] = di[k] - 1.0 / dt
         if inner == DIRICHLET:
-            F[0] = -F[0]
+            shifted[0] = di[0]
         if outer == DIRICHLET:
-            F[n] = -F[n]
-        if not _thomas_solve(n, lo, di, upr, F, cp, ipiv, dx):
-            return False
-        t = 1.0  # a node may not lose more than nine tenths of its I in one step
-        for k in range(n + 1):
+            shifted[n] = di[n]
+        if not _thomas_solve(n, lo, shifted, upr, Ft, cp, ipiv, dx):
+            if not pseudo_time:
+                return False
+            dt *= 0.25
+            continue
+        t = 1.0
+        for k in range(N1):
             if dx[k] < 0.0:
                 t = min(t, -0.9 * x[k] / dx[k])
+        ok = True
+        for k in range(N1):
+            trial[k] = x[k] + t * dx[k]
+            ok = ok and trial[k] > 0.0
+        nt = (
+            _gradient_rows(
+                n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, trial, Ft, lot, dit, uprt
+            )
+            if ok
+            else math.inf
+        )
+        if not math.isfinite(nt):
+            if not pseudo_time:
+                return False
+            dt *= 0.25
+            continue
         change = 0.0
-        for k in range(n + 1):
-            x[k] += t * dx[k]
-            change = max(change, abs(t * dx[k]) / x[k])
-        if change < 1e-6:
-            break
-    return True
+        for k in range(N1):
+            change = max(change, abs(t * dx[k]) / trial[k])
+            x[k], F[k], lo[k], di[k], upr[k] = trial[k], Ft[k], lot[k], dit[k], uprt[k]
+        if pseudo_time:
+            dt = min(dt * min(max(math.sqrt(norm / max(nt, _TINY)), 0.1), 10.0), 1e15)
+        norm = nt
+        if change < GRADIENT_TOL:
+            return True
+    return False
 
 
 @_jit
@@ -848,12 +902,11 @@ def _gradient(p, L, d, T, n, inner, outer, r, mu, dmu, g, dg, W1, W2):
 
     ``A^2 d^2 lap(I) = I - mu I / (mu_s + b I)`` for the inertial number (A plays
     ``sqrt(nu)``), the walls at ``I_w = g_w mu_w T`` (Dirichlet) or without flux, solved
-    as :func:`bayes_rheo.forward.gradient.solve_inertial_number` does: a start from Newton
-    in I (:func:`_gradient_start`), then damped Newton steps in ``u = log I`` (at most
-    ``GRADIENT_MAX_STEP`` per node, halved until the residual falls). The tangents are the
-    implicit derivative of the converged solve, ``du = -J^-1 dF``, with the Newton
-    system's own factorised Jacobian. A wall past yield held far below its local I makes
-    Newton stall: the solve fails there (NaN), as the reference says.
+    as :func:`bayes_rheo.forward.gradient.solve_inertial_number` does: the exponentially
+    fitted scheme in I, Newton from the linearised start, else pseudo-transient
+    continuation from it (:func:`_gradient_iterate`). The tangents are the implicit
+    derivative of the converged solve, ``dI = -J^-1 dF``, with the Newton matrix
+    factorised once for the ten of them.
     """
     N1 = n + 1
     mu_s, A, b = p[_MUS], p[_A], p[_B]
@@ -862,76 +915,53 @@ def _gradient(p, L, d, T, n, inner, outer, r, mu, dmu, g, dg, W1, W2):
     if (inner == DIRICHLET and not p[_GI] > 0.0) or (outer == DIRICHLET and not p[_GO] > 0.0):
         return False
     hp = L / n
-    Ad = A * d
-    a2 = Ad * Ad
-    u_i = math.log(p[_GI] * mu[0] * T) if inner == DIRICHLET else 0.0
-    u_o = math.log(p[_GO] * mu[n] * T) if outer == DIRICHLET else 0.0
-    u, trial, du = W1[W1_U, :N1], W1[W1_Z, :N1], W1[W1_RHS, :N1]
-    F, lo, di, upr = W1[W1_PSI, :N1], W1[W1_LO, :N1], W1[W1_DI, :N1], W1[W1_UPR, :N1]
-    Ft, lot, dit, uprt = W1[W1_SIG, :N1], W1[W1_DPSI, :N1], W1[W1_DSIG, :N1], W1[W1_WGT, :N1]
-    cp, ipiv = W1[W1_CP, :N1], W1[W1_IPIV, :N1]
-    if not _gradient_start(
-        n, hp, Ad, a2, mu_s, b, inner, outer, u_i, u_o, r, mu, u, F, lo, di, upr, cp, ipiv, du
-    ):
-        return False
-    for k in range(N1):
-        if not u[k] > 0.0:
-            return False
-        u[k] = math.log(u[k])
-    norm = _gradient_rows(n, hp, a2, mu_s, b, inner, outer, u_i, u_o, r, mu, u, F, lo, di, upr)
-    converged = False
-    for _ in range(GRADIENT_STEPS):
+    a2 = (A * d) * (A * d)
+    I_i = p[_GI] * mu[0] * T if inner == DIRICHLET else 0.0
+    I_o = p[_GO] * mu[n] * T if outer == DIRICHLET else 0.0
+    x = W1[W1_U, :N1]
+    start = W1[W1_ML, :N1]
+    _gradient_start(n, A * d, mu_s, b, inner, outer, I_i, I_o, r, mu, start)
+    solved = False
+    for pseudo_time in (False, True):
         for k in range(N1):
-            Ft[k] = -F[k]
-        if not _thomas_solve(n, lo, di, upr, Ft, cp, ipiv, du):
-            return False
-        size = 0.0
-        for k in range(N1):
-            size = max(size, abs(du[k]))
-        t = min(1.0, GRADIENT_MAX_STEP / size) if size > 0.0 else 1.0
-        while True:
-            for k in range(N1):
-                trial[k] = u[k] + t * du[k]
-            nt = _gradient_rows(
-                n, hp, a2, mu_s, b, inner, outer, u_i, u_o, r, mu, trial, Ft, lot, dit, uprt
-            )
-            if nt < norm or t < 1e-3:
-                break
-            t *= 0.5
-        for k in range(N1):
-            u[k], F[k], lo[k], di[k], upr[k] = trial[k], Ft[k], lot[k], dit[k], uprt[k]
-        norm = nt
-        if t * size < GRADIENT_TOL:
-            converged = True
+            x[k] = start[k]
+        if _gradient_iterate(n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, pseudo_time, W1):
+            solved = True
             break
-    if not converged or not math.isfinite(norm):
+    if not solved:
         return False
-    # the implicit derivative: J du = -dF, J factorised once for the ten tangents
-    if not _thomas_solve(n, lo, di, upr, F, cp, ipiv, du):
+    F, lo, di, upr = W1[W1_PSI, :N1], W1[W1_LO, :N1], W1[W1_DI, :N1], W1[W1_UPR, :N1]
+    cp, ipiv, scratch = W1[W1_CP, :N1], W1[W1_IPIV, :N1], W1[W1_RHS, :N1]
+    if not _thomas_solve(n, lo, di, upr, F, cp, ipiv, scratch):  # factorise J
         return False
-    res = W2[W2_RES, :N1]
-    res[:] = 0.0
+    res = W2[W2_RES, :N1]  # -dF/dtheta at fixed I, then dI
     for k in range(N1):
-        e = math.exp(u[k])
-        den = mu_s + b * e
-        scheme = (F[k] + 1.0 - mu[k] / den) / a2  # u'' + u'^2 + u'/r, as the residual has it
+        _, _, _, _, second, operator, psi, dpsi, den, z = _gradient_node(
+            k, n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, x
+        )
+        xk, mk = x[k], mu[k]
+        weight = -second * dpsi / (psi * psi)  # dF / dsigma
+        den2, den3 = den * den, den * den * den
+        by_mu = weight * (-mu_s / den2) + xk / den
         for j in range(NPAR):
-            res[k, j] = -dmu[k, j] / den
-        res[k, _MUS] = mu[k] / (den * den)
-        res[k, _A] = -2.0 * A * d * d * scheme
-        res[k, _B] = mu[k] * e / (den * den)
-    for row, mode, col in ((0, inner, _GI), (n, outer, _GO)):
-        if mode == DIRICHLET:  # F = u - log(g_w mu_w T): -dF = d log(g_w mu_w T)
+            res[k, j] = -by_mu * dmu[k, j]
+        res[k, _MUS] = -(weight * (-mk / den2 + 2.0 * mk * mu_s / den3) - xk * mk / den2)
+        res[k, _A] = -2.0 * A * d * d * (operator + second * dpsi * z / (hp * hp * psi * psi))
+        res[k, _B] = -(weight * (2.0 * mk * mu_s * xk / den3) - mk * xk * xk / den2)
+    for row, mode, wall in ((0, inner, I_i), (n, outer, I_o)):
+        if mode == DIRICHLET:  # F = I - g_w mu_w T: -dF = I_w d log(g_w mu_w T)
+            col = _GI if row == 0 else _GO
             for j in range(NPAR):
-                res[row, j] = dmu[row, j] / mu[row]
-            res[row, col] += 1.0 / p[col]
-            res[row, _P] -= 0.5 / p[_P]
+                res[row, j] = wall * dmu[row, j] / mu[row]
+            res[row, col] += wall / p[col]
+            res[row, _P] -= wall * 0.5 / p[_P]
     _thomas_resolve(n, lo, cp, ipiv, res)
-    # g = e^u / (mu T), T = d sqrt(rho / P): d log g = du - dmu / mu + dP / (2 P)
+    # g = I / (mu T), T = d sqrt(rho / P): dg = dI / (mu T) - g dmu / mu + g dP / (2 P)
     for k in range(N1):
-        g[k] = math.exp(u[k]) / (mu[k] * T)
+        imT = 1.0 / (mu[k] * T)
+        g[k] = x[k] * imT
         for j in range(NPAR):
-            dg[k, j] = g[k] * (res[k, j] - dmu[k, j] / mu[k])
+            dg[k, j] = res[k, j] * imT - g[k] * dmu[k, j] / mu[k]
         dg[k, _P] += g[k] * 0.5 / p[_P]
     return True
 
