@@ -67,7 +67,7 @@ def solve_draw(ds: Dataset, grid: Grid, params: FlowParams, spec) -> ph.FlowSolu
 
 
 def _length(mu, p: FlowParams, d: float, rheology: str) -> np.ndarray:
-    """The nonlocal length [m]: Eq. 7's cooperative length, or the gradient model's."""
+    """Return the nonlocal length [m]: Eq. 7's cooperative length, or the gradient model's."""
     if rheology == "gradient":
         from bayes_rheo.forward.gradient import relaxation_lengths
 
