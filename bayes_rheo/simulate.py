@@ -1,4 +1,4 @@
-"""Synthetic datasets from the cooperative model (or the gradient model), in the bundled format.
+"""Synthetic datasets from the cooperative model (or a rival), in the bundled format.
 
 The flows are rate controlled, as in the experiment: the motor sets the wall speed, and
 the shear-stress level ``S0`` is found by root finding so that the first ring of grains
@@ -11,7 +11,8 @@ for photoelastic particles. Every generating value is written to ``[provenance.t
 A particle type with ``rheology = "gradient"`` flows by the gradient model instead
 (:mod:`bayes_rheo.forward.gradient`; its ``A`` is that model's ``sqrt(nu)``), with the
 same walls: the wall fluidity ``g_w`` sets the wall's inertial number
-``I_w = mu_w g_w T``. The data of a rival rheology, for model recovery.
+``I_w = mu_w g_w T``; with ``rheology = "local"`` by the local law (Eq. 5: ``A`` and the
+walls unused, no flow below yield). The data of a rival rheology, for model recovery.
 """
 
 from __future__ import annotations
@@ -83,9 +84,14 @@ def _gradient_flow(S0: float, params: dict) -> gradient.GradientSolution:
 
 def _speed_at(r, S0: float, params: dict, rheology: str) -> np.ndarray:
     """Return the speed at ``r`` [m/s] of the flow at ``S0`` under ``rheology``."""
+    return _solve(S0, params, rheology).speed_at(r)
+
+
+def _solve(S0: float, params: dict, rheology: str):
+    """Solve the flow at ``S0`` under ``rheology`` (``speed_at`` and the fields)."""
     if rheology == "gradient":
-        return _gradient_flow(S0, params).speed_at(r)
-    return ph.speed_profile(r, S0=S0, **params)
+        return _gradient_flow(S0, params)
+    return ph.solve_flow(S0=S0, rheology=rheology, **params)
 
 
 def rate_controlled_S0(target_v, r_first, params, *, lo=0.5, hi=3.0, rheology="cooperative"):
@@ -101,7 +107,7 @@ def rate_controlled_S0(target_v, r_first, params, *, lo=0.5, hi=3.0, rheology="c
         Every argument of :func:`bayes_rheo.forward.physics.speed_profile` except ``S0``.
     lo, hi : float
         Search bracket for ``S0 / (mu_s P)``.
-    rheology : {"cooperative", "gradient"}
+    rheology : {"cooperative", "gradient", "local"}
         The flow's rheology.
 
     Returns
@@ -110,11 +116,6 @@ def rate_controlled_S0(target_v, r_first, params, *, lo=0.5, hi=3.0, rheology="c
         S0 [Pa].
     """
     scale = params["mu_s"] * params["P"]
-    if rheology == "gradient":
-        # a wall past yield held at a rate-controlled run's small I is a boundary layer
-        # the log-I Newton solve does not converge on (bayes_rheo.forward.gradient): the
-        # gradient model's rate-controlled runs creep, their wall below yield
-        hi = min(hi, 1.0)
 
     def misfit(x):
         v = _speed_at(np.array([r_first]), x * scale, params, rheology)[0]
@@ -144,7 +145,7 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
     particle : dict
         The particle type's entry (material, shape, d, rho, mu_s, A, b, phi_i, phi_rcp;
         optional ``nu``, the cooperative length's exponent, 1/2 unless given; optional
-        ``rheology``, ``"cooperative"`` unless ``"gradient"``).
+        ``rheology``, ``"cooperative"`` unless ``"gradient"`` or ``"local"``).
     cell : dict
         ``R_i``, ``R_o`` [m], ``wall_speed`` [m/s].
     common : dict
@@ -180,9 +181,9 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
     )
     rheology = particle.get("rheology") or "cooperative"
     if "nu" in particle and particle["nu"] is not None:  # xi = A d |mu - mu_s|^-nu
-        if rheology == "gradient":
+        if rheology != "cooperative":
             raise OptionError(f"dataset {name}: nu is the cooperative length's exponent; "
-                              "the gradient model has none")  # fmt: skip
+                              f"the {rheology} rheology has none")  # fmt: skip
         params["nu"] = float(particle["nu"])
     if "wall_ratio" in dataset_spec:
         # stress controlled: S0 = wall_ratio mu_s P, and the inner wall at a fraction of
@@ -202,7 +203,7 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
         params["g_o"] = common["g_o_over_g_i"] * params["g_i"]
     else:
         S0 = rate_controlled_S0(common["slip"] * U, r[0], params, rheology=rheology)
-    sol = _gradient_flow(S0, params) if rheology == "gradient" else ph.solve_flow(S0=S0, **params)
+    sol = _solve(S0, params, rheology)
     # the random draws, in this order: kinematics, stresses, the slow run
     profiles = _kinematics(r, sol, params, particle, common, rng)
     stress, photo = _stresses(r, S0, params, dataset_spec, common, rng)
@@ -245,6 +246,9 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
                 if rheology == "cooperative"
                 else "Synthetic: simulated by bayes_rheo from the gradient model (Bouzid et "
                 "al. 2013, as transcribed; A = sqrt(nu)); not the paper's rheology."
+                if rheology == "gradient"
+                else "Synthetic: simulated by bayes_rheo from the local rheology (Eq. 5, no "
+                "nonlocal term; A unused); not the paper's rheology."
             ),
             "truth": truth,
         },
@@ -356,7 +360,7 @@ class _Particle(_Strict):
     A: Positive
     b: Positive
     nu: Positive | None = None
-    rheology: Literal["cooperative", "gradient"] = "cooperative"
+    rheology: Literal["cooperative", "gradient", "local"] = "cooperative"
     phi_i: Annotated[float, Field(gt=0, lt=1)]
     phi_rcp: Annotated[float, Field(gt=0, lt=1)]
 
