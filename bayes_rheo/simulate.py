@@ -222,7 +222,7 @@ def simulate_dataset(name, dataset_spec, particle, cell, common, rng) -> Simulat
             "outer": "dirichlet",
             "S0_paper_reference": dataset_spec["S0_paper"],
         }
-        | ({"rheology": "gradient"} if rheology == "gradient" else {})
+        | ({"rheology": rheology} if rheology != "cooperative" else {})
     )
     meta = {
         "dataset": name,

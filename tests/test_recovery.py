@@ -82,3 +82,32 @@ def test_recovery_and_posterior_predictive_coverage(tmp_path):
     )
     assert 0.8 <= inside[resolved].mean() <= 0.99
     assert inside.mean() >= 0.8
+
+
+@pytest.mark.slow
+def test_the_gradient_model_recovers_its_own_data_and_loo_prefers_it(tmp_path):
+    # data/gradient.toml: one creeping and two flowing runs of the gradient model; its fit
+    # converges at the defaults and holds mu_s, A (= sqrt(nu)) and b; the cooperative
+    # model fitted to the same data is not preferred
+    from bayes_rheo.analysis.loo import rheology_preference
+    from bayes_rheo.analysis.summary import enough_draws
+
+    folders = []
+    for name, sim in simulate.simulate_all(simulate.load_scenario("data/gradient.toml")).items():
+        sim.write(tmp_path / name)
+        folders.append(tmp_path / name)
+    datasets = load_datasets(folders)
+    truth = next(iter(simulate.load_scenario("data/gradient.toml")["particle"].values()))
+    fits = {
+        name: fit(datasets, load_spec(name), seed=5, progress="quiet", posterior_predictive=False)
+        for name in ("gradient", "cooperative")
+    }
+    assert enough_draws(fits["gradient"])[0]
+    post = fits["gradient"]["posterior"]
+    for name in ("mu_s", "A", "b"):
+        lo, hi = hdi(post[name].values)
+        print(f"{name}: truth {truth[name]}, 94% HDI [{lo:.4f}, {hi:.4f}]")
+        assert lo <= truth[name] <= hi, name
+    pref = rheology_preference(fits)
+    print(pref["sentence"])
+    assert pref["loo"]["rings"][0]["model"] == "gradient"

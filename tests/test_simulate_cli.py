@@ -285,3 +285,20 @@ def test_a_gradient_scenario_flows_by_the_gradient_model_and_differs_from_the_co
         # and not the cooperative model's with the same parameters
         coop = ph.speed_profile(ds.r[resolved], **flow, **stress, g_i=t["g_i"], g_o=t["g_o"])
         assert np.max(np.abs(np.log(coop / sol.speed_at(ds.r[resolved])))) > 0.1, name
+
+
+def test_a_local_scenario_flows_by_the_local_law_and_stops_where_mu_falls_below_yield():
+    spec = simulate.load_scenario(BUNDLED_DATA / "flowing.toml")
+    for particle in spec["particle"].values():
+        particle["rheology"] = "local"
+    name, sim = next(iter(simulate.simulate_all(spec).items()))
+    t = sim.truth
+    assert t["rheology"] == "local" and "local rheology" in sim.meta["provenance"]["note"]
+    grid_r = np.linspace(t["R_i"], t["R_o"], 400)
+    mu = ph.shear_stress(grid_r, R_i=t["R_i"], S0=t["S0"], tau0=t["tau0"], r0=t["r0"]) / t["P"]
+    params = {k: t[k] for k in ("R_i", "R_o", "d", "rho", "P", "S0", "tau0", "r0", "mu_s", "b")}
+    sol = ph.solve_flow(**params, A=t["A"], rheology="local")
+    yielded = sol.mu > t["mu_s"]
+    assert yielded[0] and not yielded[-1], name  # a yielded layer at the inner wall, no more
+    assert np.all(sol.gammadot[~yielded] == 0.0) and np.all(sol.gammadot[yielded] > 0)
+    assert np.any(mu > t["mu_s"])
