@@ -114,26 +114,25 @@ def wall_speed(cand: Candidate, ds: Dataset) -> float:
 RANKED = ("mu_s", "A", "b")
 
 
-def type_draws(post, cand: Candidate, idx, predicted=None) -> np.ndarray:
+def type_draws(post, cand: Candidate, idx, predicted=None, names=RANKED) -> np.ndarray:
     """(n, 3) draws of (mu_s, A, b) of the candidate's type (every draw: ``idx=None``).
 
     A type of the fit: its posterior draws. A new shape x material: ``predicted``, the
     hierarchy's draws for it (:func:`bayes_rheo.analysis.new_types.predict_new_type`).
+    ``names`` is ``RANKED`` and, for a fit with the cooperative length's exponent free,
+    ``nu`` after them (a fourth column, which :func:`run_inputs` reads).
     """
     if idx is None:
         idx = np.arange(post.sizes["chain"] * post.sizes["draw"])
     if cand.particle is None:
-        missing = [p for p in RANKED if p in post and p not in predicted]
+        missing = [p for p in names if p in post and p not in predicted]
         if missing:
             raise CandidateError(
                 f"{cand.source}: candidate {cand.label!r}: a new shape x material needs a fit "
                 f"with a hierarchy on {', '.join(missing)} (this one has none to predict from)"
             )
         return np.column_stack(
-            [
-                flat_draws(predicted[p], idx) if p in predicted else np.ones(idx.size)
-                for p in RANKED
-            ]
+            [flat_draws(predicted[p], idx) if p in predicted else np.ones(idx.size) for p in names]
         )
     if cand.particle not in post["mu_s"].coords["particle"].values:
         known = ", ".join(map(str, post["mu_s"].coords["particle"].values))
@@ -143,7 +142,7 @@ def type_draws(post, cand: Candidate, idx, predicted=None) -> np.ndarray:
         )
     cols = [
         flat_draws(post[p].sel(particle=cand.particle), idx) if p in post else np.ones(idx.size)
-        for p in RANKED
+        for p in names
     ]
     return np.column_stack(cols)
 
@@ -172,16 +171,23 @@ class RunInputs:
 
 
 def run_inputs(theta, ref: Reference, P: float, U: float) -> RunInputs:
-    """Kernel inputs of a run at P and U per draw of ``theta = (mu_s, A, b)`` in ``ref``'s cell."""
+    """Kernel inputs of a run at P and U per draw of ``theta = (mu_s, A, b)`` in ``ref``'s cell.
+
+    A fourth column of ``theta`` is the cooperative length's exponent ``nu`` (a fit with
+    it free); without it ``nu = 1/2``. A fit without an outer-wall fluidity (the local
+    rheology, whose kernel does not read the walls) gets a placeholder of ``U / d``.
+    """
     ds = ref.ds
     n = theta.shape[0]
     params = np.zeros((n, kernel.NPAR))
     params[:, COLUMN["P"]] = P
     params[:, COLUMN["tau0"]] = ref.draws["tau0_over_P"] * P
     params[:, COLUMN["r0"]] = ref.draws["r0_over_d"] * ds.d
-    params[:, [COLUMN[name] for name in RANKED]] = theta
-    params[:, COLUMN["nu"]] = FIXED_EXPONENT
-    params[:, COLUMN["g_o"]] = ref.draws["g_o_d_over_U"] * U / ds.d
+    params[:, [COLUMN[name] for name in RANKED]] = theta[:, : len(RANKED)]
+    free = theta.shape[1] > len(RANKED)
+    params[:, COLUMN["nu"]] = theta[:, len(RANKED)] if free else FIXED_EXPONENT
+    g_o = ref.draws["g_o_d_over_U"]
+    params[:, COLUMN["g_o"]] = (1.0 if g_o is None else g_o) * U / ds.d
     g_lat = (
         np.full(n, np.inf)
         if ref.draws["g_i_d_over_U"] is None
