@@ -33,7 +33,7 @@ from bayes_rheo.io.spec import DEFAULT_MODEL, MODELS, ModelSpec
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
-    from bayes_rheo.analysis.reports import CompareReport, DesignReport
+    from bayes_rheo.analysis.reports import CompareReport, DesignReport, DiscriminationReport
     from bayes_rheo.inference.progress import Phases
 
 #: Draws per chain at most: a fit stops at the first check where it has converged.
@@ -235,6 +235,48 @@ class FitResult(_results.StoredResult):
         if isinstance(candidates, str | Path):
             candidates = load_candidates(candidates)
         return design_report(self.tree, candidates, tuple(target), draws=draws, seed=seed)
+
+    def discriminate(
+        self,
+        candidates: PathLike | Sequence,
+        against: PathLike | xr.DataTree | _results.StoredResult,
+        *,
+        draws: int = 100,
+        seed: int = 0,
+    ) -> DiscriminationReport:
+        """Which run tells this fit's rheology from a rival's (``design --against``).
+
+        Candidate runs ranked by the expected difference in the run's log predictive
+        density between the two models, data simulated from each in turn
+        (:mod:`bayes_rheo.analysis.discriminate`).
+
+        Parameters
+        ----------
+        candidates : path or sequence of Candidate
+            A candidates file (``models/candidates.toml``'s format) or its list.
+        against : path, DataTree or StoredResult
+            The rival: a fit of another spec to the same data (e.g. the local rheology's,
+            ``{stem}.local{suffix}`` beside a result after ``compare --refit``).
+        draws : int
+            Posterior draws per model.
+        seed : int
+            Which draws, and the simulated noise.
+
+        Raises
+        ------
+        bayes_rheo.errors.InputError
+            If the rival is not a fit of the same data.
+        """
+        from bayes_rheo.analysis.reports import discrimination_report
+        from bayes_rheo.io.candidates import load_candidates
+
+        if isinstance(candidates, str | Path):
+            candidates = load_candidates(candidates)
+        if isinstance(against, str | Path):
+            rival = load(against)
+        else:
+            rival = _results.StoredResult.of(against)
+        return discrimination_report(self, rival, candidates, draws=draws, seed=seed)
 
     def figures(
         self, names: Sequence[str] | None = None, *, draws: int = 200

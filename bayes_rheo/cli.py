@@ -169,8 +169,21 @@ def _compare(args: argparse.Namespace) -> int:
 
 def _design(args: argparse.Namespace) -> int:
     from bayes_rheo import api
+    from bayes_rheo.errors import OptionError
 
     result = api.load(args.result)
+    if args.against is not None:
+        if args.target is not None or args.plot is not None:
+            raise OptionError(
+                "--against ranks by the expected elpd difference of the two fits: "
+                "--target and --plot belong to the information ranking, without --against"
+            )
+        rep = result.discriminate(args.candidates, args.against, draws=args.draws, seed=args.seed)
+        for line in rep.notes:
+            _say(line)
+        print(rep.to_json() if args.format == "json" else rep)
+        return 0
+    args.target = args.target or ["b"]
     rep = result.design(args.candidates, args.target, draws=args.draws, seed=args.seed)
     for line in rep.notes:
         _say(line)
@@ -329,10 +342,20 @@ def build_parser() -> argparse.ArgumentParser:
         "--target",
         nargs="+",
         choices=("mu_s", "A", "b"),
-        default=["b"],
+        default=None,
         help="parameters whose information ranks the runs (default b)",
     )
-    p.add_argument("--draws", type=_positive_int, default=100, help="posterior draws averaged")
+    p.add_argument(
+        "--against",
+        type=Path,
+        default=None,
+        metavar="RIVAL",
+        help="a fit of another rheology to the same data (e.g. RESULT's .local refit): rank "
+        "the runs by the expected elpd difference between the two instead",
+    )
+    p.add_argument(
+        "--draws", type=_positive_int, default=100, help="posterior draws averaged (per model)"
+    )
     p.add_argument("--seed", type=int, default=0)
     table_or_json(p)
     p.add_argument(

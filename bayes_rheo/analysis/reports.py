@@ -27,6 +27,8 @@ from bayes_rheo.analysis.compare import (
     verdict,
 )
 from bayes_rheo.analysis.design import design, format_design
+from bayes_rheo.analysis.discriminate import SE_MULTIPLE, discriminate, format_discrimination
+from bayes_rheo.analysis.discriminate import model_name as _model_name
 from bayes_rheo.analysis.loo import PARETO_K_MAX, loo_comparison, rheology_preference
 from bayes_rheo.analysis.new_types import predict_new_type, speed_summary, unseen_types
 from bayes_rheo.analysis.summary import HDI_PROB, convergence
@@ -349,3 +351,50 @@ def design_report(
             "transitional wall there gives less on b than predicted"
         )
     return DesignReport({"target": list(target), "candidates": rows}, notes=tuple(notes))
+
+
+class DiscriminationReport(_Report):
+    """Candidate runs ranked by how well they would tell two rheologies apart.
+
+    The dict ``bayes-rheo design --against RIVAL --format json`` prints: ``models``
+    (this fit's model and the rival's), ``se_multiple`` (the rule's se multiple) and
+    ``candidates`` (one row per candidate, best first;
+    :func:`bayes_rheo.analysis.discriminate.discriminate`).
+
+    Attributes
+    ----------
+    notes : tuple of str
+        What the ranking assumes that the reader should know.
+    """
+
+    @property
+    def table(self) -> pd.DataFrame:
+        """The candidates, one row each, best first."""
+        return pd.DataFrame(self["candidates"])
+
+    def __str__(self) -> str:
+        return format_discrimination(self["candidates"], tuple(self["models"]))
+
+
+def discrimination_report(
+    result: StoredResult, rival: StoredResult, candidates, *, draws: int, seed: int
+) -> DiscriminationReport:
+    """Rank ``candidates`` by the expected elpd difference of ``result`` and ``rival``."""
+    rows = discriminate(result, rival, candidates, n_draws=draws, seed=seed)
+    names = [_model_name(result), _model_name(rival)]
+    if names[0] == names[1]:
+        names = [f"{names[0]} ({result.source})", f"{names[1]} ({rival.source})"]
+    notes = []
+    if result.spec.content_hash() == rival.spec.content_hash():
+        notes.append(
+            f"note: {rival.source} is a fit of the same model as {result.source}: the "
+            "differences measure only the two posteriors' Monte Carlo error"
+        )
+    notes.append(
+        "note: the run's basal friction, packing layer and walls are each model's draws of "
+        "the reference run's, not refitted to the run: a model that could absorb the run "
+        "by moving them is scored as if it could not"
+    )
+    return DiscriminationReport(
+        {"models": names, "se_multiple": SE_MULTIPLE, "candidates": rows}, notes=tuple(notes)
+    )
