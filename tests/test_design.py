@@ -22,9 +22,13 @@ from bayes_rheo.problem.operating import operating_point, reference_cell
 CELL = "acrylic-circle-10kPa"
 
 
-@pytest.fixture(scope="module")
-def result():
-    """A posterior about the simulator's truth for the acrylic circles (two draws' spread)."""
+def _posterior(b=1.1, g_i=0.05, b_sd=0.3):
+    """A posterior about the simulator's truth for the acrylic circles (two draws' spread).
+
+    ``b`` and ``b_sd`` are the median and log sd of b's draws, ``g_i`` the median of the
+    latent inner walls' fluidity [U / d]; every other draw is the same whatever they are
+    (one seeded stream).
+    """
     datasets = load_datasets([BUNDLED_DATA / CELL, BUNDLED_DATA / "acrylic-circle-7.5kPa"])
     rng = np.random.default_rng(1)
     shape = (2, 200)
@@ -37,10 +41,10 @@ def result():
         {
             "mu_s": (("chain", "draw", "particle"), lognormal(0.24, 0.03, 1)),
             "A": (("chain", "draw", "particle"), lognormal(0.30, 0.03, 1)),
-            "b": (("chain", "draw", "particle"), lognormal(1.1, 0.3, 1)),
+            "b": (("chain", "draw", "particle"), lognormal(b, b_sd, 1)),
             "tau0_over_P": (("chain", "draw", "dataset"), lognormal(0.03, 0.1, 2)),
             "r0_over_d": (("chain", "draw", "dataset"), lognormal(3.0, 0.1, 2)),
-            "g_i_d_over_U": (("chain", "draw", "latent_wall"), lognormal(0.05, 0.1, 2)),
+            "g_i_d_over_U": (("chain", "draw", "latent_wall"), lognormal(g_i, 0.1, 2)),
             "g_o_d_over_U": (("chain", "draw", "dataset"), lognormal(5e-6, 0.3, 2)),
             "log_v_extra_sd": (("chain", "draw", "dataset"), lognormal(0.02, 0.2, 2)),
             "v_floor": (("chain", "draw", "dataset"), lognormal(2e-7, 0.1, 2)),
@@ -51,6 +55,12 @@ def result():
     dt["datasets"] = xr.DataTree(datasets_group(datasets))
     dt.attrs.update(_result_attrs(datasets, load_spec(), seed=0, wall=0.0))
     return dt
+
+
+@pytest.fixture(scope="module")
+def result():
+    """A posterior about the simulator's truth for the acrylic circles (two draws' spread)."""
+    return _posterior()
 
 
 def test_the_shipped_candidates_expand_their_grid():
@@ -307,3 +317,102 @@ def test_the_inner_wall_follows_one_law_below_and_past_yield():
     I_w = mu_w * g_f * T
     np.testing.assert_allclose(mu_w[1:], mu_s + b / f * I_w[1:], rtol=1e-10)
     assert not local_f[0] and g_f[0] == np.inf
+
+
+def test_the_elpd_difference_estimate_matches_the_gaussian_kl():
+    from bayes_rheo.analysis.discriminate import RunPredictive, elpd_differences
+
+    # each model's draws predict N(m_t, sigma^2) in 3 measurements, m_t ~ N(mu_k, tau^2):
+    # the predictive is N(mu_k, tau^2 + sigma^2) and KL = 3 delta^2 / (2 (tau^2 + sigma^2))
+    rng = np.random.default_rng(3)
+    n, m, tau, sigma, delta = 200, 3, 0.02, 0.1, 0.1
+
+    def model(mu):
+        mean = mu + tau * rng.standard_normal((n, m))
+        return RunPredictive(mean, np.full((n, m), sigma), np.zeros(n, dtype=bool))
+
+    one, two, again = model(0.0), model(delta), model(0.0)
+    eps = rng.standard_normal((n, 4, m))
+    kl = m * delta**2 / (2 * (tau**2 + sigma**2))
+    d1, se1, d2, se2 = elpd_differences(one, two, eps)
+    for d, se in ((d1, se1), (d2, se2)):
+        assert 0 < se < 0.2 * kl and abs(d - kl) < 3 * se, (d, se, kl)
+    # the same predictive drawn twice: 0 within the se; the same draws: 0 exactly
+    d1, se1, d2, se2 = elpd_differences(one, again, eps)
+    assert abs(d1) < 3 * se1 and abs(d2) < 3 * se2 and se1 < 0.05
+    assert elpd_differences(one, one, eps) == (0.0, 0.0, 0.0, 0.0)
+    # swapping the models swaps the directions
+    np.testing.assert_allclose(
+        elpd_differences(two, one, eps),
+        elpd_differences(one, two, eps)[2:] + elpd_differences(one, two, eps)[:2],
+    )
+
+
+@pytest.fixture(scope="module")
+def fluid_walls():
+    """Two fits that differ in b only, their inner walls fluid enough to creep below yield."""
+    from bayes_rheo.io.results import StoredResult
+
+    one, two = _posterior(1.1, 2.0, b_sd=0.05), _posterior(1.6, 2.0, b_sd=0.05)
+    return StoredResult(one, "b=1.1"), StoredResult(two, "b=1.6")
+
+
+def test_a_creeping_run_cannot_tell_b_apart_and_a_yielded_wall_can(fluid_walls):
+    from bayes_rheo.analysis.discriminate import discriminate, verdict
+    from bayes_rheo.io.candidates import Candidate
+
+    slow = Candidate("creeping", "acrylic-circle", None, None, CELL, 5000.0, 0.3, "d/s")
+    yielded = dataclasses.replace(slow, label="yielded", wall_speed=1.0, wall_ratio=1.3)
+    one, two = fluid_walls
+    rows = {r["label"]: r for r in discriminate(one, two, [slow, yielded], n_draws=20)}
+    # below yield b does not enter the flow: the two predictives are the same draws
+    c, y = rows["creeping"], rows["yielded"]
+    assert c["local_fraction_1"] == 0.0 and c["draws_used"] == 20
+    assert (c["elpd_diff_1"], c["se_1"], c["elpd_diff_2"], c["se_2"]) == (0.0, 0.0, 0.0, 0.0)
+    assert c["tells_apart"] is False and verdict(c, ("1", "2")) == "would not tell them apart"
+    # a wall at its local fluidity: b sets the speeds, each model wins on its own data
+    assert y["local_fraction_1"] == 1.0 and y["draws_used"] == 20
+    assert y["elpd_diff_1"] > y["se_1"] > 0 and y["elpd_diff_2"] > y["se_2"] > 0
+    assert max(y["elpd_diff_1"] / y["se_1"], y["elpd_diff_2"] / y["se_2"]) > 2
+    assert y["tells_apart"] is True and (y["rank"], c["rank"]) == (1, 2)
+    # swapping the models swaps the two directions (the same draws and noise)
+    back = {r["label"]: r for r in discriminate(two, one, [slow, yielded], n_draws=20)}
+    back = back["yielded"]
+    assert back["elpd_diff_1"] == pytest.approx(y["elpd_diff_2"], rel=1e-12)
+    assert back["elpd_diff_2"] == pytest.approx(y["elpd_diff_1"], rel=1e-12)
+
+
+def test_design_against_a_rival_prints_the_elpd_ranking_and_refuses_other_data(
+    fluid_walls, tmp_path, capsys
+):
+    from bayes_rheo.api import FitResult
+
+    one, two = (tmp_path / "one.nc", tmp_path / "two.nc")
+    save(fluid_walls[0].tree, one)
+    save(fluid_walls[1].tree, two)
+    cands = tmp_path / "c.toml"
+    cands.write_text(
+        "[[grid]]\nparticle = 'acrylic-circle'\nP = [5000.0]\nwall_speed_over_d = [0.3]\n"
+    )
+    args = ["design", str(one), "--candidates", str(cands), "--against", str(two)]
+    assert main([*args, "--draws", "6", "--format", "json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["se_multiple"] == 2.0 and len(out["candidates"]) == 1
+    assert out["candidates"][0]["elpd_diff_1"] == 0.0
+    rep = FitResult(fluid_walls[0].tree).discriminate(cands, fluid_walls[1], draws=6)
+    assert json.loads(rep.to_json())["candidates"] == out["candidates"]  # the file's draws
+    assert list(rep.table["label"]) == ["acrylic-circle, 5 kPa, 0.3 d/s"]
+    assert "would not tell them apart" in str(rep) and "expected elpd difference" in str(rep)
+    # --target belongs to the information ranking
+    assert main([*args, "--target", "A"]) != 0
+    assert "--against ranks by the expected elpd difference" in capsys.readouterr().err
+    # a rival fitted to other data is refused, naming it
+    other = fluid_walls[1].tree.copy()
+    datasets = load_datasets([BUNDLED_DATA / CELL])
+    other["datasets"] = xr.DataTree(datasets_group(datasets))
+    other.attrs.update(_result_attrs(datasets, load_spec(), seed=0, wall=0.0))
+    save(other, tmp_path / "other.nc")
+    args[-1] = str(tmp_path / "other.nc")
+    assert main(args) != 0
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'other.nc'}: data_hash: expected a fit of the data of {one}" in err
