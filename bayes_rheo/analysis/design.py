@@ -77,10 +77,11 @@ from bayes_rheo.problem.operating import (
 )
 
 
-def candidate_draws(dt, post, cand: Candidate, idx) -> np.ndarray:
+def candidate_draws(dt, post, cand: Candidate, idx, names=RANKED) -> np.ndarray:
     """(n, 3) draws of (mu_s, A, b) of the candidate's type, a new one's predicted.
 
-    :func:`bayes_rheo.problem.operating.type_draws`, with the hierarchy's prediction
+    :func:`bayes_rheo.problem.operating.type_draws` (``names`` as there: ``nu`` after
+    the three for a fit with the exponent free), with the hierarchy's prediction
     (:func:`bayes_rheo.analysis.new_types.predict_new_type`) for a new shape x material.
     """
     predicted = None
@@ -88,7 +89,7 @@ def candidate_draws(dt, post, cand: Candidate, idx) -> np.ndarray:
         from bayes_rheo.analysis.new_types import predict_new_type
 
         predicted = predict_new_type(dt, cand.shape, cand.material)
-    return type_draws(post, cand, idx, predicted)
+    return type_draws(post, cand, idx, predicted, names)
 
 
 #: Fisher coordinates (log scale), the type's three first.

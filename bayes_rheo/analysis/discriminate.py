@@ -60,6 +60,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import logsumexp
 
+from bayes_rheo.analysis.design import candidate_draws
 from bayes_rheo.errors import InputError
 from bayes_rheo.io.candidates import Candidate
 from bayes_rheo.io.results import StoredResult, is_fit_of
@@ -70,7 +71,6 @@ from bayes_rheo.problem.operating import (
     candidate_cell,
     operating_point,
     reference_cell,
-    type_draws,
     wall_speed,
 )
 
@@ -108,18 +108,6 @@ class RunPredictive:
         return RunPredictive(self.mean[rows], self.sd[rows], self.local[rows])
 
 
-def _type_draws(result: StoredResult, cand: Candidate, idx) -> np.ndarray:
-    """(n, 3) or (n, 4) draws of the type's (mu_s, A, b[, nu]) for the kernel."""
-    dt, spec = result.tree, result.spec
-    names = (*RANKED, "nu") if spec.exponent == "free" else RANKED
-    predicted = None
-    if cand.particle is None:
-        from bayes_rheo.analysis.new_types import predict_new_type
-
-        predicted = predict_new_type(dt, cand.shape, cand.material)
-    return type_draws(dt["posterior"], cand, idx, predicted, names)
-
-
 def run_predictive(result: StoredResult, cand: Candidate, idx) -> RunPredictive:
     """Predict candidate ``cand`` under ``result``'s model at flat draw indices ``idx``.
 
@@ -130,7 +118,8 @@ def run_predictive(result: StoredResult, cand: Candidate, idx) -> RunPredictive:
     datasets = {ds.name: ds for ds in result.datasets}
     ref = reference_cell(post, datasets[candidate_cell(cand, datasets)], idx)
     ds = ref.ds
-    theta = _type_draws(result, cand, idx)
+    names = (*RANKED, "nu") if result.spec.exponent == "free" else RANKED
+    theta = candidate_draws(result.tree, post, cand, idx, names)
     U = wall_speed(cand, ds)
     op = operating_point(theta, ref, result.spec, cand.P, U, wall_ratio=cand.wall_ratio)
     n = len(idx)
@@ -214,7 +203,7 @@ def check_rival(result: StoredResult, rival: StoredResult) -> None:
             f"{rival.source}: data_hash: expected a fit of the data of {result.source} "
             f"({result.attrs.data_hash[:12]}..., datasets "
             f"{', '.join(ds.name for ds in result.datasets)}), got one of {theirs}...; fit the "
-            "rival spec to the same datasets (e.g. bayes-rheo compare RESULT --refit)"
+            "rival spec to the same datasets (as the comparison's refits beside a result are)"
         )
 
 
