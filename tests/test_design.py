@@ -358,7 +358,7 @@ def fluid_walls():
 
 
 def test_a_creeping_run_cannot_tell_b_apart_and_a_yielded_wall_can(fluid_walls):
-    from bayes_rheo.analysis.discriminate import discriminate, verdict
+    from bayes_rheo.analysis.discriminate import discriminate, run_verdict
     from bayes_rheo.io.candidates import Candidate
 
     slow = Candidate("creeping", "acrylic-circle", None, None, CELL, 5000.0, 0.3, "d/s")
@@ -369,7 +369,7 @@ def test_a_creeping_run_cannot_tell_b_apart_and_a_yielded_wall_can(fluid_walls):
     c, y = rows["creeping"], rows["yielded"]
     assert c["local_fraction_1"] == 0.0 and c["draws_used"] == 20
     assert (c["elpd_diff_1"], c["se_1"], c["elpd_diff_2"], c["se_2"]) == (0.0, 0.0, 0.0, 0.0)
-    assert c["tells_apart"] is False and verdict(c, ("1", "2")) == "would not tell them apart"
+    assert c["tells_apart"] is False and run_verdict(c, ("1", "2")) == "would not tell them apart"
     # a wall at its local fluidity: b sets the speeds, each model wins on its own data
     assert y["local_fraction_1"] == 1.0 and y["draws_used"] == 20
     assert y["elpd_diff_1"] > y["se_1"] > 0 and y["elpd_diff_2"] > y["se_2"] > 0

@@ -311,7 +311,7 @@ def discriminate(
     return [rows[k] | {"rank": r + 1} for r, k in enumerate(order)]
 
 
-def verdict(row: dict, names: Sequence[str]) -> str:
+def run_verdict(row: dict, names: Sequence[str]) -> str:
     """Return what the candidate would do: tell the models apart, or not, or no number."""
     if row["tells_apart"] is None:
         short = [
@@ -348,7 +348,7 @@ def format_discrimination(rows: list[dict], names: Sequence[str]) -> str:
             f"{r['rank']:>4} {r['label'][:40]:<40} {r['wall_speed_over_d']:>9.3g} "
             f"{r['control']:>6} {cell(r['elpd_diff_1'], r['se_1']):>{w}} "
             f"{cell(r['elpd_diff_2'], r['se_2']):>{w}} {wall:>9} {r['draws_used']:>5}  "
-            + verdict(r, names)
+            + run_verdict(r, names)
         )
     lines.append(
         f"a run tells them apart where a direction lies beyond {SE_MULTIPLE:g} se of 0 (each "
