@@ -369,12 +369,16 @@ def test_a_creeping_run_cannot_tell_b_apart_and_a_yielded_wall_can(fluid_walls):
     c, y = rows["creeping"], rows["yielded"]
     assert c["local_fraction_1"] == 0.0 and c["draws_used"] == 20
     assert (c["elpd_diff_1"], c["se_1"], c["elpd_diff_2"], c["se_2"]) == (0.0, 0.0, 0.0, 0.0)
-    assert c["tells_apart"] is False and run_verdict(c, ("1", "2")) == "would not tell them apart"
+    assert c["tells_apart"] is False and c["verdict"] == "would not tell them apart"
+    assert run_verdict(c | {"tells_apart": None, "draws_solved_2": 1}, ("1", "2")) == (
+        "too few operating points under 2 (1 draws solved)"
+    )
     # a wall at its local fluidity: b sets the speeds, each model wins on its own data
     assert y["local_fraction_1"] == 1.0 and y["draws_used"] == 20
     assert y["elpd_diff_1"] > y["se_1"] > 0 and y["elpd_diff_2"] > y["se_2"] > 0
     assert max(y["elpd_diff_1"] / y["se_1"], y["elpd_diff_2"] / y["se_2"]) > 2
-    assert y["tells_apart"] is True and (y["rank"], c["rank"]) == (1, 2)
+    assert y["tells_apart"] is True and y["verdict"] == "tells them apart"
+    assert (y["rank"], c["rank"]) == (1, 2)
     # swapping the models swaps the two directions (the same draws and noise)
     back = {r["label"]: r for r in discriminate(two, one, [slow, yielded], n_draws=20)}
     back = back["yielded"]

@@ -259,7 +259,7 @@ def discriminate(
         ``local_fraction_<k>`` (draws whose inner wall yields at its local fluidity;
         None for the local rheology, which has no wall fluidity), ``draws_solved_<k>``
         (draws whose run has an operating point), ``draws_used`` (draw pairs solved
-        under both models) and ``rank``.
+        under both models), ``verdict`` (:func:`run_verdict`'s sentence) and ``rank``.
 
     Raises
     ------
@@ -306,6 +306,7 @@ def discriminate(
         row["elpd_diff_mean"] = float(np.mean([d for d, _ in known])) if known else None
         row["tells_apart"] = bool(any(d > SE_MULTIPLE * se for d, se in known)) if known else None
         row["draws_used"] = int(pairs.size)
+        row["verdict"] = run_verdict(row, (model_name(result), model_name(rival)))
         rows.append(row)
     order = sorted(range(len(rows)), key=lambda k: -(rows[k]["elpd_diff_mean"] or -np.inf))
     return [rows[k] | {"rank": r + 1} for r, k in enumerate(order)]
@@ -348,7 +349,7 @@ def format_discrimination(rows: list[dict], names: Sequence[str]) -> str:
             f"{r['rank']:>4} {r['label'][:40]:<40} {r['wall_speed_over_d']:>9.3g} "
             f"{r['control']:>6} {cell(r['elpd_diff_1'], r['se_1']):>{w}} "
             f"{cell(r['elpd_diff_2'], r['se_2']):>{w}} {wall:>9} {r['draws_used']:>5}  "
-            + run_verdict(r, names)
+            + r["verdict"]
         )
     lines.append(
         f"a run tells them apart where a direction lies beyond {SE_MULTIPLE:g} se of 0 (each "
