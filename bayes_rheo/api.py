@@ -195,6 +195,7 @@ class FitResult(_results.StoredResult):
         | Iterable[PathLike]
         | None = None,
         force: bool = False,
+        lodo: Mapping[str, Mapping[str, Mapping]] | None = None,
     ) -> CompareReport:
         """Shape versus material: the verdict, contrasts, group scales (``bayes-rheo compare``).
 
@@ -205,6 +206,10 @@ class FitResult(_results.StoredResult):
             data prefer.
         force : bool
             Give the verdict of an unconverged fit too, every line marked unreliable.
+        lodo : mapping, optional
+            Exact leave-one-dataset-out terms of this fit and ``against`` by name
+            (:func:`bayes_rheo.batch.lodo.exact_lodo`, ``compare --refit --exact-lodo``):
+            they replace PSIS-LOO at the dataset level.
         """
         from bayes_rheo.analysis.reports import report
 
@@ -214,7 +219,7 @@ class FitResult(_results.StoredResult):
             others = {k: _results.StoredResult.of(v).tree for k, v in against.items()}
         else:
             others = _results.load_rivals(against, self)
-        return report(self, others or None, datasets=self.datasets, force=force)
+        return report(self, others or None, datasets=self.datasets, force=force, lodo=lodo)
 
     def design(
         self,

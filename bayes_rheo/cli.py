@@ -158,7 +158,30 @@ def _compare(args: argparse.Namespace) -> int:
             seed=args.seed, serial=args.serial, workers=args.workers, scheduler=args.scheduler,
             say=_say,
         )  # fmt: skip
-    rep = result.compare(others, force=args.force)
+    lodo = None
+    if args.exact_lodo and others:
+        from bayes_rheo.analysis.loo import PARETO_K_MAX, loo_comparison
+        from bayes_rheo.batch.lodo import exact_lodo
+
+        fits = {result.tree.attrs.get("model_name", "result"): result.tree, **others}
+        level = loo_comparison(fits)["datasets"]
+        if level[0]["reliable"]:
+            _say("PSIS-LOO is reliable at the dataset level: no exact leave-one-dataset-out")
+        else:
+            bad = sum(r["n_bad_k"] for r in level)
+            _say(
+                f"PSIS-LOO is unreliable at the dataset level ({bad} of "
+                f"{sum(r['n'] for r in level)} Pareto k > {PARETO_K_MAX}): "
+                "exact leave-one-dataset-out"
+            )
+            lodo = exact_lodo(
+                args.result, result, fits, draws=args.draws, tune=args.tune,
+                chains=args.chains, seed=args.seed, serial=args.serial, workers=args.workers,
+                scheduler=args.scheduler, say=_say,
+            )  # fmt: skip
+    elif args.exact_lodo:
+        _say("note: --exact-lodo compares fits: give --refit or --against")
+    rep = result.compare(others, force=args.force, lodo=lodo)
     for line in rep.notes:
         _say(line)
     print(rep.to_json() if args.format == "json" else rep)
@@ -310,6 +333,13 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help=f"fit {', '.join(COMPARISON_SPECS)} "
         "to the result's data for LOO (saved beside RESULT and reused)",
+    )
+    p.add_argument(
+        "--exact-lodo",
+        action="store_true",
+        help="where PSIS-LOO is unreliable at the dataset level, leave each dataset out "
+        "exactly: one refit per compared fit and dataset, in parallel, resumable (records "
+        "in RESULT's stem + .lodo)",
     )
     _cluster_flags(p, "refits")
     _sampler_flags(p, draws=1000, tune=1000, chains=4, what="refits")

@@ -9,6 +9,7 @@ weights are computed here from the pointwise elpd.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Mapping
 
 import numpy as np
 import xarray as xr
@@ -138,7 +139,9 @@ def rheology_label(spec) -> str:
     return "cooperative, nu free" if spec.exponent == "free" else "cooperative (nu = 1/2)"
 
 
-def rheology_preference(fits: dict[str, xr.DataTree]) -> dict | None:
+def rheology_preference(
+    fits: dict[str, xr.DataTree], exact: Mapping[str, Mapping[str, Mapping]] | None = None
+) -> dict | None:
     """Which rheology the data prefer by PSIS-LOO, and how sure, in a plain sentence.
 
     One fit per rheology (:func:`rheology_label`), the first of ``fits`` that has it (the
@@ -149,12 +152,15 @@ def rheology_preference(fits: dict[str, xr.DataTree]) -> dict | None:
     ``PARETO_K_MAX`` is not read as a preference (the eight bundled datasets, each
     left out whole, are such a level). Leaving out whole datasets comes first (the rings
     of a profile share its nuisance parameters); the ring level is reported beside it.
-    None when fewer than two rheologies are among ``fits``.
+    None when fewer than two rheologies are among ``fits``. With ``exact``, the exact
+    leave-one-dataset-out terms by fit name (:func:`bayes_rheo.analysis.lodo.exact_rows`),
+    the dataset level is read from them instead, and the sentence says so.
 
     Returns
     -------
     dict or None
-        ``{"models": {label: fit name}, "loo": loo_comparison(...), "sentence": str}``.
+        ``{"models": {label: fit name}, "loo": loo_comparison(...), "sentence": str}``
+        and, with ``exact``, ``"exact"``: the exact rows of the chosen fits.
     """
     chosen: dict[str, str] = {}
     for name, dt in fits.items():
@@ -185,11 +191,19 @@ def rheology_preference(fits: dict[str, xr.DataTree]) -> dict | None:
             f"{se:.1f} in elpd, within {PREFERENCE_SE:g} se)"
         )
 
-    sentence = f"Leaving out one dataset at a time, the data {clause(loo['datasets'])}"
+    rows = loo["datasets"]
+    out = {"models": chosen, "loo": loo}
+    if exact is not None and all(name in exact for name in chosen.values()):
+        from bayes_rheo.analysis.lodo import exact_rows
+
+        rows = exact_rows({label_of[name]: exact[name] for name in chosen.values()})
+        out["exact"] = rows
+    how = " (exact: one refit per dataset)" if "exact" in out else ""
+    sentence = f"Leaving out one dataset at a time{how}, the data {clause(rows)}"
     sentence += f"; leaving out one ring at a time, they {clause(loo['rings'])}."
     if "cooperative, nu free" in chosen:
         sentence += " Whether nu is 1/2 is the exponent verdict's (its posterior against 1/2)."
-    return {"models": chosen, "loo": loo, "sentence": sentence}
+    return {**out, "sentence": sentence}
 
 
 def _stacking_weights(points: np.ndarray) -> np.ndarray:

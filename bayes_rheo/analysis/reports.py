@@ -27,6 +27,7 @@ from bayes_rheo.analysis.compare import (
     verdict,
 )
 from bayes_rheo.analysis.design import design, format_design
+from bayes_rheo.analysis.lodo import MIN_ESS, exact_rows
 from bayes_rheo.analysis.loo import PARETO_K_MAX, loo_comparison, rheology_preference
 from bayes_rheo.analysis.new_types import predict_new_type, speed_summary, unseen_types
 from bayes_rheo.analysis.summary import HDI_PROB, convergence
@@ -112,6 +113,7 @@ def report(
     others: dict[str, xr.DataTree] | None = None,
     datasets=None,
     force: bool = False,
+    lodo: Mapping[str, Mapping[str, Mapping]] | None = None,
 ) -> CompareReport:
     """Everything ``bayes-rheo compare`` prints: the verdict, contrasts, LOO and notes.
 
@@ -131,6 +133,11 @@ def report(
         v(r) (:func:`bayes_rheo.analysis.new_types.predict_new_type_speed`).
     force : bool
         Give the verdict of an unconverged fit, marked unreliable.
+    lodo : mapping, optional
+        Exact leave-one-dataset-out terms by fit name and dataset
+        (:func:`bayes_rheo.batch.lodo.exact_lodo`) of the result (by its model name)
+        and ``others``: the report's ``lodo`` rows (:func:`bayes_rheo.analysis.lodo.exact_rows`)
+        replace PSIS at the dataset level, in the table and in the rheology sentence.
     """
     result = StoredResult.of(result)
     dt = result.tree
@@ -163,6 +170,7 @@ def report(
         "contrasts": rows,
         "predictions": predictions,
         "loo": None,
+        "lodo": None,
     }
     exponent = exponent_verdict(dt)
     if exponent is not None:  # a fit with the cooperative length's exponent free
@@ -172,7 +180,9 @@ def report(
     if others:
         name = dt.attrs.get("model_name", "result")
         out["loo"] = loo_comparison({name: dt, **others})
-        rheology = rheology_preference({name: dt, **others})
+        if lodo:
+            out["lodo"] = exact_rows({model: lodo[model] for model in (name, *others)})
+        rheology = rheology_preference({name: dt, **others}, exact=lodo or None)
         if rheology is not None:
             out["rheology"] = rheology
     return CompareReport(out, notes=tuple(pooling_notes(result, result.source)))
@@ -197,6 +207,32 @@ def _exponent_lines(ev: Mapping) -> list[str]:
         )
     if ev["verdict"] == "undetermined":
         lines.append(f"  nu is undetermined against 1/2: {what_would_settle('nu', None)}")
+    return lines
+
+
+def _lodo_lines(rows: list[dict]) -> list[str]:
+    """Return the lines of the exact leave-one-dataset-out table of the text report."""
+    w = max(16, *(len(r["model"]) for r in rows))
+    lines = [
+        "exact leave-one-dataset-out over datasets (one refit per dataset, the held-out "
+        "dataset's nuisances integrated; best first):",
+        f"  {'model':<{w}} {'elpd':>10} {'se':>7} {'diff':>8} {'dse':>7} {'weight':>7} "
+        f"{'mcse':>6} {'ess_min':>7}",
+    ]
+    for r in rows:
+        weight = r.get("weight")
+        lines.append(
+            f"  {r['model']:<{w}} {r['elpd']:>10.1f} {r['se']:>7.1f} {r['elpd_diff']:>8.1f} "
+            f"{r['dse']:>7.1f} {'-' if weight is None else f'{weight:.2f}':>7} "
+            f"{r['mcse']:>6.2f} {r['ess_min']:>7.1f}"
+        )
+    low = [r["model"] for r in rows if r["ess_min"] < MIN_ESS]
+    lines.append(
+        "  exact: each dataset's elpd is log mean p(y | theta) over the refit's draws; mcse "
+        "is its Monte Carlo error (datasets in quadrature), ess_min the fewest draws a "
+        "dataset's estimate rests on"
+        + (f"; below {MIN_ESS:g} for {', '.join(low)}: more draws" if low else "")
+    )
     return lines
 
 
@@ -302,10 +338,18 @@ def _text(rep: Mapping) -> str:
                     f"  PSIS-LOO is unreliable here (Pareto k > {PARETO_K_MAX} for {bad} of "
                     f"{total} points): no stacking weights, and the elpd differences are not "
                     "a preference"
+                    + (
+                        "; the exact leave-one-dataset-out below replaces it"
+                        if level == "datasets" and rep.get("lodo")
+                        else ""
+                    )
                 )
+        if rep.get("lodo"):
+            lines += ["", *_lodo_lines(rep["lodo"])]
     if rep.get("rheology"):
         models = "; ".join(rep["rheology"]["models"])
-        lines += ["", f"which rheology (PSIS-LOO among {models}):"]
+        how = "exact LODO and PSIS-LOO" if rep["rheology"].get("exact") else "PSIS-LOO"
+        lines += ["", f"which rheology ({how} among {models}):"]
         lines.append("  " + rep["rheology"]["sentence"])
     if rep["unreliable"] and not all(w == WITHHELD for w in rep["verdict"].values()):
         start = lines.index("verdict (" + rep["rule"] + "):")

@@ -1,0 +1,259 @@
+"""Exact leave-one-dataset-out (LODO) cross-validation: the estimator and its rows.
+
+PSIS-LOO over whole datasets (:func:`bayes_rheo.analysis.loo.dataset_log_likelihood`)
+reweights the full posterior by ``1 / p(y_h | theta, eta_h)``, where ``eta_h`` are the
+held-out dataset's own nuisance parameters (pressure, wall stress ratio or inertial
+number, basal friction tau0 and r0, wall fluidities, tracking floor, extra scatter,
+packing profile, a wall's regime offset). Those are pinned by the dataset itself and
+revert to their priors when it is left out, so the weights are heavy-tailed and Pareto
+k exceeds 0.7 for every bundled dataset. The exact alternative refits without the
+dataset and predicts it:
+
+``elpd_h = log p(y_h | y_-h) = log E_{theta ~ p(theta | y_-h)} [ p(y_h | theta) ]``,
+``p(y_h | theta) = integral p(y_h | theta, eta) p(eta | theta) d eta``.
+
+``theta`` are the particle-level parameters of the held-out dataset's type (mu_s, A, b
+and nu where free). Where that type has other datasets in the training data, its
+draws are the refit's posterior; where the held-out dataset is the only one of its
+type, they come from the population: a hierarchical fit's intercept and the shape and
+material effects of the levels the training data have, a fresh effect from its group
+scale for a level they lack (:func:`bayes_rheo.analysis.new_types.predict_new_type`);
+without a hierarchy (mu_s, A, b each unpooled) nothing in the training data bears on a
+new type, and its parameters are drawn from their prior.
+
+The nuisance integral. The prior of ``eta`` is what a new dataset's nuisances are, and
+integrating them over it is the honest predictive; plain Monte Carlo from that prior is
+not feasible: 40 rings with 5% noise and a torque at 5% give a likelihood that
+occupies a tiny part of a ~10-dimensional prior, so prior draws almost never land in it
+(the estimate is the largest of a few weights, and its error is not measurable). It is
+therefore done by importance sampling with a proposal fitted to the integrand itself,
+per draw of ``theta`` (:func:`laplace_importance`): the mode of ``log p(y_h, eta |
+theta)`` in the model's unconstrained coordinates (Jacobians included, so the integral
+is over those coordinates exactly), a multivariate Student-t there with the Laplace
+covariance, and the weights ``p(y_h, eta_m | theta) / q(eta_m)``, whose mean is an
+unbiased estimate of ``p(y_h | theta)`` for any proposal that covers the integrand.
+The outer average over ``S`` draws of ``theta`` is a log-mean-exp
+(:func:`log_mean_exp`); its Monte Carlo standard error is the delta method's over the
+``S`` per-draw estimates, which carries the inner sampling's error too (each per-draw
+estimate is unbiased, its variance adds to that of the outer average). Both levels'
+effective sample sizes are reported: a held-out dataset whose estimate rests on a few
+draws says so in its ESS and its error.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+
+import numpy as np
+from scipy.optimize import minimize
+from scipy.special import gammaln
+
+from bayes_rheo.analysis.loo import _stacking_weights
+
+#: Degrees of freedom of the Student-t proposal of :func:`laplace_importance`.
+PROPOSAL_DF = 5.0
+#: Share and scale of the wide part of the defensive mixture proposal.
+WIDE = (0.3, 3.0)
+#: Least curvature of the proposal (a flat direction gets at most unit scale, a prior
+#: standard deviation of the standardised coordinates).
+CURVATURE_FLOOR = 0.1
+#: Outer effective sample size below which a held-out dataset's estimate is flagged.
+MIN_ESS = 20.0
+
+
+def log_mean_exp(values) -> tuple[float, float, float]:
+    """``log mean exp(values)``, its Monte Carlo standard error and effective sample size.
+
+    Parameters
+    ----------
+    values : array_like
+        Log values of independent (or thinned) unbiased estimates, one per draw.
+
+    Returns
+    -------
+    estimate, mcse, ess : float
+        The estimate; its standard error by the delta method, ``sd(w) / (mean(w)
+        sqrt(S))`` with ``w = exp(values - max)``; and ``(sum w)^2 / sum w^2``, the
+        number of draws the estimate effectively rests on. A non-finite value counts
+        as a zero estimate (a failed solve); all of them give ``-inf`` with infinite se.
+    """
+    x = np.asarray(values, dtype=float).ravel()
+    x = np.where(np.isnan(x), -np.inf, x)
+    if x.size == 0 or not np.isfinite(x).any():
+        return -np.inf, np.inf, 0.0
+    w = np.exp(x - x.max())
+    mean = w.mean()
+    mcse = float(w.std(ddof=1) / (mean * np.sqrt(w.size))) if w.size > 1 else np.inf
+    return float(np.log(mean) + x.max()), mcse, float(w.sum() ** 2 / np.sum(w * w))
+
+
+def laplace_importance(
+    logp_grad: Callable[[np.ndarray], tuple[float, np.ndarray]],
+    x0: np.ndarray,
+    hessian: Callable[[Callable, np.ndarray], np.ndarray],
+    *,
+    draws: int,
+    rng: np.random.Generator,
+    df: float = PROPOSAL_DF,
+) -> dict:
+    """``log integral exp(logp(x)) dx`` by importance sampling about the integrand's mode.
+
+    Parameters
+    ----------
+    logp_grad : callable
+        ``x -> (logp, gradient)``, an unnormalised log density (e.g. ``log p(y, eta |
+        theta)`` in unconstrained coordinates).
+    x0 : ndarray
+        Where the mode search starts.
+    hessian : callable
+        ``hessian(logp_grad, x) -> ndarray``, the Hessian of ``logp`` at ``x``
+        (:func:`bayes_rheo.inference.start.hessian`).
+    draws : int
+        Importance draws.
+    rng : numpy.random.Generator
+        Random numbers.
+    df : float
+        Degrees of freedom of the Student-t proposal (heavier tails than the
+        integrand's Gaussian approximation, so the weights stay bounded).
+
+    Returns
+    -------
+    dict
+        ``log_p`` (the log integral's estimate, unbiased on the natural scale),
+        ``mcse`` (its standard error), ``ess`` (effective importance draws), ``mode``
+        (for a warm start of the next search), ``laplace`` (the Laplace approximation
+        of the log integral alone).
+    """
+
+    def objective(x):
+        logp, grad = logp_grad(x)
+        if not np.isfinite(logp):
+            return 1e30, np.zeros_like(x)
+        return -logp, -np.asarray(grad, dtype=float)
+
+    x0 = np.asarray(x0, dtype=float)
+    res = minimize(objective, x0, jac=True, method="L-BFGS-B", options={"maxiter": 2000})
+    mode = res.x if res.fun <= objective(x0)[0] else x0
+    # L-BFGS stops short on badly conditioned integrands: Newton steps finish the search
+    polish = minimize(
+        objective, mode, jac=True, hess=lambda y: -hessian(logp_grad, y), method="trust-exact",
+        options={"maxiter": 20, "gtol": 1e-6},
+    )  # fmt: skip
+    if polish.fun <= objective(mode)[0]:
+        mode = polish.x
+    top = -objective(mode)[0]
+    lam, vec = np.linalg.eigh(-hessian(logp_grad, mode))
+    lam = np.maximum(np.where(np.isfinite(lam), lam, CURVATURE_FLOOR), CURVATURE_FLOOR)
+    n = mode.size
+    laplace = top + 0.5 * n * np.log(2 * np.pi) - 0.5 * np.sum(np.log(lam))
+    centre, root = mode, vec / np.sqrt(lam)  # x = centre + root @ t, t ~ t_df(0, I)
+    xs, log_w = _importance_draws(logp_grad, centre, root, draws, rng, df)
+    estimate, mcse, ess = log_mean_exp(log_w)
+    return {"log_p": estimate, "mcse": mcse, "ess": ess, "mode": mode, "laplace": float(laplace)}
+
+
+def heldout_term(log_p: np.ndarray, inner_ess: np.ndarray | None = None) -> dict:
+    """Return a held-out dataset's exact elpd from per-draw ``log p(y_h | theta_s)`` estimates.
+
+    Returns
+    -------
+    dict
+        ``elpd``, ``mcse``, ``ess`` (outer, :func:`log_mean_exp`), ``draws`` and, with
+        ``inner_ess``, ``inner_ess_min`` (the fewest effective importance draws of any
+        draw of theta).
+    """
+    elpd, mcse, ess = log_mean_exp(log_p)
+    out = {"elpd": elpd, "mcse": mcse, "ess": ess, "draws": int(np.size(log_p))}
+    if inner_ess is not None:
+        out["inner_ess_min"] = float(np.min(inner_ess))
+    return out
+
+
+def exact_rows(terms: Mapping[str, Mapping[str, Mapping]]) -> list[dict]:
+    """Return the dataset level of a comparison from exact LODO terms, rows best first.
+
+    Parameters
+    ----------
+    terms : mapping
+        ``{model: {dataset: {"elpd", "mcse", "ess", ...}}}``, every model over the same
+        datasets (:func:`heldout_term`).
+
+    Returns
+    -------
+    list of dict
+        Rows as :func:`bayes_rheo.analysis.loo.loo_comparison` gives them (``model,
+        elpd, se, elpd_diff, dse, weight, n``; the se and dse over datasets, as there),
+        with ``exact: True``, ``reliable: True`` (no Pareto k: the datasets were left
+        out), ``mcse`` (the Monte Carlo error of the model's total elpd, the
+        per-dataset errors in quadrature), ``ess_min`` and the per-dataset ``terms``.
+        Stacking weights (:func:`bayes_rheo.analysis.loo._stacking_weights`) from the
+        exact per-dataset elpd.
+    """
+    names = list(terms)
+    datasets = list(next(iter(terms.values())))
+    for name in names:
+        if sorted(terms[name]) != sorted(datasets):
+            raise ValueError(
+                f"exact LODO terms of {name} cover {sorted(terms[name])}, expected "
+                f"the datasets of {names[0]}: {sorted(datasets)}"
+            )
+    points = np.array([[terms[m][d]["elpd"] for d in datasets] for m in names])
+    totals = points.sum(axis=1)
+    best = int(np.argmax(totals))
+    finite = np.isfinite(points).all()
+    weights = _stacking_weights(points) if finite else np.full(len(names), np.nan)
+    rows = []
+    for i, name in enumerate(names):
+        diff = points[best] - points[i]
+        n = len(datasets)
+        rows.append(
+            {
+                "model": name,
+                "elpd": float(totals[i]),
+                "se": float(np.sqrt(n * np.var(points[i]))),
+                "elpd_diff": float(diff.sum()),
+                "dse": float(np.sqrt(n * np.var(diff))),
+                "weight": float(weights[i]) if finite else None,
+                "mcse": float(np.sqrt(sum(terms[name][d]["mcse"] ** 2 for d in datasets))),
+                "ess_min": float(min(terms[name][d].get("ess", np.nan) for d in datasets)),
+                "n": n,
+                "n_bad_k": 0,
+                "exact": True,
+                "reliable": True,
+                "terms": {d: dict(terms[name][d]) for d in datasets},
+            }
+        )
+    return sorted(rows, key=lambda r: -r["elpd"])
+
+
+def _importance_draws(logp_grad, centre, root, draws, rng, df, wide=WIDE):
+    """Draw from a defensive mixture about ``centre``; return the draws and log weights.
+
+    ``(1 - share) t(centre, root) + share t(centre, scale root)`` (``wide = (share,
+    scale)``, ``t`` the unit Student-t): the wide part keeps the weights bounded along a
+    direction the Laplace approximation makes too narrow (a plateau next to a cliff).
+    """
+    n = centre.size
+    share, scale = wide
+    z = rng.standard_normal((draws, n))
+    t = z / np.sqrt(rng.chisquare(df, size=(draws, 1)) / df)
+    t = np.where(rng.random((draws, 1)) < share, scale * t, t)
+    log_det = np.linalg.slogdet(root)[1]
+
+    def log_t(u):
+        return (
+            gammaln((df + n) / 2)
+            - gammaln(df / 2)
+            - 0.5 * n * np.log(df * np.pi)
+            - 0.5 * (df + n) * np.log1p(np.sum(u * u, axis=1) / df)
+        )
+
+    log_q = (
+        np.logaddexp(
+            np.log1p(-share) + log_t(t), np.log(share) + log_t(t / scale) - n * np.log(scale)
+        )
+        - log_det
+    )
+    xs = centre + t @ root.T
+    log_p = np.array([logp_grad(x)[0] for x in xs])
+    return xs, np.where(np.isfinite(log_p), log_p, -np.inf) - log_q
