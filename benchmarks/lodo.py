@@ -27,9 +27,14 @@ import xarray as xr
 from bayes_rheo.simulate import load_scenario, simulate_all
 
 ROOT = Path(__file__).resolve().parent.parent
-RUNS = (5000.0, 7000.0, 9000.0, 11000.0, 13000.0)
+#: Replicate runs at one pressure [Pa]: the same truth, so one tight prior fits every
+#: dataset's nuisances.
+RUNS = 5
+P_RUN = 8000.0
 #: Every how many rings of the simulation a dataset keeps (few rings, little per dataset).
 EVERY = 5
+#: The inner wall's speed [m/s].
+SCENARIO_U = 0.011
 SETTINGS = dict(draws=300, tune=300, chains=2, seed=3)
 
 
@@ -37,20 +42,24 @@ def scenario() -> dict:
     """The bundled simulation's assumptions in a narrow cell, runs of acrylic circles."""
     spec = copy.deepcopy(load_scenario(ROOT / "data" / "simulation.toml"))
     spec["seed"] = 20261225
-    spec["cell"] = {"R_i": 0.10, "R_o": 0.19, "wall_speed": 0.011}
-    spec["common"]["v_rel_se"] = 1.0
+    spec["cell"] = {"R_i": 0.10, "R_o": 0.19, "wall_speed": SCENARIO_U}
+    spec["common"]["v_rel_se"] = 0.3
+    spec["common"]["tau0_over_P"] = 0.0
     spec["particle"] = {"acrylic-circle": spec["particle"]["acrylic-circle"]}
     spec["dataset"] = [
-        {"name": f"weak-{P / 1000:g}kPa", "particle": "acrylic-circle", "P": P,
-         "P_se": 0.6 * P, "S0_paper": 0.0}
-        for P in RUNS
+        {"name": f"run-{k + 1}", "particle": "acrylic-circle", "P": P_RUN,
+         "P_se": 0.01 * P_RUN, "S0_paper": 0.0}
+        for k in range(RUNS)
     ]  # fmt: skip
     return spec
 
 
-def write_datasets(out: Path) -> list[Path]:
-    """Simulate the runs into ``out``: speeds only, no torques, no packing, no slow run."""
-    paths = []
+def write_datasets(out: Path) -> tuple[list[Path], dict]:
+    """Simulate the runs into ``out``: speeds only, no torques, no packing, no slow run.
+
+    Returns the folders and the (shared) truth.
+    """
+    paths, truth = [], {}
     for name, sim in simulate_all(scenario()).items():
         meta = copy.deepcopy(sim.meta)
         meta["stress"] = {k: meta["stress"][k] for k in ("P", "P_se")}
@@ -58,7 +67,52 @@ def write_datasets(out: Path) -> list[Path]:
         profiles = sim.profiles.iloc[::EVERY].reset_index(drop=True)[["r", "v", "v_se"]]
         type(sim)(meta, profiles, sim.truth).write(out / name)
         paths.append(out / name)
-    return paths
+        truth = sim.truth
+    return paths, truth
+
+
+def write_spec(out: Path, truth: dict) -> Path:
+    """The unpooled spec with every dataset-level prior tight about the simulation's truth.
+
+    Each dataset's nuisances are then (nearly) known, and what a dataset adds is its
+    share of the evidence on mu_s, A, b: a case PSIS can leave out.
+    """
+    ratio = truth["S0"] / (truth["mu_s"] * truth["P"])
+    g_i = truth["g_i"] * truth["d"] / SCENARIO_U
+    why = 'why = "known in the benchmark (tight about the truth)"'
+    text = f"""base = "{ROOT / "models" / "unpooled.toml"}"
+name = "unpooled-known-nuisances"
+
+[likelihood]
+extra_log_sd = 0.01
+floor_log_sd = 0.05
+
+[priors.wall_ratio]
+median = {ratio!r}
+sigma = 0.01
+{why}
+
+[priors.P]
+sigma = 0.01
+{why}
+
+[priors.tau0_over_P]
+scale = 0.001
+{why}
+
+[priors.g_i_d_over_U]
+median = {g_i!r}
+sigma = 0.05
+{why}
+
+[priors.g_o_d_over_U]
+median = {g_i * 1e-4!r}
+sigma = 0.05
+{why}
+"""
+    path = out / "spec.toml"
+    path.write_text(text)
+    return path
 
 
 def psis_by_dataset(dt: xr.DataTree) -> dict[str, dict]:
@@ -88,7 +142,7 @@ def main() -> None:
     from bayes_rheo.inference.fit import fit
     from bayes_rheo.io.datasets import load_datasets
     from bayes_rheo.io.results import load_result, save
-    from bayes_rheo.io.spec import MODELS, load_spec
+    from bayes_rheo.io.spec import load_spec
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=None, help="folder kept for reruns")
@@ -98,8 +152,9 @@ def main() -> None:
     out = args.out or Path(tempfile.mkdtemp(prefix="lodo-"))
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    datasets = load_datasets(write_datasets(out / "data"))
-    spec = load_spec(MODELS / "unpooled.toml")
+    folders, truth = write_datasets(out / "data")
+    datasets = load_datasets(folders)
+    spec = load_spec(write_spec(out, truth))
     path = out / "fit.nc"
     result = load_result(path) if path.exists() else None
     if result is None or not result.is_fit_of(datasets, spec):
