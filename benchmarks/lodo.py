@@ -29,13 +29,13 @@ from bayes_rheo.simulate import load_scenario, simulate_all
 ROOT = Path(__file__).resolve().parent.parent
 #: Replicate runs at one pressure [Pa]: the same truth, so one tight prior fits every
 #: dataset's nuisances.
-RUNS = 5
+RUNS = 8
 P_RUN = 8000.0
 #: Every how many rings of the simulation a dataset keeps (few rings, little per dataset).
 EVERY = 5
 #: The inner wall's speed [m/s].
 SCENARIO_U = 0.011
-SETTINGS = dict(draws=300, tune=300, chains=2, seed=3)
+SETTINGS = dict(draws=400, tune=300, chains=2, seed=3)
 
 
 def scenario() -> dict:
@@ -75,7 +75,10 @@ def write_spec(out: Path, truth: dict) -> Path:
     """The unpooled spec with every dataset-level prior tight about the simulation's truth.
 
     Each dataset's nuisances are then (nearly) known, and what a dataset adds is its
-    share of the evidence on mu_s, A, b: a case PSIS can leave out.
+    share of the evidence on mu_s, A, b: a case PSIS can leave out. The creeping flow's
+    speeds are so sensitive to the wall stress ratio and fluidity that a 1% prior on
+    them still leaves each dataset pinning its own (Pareto k 0.6-1.6 with five runs):
+    they are known to 0.1% here.
     """
     ratio = truth["S0"] / (truth["mu_s"] * truth["P"])
     g_i = truth["g_i"] * truth["d"] / SCENARIO_U
@@ -89,11 +92,11 @@ floor_log_sd = 0.05
 
 [priors.wall_ratio]
 median = {ratio!r}
-sigma = 0.01
+sigma = 0.001
 {why}
 
 [priors.P]
-sigma = 0.01
+sigma = 0.001
 {why}
 
 [priors.tau0_over_P]
@@ -102,12 +105,12 @@ scale = 0.001
 
 [priors.g_i_d_over_U]
 median = {g_i!r}
-sigma = 0.05
+sigma = 0.001
 {why}
 
 [priors.g_o_d_over_U]
 median = {g_i * 1e-4!r}
-sigma = 0.05
+sigma = 0.001
 {why}
 """
     path = out / "spec.toml"

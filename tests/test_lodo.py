@@ -8,8 +8,8 @@ import pytest
 import xarray as xr
 from scipy.stats import gamma, multivariate_normal
 
-from bayes_rheo.analysis.lodo import exact_rows, heldout_term, laplace_importance, log_mean_exp
-from bayes_rheo.analysis.loo import rheology_preference
+from bayes_rheo.analysis.lodo import heldout_term, laplace_importance, log_mean_exp
+from bayes_rheo.analysis.loo import exact_rows, rheology_preference
 from bayes_rheo.analysis.reports import CompareReport
 from bayes_rheo.batch import lodo
 from bayes_rheo.inference.start import hessian

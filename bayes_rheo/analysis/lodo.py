@@ -48,13 +48,11 @@ draws says so in its ESS and its error.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 
 import numpy as np
 from scipy.optimize import minimize
 from scipy.special import gammaln
-
-from bayes_rheo.analysis.loo import _stacking_weights
 
 #: Degrees of freedom of the Student-t proposal of :func:`laplace_importance`.
 PROPOSAL_DF = 10.0
@@ -175,63 +173,6 @@ def heldout_term(log_p: np.ndarray, inner_ess: np.ndarray | None = None) -> dict
     if inner_ess is not None:
         out["inner_ess_min"] = float(np.min(inner_ess))
     return out
-
-
-def exact_rows(terms: Mapping[str, Mapping[str, Mapping]]) -> list[dict]:
-    """Return the dataset level of a comparison from exact LODO terms, rows best first.
-
-    Parameters
-    ----------
-    terms : mapping
-        ``{model: {dataset: {"elpd", "mcse", "ess", ...}}}``, every model over the same
-        datasets (:func:`heldout_term`).
-
-    Returns
-    -------
-    list of dict
-        Rows as :func:`bayes_rheo.analysis.loo.loo_comparison` gives them (``model,
-        elpd, se, elpd_diff, dse, weight, n``; the se and dse over datasets, as there),
-        with ``exact: True``, ``reliable: True`` (no Pareto k: the datasets were left
-        out), ``mcse`` (the Monte Carlo error of the model's total elpd, the
-        per-dataset errors in quadrature), ``ess_min`` and the per-dataset ``terms``.
-        Stacking weights (:func:`bayes_rheo.analysis.loo._stacking_weights`) from the
-        exact per-dataset elpd.
-    """
-    names = list(terms)
-    datasets = list(next(iter(terms.values())))
-    for name in names:
-        if sorted(terms[name]) != sorted(datasets):
-            raise ValueError(
-                f"exact LODO terms of {name} cover {sorted(terms[name])}, expected "
-                f"the datasets of {names[0]}: {sorted(datasets)}"
-            )
-    points = np.array([[terms[m][d]["elpd"] for d in datasets] for m in names])
-    totals = points.sum(axis=1)
-    best = int(np.argmax(totals))
-    finite = np.isfinite(points).all()
-    weights = _stacking_weights(points) if finite else np.full(len(names), np.nan)
-    rows = []
-    for i, name in enumerate(names):
-        diff = points[best] - points[i]
-        n = len(datasets)
-        rows.append(
-            {
-                "model": name,
-                "elpd": float(totals[i]),
-                "se": float(np.sqrt(n * np.var(points[i]))),
-                "elpd_diff": float(diff.sum()),
-                "dse": float(np.sqrt(n * np.var(diff))),
-                "weight": float(weights[i]) if finite else None,
-                "mcse": float(np.sqrt(sum(terms[name][d]["mcse"] ** 2 for d in datasets))),
-                "ess_min": float(min(terms[name][d].get("ess", np.nan) for d in datasets)),
-                "n": n,
-                "n_bad_k": 0,
-                "exact": True,
-                "reliable": True,
-                "terms": {d: dict(terms[name][d]) for d in datasets},
-            }
-        )
-    return sorted(rows, key=lambda r: -r["elpd"])
 
 
 def _split_scales(logp_grad, mode, top, vec, sd, steps=SPLIT_STEPS):

@@ -3,7 +3,9 @@
 Leaving out one ring at a time (pointwise) and one whole dataset at a time (its rings
 share the dataset's latent nuisance parameters, so the second is the honest count of
 independent evidence); ArviZ computes each fit's LOO, the differences and the stacking
-weights are computed here from the pointwise elpd.
+weights are computed here from the pointwise elpd. Where PSIS cannot leave whole
+datasets out, :func:`exact_rows` makes the dataset level from exact leave-one-dataset-out
+terms instead (their estimator: :mod:`bayes_rheo.analysis.lodo`).
 """
 
 from __future__ import annotations
@@ -132,6 +134,63 @@ def loo_comparison(results: dict[str, xr.DataTree]) -> dict:
     return out
 
 
+def exact_rows(terms: Mapping[str, Mapping[str, Mapping]]) -> list[dict]:
+    """Return the dataset level of a comparison from exact LODO terms, rows best first.
+
+    Parameters
+    ----------
+    terms : mapping
+        ``{model: {dataset: {"elpd", "mcse", "ess", ...}}}``, every model over the same
+        datasets (:func:`bayes_rheo.analysis.lodo.heldout_term`).
+
+    Returns
+    -------
+    list of dict
+        Rows as :func:`loo_comparison` gives them (``model,
+        elpd, se, elpd_diff, dse, weight, n``; the se and dse over datasets, as there),
+        with ``exact: True``, ``reliable: True`` (no Pareto k: the datasets were left
+        out), ``mcse`` (the Monte Carlo error of the model's total elpd, the
+        per-dataset errors in quadrature), ``ess_min`` and the per-dataset ``terms``.
+        Stacking weights (:func:`_stacking_weights`) from the
+        exact per-dataset elpd.
+    """
+    names = list(terms)
+    datasets = list(next(iter(terms.values())))
+    for name in names:
+        if sorted(terms[name]) != sorted(datasets):
+            raise ValueError(
+                f"exact LODO terms of {name} cover {sorted(terms[name])}, expected "
+                f"the datasets of {names[0]}: {sorted(datasets)}"
+            )
+    points = np.array([[terms[m][d]["elpd"] for d in datasets] for m in names])
+    totals = points.sum(axis=1)
+    best = int(np.argmax(totals))
+    finite = np.isfinite(points).all()
+    weights = _stacking_weights(points) if finite else np.full(len(names), np.nan)
+    rows = []
+    for i, name in enumerate(names):
+        diff = points[best] - points[i]
+        n = len(datasets)
+        rows.append(
+            {
+                "model": name,
+                "elpd": float(totals[i]),
+                "se": float(np.sqrt(n * np.var(points[i]))),
+                "elpd_diff": float(diff.sum()),
+                "dse": float(np.sqrt(n * np.var(diff))),
+                "weight": float(weights[i]) if finite else None,
+                "mcse": float(np.sqrt(sum(terms[name][d]["mcse"] ** 2 for d in datasets))),
+                "ess_min": float(min(terms[name][d].get("ess", np.nan) for d in datasets)),
+                "n": n,
+                "n_bad_k": 0,
+                "exact": True,
+                "reliable": True,
+                "terms": {d: dict(terms[name][d]) for d in datasets},
+            }
+        )
+    return sorted(rows, key=lambda r: -r["elpd"])
+
+
 def rheology_label(spec) -> str:
     """Name the rheology a spec fits, in words."""
     if spec.rheology == "local":
@@ -153,7 +212,7 @@ def rheology_preference(
     left out whole, are such a level). Leaving out whole datasets comes first (the rings
     of a profile share its nuisance parameters); the ring level is reported beside it.
     None when fewer than two rheologies are among ``fits``. With ``exact``, the exact
-    leave-one-dataset-out terms by fit name (:func:`bayes_rheo.analysis.lodo.exact_rows`),
+    leave-one-dataset-out terms by fit name (:func:`exact_rows`),
     the dataset level is read from them instead, and the sentence says so.
 
     Returns
@@ -194,8 +253,6 @@ def rheology_preference(
     rows = loo["datasets"]
     out = {"models": chosen, "loo": loo}
     if exact is not None and all(name in exact for name in chosen.values()):
-        from bayes_rheo.analysis.lodo import exact_rows
-
         rows = exact_rows({label_of[name]: exact[name] for name in chosen.values()})
         out["exact"] = rows
     how = " (exact: one refit per dataset)" if "exact" in out else ""

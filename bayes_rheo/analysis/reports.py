@@ -27,8 +27,13 @@ from bayes_rheo.analysis.compare import (
     verdict,
 )
 from bayes_rheo.analysis.design import design, format_design
-from bayes_rheo.analysis.lodo import MIN_ESS, exact_rows
-from bayes_rheo.analysis.loo import PARETO_K_MAX, loo_comparison, rheology_preference
+from bayes_rheo.analysis.lodo import MIN_ESS
+from bayes_rheo.analysis.loo import (
+    PARETO_K_MAX,
+    exact_rows,
+    loo_comparison,
+    rheology_preference,
+)
 from bayes_rheo.analysis.new_types import predict_new_type, speed_summary, unseen_types
 from bayes_rheo.analysis.summary import HDI_PROB, convergence
 from bayes_rheo.analysis.undetermined import what_would_settle
@@ -136,7 +141,7 @@ def report(
     lodo : mapping, optional
         Exact leave-one-dataset-out terms by fit name and dataset
         (:func:`bayes_rheo.batch.lodo.exact_lodo`) of the result (by its model name)
-        and ``others``: the report's ``lodo`` rows (:func:`bayes_rheo.analysis.lodo.exact_rows`)
+        and ``others``: the report's ``lodo`` rows (:func:`bayes_rheo.analysis.loo.exact_rows`)
         replace PSIS at the dataset level, in the table and in the rheology sentence.
     """
     result = StoredResult.of(result)

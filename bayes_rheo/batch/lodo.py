@@ -29,7 +29,7 @@ from bayes_rheo.io.datasets import Dataset
 from bayes_rheo.io.results import StoredResult
 from bayes_rheo.io.spec import PARAMETERS, ModelSpec
 
-FUNC = "bayes_rheo.batch.lodo:heldout_elpd"
+LODO_FUNC = "bayes_rheo.batch.lodo:heldout_elpd"
 #: Posterior draws of the particle parameters averaged over, per held-out dataset.
 OUTER_DRAWS = 100
 #: Importance draws of the nuisance parameters per posterior draw.
@@ -181,7 +181,7 @@ def tasks(
             key = task_key(model, ds.name)
             target = path.with_name(f"{path.stem}.lodo.{key}{path.suffix}")
             identity = {
-                "func": FUNC,
+                "func": LODO_FUNC,
                 "data_hash": result.attrs.data_hash,
                 "spec_hash": spec.content_hash(),
                 "heldout": ds.name,
@@ -189,7 +189,7 @@ def tasks(
             }
             task = Task(
                 key,
-                FUNC,
+                LODO_FUNC,
                 {
                     "result": str(path), "spec": spec.model_dump_json(), "heldout": ds.name,
                     "target": str(target), **settings,
@@ -215,7 +215,7 @@ def exact_lodo(
     -------
     dict
         ``{model: {dataset: term}}`` (:func:`heldout_elpd`'s results), for
-        :func:`bayes_rheo.analysis.lodo.exact_rows`.
+        :func:`bayes_rheo.analysis.loo.exact_rows`.
 
     Raises
     ------
