@@ -144,7 +144,7 @@ def main() -> None:
     from bayes_rheo.batch.lodo import exact_lodo
     from bayes_rheo.inference.fit import fit
     from bayes_rheo.io.datasets import load_datasets
-    from bayes_rheo.io.results import load_result, save
+    from bayes_rheo.io.results import is_fit_of, load_result, save
     from bayes_rheo.io.spec import load_spec
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -160,7 +160,7 @@ def main() -> None:
     spec = load_spec(write_spec(out, truth))
     path = out / "fit.nc"
     result = load_result(path) if path.exists() else None
-    if result is None or not result.is_fit_of(datasets, spec):
+    if result is None or not is_fit_of(result.tree, datasets, spec):
         save(fit(datasets, spec, progress="phases", posterior_predictive=False, **SETTINGS), path)
         result = load_result(path)
     t_fit = time.perf_counter() - t0

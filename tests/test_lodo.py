@@ -211,3 +211,7 @@ def test_particle_draws_come_from_the_type_then_the_population_then_the_prior(bu
     draws, source = lodo.particle_draws(unpooled, spec, ds, 80, seed=0)
     assert source == "prior"
     assert np.median(draws["mu_s"]) == pytest.approx(spec.priors.mu_s.median, rel=0.2)
+    # an unpooled fit of one other type says nothing of this one either
+    one = _posterior(["x"], mu_s=(("chain", "draw", "particle"), per_type[..., :1]))
+    draws, source = lodo.particle_draws(one, spec, ds, 80, seed=0)
+    assert source == "prior" and not np.isin(draws["mu_s"], per_type).any()

@@ -66,9 +66,9 @@ def particle_draws(
     rng = np.random.default_rng(np.random.SeedSequence([seed, 3]))
     draws, source = {}, "population"
     for name in names:
-        if name in predicted.data_vars:
+        if f"{name}_population" in post.data_vars:
             draws[name] = flat(predicted[name])
-        else:  # unpooled: the prior
+        else:  # unpooled (even where one type is fitted): the prior
             prior = getattr(spec.priors, name)
             draws[name] = prior.median * np.exp(prior.sigma * rng.standard_normal(pick.size))
             source = "prior"
