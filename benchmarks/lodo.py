@@ -1,15 +1,18 @@
 """Exact leave-one-dataset-out against PSIS-LOO where PSIS is reliable (BENCHMARKS.md).
 
-A case where each dataset carries little weight: several short, noisy runs of one
-particle type in a narrow cell (every fifth ring of a 10 d gap, speeds only, with 100% noise, a pressure known to
-60%: no wall torques, no packing profile, no slow run), simulated from the cooperative model. The unpooled spec
-is fitted to all of them; PSIS-LOO leaves out one whole dataset at a time
+A case where each dataset carries little weight: eight replicate runs of one particle
+type at one pressure in a 10 d gap (every fifth ring, speeds only, 30% noise: no wall
+torques, no packing profile, no slow run), simulated from the cooperative model, fitted
+with the unpooled spec whose dataset-level priors are tight about the truth
+(:func:`write_spec`), so that a dataset adds its share of the evidence on mu_s, A, b and
+little else. PSIS-LOO leaves out one whole dataset at a time
 (:func:`bayes_rheo.analysis.loo.dataset_log_likelihood`), with its Pareto k; exact LODO
 refits without each dataset and predicts it (:func:`bayes_rheo.batch.lodo.exact_lodo`).
 Prints, per dataset and in total, elpd by both with their se, the Monte Carlo error
 and effective draws of the exact estimate, and the wall time.
 
-Run: ``nice -n 5 python3 -m uv run python benchmarks/lodo.py [--out DIR] [--psis-only]``.
+Run: ``nice -n 5 python3 -m uv run python benchmarks/lodo.py [--out DIR] [--psis-only]``
+(``--out`` keeps the fits and the task records: a rerun resumes).
 """
 
 from __future__ import annotations

@@ -62,8 +62,9 @@ class CompareReport(_Report):
 
     A ``dict`` of JSON-ready values (keys ``converged``, ``reasons``, ``unreliable``,
     ``verdict``, ``effects``, ``undetermined``, ``rule``, ``group_scales``,
-    ``contrasts``, ``predictions``, ``loo`` and, where present, ``exponent`` and
-    ``rheology``), read by name through the properties below.
+    ``contrasts``, ``predictions``, ``loo``, ``lodo`` (exact leave-one-dataset-out rows,
+    or None) and, where present, ``exponent`` and ``rheology``), read by name through
+    the properties below.
 
     Attributes
     ----------
