@@ -82,3 +82,35 @@ def test_cli_rejects_bad_flags_and_files(tmp_path, capsys):
     assert "m.toml: priors: Field required" in capsys.readouterr().err
     assert main(["summary", str(tmp_path / "missing.nc")]) == 1
     assert "no such result file" in capsys.readouterr().err
+
+
+@pytest.mark.slow  # one compare of the shared fit against itself: 40 s on loaded cores
+def test_compare_exact_lodo_replaces_unreliable_dataset_psis(small_fit, capsys, monkeypatch):
+    from bayes_rheo.analysis.reports import CompareReport
+    from bayes_rheo.batch import lodo
+
+    out = str(small_fit.path)
+    asked = {}
+
+    def exact_lodo(path, result, fits, **settings):  # the refits, without refitting
+        asked.update(fits=list(fits), settings=settings)
+        names = [ds.name for ds in result.datasets]
+        return {
+            model: {
+                d: {"elpd": -10.0 - k - i, "mcse": 0.1, "ess": 50.0} for i, d in enumerate(names)
+            }
+            for k, model in enumerate(fits)
+        }
+
+    monkeypatch.setattr(lodo, "exact_lodo", exact_lodo)
+    args = ["compare", out, "--against", out, "--exact-lodo", "--force", "--draws", "7"]
+    assert main([*args, "--format", "json"]) == 0
+    captured = capsys.readouterr()
+    assert "PSIS-LOO is unreliable at the dataset level" in captured.err
+    assert len(asked["fits"]) == 2 and asked["settings"]["draws"] == 7
+    rep = json.loads(captured.out)
+    assert [r["model"] for r in rep["lodo"]] == asked["fits"]
+    assert rep["lodo"][0]["exact"] and rep["lodo"][1]["elpd_diff"] == pytest.approx(2.0)
+    text = str(CompareReport(rep))  # the text compare prints of this report
+    assert "the exact leave-one-dataset-out below replaces it" in text
+    assert "exact leave-one-dataset-out over datasets" in text
