@@ -3,12 +3,15 @@
 Leaving out one ring at a time (pointwise) and one whole dataset at a time (its rings
 share the dataset's latent nuisance parameters, so the second is the honest count of
 independent evidence); ArviZ computes each fit's LOO, the differences and the stacking
-weights are computed here from the pointwise elpd.
+weights are computed here from the pointwise elpd. Where PSIS cannot leave whole
+datasets out, :func:`exact_rows` makes the dataset level from exact leave-one-dataset-out
+terms instead (their estimator: :mod:`bayes_rheo.analysis.lodo`).
 """
 
 from __future__ import annotations
 
 import warnings
+from collections.abc import Mapping
 
 import numpy as np
 import xarray as xr
@@ -131,6 +134,63 @@ def loo_comparison(results: dict[str, xr.DataTree]) -> dict:
     return out
 
 
+def exact_rows(terms: Mapping[str, Mapping[str, Mapping]]) -> list[dict]:
+    """Return the dataset level of a comparison from exact LODO terms, rows best first.
+
+    Parameters
+    ----------
+    terms : mapping
+        ``{model: {dataset: {"elpd", "mcse", "ess", ...}}}``, every model over the same
+        datasets (:func:`bayes_rheo.analysis.lodo.heldout_term`).
+
+    Returns
+    -------
+    list of dict
+        Rows as :func:`loo_comparison` gives them (``model,
+        elpd, se, elpd_diff, dse, weight, n``; the se and dse over datasets, as there),
+        with ``exact: True``, ``reliable: True`` (no Pareto k: the datasets were left
+        out), ``mcse`` (the Monte Carlo error of the model's total elpd, the
+        per-dataset errors in quadrature), ``ess_min`` and the per-dataset ``terms``.
+        Stacking weights (:func:`_stacking_weights`) from the
+        exact per-dataset elpd.
+    """
+    names = list(terms)
+    datasets = list(next(iter(terms.values())))
+    for name in names:
+        if sorted(terms[name]) != sorted(datasets):
+            raise ValueError(
+                f"exact LODO terms of {name} cover {sorted(terms[name])}, expected "
+                f"the datasets of {names[0]}: {sorted(datasets)}"
+            )
+    points = np.array([[terms[m][d]["elpd"] for d in datasets] for m in names])
+    totals = points.sum(axis=1)
+    best = int(np.argmax(totals))
+    finite = np.isfinite(points).all()
+    weights = _stacking_weights(points) if finite else np.full(len(names), np.nan)
+    rows = []
+    for i, name in enumerate(names):
+        diff = points[best] - points[i]
+        n = len(datasets)
+        rows.append(
+            {
+                "model": name,
+                "elpd": float(totals[i]),
+                "se": float(np.sqrt(n * np.var(points[i]))),
+                "elpd_diff": float(diff.sum()),
+                "dse": float(np.sqrt(n * np.var(diff))),
+                "weight": float(weights[i]) if finite else None,
+                "mcse": float(np.sqrt(sum(terms[name][d]["mcse"] ** 2 for d in datasets))),
+                "ess_min": float(min(terms[name][d].get("ess", np.nan) for d in datasets)),
+                "n": n,
+                "n_bad_k": 0,
+                "exact": True,
+                "reliable": True,
+                "terms": {d: dict(terms[name][d]) for d in datasets},
+            }
+        )
+    return sorted(rows, key=lambda r: -r["elpd"])
+
+
 def rheology_label(spec) -> str:
     """Name the rheology a spec fits, in words."""
     if spec.rheology in ("local", "gradient"):
@@ -138,7 +198,9 @@ def rheology_label(spec) -> str:
     return "cooperative, nu free" if spec.exponent == "free" else "cooperative (nu = 1/2)"
 
 
-def rheology_preference(fits: dict[str, xr.DataTree]) -> dict | None:
+def rheology_preference(
+    fits: dict[str, xr.DataTree], exact: Mapping[str, Mapping[str, Mapping]] | None = None
+) -> dict | None:
     """Which rheology the data prefer by PSIS-LOO, and how sure, in a plain sentence.
 
     One fit per rheology (:func:`rheology_label`), the first of ``fits`` that has it (the
@@ -149,12 +211,15 @@ def rheology_preference(fits: dict[str, xr.DataTree]) -> dict | None:
     ``PARETO_K_MAX`` is not read as a preference (the eight bundled datasets, each
     left out whole, are such a level). Leaving out whole datasets comes first (the rings
     of a profile share its nuisance parameters); the ring level is reported beside it.
-    None when fewer than two rheologies are among ``fits``.
+    None when fewer than two rheologies are among ``fits``. With ``exact``, the exact
+    leave-one-dataset-out terms by fit name (:func:`exact_rows`),
+    the dataset level is read from them instead, and the sentence says so.
 
     Returns
     -------
     dict or None
-        ``{"models": {label: fit name}, "loo": loo_comparison(...), "sentence": str}``.
+        ``{"models": {label: fit name}, "loo": loo_comparison(...), "sentence": str}``
+        and, with ``exact``, ``"exact"``: the exact rows of the chosen fits.
     """
     chosen: dict[str, str] = {}
     for name, dt in fits.items():
@@ -185,11 +250,17 @@ def rheology_preference(fits: dict[str, xr.DataTree]) -> dict | None:
             f"{se:.1f} in elpd, within {PREFERENCE_SE:g} se)"
         )
 
-    sentence = f"Leaving out one dataset at a time, the data {clause(loo['datasets'])}"
+    rows = loo["datasets"]
+    out = {"models": chosen, "loo": loo}
+    if exact is not None and all(name in exact for name in chosen.values()):
+        rows = exact_rows({label_of[name]: exact[name] for name in chosen.values()})
+        out["exact"] = rows
+    how = " (exact: one refit per dataset)" if "exact" in out else ""
+    sentence = f"Leaving out one dataset at a time{how}, the data {clause(rows)}"
     sentence += f"; leaving out one ring at a time, they {clause(loo['rings'])}."
     if "cooperative, nu free" in chosen:
         sentence += " Whether nu is 1/2 is the exponent verdict's (its posterior against 1/2)."
-    return {"models": chosen, "loo": loo, "sentence": sentence}
+    return {**out, "sentence": sentence}
 
 
 def _stacking_weights(points: np.ndarray) -> np.ndarray:
