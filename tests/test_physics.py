@@ -8,6 +8,7 @@ from scipy.special import i0e, i1e, k0e, k1e
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.forward.grid import Grid
 from bayes_rheo.forward.numerov import fluidity_system, solve_tridiagonal
+from bayes_rheo.forward.params import YIELD_SMOOTHING
 
 R_I, R_O = 0.1, 0.27
 TOL = 1e-6
@@ -74,9 +75,13 @@ def test_constant_mu_matches_bessel_closed_form_with_convergence_order(inner, or
 
 @pytest.mark.parametrize("nu", [0.3, 0.75])
 def test_a_free_exponent_sets_the_length_of_the_bessel_closed_form(nu):
-    # xi = A d |mu - mu_s|^-nu: the constant-mu solution is the Bessel one at that length
+    # xi = A d |mu - mu_s|^-nu (the distance from yield smoothed by YIELD_SMOOTHING): the
+    # constant-mu solution is the Bessel one at that length
     mu, mu_s, A, d = 0.2, 0.26, 0.3, 0.008
-    xi = A * d / (mu_s - mu) ** nu
+    xi = A * d / ((mu_s - mu) ** 2 + YIELD_SMOOTHING**2) ** (nu / 2)
+    assert xi / (A * d / (mu_s - mu) ** nu) - 1.0 == pytest.approx(
+        -nu * 1e-6 / 0.06**2 / 2, rel=1e-3
+    )
     assert abs(ph.cooperative_length(mu, mu_s=mu_s, A=A, d=d, nu=nu) / xi - 1.0) < 1e-14
     grid, g = homogeneous(320, mu=mu, mu_s=mu_s, A=A, d=d, g_i=2.0, g_o=0.05, nu=nu)
     exact = bessel_solution(grid.r, xi, 2.0, 0.05)
@@ -107,7 +112,11 @@ def independent_bvp(params, r_eval, inner="dirichlet"):
     def rhs(r, y):
         g, gp, _ = y
         mu = mu_of(r)
-        kappa = np.abs(mu - p["mu_s"]) ** (2.0 * p.get("nu", 0.5)) / (p["A"] * p["d"]) ** 2
+        nu = p.get("nu", 0.5)
+        if nu == 0.5:
+            kappa = np.abs(mu - p["mu_s"]) / (p["A"] * p["d"]) ** 2
+        else:  # a free exponent: the distance from yield smoothed as the scheme's
+            kappa = ((mu - p["mu_s"]) ** 2 + YIELD_SMOOTHING**2) ** nu / (p["A"] * p["d"]) ** 2
         g_loc = ph.local_fluidity(mu, mu_s=p["mu_s"], b=p["b"], T=T)
         return np.vstack([gp, kappa * (g - g_loc) - gp / r, -2.0 * mu * g / r])
 
@@ -129,10 +138,8 @@ def independent_bvp(params, r_eval, inner="dirichlet"):
         (0.95, 0.13, 1.1, 0.0, "dirichlet", 0.5),  # creeping, short cooperative length
         (1.08, 0.45, 0.6, 1e-3, "dirichlet", 0.5),
         (1.04, 0.3, 1.0, 0.0, "zero_flux", 0.5),
-        # the cooperative length's exponent free, on either side of 1/2 (below 1/2 the
-        # coefficient |mu - mu_s|^(2 nu) has an infinite slope at yield: solve_bvp needs
-        # more than 300,000 nodes at nu = 0.3, and this scheme converges at first order
-        # there; worst |d log v| 7e-4 at 16 cells per grain, BENCHMARKS.md)
+        # the cooperative length's exponent free, on either side of 1/2 (the distance from
+        # yield smoothed by YIELD_SMOOTHING, in both solvers)
         (1.02, 0.28, 1.1, 1e-4, "dirichlet", 0.35),
         (1.08, 0.45, 0.6, 1e-3, "dirichlet", 0.8),
         (1.04, 0.3, 1.0, 0.0, "zero_flux", 0.35),

@@ -59,7 +59,7 @@ import numba
 import numpy as np
 
 from bayes_rheo.forward import _cache  # noqa: F401  (the kernel's numba cache, before any @_jit)
-from bayes_rheo.forward.params import FLOW_PARAMS
+from bayes_rheo.forward.params import FLOW_PARAMS, YIELD_SMOOTHING
 
 #: Flow parameters, in the order of the columns of the parameter matrix and Jacobian.
 PARAMS = FLOW_PARAMS
@@ -87,6 +87,7 @@ WALL_CELLS = 4
 GAUSS_T0 = 0.5 - 0.5 / math.sqrt(3.0)
 GAUSS_T1 = 0.5 + 0.5 / math.sqrt(3.0)
 _TINY = 1e-300
+_EPS2 = YIELD_SMOOTHING * YIELD_SMOOTHING  # a free exponent's smoothing at yield
 _LOG_TINY = math.log(_TINY)
 
 # Rows of the kernel's workspaces, one per array a stage fills: W1 holds vectors over
@@ -299,17 +300,16 @@ def _excess_power(ad, nu, free):
     """``|mu - mu_s|^(2 nu)`` at ``ad = |mu - mu_s|``, and its derivatives by ``ad`` and ``nu``.
 
     With the exponent fixed (``free`` false) ``nu = 1/2``: the power is ``ad`` itself
-    (exactly, and without a logarithm) and it has no ``nu`` derivative. At ``ad = 0`` the
-    power and both derivatives are taken as zero (``nu > 0``; for ``nu < 1/2`` the slope
-    by ``ad`` is infinite there, on a set of measure zero).
+    (exactly, and without a logarithm) and it has no ``nu`` derivative. Free, it is
+    ``(ad^2 + eps^2)^nu`` (``eps`` = :data:`~bayes_rheo.forward.params.YIELD_SMOOTHING`),
+    smooth at yield with a slope by ``ad`` of at most ``~eps^(2 nu - 1)``.
     """
     if not free:
         return ad, 1.0, 0.0
-    if ad <= 0.0:
-        return 0.0, 0.0, 0.0
-    lg = math.log(ad)
-    pw = math.exp(2.0 * nu * lg)
-    return pw, 2.0 * nu * pw / ad, 2.0 * lg * pw
+    q = ad * ad + _EPS2
+    lg = math.log(q)
+    pw = math.exp(nu * lg)
+    return pw, 2.0 * nu * ad * pw / q, lg * pw
 
 
 @_jit

@@ -36,7 +36,7 @@ from scipy.linalg import solve_banded
 
 from bayes_rheo.forward.grid import Grid
 from bayes_rheo.forward.kernel import GAUSS_T0, GAUSS_T1, Z_MAX, Z_SERIES
-from bayes_rheo.forward.params import FIXED_EXPONENT
+from bayes_rheo.forward.params import FIXED_EXPONENT, YIELD_SMOOTHING
 
 BoundaryMode = Literal["dirichlet", "zero_flux"]
 
@@ -62,9 +62,11 @@ def _excess_power(ad, nu):
     """``|mu - mu_s|^(2 nu)`` given ``ad = |mu - mu_s|``: ``ad`` itself at ``nu = 1/2``.
 
     The exponent of Eq. 7 keeps the expressions (and the graph) of the fixed-exponent
-    model as they are; any other ``nu``, numeric or symbolic, is a power.
+    model as they are; any other ``nu``, numeric or symbolic, is the power smoothed at
+    yield, ``(ad^2 + eps^2)^nu`` (:data:`~bayes_rheo.forward.params.YIELD_SMOOTHING`), as
+    the kernel's free exponent is.
     """
-    return ad if _is_half(nu) else ad ** (2.0 * nu)
+    return ad if _is_half(nu) else (ad * ad + YIELD_SMOOTHING * YIELD_SMOOTHING) ** nu
 
 
 def _is_half(nu) -> bool:

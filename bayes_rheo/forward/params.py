@@ -14,6 +14,14 @@ from typing import NamedTuple
 
 #: The exponent of the cooperative length in Eq. 7, ``xi = A d / sqrt(|mu - mu_s|)``.
 FIXED_EXPONENT = 0.5
+#: With the exponent free, the distance from yield is ``sqrt((mu - mu_s)^2 + eps^2)``
+#: with this ``eps``: ``|mu - mu_s|^(2 nu)`` has an infinite slope at yield for ``nu <
+#: 1/2``, and at every node of the grid that crosses yield the log density would have a
+#: cusp the sampler cannot integrate through; smoothed, its slope is at most of order
+#: ``eps^(2 nu - 1)``. The cooperative length stays finite at yield, ``A d eps^-nu``
+#: (~30 A d at nu = 1/2), over a layer ``eps / |dmu/dr|`` thick (0.15 mm in the flowing
+#: data, a fortieth of a grain); a relative change ``nu eps^2 / delta^2`` elsewhere.
+YIELD_SMOOTHING = 1e-3
 
 
 class FlowParams[V](NamedTuple):

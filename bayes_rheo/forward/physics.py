@@ -187,7 +187,8 @@ def cooperative_length(mu, *, mu_s, A, d, nu=FIXED_EXPONENT):
     Returns
     -------
     array
-        xi [m] (infinite at ``mu = mu_s``).
+        xi [m] (infinite at ``mu = mu_s`` at ``nu = 1/2``; any other ``nu`` smooths the
+        distance from yield, :data:`~bayes_rheo.forward.params.YIELD_SMOOTHING`).
     """
     with np.errstate(divide="ignore"):
         return A * d / _excess_power(np.abs(np.asarray(mu, dtype=float) - mu_s), nu) ** 0.5
