@@ -154,6 +154,64 @@ def test_a_free_exponent_model_is_the_reference_graphs_with_nu_per_type(bundled)
     assert grad[at] == pytest.approx(fd, rel=1e-5)
 
 
+@pytest.mark.parametrize("structure", ["shape+material", "none"])
+def test_a_free_exponents_sampled_cooperative_length_maps_back_to_A_exactly(
+    bundled, monkeypatch, structure
+):
+    # the sampler's xi_ref coordinates are A's shifted along nu (unit Jacobian): A, nu
+    # and the log density at a point are the unshifted model's at the shifted point
+    from bayes_rheo.inference import model as model_module
+
+    spec = load_spec("free_exponent")
+    spec = spec.model_copy(
+        update={"hierarchy": spec.hierarchy.model_copy(update={"A": structure})}
+    )
+    names = ("acrylic-circle-10kPa", "acrylic-pentagon-10kPa", "vi3-7.5kPa")
+    problem = resolve([ds for ds in bundled if ds.name in names], spec)
+    shifted = build_model(problem)
+    with monkeypatch.context() as m:
+        m.setattr(model_module, "_along_the_exponent", lambda *args: {})
+        plain = build_model(problem)
+
+    def values(model, at, names):
+        outs = model.replace_rvs_by_values([model[n] for n in names])
+        fn = model.compile_fn(outs, inputs=model.value_vars, point_fn=True,
+                              on_unused_input="ignore", **FAST)  # fmt: skip
+        return fn(at)
+
+    rng = np.random.default_rng(3)
+    point = {
+        k: v + 0.4 * rng.standard_normal(np.shape(v)) for k, v in shifted.initial_point().items()
+    }
+    L, pri = np.log(model_module.DELTA_REF), spec.priors
+    mapped = dict(point)  # A's own coordinates, under the sampled ones' names
+    if structure == "none":
+        (nu,) = values(shifted, point, ["nu"])
+        mapped["xi_ref_z"] = point["xi_ref_z"] + L * (nu - pri.nu.median) / pri.A.sigma
+    else:
+        nu_alpha = pri.nu.median * np.exp(pri.nu.sigma * point["nu_alpha_z"])
+        mapped["xi_ref_alpha_z"] = (
+            point["xi_ref_alpha_z"] + L * (nu_alpha - pri.nu.median) / pri.A.sigma
+        )
+        ratio = pri.group_scale.nu / pri.group_scale.A  # c_nu / c_A: one InvGamma shape
+        for group in ("shape", "material"):
+            t = point[f"nu_{group}_t"]
+            mapped[f"xi_ref_{group}_t"] = point[f"xi_ref_{group}_t"] + L * nu_alpha * ratio * t
+    outs = ["A", "nu", "mu_s", "b"]
+    for a, b in zip(values(shifted, point, outs), values(plain, mapped, outs), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-13)
+    logp = shifted.compile_logp(**FAST)(point)
+    assert np.isfinite(logp)
+    assert logp == pytest.approx(plain.compile_logp(**FAST)(mapped), rel=1e-12)
+    if structure != "none":
+        # along nu's intercept at fixed xi_ref coordinates, A_pop DELTA_REF^-nu_pop stays
+        moved = dict(point, nu_alpha_z=point["nu_alpha_z"] + 0.7)
+        names = ["A_population", "nu_population"]
+        (A0, nu0), (A1, nu1) = values(shifted, point, names), values(shifted, moved, names)
+        assert nu1 != pytest.approx(nu0)
+        assert np.log(A1) - L * nu1 == pytest.approx(np.log(A0) - L * nu0, abs=1e-12)
+
+
 def test_fixed_boundary_takes_wall_fluidity_from_data(ellipses):
     text = DEFAULT_MODEL.read_text().replace('inner = "auto"', 'inner = "fixed"')
     m = build_model(resolve(ellipses, parse_spec(text)))

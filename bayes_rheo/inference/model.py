@@ -148,7 +148,9 @@ def _effect_scale(spec: ModelSpec, name: str) -> float:
     return float(np.sqrt(beta / a))
 
 
-def _particle_parameter(name: str, spec: ModelSpec, design: GroupDesign):
+def _particle_parameter(
+    name: str, spec: ModelSpec, design: GroupDesign, *, coords=None, along=None, label=None
+):
     """Return a rheology parameter per particle type, with the spec's hierarchy (log scale).
 
     ``log theta[k] = alpha + w[k] . e_shape + e_material[m[k]]``, the effects of each
@@ -167,12 +169,33 @@ def _particle_parameter(name: str, spec: ModelSpec, design: GroupDesign):
     ``sigma`` after sampling. Sampled scales: ``sigma ~ HalfNormal(s)`` with the effects
     ``sigma z`` (non-centred) or drawn with scale ``sigma`` (centred, for the parameters
     in ``hierarchy.centred``).
+
+    ``coords`` (a dict, filled in) receives the standardised coordinates by component
+    (``"type"``, ``"alpha"``, ``"shape"``, ``"material"``) with their scales on the log
+    scale; ``along`` shifts the parameter's own standardised coordinates by such a
+    component's symbolic offset (:func:`_along_the_exponent`): the sampled coordinate is
+    then ``z - offset``, drawn from the prior of ``z`` shifted by ``-offset``, so the
+    prior of ``z`` and every value derived from it are those of the unshifted model.
+    ``label`` names the sampled coordinates (default ``name``).
     """
     prior = getattr(spec.priors, name)
     structure = getattr(spec.hierarchy, name)
+    along = along or {}
+    label = label or name
+    coords = {} if coords is None else coords
     if structure == "none":
-        return _lognormal(name, prior, dims="particle")
-    alpha = np.log(prior.median) + prior.sigma * pm.Normal(f"{name}_alpha_z", 0.0, 1.0)
+        if "type" not in along:
+            z = pm.Normal(f"{label}_z", 0.0, 1.0, dims="particle")
+        else:
+            z = pm.Normal(f"{label}_z", -along["type"], 1.0, dims="particle") + along["type"]
+        coords["type"] = (z, prior.sigma)
+        return pm.Deterministic(name, prior.median * pt.exp(prior.sigma * z), dims="particle")
+    if "alpha" not in along:
+        alpha_z = pm.Normal(f"{label}_alpha_z", 0.0, 1.0)
+    else:
+        alpha_z = pm.Normal(f"{label}_alpha_z", -along["alpha"], 1.0) + along["alpha"]
+    coords["alpha"] = (alpha_z, prior.sigma)
+    alpha = np.log(prior.median) + prior.sigma * alpha_z
     pm.Deterministic(f"{name}_population", pt.exp(alpha))  # the intercept, for new types
     log_theta = alpha + pt.zeros(design.weights.shape[0])
     scale = getattr(spec.priors.group_scale, name) if spec.priors.group_scale else None
@@ -182,31 +205,89 @@ def _particle_parameter(name: str, spec: ModelSpec, design: GroupDesign):
     for group, levels in (("shape", design.shapes), ("material", design.materials)):
         if group not in structure:
             continue
-        label = f"{name}_{group}_effect"
+        effect_label = f"{name}_{group}_effect"
         n = len(levels)
         if not integrated:
             sigma = pm.HalfNormal(f"sigma_{group}_{name}", scale)
         if n == 1:
-            effects[group] = pm.Deterministic(label, pt.zeros(1), dims=group)
+            effects[group] = pm.Deterministic(effect_label, pt.zeros(1), dims=group)
         elif integrated:
             a, _ = variance_prior(scale)
             pm.modelcontext(None).add_coord(f"{group}_contrast", range(n - 1))
+            shift = along.get(group)
             t = pm.MvStudentT(
-                f"{name}_{group}_t", nu=2 * a, mu=np.zeros(n - 1), scale=np.eye(n - 1),
-                dims=f"{group}_contrast",
+                f"{label}_{group}_t", nu=2 * a, mu=np.zeros(n - 1) if shift is None else -shift,
+                scale=np.eye(n - 1), dims=f"{group}_contrast",
             )  # fmt: skip
+            t = t if shift is None else t + shift
             c = _effect_scale(spec, name)
-            effects[group] = pm.Deterministic(label, c * pt.dot(zero_sum_basis(n), t), dims=group)
+            coords[group] = (t, c)
+            effects[group] = pm.Deterministic(
+                effect_label, c * pt.dot(zero_sum_basis(n), t), dims=group
+            )
         elif centred:
-            effects[group] = pm.ZeroSumNormal(label, sigma=sigma, dims=group)
+            effects[group] = pm.ZeroSumNormal(effect_label, sigma=sigma, dims=group)
         else:
-            z = pm.ZeroSumNormal(f"{name}_{group}_z", sigma=1.0, dims=group)
-            effects[group] = pm.Deterministic(label, sigma * z, dims=group)
+            z = pm.ZeroSumNormal(f"{label}_{group}_z", sigma=1.0, dims=group)
+            effects[group] = pm.Deterministic(effect_label, sigma * z, dims=group)
     if "shape" in effects:
         log_theta = log_theta + pt.dot(design.weights, effects["shape"])
     if "material" in effects:
         log_theta = log_theta + effects["material"][design.material]
     return pm.Deterministic(name, pt.exp(log_theta), dims="particle")
+
+
+#: Distance from yield ``|mu - mu_s|`` at which a free exponent's sampled coordinates
+#: hold the cooperative length (:func:`_along_the_exponent`): the unyielded grains of the
+#: flowing data sit 0.02-0.1 below yield over the few diameters where the speed decays.
+DELTA_REF = 0.05
+
+
+def _along_the_exponent(spec: ModelSpec, nu, exponent: dict) -> dict:
+    """Offsets of ``A``'s standardised coordinates that follow ``nu`` along the data's ridge.
+
+    With the exponent free, ``xi = A d |mu - mu_s|^-nu``, and the speeds fix the
+    cooperative length where the grains are, a distance ``delta ~ DELTA_REF`` from
+    yield: ``log A - nu log DELTA_REF``, not ``log A`` and ``nu`` apart. In the
+    coordinates of ``A`` and ``nu`` that is a narrow ridge along which ``log A`` moves by
+    ``nu log DELTA_REF`` with ``nu``: at the mode of ``data/flowing.toml`` with ``nu =
+    0.35``, the Laplace correlation of the intercepts of ``A`` and ``nu`` is -0.98 (of
+    their shape and material effects -0.96), +0.68 (+0.40, +0.65) in these coordinates
+    (the ridge's own slope there is ``log 0.08``). The sampler therefore sees ``A``'s
+    coordinates minus these offsets (``xi_ref_*``, :func:`_particle_parameter`): with
+    ``L = log DELTA_REF``,
+
+    - per type (``A`` not pooled, ``hierarchy.A = "none"``): ``L (nu - nu_0) / s_A``;
+    - the intercept: ``L (nu_alpha - nu_0) / s_A`` (``nu_alpha`` the intercept of ``nu``);
+    - an integrated group both share: ``L nu_alpha (c_nu / c_A) t_nu``, the effects of
+      ``log A`` following ``L nu_alpha`` times those of ``log nu`` (to first order in
+      them, ``L nu`` per type);
+
+    ``nu_0`` the prior median of ``nu``, ``s_A`` and ``c`` the scales of the coordinates.
+    Each offset depends on ``nu``'s coordinates only, so the map from the sampled
+    coordinates to ``A``'s is a shift with unit Jacobian, and each sampled coordinate's
+    prior is ``A``'s coordinate's shifted by the same offset: the prior, the posterior of
+    ``mu_s``, ``A``, ``b``, ``nu`` and every Deterministic are those of the unshifted
+    model; only the sampler's coordinates differ. ``log A - L nu`` then moves with the
+    sampled ``xi_ref`` coordinates alone (to second order in the effects of ``log nu``).
+    """
+    L = np.log(DELTA_REF)
+    nu_0 = spec.priors.nu.median
+    s_A = spec.priors.A.sigma
+    if spec.hierarchy.A == "none":
+        return {"type": L * (nu - nu_0) / s_A}
+    if "alpha" not in exponent:
+        return {}
+    z, s_nu = exponent["alpha"]
+    nu_alpha = nu_0 * pt.exp(s_nu * z)
+    along = {"alpha": L * (nu_alpha - nu_0) / s_A}
+    if spec.hierarchy.scales == "integrated":
+        c_A = _effect_scale(spec, "A")
+        for group in ("shape", "material"):
+            if group in exponent and group in spec.hierarchy.A:
+                t, c_nu = exponent[group]
+                along[group] = L * nu_alpha * (c_nu / c_A) * t
+    return along
 
 
 def kernel_log_speed(problem: FitProblem, params, rows):
@@ -249,14 +330,22 @@ def build_model(problem: FitProblem, *, log_speed=kernel_log_speed) -> pm.Model:
         design = problem.design
         if spec.hierarchy.grouped():
             model.add_coords({"shape": design.shapes, "material": design.materials})
-        rheology = {
-            "mu_s": _particle_parameter("mu_s", spec, design),
-            "A": _particle_parameter("A", spec, design)
-            if spec.rheology == "cooperative"
-            else None,
-            "b": _particle_parameter("b", spec, design),
-            "nu": _particle_parameter("nu", spec, design) if spec.exponent == "free" else None,
-        }
+        if spec.exponent == "free":
+            rheology = {"mu_s": _particle_parameter("mu_s", spec, design)}
+            exponent = {}
+            rheology["nu"] = _particle_parameter("nu", spec, design, coords=exponent)
+            along = _along_the_exponent(spec, rheology["nu"], exponent)
+            rheology["A"] = _particle_parameter("A", spec, design, along=along, label="xi_ref")
+            rheology["b"] = _particle_parameter("b", spec, design)
+        else:
+            rheology = {
+                "mu_s": _particle_parameter("mu_s", spec, design),
+                "A": _particle_parameter("A", spec, design)
+                if spec.rheology == "cooperative"
+                else None,
+                "b": _particle_parameter("b", spec, design),
+                "nu": None,
+            }
         k = problem.particle_index
         cell = _dataset_parameters(problem, rheology["mu_s"][k], rheology["b"][k])
         alternative = cell.pop("latent_regime", None)
