@@ -260,6 +260,19 @@ def _sd_among(solved, var, mask):
     return float(np.sqrt(np.mean(var[m]))) if m.any() else None
 
 
+def candidate_columns(cand: Candidate, cell: str, U: float, d: float) -> dict:
+    """Return the columns that name a candidate run in a ranking: label, type, cell, P, control."""
+    return {
+        "label": cand.label,
+        "particle": cand.particle or f"{cand.material} " + "+".join(cand.shape),
+        "cell": cell,
+        "P": cand.P,
+        "control": "rate" if cand.wall_ratio is None else "stress",
+        "wall_speed": float(U),
+        "wall_speed_over_d": float(U / d),
+    }
+
+
 def design(
     dt: xr.DataTree,
     candidates: Sequence[Candidate],
@@ -359,13 +372,7 @@ def design(
         S0, mu_s = params[:, COLUMN["S0"]], theta[:, RANKED.index("mu_s")]
 
         row = {
-            "label": cand.label,
-            "particle": cand.particle or f"{cand.material} " + "+".join(cand.shape),
-            "cell": cell,
-            "P": cand.P,
-            "control": "rate" if cand.wall_ratio is None else "stress",
-            "wall_speed": float(U),
-            "wall_speed_over_d": float(U / ref.ds.d),
+            **candidate_columns(cand, cell, U, ref.ds.d),
             "cell_wall_speed_over_d": float(ref.ds.wall_speed / ref.ds.d),
             "eig": float(np.mean(eig[solved])) if any_solved else None,
             "local_fraction": share(local),

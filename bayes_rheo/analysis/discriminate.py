@@ -60,7 +60,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import logsumexp
 
-from bayes_rheo.analysis.design import candidate_draws
+from bayes_rheo.analysis.design import candidate_columns, candidate_draws
 from bayes_rheo.errors import InputError
 from bayes_rheo.io.candidates import Candidate
 from bayes_rheo.io.results import StoredResult, is_fit_of
@@ -285,15 +285,7 @@ def discriminate(
         d1, se1, d2, se2 = elpd_differences(p1, p2, eps[pairs])
         ds = datasets[cell]
         U = wall_speed(cand, ds)
-        row = {
-            "label": cand.label,
-            "particle": cand.particle or f"{cand.material} " + "+".join(cand.shape),
-            "cell": cell,
-            "P": cand.P,
-            "control": "rate" if cand.wall_ratio is None else "stress",
-            "wall_speed": float(U),
-            "wall_speed_over_d": float(U / ds.d),
-        }
+        row = candidate_columns(cand, cell, U, ds.d)
         known = [(d, se) for d, se in ((d1, se1), (d2, se2)) if np.isfinite(d)]
         for k, (d, se, p, model, pred) in enumerate(
             ((d1, se1, p1, result, preds[0]), (d2, se2, p2, rival, preds[1])), 1

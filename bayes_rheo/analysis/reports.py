@@ -367,11 +367,8 @@ def _text(rep: Mapping) -> str:
     return "\n".join(lines)
 
 
-class DesignReport(_Report):
-    """Candidate runs ranked by the information they would give (``bayes-rheo design``).
-
-    The dict ``bayes-rheo design --format json`` prints: ``target`` and ``candidates``
-    (one row per candidate, best first; :func:`bayes_rheo.analysis.design.design`).
+class _Ranking(_Report):
+    """Candidate runs ranked (``candidates``, best first), with the ranking's notes.
 
     Attributes
     ----------
@@ -383,6 +380,14 @@ class DesignReport(_Report):
     def table(self) -> pd.DataFrame:
         """The candidates, one row each, best first."""
         return pd.DataFrame(self["candidates"])
+
+
+class DesignReport(_Ranking):
+    """Candidate runs ranked by the information they would give (``bayes-rheo design``).
+
+    The dict ``bayes-rheo design --format json`` prints: ``target`` and ``candidates``
+    (one row per candidate, best first; :func:`bayes_rheo.analysis.design.design`).
+    """
 
     def __str__(self) -> str:
         return format_design(self["candidates"], tuple(self["target"]))
@@ -403,24 +408,14 @@ def design_report(
     return DesignReport({"target": list(target), "candidates": rows}, notes=tuple(notes))
 
 
-class DiscriminationReport(_Report):
+class DiscriminationReport(_Ranking):
     """Candidate runs ranked by how well they would tell two rheologies apart.
 
     The dict ``bayes-rheo design --against RIVAL --format json`` prints: ``models``
     (this fit's model and the rival's), ``se_multiple`` (the rule's se multiple) and
     ``candidates`` (one row per candidate, best first;
     :func:`bayes_rheo.analysis.discriminate.discriminate`).
-
-    Attributes
-    ----------
-    notes : tuple of str
-        What the ranking assumes that the reader should know.
     """
-
-    @property
-    def table(self) -> pd.DataFrame:
-        """The candidates, one row each, best first."""
-        return pd.DataFrame(self["candidates"])
 
     def __str__(self) -> str:
         return format_discrimination(self["candidates"], tuple(self["models"]))
