@@ -277,10 +277,9 @@ class FitResult(_results.StoredResult):
 
         if isinstance(candidates, str | Path):
             candidates = load_candidates(candidates)
-        if isinstance(against, str | Path):
-            rival = load(against)
-        else:
-            rival = _results.StoredResult.of(against)
+        rival: _results.StoredResult = (
+            load(against) if isinstance(against, str | Path) else _results.StoredResult.of(against)
+        )
         return discrimination_report(self, rival, candidates, draws=draws, seed=seed)
 
     def figures(
