@@ -98,11 +98,14 @@ def test_the_gradient_model_recovers_its_own_data_and_loo_prefers_it(tmp_path):
         folders.append(tmp_path / name)
     datasets = load_datasets(folders)
     truth = next(iter(simulate.load_scenario("data/gradient.toml")["particle"].values()))
-    fits = {
-        name: fit(datasets, load_spec(name), seed=5, progress="quiet", posterior_predictive=False)
+    from bayes_rheo import api
+
+    fits = {  # the fit's defaults: sampled until converged (at most 3000 draws per chain)
+        name: api.fit(datasets, name, seed=5, progress="quiet", posterior_predictive=False).tree
         for name in ("gradient", "cooperative")
     }
-    assert enough_draws(fits["gradient"])[0]
+    ok, why = enough_draws(fits["gradient"])
+    assert ok, why
     post = fits["gradient"]["posterior"]
     for name in ("mu_s", "A", "b"):
         lo, hi = hdi(post[name].values)
