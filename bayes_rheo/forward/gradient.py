@@ -218,20 +218,17 @@ def _first_guess(mu, r, *, mu_s, A, b, d, inner, outer, u_i, u_o):
     return u
 
 
-def _iterate(inertial, terms, residual, *, pseudo_time, tol, max_steps):
+def _iterate(inertial, terms, residual, *, free, pseudo_time, tol, max_steps):
     """Newton steps on the fitted scheme, or pseudo-transient continuation; I or None.
 
-    Each step solves ``(J - D / dt) dI = -F`` (``D`` one at the free nodes, zero at a
-    Dirichlet wall's) and takes it whole unless a node would lose more than nine tenths
+    Each step solves ``(J - D / dt) dI = -F`` (``D = free``: one at the free nodes, zero at
+    a Dirichlet wall's) and takes it whole unless a node would lose more than nine tenths
     of its I. Newton (``pseudo_time`` false) is ``dt = inf``; the continuation starts at
     ``dt = 1`` (the source's time scale: the parabolic relaxation ``I_t = F(I)`` of which
     the flow is the steady state) and grows ``dt`` as the residual falls (switched
     evolution relaxation), ending in Newton's own steps. Converged when no node's I moves
     by more than ``tol`` of itself.
     """
-    free = np.ones(inertial.size)
-    free[0] = 0.0 if terms.diag[0] == 1.0 and terms.upper[0] == 0.0 else 1.0
-    free[-1] = 0.0 if terms.diag[-1] == 1.0 and terms.lower[-1] == 0.0 else 1.0
     dt = 1.0 if pseudo_time else np.inf
     norm = np.linalg.norm(terms.F / inertial)
     for _ in range(max_steps):
@@ -302,10 +299,13 @@ def solve_inertial_number(
     def residual(x):
         return _residual(x, mu, **terms, I_i=I_i, I_o=I_o)
 
+    free = np.ones(r.size)  # the nodes the pseudo-time term acts on: not a Dirichlet wall's
+    free[0] = 0.0 if inner == "dirichlet" else 1.0
+    free[-1] = 0.0 if outer == "dirichlet" else 1.0
     for attempt, pseudo_time in enumerate((False, True), start=1):
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
             solved = _iterate(
-                start, residual(start), residual, pseudo_time=pseudo_time, tol=tol,
+                start, residual(start), residual, free=free, pseudo_time=pseudo_time, tol=tol,
                 max_steps=max_steps,
             )  # fmt: skip
         if solved is not None:

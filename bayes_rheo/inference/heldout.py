@@ -23,11 +23,11 @@ from bayes_rheo.inference.model import build_model, initial_values
 from bayes_rheo.inference.native import compile_pymc_model
 from bayes_rheo.inference.start import _native_logp
 from bayes_rheo.io.datasets import Dataset
-from bayes_rheo.io.spec import ModelSpec
+from bayes_rheo.io.spec import PARAMETERS, ModelSpec
 from bayes_rheo.problem import resolve
 
-#: Particle-level parameters a held-out dataset's density is conditioned on.
-PARTICLE_LEVEL = ("mu_s", "A", "b", "nu")
+#: Particle-level parameters a held-out dataset's density is conditioned on (the spec's).
+PARTICLE_LEVEL = PARAMETERS
 
 
 @dataclass(frozen=True)
