@@ -7,8 +7,9 @@ are switched to that rheology, the data simulated, and four specs fitted to them
 ``cooperative`` (nu = 1/2), ``free_exponent``, ``gradient`` and ``local``. What the
 comparison prefers is :func:`bayes_rheo.analysis.loo.rheology_preference`'s reading of
 PSIS-LOO over whole datasets (else over rings where that level is unreliable), the best
-rheology when it leads the next by more than 2 se of the difference, else "undecided";
-an unconverged fit makes the replicate "unconverged", counted apart. The cooperative
+rheology when it leads the next by more than 2 se of the difference, else "undecided"
+(:func:`outcome`); a replicate where a fit that did not converge is the best or the next
+at the level read is "unconverged", counted apart. The cooperative
 model with a free exponent nests nu = 1/2: data with nu = 1/2 that prefer it are
 counted as the cooperative model's, data with nu away from 1/2 need it.
 
@@ -16,9 +17,12 @@ The gradient generator takes ``A_gradient = A / sqrt(mu_s)`` (the same length be
 yield as the scenario's cooperative A, RHEOLOGIES.md section 1); the local one has no
 nonlocal term (``rheology = "local"`` in the simulator).
 
-Each replicate's outcome is written to ``--out/{design}-{generator}-{seed}.json`` as it
-finishes, and a rerun skips the replicates already there: the full table (5 x 2 x 10
-replicates, four fits each, 2-4 minutes a fit on 2 cores) is a night's batch job.
+Each design keeps one particle type at its two pressures (``TYPES``; ``--all-types`` the
+scenario's four, a night's batch): four fits of ~25 s each, ~100 s a replicate on 2
+cores. Each replicate's outcome is written to ``--out/{design}-{generator}-{seed}.json``
+as it finishes (with, per level, the leading rheology, its lead and se and the Pareto-k
+count, reliable or not), and a rerun skips the replicates already there; seeds run
+outermost, so a run stopped early has every generator at the same seeds.
 
 Run: python3 -m uv run python benchmarks/model_recovery.py [--seeds 10] [--designs flowing
 creeping] [--generators ...] [--out benchmarks/results/model_recovery]
@@ -36,13 +40,16 @@ import time
 from pathlib import Path
 
 from bayes_rheo import api
-from bayes_rheo.analysis.loo import rheology_preference
+from bayes_rheo.analysis.loo import PREFERENCE_SE, rheology_preference
 from bayes_rheo.analysis.summary import enough_draws
 from bayes_rheo.io._atomic import atomic_path
 from bayes_rheo.simulate import load_scenario, simulate_all
 
 ROOT = Path(__file__).resolve().parent.parent
 DESIGNS = {"flowing": ROOT / "data" / "flowing.toml", "creeping": ROOT / "data" / "creeping.toml"}
+#: The particle types each design keeps by default: one type at two pressures, so that a
+#: replicate's four fits take ~100 s here (``--all-types`` keeps the scenario's four).
+TYPES = {"flowing": ["nylon-circle"], "creeping": ["nylon-pentagon"]}
 #: Generating rheology: the particle keys it sets (None: the scenario's own A).
 GENERATORS = {
     "cooperative": {"rheology": "cooperative", "nu": None},
@@ -53,6 +60,13 @@ GENERATORS = {
 }
 #: The fitted specs and the rheology label each stands for in the table.
 SPECS = ("cooperative", "free_exponent", "gradient", "local")
+#: The spec each comparison label comes from.
+SPEC_OF = {
+    "cooperative (nu = 1/2)": "cooperative",
+    "cooperative, nu free": "free_exponent",
+    "gradient": "gradient",
+    "local": "local",
+}
 LABELS = {
     "cooperative (nu = 1/2)": "cooperative",
     "cooperative, nu free": "nu free",
@@ -69,10 +83,16 @@ TRUTH = {
 }
 
 
-def scenario(design: str, generator: str, seed: int) -> dict:
-    """The design's scenario with every particle type switched to ``generator``."""
+def scenario(design: str, generator: str, seed: int, types=None) -> dict:
+    """The design's scenario with every particle type switched to ``generator``.
+
+    ``types`` keeps only those particle types and their datasets (default: all).
+    """
     spec = copy.deepcopy(load_scenario(DESIGNS[design]))
     spec["seed"] = int(spec["seed"]) + seed
+    if types:
+        spec["particle"] = {k: v for k, v in spec["particle"].items() if k in types}
+        spec["dataset"] = [d for d in spec["dataset"] if d["particle"] in types]
     keys = GENERATORS[generator]
     for particle in spec["particle"].values():
         particle["rheology"] = keys["rheology"]
@@ -84,59 +104,116 @@ def scenario(design: str, generator: str, seed: int) -> dict:
     return spec
 
 
-def preferred(fits: dict) -> tuple[str, str]:
-    """The rheology the comparison prefers (or "undecided"), and its sentence."""
+def leads(fits: dict) -> tuple[dict, str]:
+    """Per level, the leading rheology, the next, the lead and its se, and the Pareto k.
+
+    Read whether or not the level is reliable (:func:`outcome` decides what counts);
+    with the comparison's sentence.
+    """
     pref = rheology_preference(fits)
+    lead = {}
     for level in ("datasets", "rings"):
         rows = pref["loo"][level]
-        if all(r.get("reliable", True) for r in rows):
-            break
-    else:
-        return "undecided", f"PSIS-LOO unreliable at both levels: {pref['sentence']}"
-    best, second = rows[0], rows[1]
-    if second["elpd_diff"] > 2.0 * second["dse"]:
-        return LABELS[best["model"]], f"{level}: {pref['sentence']}"
-    return "undecided", f"{level}: {pref['sentence']}"
+        best, second = rows[0], rows[1]
+        lead[level] = {
+            "best": LABELS[best["model"]], "next": LABELS[second["model"]],
+            "diff": round(second["elpd_diff"], 2), "dse": round(second["dse"], 2),
+            "n_bad_k": sum(r["n_bad_k"] for r in rows), "n": sum(r["n"] for r in rows),
+            "reliable": bool(rows[0]["reliable"]),
+            "decided": bool(second["elpd_diff"] > PREFERENCE_SE * second["dse"]),
+        }  # fmt: skip
+    return lead, pref["sentence"]
 
 
-def replicate(design: str, generator: str, seed: int, *, tune: int) -> dict:
+def outcome(record: dict) -> str:
+    """What the comparison prefers in a replicate: a rheology, "undecided" or "unconverged".
+
+    The datasets level where PSIS-LOO is reliable there, else the rings level; the best
+    rheology where it leads the next by more than 2 se, else "undecided" (also where
+    neither level is reliable). "unconverged" where a fit that did not converge is the
+    best or the next at the level read: a fit far behind does not move the answer.
+    """
+    level = next((lv for lv in ("datasets", "rings") if record["lead"][lv]["reliable"]), None)
+    if level is None:
+        return "undecided"
+    lead = record["lead"][level]
+    label = {spec: LABELS[name] for name, spec in SPEC_OF.items()}
+    unconverged = {label[spec] for spec, ok in record["converged"].items() if not ok}
+    if unconverged & {lead["best"], lead["next"]}:
+        return "unconverged"
+    return lead["best"] if lead["decided"] else "undecided"
+
+
+def replicate(design: str, generator: str, seed: int, *, tune: int, types=None) -> dict:
     """Simulate one replicate and fit the four specs; return its outcome."""
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
         folders = []
-        for name, sim in simulate_all(scenario(design, generator, seed)).items():
+        for name, sim in simulate_all(scenario(design, generator, seed, types)).items():
             sim.write(Path(tmp) / name)
             folders.append(Path(tmp) / name)
         datasets = api.load_datasets(folders)
-        fits, converged = {}, {}
+        fits, converged, why, seconds = {}, {}, {}, {}
         for spec in SPECS:
+            t0 = time.perf_counter()
             result = api.fit(datasets, spec, seed=seed, tune=tune, progress="quiet",
                              posterior_predictive=False)  # fmt: skip
             fits[spec] = result.tree
-            converged[spec] = enough_draws(result.tree)[0]
-    outcome, sentence = preferred(fits)
-    if not all(converged.values()):
-        outcome = "unconverged"
-    return {
-        "design": design, "generator": generator, "seed": seed, "preferred": outcome,
-        "converged": converged, "sentence": sentence,
+            converged[spec], why[spec] = enough_draws(result.tree)
+            seconds[spec] = round(time.perf_counter() - t0, 1)
+    lead, sentence = leads(fits)
+    record = {
+        "design": design, "generator": generator, "seed": seed,
+        "converged": converged, "unconverged_why": {k: why[k] for k in why if not converged[k]},
+        "types": types, "sentence": sentence, "lead": lead, "fit_seconds": seconds,
         "seconds": round(time.perf_counter() - start, 1),
     }  # fmt: skip
+    record["preferred"] = outcome(record)
+    return record
+
+
+RHEOLOGIES = ["cooperative", "nu free", "gradient", "local"]
 
 
 def table(records: list[dict], generators, designs) -> str:
-    """The confusion table: rows the generator, columns what the comparison preferred."""
-    columns = ["cooperative", "nu free", "gradient", "local", "undecided", "unconverged"]
+    """The confusion tables, rows the generator.
+
+    First what the comparison preferred (the project's reading: "undecided" where the
+    lead is within 2 se or PSIS-LOO unreliable at both levels). Then, not a preference,
+    the rheology that leads over rings whatever its Pareto k, and how many of those
+    leads are beyond 2 se: where the undecided cells come from.
+    """
+    columns = [*RHEOLOGIES, "undecided", "unconverged"]
     lines = []
     for design in designs:
         lines.append(f"{design}: generator \\ preferred " + " ".join(f"{c:>11}" for c in columns))
         for gen in generators:
             mine = [r for r in records if r["design"] == design and r["generator"] == gen]
-            counts = [sum(r["preferred"] == c for r in mine) for c in columns]
-            right = sum(r["preferred"] in TRUTH[gen] for r in mine)
+            got = [outcome(r) for r in mine]
+            counts = [sum(g == c for g in got) for c in columns]
+            right = sum(g in TRUTH[gen] for g in got)
+            wrong = sum(g in RHEOLOGIES and g not in TRUTH[gen] for g in got)
             lines.append(
                 f"  {gen:<28}" + " ".join(f"{n:>11}" for n in counts)
-                + f"   right {right} of {len(mine)}"
+                + f"   right {right}, wrong {wrong} of {len(mine)}"
+            )  # fmt: skip
+    lines.append("")
+    lines.append("Not a preference: the ring level's leader, read whatever its Pareto k "
+                 "(beyond 2 se / all), and the replicates whose rings were reliable")  # fmt: skip
+    for design in designs:
+        lines.append(f"{design}: generator \\ leads   " + " ".join(f"{c:>11}" for c in RHEOLOGIES))
+        for gen in generators:
+            mine = [r for r in records if r["design"] == design and r["generator"] == gen
+                    and outcome(r) != "unconverged"]  # fmt: skip
+            cells = []
+            for c in RHEOLOGIES:
+                led = [r for r in mine if r["lead"]["rings"]["best"] == c]
+                beyond = sum(r["lead"]["rings"]["decided"] for r in led)
+                cells.append(f"{beyond}/{len(led)}")
+            reliable = sum(r["lead"]["rings"]["reliable"] for r in mine)
+            lines.append(
+                f"  {gen:<28}" + " ".join(f"{c:>11}" for c in cells)
+                + f"   rings reliable in {reliable} of {len(mine)}"
             )  # fmt: skip
     return "\n".join(lines)
 
@@ -149,16 +226,23 @@ def main(argv=None):
         "--generators", nargs="+", default=list(GENERATORS), choices=list(GENERATORS)
     )
     parser.add_argument("--tune", type=int, default=api.TUNE)
+    parser.add_argument(
+        "--all-types", action="store_true", help="keep every particle type of the design"
+    )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/model_recovery")
     args = parser.parse_args(argv)
+    if args.all_types and args.out == parser.get_default("out"):
+        args.out = args.out.with_name(args.out.name + "-all-types")
     args.out.mkdir(parents=True, exist_ok=True)
     records = []
-    for design in args.designs:
-        for gen in args.generators:
-            for seed in range(args.seeds):
+    # seeds outermost: a run stopped early has every generator at the same seeds
+    for seed in range(args.seeds):
+        for design in args.designs:
+            for gen in args.generators:
                 path = args.out / f"{design}-{gen}-{seed}.json"
                 if not path.exists():
-                    record = replicate(design, gen, seed, tune=args.tune)
+                    types = None if args.all_types else TYPES[design]
+                    record = replicate(design, gen, seed, tune=args.tune, types=types)
                     with atomic_path(path) as tmp:
                         Path(tmp).write_text(json.dumps(record, indent=1))
                     print(f"{design} {gen} seed {seed}: {record['preferred']} "
