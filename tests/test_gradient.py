@@ -232,3 +232,25 @@ def test_the_kernel_fails_a_solve_with_nan_not_a_wrong_flow():
     free = kernel.layout(**{k: layout[0, i] for i, k in enumerate(kernel.LAYOUT[:4])},
                          n=int(layout[0, 4]), inner="zero_flux", rheology="gradient")  # fmt: skip
     assert np.all(np.isfinite(kernel.log_speed_batch(bad, free[None], offsets, r)[0]))
+
+
+@pytest.mark.parametrize("A", [0.02, 0.005])
+def test_a_small_amplitude_solves_by_newton_to_the_local_law_with_a_deep_creep(A):
+    # Local data pull A towards 0: the creep beyond yield then falls hundreds of decades
+    # between the walls (below 1e-300 mid-cell), and the yielded layer is the local law
+    # a few relaxation lengths from the wall.
+    grid = Grid.default(CELL["R_i"], CELL["R_o"], CELL["d"], 16)
+    r = grid.r
+    S0, mu_s, b = 4000.0, RHEOLOGY["mu_s"], RHEOLOGY["b"]
+    mu = S0 * (CELL["R_i"] / r) ** 2 + CELL["tau0"] * (1 - np.exp(-(r - CELL["R_i"]) / CELL["r0"]))
+    mu = mu / CELL["P"]
+    local = np.maximum((mu - mu_s) / b, 0.0)
+    inertial, attempt = solve_inertial_number(
+        mu, grid=grid, d=CELL["d"], mu_s=mu_s, A=A, b=b, I_i=0.5 * local[0], I_o=1e-10
+    )  # fmt: skip
+    assert attempt == 1
+    assert np.all(inertial > 0) and inertial.min() < 1e-100
+    lengths = relaxation_lengths(mu, mu_s=mu_s, A=A, d=CELL["d"])
+    settled = (r - r[0] > 10 * lengths[0]) & (mu > mu_s + 0.02)
+    assert settled.sum() >= 5
+    np.testing.assert_allclose(inertial[settled], local[settled], rtol=2e-3)

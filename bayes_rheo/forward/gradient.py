@@ -53,6 +53,11 @@ from bayes_rheo.forward.speed import HermiteInterpolator, angular_velocity, spee
 
 #: Wall conditions: the wall's inertial number given, or no flux of it.
 WALL_MODES = ("dirichlet", "zero_flux")
+#: The least I a node of the solve holds (:func:`next_iterate`).
+TINY = 1e-300
+#: Below this relative change of a step, Newton solves for the increment, not the next I
+#: (:func:`next_iterate`): the next I's own rounding (~1e-14) would stall a tight tolerance.
+POLISH = 1e-6
 
 
 def relaxation_lengths(mu, *, mu_s, A, d):
@@ -160,6 +165,7 @@ class _Terms:
     dpsi: np.ndarray
     den: np.ndarray  # mu_s + b I
     z: np.ndarray
+    rhs: np.ndarray  # J I - F, each node's from its own terms (no cancellation)
 
 
 def _residual(inertial, mu, *, r, h, a2, mu_s, b, inner, outer, I_i, I_o) -> _Terms:
@@ -185,9 +191,16 @@ def _residual(inertial, mu, *, r, h, a2, mu_s, b, inner, outer, I_i, I_o) -> _Te
     lower = a2 * (1 / (h * h * psi) - 1 / (2 * h * r))
     upper = a2 * (1 / (h * h * psi) + 1 / (2 * h * r))
     dsigma = 2 * mu * mu_s * b / den**3
-    diag = -2 * a2 / (h * h * psi) - second * dpsi * dsigma / psi**2 - sigma
+    own = -second * dpsi * dsigma / psi**2 - sigma  # the node's own terms of J past the stencil
+    diag = -2 * a2 / (h * h * psi) + own
+    # J I - F: the stencil's terms cancel exactly, leaving I times the source's remainder
+    rhs = ic * ((1.0 - mu / den) + own)
     _wall_rows(F, lower, diag, upper, ic, inner=inner, outer=outer, x_i=I_i, x_o=I_o)
-    return _Terms(F, lower, diag, upper, second, operator, psi, dpsi, den, z)
+    if inner == "dirichlet":
+        rhs[0] = I_i
+    if outer == "dirichlet":
+        rhs[-1] = I_o
+    return _Terms(F, lower, diag, upper, second, operator, psi, dpsi, den, z, rhs)
 
 
 def _first_guess(mu, r, *, mu_s, A, b, d, inner, outer, u_i, u_o):
@@ -195,7 +208,10 @@ def _first_guess(mu, r, *, mu_s, A, b, d, inner, outer, u_i, u_o):
 
     Past yield next to the inner wall, a wall away from its local I relaxes to it over
     the length above yield: ``I = I_loc + (I_w - I_loc(R_i)) exp(-x / l)``. Beyond the
-    yielded layer (or from a wall below yield) I decays over the length below yield.
+    yielded layer (or from a wall below yield) I decays over the length below yield. A
+    Dirichlet outer wall above that creep adds its own decay inward over the same
+    lengths (tilting log I up to it would lift the middle of a deep creep by hundreds
+    of decades); one below it tilts log I down to it.
     """
     local = np.maximum((mu - mu_s) / b, 0.0)
     below = relaxation_lengths(np.minimum(mu, mu_s * (1 - 1e-6)), mu_s=mu_s, A=A, d=d)
@@ -211,32 +227,59 @@ def _first_guess(mu, r, *, mu_s, A, b, d, inner, outer, u_i, u_o):
         u = np.log(layer)
         decay = np.log(layer[edge]) - (creep - creep[edge])
         u[edge:] = np.maximum(u[edge:], decay[edge:])
-    if outer == "dirichlet":
+    if outer == "dirichlet" and u[-1] > u_o:  # tilted down to a wall below the creep
         u = u + (u_o - u[-1]) * (r - r[0]) / (r[-1] - r[0])
+    elif outer == "dirichlet":  # plus the outer wall's own creep inward
+        u = np.logaddexp(u, u_o - (creep[-1] - creep))
     if inner == "dirichlet":  # the wall rows hold from the start
         u[0] = u_i
     return u
+
+
+def next_iterate(inertial, new):
+    """Step to ``new`` (the linear solve's next I), cut where it would not stay positive.
+
+    The system is solved for the next I itself, ``(J - D / dt) I' = J I - F - D I / dt``,
+    not for the increment: the creep's I, decaying from the walls over many decades
+    (~200 for a small A, where the data are local), then comes out of the tridiagonal
+    M-matrix solve accurate to each node's own size, where ``I + dI`` would be rounding
+    noise of the start. Where a node of ``new`` is negative (an overshoot in a boundary
+    layer), the step is cut so that no node loses more than nine tenths of its I. A node
+    that underflows is held at ``TINY`` (1e-300), far below anything that moves a speed.
+    """
+    step = new - inertial
+    if np.all(new >= 0.0):
+        return np.maximum(new, TINY)
+    losing = step < 0
+    t = min(1.0, float(np.min(-0.9 * inertial[losing] / step[losing], initial=np.inf)))
+    return np.maximum(inertial + t * step, TINY)
 
 
 def _iterate(inertial, terms, residual, *, free, pseudo_time, tol, max_steps):
     """Newton steps on the fitted scheme, or pseudo-transient continuation; I or None.
 
     Each step solves ``(J - D / dt) dI = -F`` (``D = free``: one at the free nodes, zero at
-    a Dirichlet wall's) and takes it whole unless a node would lose more than nine tenths
-    of its I. Newton (``pseudo_time`` false) is ``dt = inf``; the continuation starts at
-    ``dt = 1`` (the source's time scale: the parabolic relaxation ``I_t = F(I)`` of which
-    the flow is the steady state) and grows ``dt`` as the residual falls (switched
-    evolution relaxation), ending in Newton's own steps. Converged when no node's I moves
-    by more than ``tol`` of itself.
+    a Dirichlet wall's), for the next I itself (:func:`next_iterate`) until the steps are
+    below ``POLISH``, then for the increment. Newton
+    (``pseudo_time`` false) is ``dt = inf``; the continuation starts at ``dt = 1`` (the
+    source's time scale: the parabolic relaxation ``I_t = F(I)`` of which the flow is the
+    steady state) and grows ``dt`` as the residual falls (switched evolution relaxation),
+    ending in Newton's own steps. Converged when no node's I moves by more than ``tol`` of
+    itself.
     """
     dt = 1.0 if pseudo_time else np.inf
     norm = np.linalg.norm(terms.F / inertial)
+    change = np.inf
     for _ in range(max_steps):
-        dI = solve_tridiagonal(terms.lower, terms.diag - free / dt, terms.upper, -terms.F)
-        losing = dI < 0
-        t = min(1.0, float(np.min(-0.9 * inertial[losing] / dI[losing], initial=np.inf)))
-        trial = inertial + t * dI
+        diag = terms.diag - free / dt
+        if change > POLISH:
+            new = solve_tridiagonal(
+                terms.lower, diag, terms.upper, terms.rhs - free * inertial / dt
+            )
+        else:  # near the solution: the increment, whose own rounding vanishes with it
+            new = inertial + solve_tridiagonal(terms.lower, diag, terms.upper, -terms.F)
         with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            trial = next_iterate(inertial, new)
             trial_terms = residual(trial)
             trial_norm = np.linalg.norm(trial_terms.F / trial)
         if not (np.isfinite(trial_norm) and np.all(trial > 0)):
@@ -244,7 +287,7 @@ def _iterate(inertial, terms, residual, *, free, pseudo_time, tol, max_steps):
                 return None
             dt /= 4.0
             continue
-        change = float(np.max(np.abs(t * dI) / trial))
+        change = float(np.max(np.abs(trial - inertial) / trial))
         inertial, terms = trial, trial_terms
         if pseudo_time:
             dt = min(dt * float(np.clip(norm / max(trial_norm, 1e-300), 0.1, 10.0)), 1e15)
@@ -294,7 +337,7 @@ def solve_inertial_number(
         mu, r, mu_s=mu_s, A=A, b=b, d=d, inner=inner, outer=outer,
         u_i=np.log(I_i) if I_i > 0 else 0.0, u_o=np.log(I_o) if I_o > 0 else 0.0,
     )  # fmt: skip
-    start = np.maximum(np.exp(u), 1e-300)  # a deep creep's start would underflow to 0
+    start = np.maximum(np.exp(u), TINY)  # a deep creep's start would underflow to 0
 
     def residual(x):
         return _residual(x, mu, **terms, I_i=I_i, I_o=I_o)

@@ -97,6 +97,9 @@ _LOG_TINY = math.log(_TINY)
 GRADIENT_TOL = 1e-12
 #: and fails (the dataset's rings NaN) after this many steps.
 GRADIENT_STEPS = 200
+#: Below this relative change of a step the gradient solve takes the increment, not the
+#: next I (``forward.gradient.POLISH``).
+POLISH = 1e-6
 
 # Rows of the kernel's workspaces, one per array a stage fills: W1 holds vectors over
 # the grid's nodes (or the ten parameters), W2 their derivatives (node x parameter).
@@ -742,7 +745,7 @@ def _gradient_node(k, n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, x):
     """Return the fitted scheme's pieces at node ``k`` (see ``forward.gradient._residual``).
 
     Returns the residual, the three Jacobian entries, the second difference, the
-    operator, psi, dpsi, ``mu_s + b I`` and z.
+    operator, psi, dpsi, ``mu_s + b I``, z and ``J I - F`` (from the node's own terms).
     """
     xm = x[k - 1] if k > 0 else (x[1] if inner == ZERO_FLUX else 2.0 * I_i - x[1])
     xp = x[k + 1] if k < n else (x[n - 1] if outer == ZERO_FLUX else 2.0 * I_o - x[n - 1])
@@ -759,21 +762,27 @@ def _gradient_node(k, n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, x):
     lo = a2 * (ih2p - cyl)
     up = a2 * (ih2p + cyl)
     dsigma = 2.0 * mu[k] * mu_s * b / (den * den * den)
-    di = -2.0 * a2 * ih2p - second * dpsi * dsigma / (psi * psi) - sigma
-    return F, lo, di, up, second, operator, psi, dpsi, den, z
+    own = -second * dpsi * dsigma / (psi * psi) - sigma  # J's diagonal past the stencil
+    di = -2.0 * a2 * ih2p + own
+    rhs = xc * ((1.0 - mu[k] / den) + own)  # J I - F: the stencil's terms cancel exactly
+    return F, lo, di, up, second, operator, psi, dpsi, den, z, rhs
 
 
 @_jit
-def _gradient_rows(n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, x, F, lo, di, upr):
-    """Residual of the gradient model's fitted scheme in I and its tridiagonal Jacobian.
+def _gradient_rows(n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, x, F, lo, di, upr, rhs):
+    """Residual of the gradient model's fitted scheme in I, its tridiagonal Jacobian and J I - F.
 
     Returns the norm of ``F / I`` squared (``inf`` if any entry is not finite).
     """
     for k in range(n + 1):
-        F[k], lo[k], di[k], upr[k], _, _, _, _, _, _ = _gradient_node(
+        F[k], lo[k], di[k], upr[k], _, _, _, _, _, _, rhs[k] = _gradient_node(
             k, n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, x
         )
     _gradient_walls(n, inner, outer, x, I_i, I_o, F, lo, di, upr)
+    if inner == DIRICHLET:
+        rhs[0] = I_i
+    if outer == DIRICHLET:
+        rhs[n] = I_o
     norm = 0.0
     for k in range(n + 1):
         q = F[k] / x[k]
@@ -801,7 +810,8 @@ def _gradient_start(n, Ad, mu_s, b, inner, outer, I_i, I_o, r, mu, x):
     """Newton's start ``x`` (I): see ``forward.gradient._first_guess``.
 
     The linearised solution about the local one next to a yielded inner wall, the creep's
-    decay over the length below yield beyond it, shifted in log I to the outer wall's.
+    decay over the length below yield beyond it; a Dirichlet outer wall above that creep
+    adds its own decay inward, one below it tilts log I down to it.
     """
     wall = I_i if inner == DIRICHLET else max((mu[0] - mu_s) / b, 1e-6)
     edge = n
@@ -825,9 +835,19 @@ def _gradient_start(n, Ad, mu_s, b, inner, outer, I_i, I_o, r, mu, x):
             creep_edge, u_edge = creep, x[k]
         if k > edge:
             x[k] = max(x[k], u_edge - (creep - creep_edge))
-    shift = math.log(I_o) - x[n] if outer == DIRICHLET else 0.0
+    u_o = math.log(I_o) if outer == DIRICHLET else 0.0
+    tilt = outer == DIRICHLET and x[n] > u_o  # down to a wall below the creep
+    shift = u_o - x[n] if tilt else 0.0
+    total, creep = creep, 0.0
     for k in range(n + 1):
-        x[k] = max(math.exp(x[k] + shift * (r[k] - r[0]) / (r[n] - r[0])), _TINY)
+        if k > 0:
+            m = min(mu[k], mu_s * (1.0 - 1e-6))
+            creep += (r[k] - r[k - 1]) / (Ad * math.sqrt(mu_s / (mu_s - m)))
+        u = x[k] + shift * (r[k] - r[0]) / (r[n] - r[0])
+        if outer == DIRICHLET and not tilt:  # plus the outer wall's own creep inward
+            w = u_o - (total - creep)
+            u = max(u, w) + math.log1p(math.exp(-abs(u - w)))
+        x[k] = max(math.exp(u), _TINY)
     if inner == DIRICHLET:
         x[0] = I_i
     if outer == DIRICHLET:
@@ -838,47 +858,62 @@ def _gradient_start(n, Ad, mu_s, b, inner, outer, I_i, I_o, r, mu, x):
 def _gradient_iterate(n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, pseudo_time, W1):
     """Newton (``pseudo_time`` false) or pseudo-transient continuation; True if converged.
 
-    As ``forward.gradient._iterate``: ``(J - D / dt) dI = -F``, no node losing more than
-    nine tenths of its I in a step, ``dt`` from 1 growing as the residual falls. Starts
-    from and leaves the solution in ``W1[W1_U]``, its Newton system in ``W1_PSI`` (F),
-    ``W1_LO``, ``W1_DI``, ``W1_UPR``.
+    As ``forward.gradient._iterate``: ``(J - D / dt) I' = J I - F - D I / dt`` solved for
+    the next I itself while the steps exceed ``POLISH``, then for the increment; a step
+    that would leave a node negative is cut so that none loses more than nine tenths of
+    its I, and an underflowing node is held at ``_TINY`` (``forward.gradient.next_iterate``);
+    ``dt`` from 1 growing as the residual falls. Starts from and leaves the solution in
+    ``W1[W1_U]``, its Newton system in ``W1_PSI`` (F), ``W1_LO``, ``W1_DI``, ``W1_UPR``.
     """
     N1 = n + 1
     x, trial, dx = W1[W1_U, :N1], W1[W1_Z, :N1], W1[W1_RHS, :N1]
     F, lo, di, upr = W1[W1_PSI, :N1], W1[W1_LO, :N1], W1[W1_DI, :N1], W1[W1_UPR, :N1]
     Ft, lot, dit, uprt = W1[W1_SIG, :N1], W1[W1_DPSI, :N1], W1[W1_DSIG, :N1], W1[W1_WGT, :N1]
+    rhs, rhst = W1[W1_CDIAG, :N1], W1[W1_CRHS, :N1]
     shifted, cp, ipiv = W1[W1_COEF, :N1], W1[W1_CP, :N1], W1[W1_IPIV, :N1]
     # (the start's norm may overflow where its creep is deep: only the trials' must be finite)
-    norm = _gradient_rows(n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, x, F, lo, di, upr)
+    norm = _gradient_rows(
+        n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, x, F, lo, di, upr, rhs
+    )
     dt = 1.0 if pseudo_time else math.inf
+    change = math.inf
     for _ in range(GRADIENT_STEPS):
+        polish = change <= POLISH
         for k in range(N1):
-            Ft[k] = -F[k]
-            shifted[k] = di[k] - 1.0 / dt
-        if inner == DIRICHLET:
-            shifted[0] = di[0]
-        if outer == DIRICHLET:
-            shifted[n] = di[n]
+            free = not ((k == 0 and inner == DIRICHLET) or (k == n and outer == DIRICHLET))
+            shifted[k] = di[k] - 1.0 / dt if free else di[k]
+            if polish:
+                Ft[k] = -F[k]
+            else:
+                Ft[k] = rhs[k] - x[k] / dt if free else rhs[k]
         if not _thomas_solve(n, lo, shifted, upr, Ft, cp, ipiv, dx):
             if not pseudo_time:
                 return False
             dt *= 0.25
             continue
-        t = 1.0
+        if polish:  # dx is the increment: the next I
+            for k in range(N1):
+                dx[k] += x[k]
+        negative = False
         for k in range(N1):
-            if dx[k] < 0.0:
-                t = min(t, -0.9 * x[k] / dx[k])
+            negative = negative or dx[k] < 0.0
+        t = 1.0
+        if negative:
+            for k in range(N1):
+                if dx[k] < x[k]:
+                    t = min(t, 0.9 * x[k] / (x[k] - dx[k]))
         ok = True
         for k in range(N1):
-            trial[k] = x[k] + t * dx[k]
-            ok = ok and trial[k] > 0.0
+            trial[k] = max(x[k] + t * (dx[k] - x[k]) if negative else dx[k], _TINY)
+            ok = ok and math.isfinite(trial[k])
         nt = (
             _gradient_rows(
-                n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, trial, Ft, lot, dit, uprt
+                n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, trial, Ft, lot, dit, uprt,
+                rhst,
             )
             if ok
             else math.inf
-        )
+        )  # fmt: skip
         if not math.isfinite(nt):
             if not pseudo_time:
                 return False
@@ -886,8 +921,9 @@ def _gradient_iterate(n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, pseudo_
             continue
         change = 0.0
         for k in range(N1):
-            change = max(change, abs(t * dx[k]) / trial[k])
+            change = max(change, abs(trial[k] - x[k]) / trial[k])
             x[k], F[k], lo[k], di[k], upr[k] = trial[k], Ft[k], lot[k], dit[k], uprt[k]
+            rhs[k] = rhst[k]
         if pseudo_time:
             dt = min(dt * min(max(math.sqrt(norm / max(nt, _TINY)), 0.1), 10.0), 1e15)
         norm = nt
@@ -936,7 +972,7 @@ def _gradient(p, L, d, T, n, inner, outer, r, mu, dmu, g, dg, W1, W2):
         return False
     res = W2[W2_RES, :N1]  # -dF/dtheta at fixed I, then dI
     for k in range(N1):
-        _, _, _, _, second, operator, psi, dpsi, den, z = _gradient_node(
+        _, _, _, _, second, operator, psi, dpsi, den, z, _ = _gradient_node(
             k, n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, x
         )
         xk, mk = x[k], mu[k]
