@@ -165,12 +165,18 @@ HELD = dict(
 )
 
 
+#: Local-looking data's corner: A far below the prior's bulk, a creep of hundreds of decades.
+SMALL = dict(rheology={**RHEOLOGY, "A": 0.005}, case=dict(S0=4000.0, I_i=0.075))
+
+
 def _kernel_inputs(name: str, *, inner: str = "dirichlet", cells: int = 8):
     """One dataset's kernel inputs for a case: the walls' I as fluidities ``I / (mu_w T)``."""
     from bayes_rheo.forward import kernel
 
     if name == "held":
         c, k, case = HELD["cell"], HELD["rheology"], HELD["case"]
+    elif name == "small":
+        c, k, case = CELL, SMALL["rheology"], SMALL["case"]
     else:
         c, k, case = CELL, RHEOLOGY, CASES[name]
     T = c["d"] / np.sqrt(c["P"] / c["rho"])
@@ -189,14 +195,21 @@ def _kernel_inputs(name: str, *, inner: str = "dirichlet", cells: int = 8):
     return params, layout, np.array([0, r.size]), r, grid, row
 
 
-@pytest.mark.parametrize("name", [*CASES, "held"])
+@pytest.mark.parametrize("name", [*CASES, "held", "small"])
 def test_the_kernel_is_the_reference_solve_and_its_jacobian_the_finite_differences(name):
-    # "held": the reference's Newton fails at 8 per grain, its continuation solves it
+    # "held": the reference's Newton fails at 8 per grain, its continuation solves it;
+    # "small": A = 0.005, I underflowing to the solve's floor mid-cell
     from bayes_rheo.forward import kernel
 
-    params, layout, offsets, r, grid, row = _kernel_inputs(name)
+    # (the spec's 16 per grain for "small": at 8, Newton steps into negative I there)
+    params, layout, offsets, r, grid, row = _kernel_inputs(
+        name, cells=16 if name == "small" else 8
+    )
     log_v, jac = kernel.log_speed_batch(params, layout, offsets, r)
-    cell, rheology = (HELD["cell"], HELD["rheology"]) if name == "held" else (CELL, RHEOLOGY)
+    cell, rheology = {
+        "held": (HELD["cell"], HELD["rheology"]),
+        "small": (CELL, SMALL["rheology"]),
+    }.get(name, (CELL, RHEOLOGY))
     T = cell["d"] / np.sqrt(cell["P"] / cell["rho"])
     ref = solve_gradient_flow(
         **cell, **rheology, S0=row["S0"], I_i=row["g_i"] * row["S0"] / cell["P"] * T,
