@@ -18,8 +18,9 @@ yield as the scenario's cooperative A, RHEOLOGIES.md section 1); the local one h
 nonlocal term (``rheology = "local"`` in the simulator).
 
 Each design keeps one particle type at its two pressures (``TYPES``; ``--all-types`` the
-scenario's four, a night's batch): four fits of ~25 s each, ~100 s a replicate on 2
-cores. Each replicate's outcome is written to ``--out/{design}-{generator}-{seed}.json``
+scenario's four): 160-215 s a replicate on 2 cores, but ~40 min for the local
+generator's, whose gradient fit drives A into the prior's tail and does not converge
+(BENCHMARKS.md, "Model recovery"). Each replicate's outcome is written to ``--out/{design}-{generator}-{seed}.json``
 as it finishes (with, per level, the leading rheology, its lead and se and the Pareto-k
 count, reliable or not), and a rerun skips the replicates already there; seeds run
 outermost, so a run stopped early has every generator at the same seeds.
@@ -48,7 +49,7 @@ from bayes_rheo.simulate import load_scenario, simulate_all
 ROOT = Path(__file__).resolve().parent.parent
 DESIGNS = {"flowing": ROOT / "data" / "flowing.toml", "creeping": ROOT / "data" / "creeping.toml"}
 #: The particle types each design keeps by default: one type at two pressures, so that a
-#: replicate's four fits take ~100 s here (``--all-types`` keeps the scenario's four).
+#: replicate's four fits take minutes, not an hour (``--all-types``: the scenario's four).
 TYPES = {"flowing": ["nylon-circle"], "creeping": ["nylon-pentagon"]}
 #: Generating rheology: the particle keys it sets (None: the scenario's own A).
 GENERATORS = {
