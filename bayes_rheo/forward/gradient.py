@@ -47,17 +47,19 @@ from dataclasses import dataclass
 import numpy as np
 
 from bayes_rheo.forward.grid import Grid
-from bayes_rheo.forward.kernel import GRADIENT_STEPS, Z_LOW, Z_MAX, Z_SERIES
+from bayes_rheo.forward.kernel import (
+    GRADIENT_FLOOR,
+    GRADIENT_STEPS,
+    POLISH,
+    Z_LOW,
+    Z_MAX,
+    Z_SERIES,
+)
 from bayes_rheo.forward.numerov import solve_tridiagonal
 from bayes_rheo.forward.speed import HermiteInterpolator, angular_velocity, speed_at
 
 #: Wall conditions: the wall's inertial number given, or no flux of it.
 WALL_MODES = ("dirichlet", "zero_flux")
-#: The least I a node of the solve holds (:func:`next_iterate`).
-TINY = 1e-300
-#: Below this relative change of a step, Newton solves for the increment, not the next I
-#: (:func:`next_iterate`): the next I's own rounding (~1e-14) would stall a tight tolerance.
-POLISH = 1e-6
 
 
 def relaxation_lengths(mu, *, mu_s, A, d):
@@ -245,14 +247,15 @@ def next_iterate(inertial, new):
     M-matrix solve accurate to each node's own size, where ``I + dI`` would be rounding
     noise of the start. Where a node of ``new`` is negative (an overshoot in a boundary
     layer), the step is cut so that no node loses more than nine tenths of its I. A node
-    that underflows is held at ``TINY`` (1e-300), far below anything that moves a speed.
+    that underflows is held at ``GRADIENT_FLOOR`` (1e-300), far below anything that moves
+    a speed.
     """
     step = new - inertial
     if np.all(new >= 0.0):
-        return np.maximum(new, TINY)
+        return np.maximum(new, GRADIENT_FLOOR)
     losing = step < 0
     t = min(1.0, float(np.min(-0.9 * inertial[losing] / step[losing], initial=np.inf)))
-    return np.maximum(inertial + t * step, TINY)
+    return np.maximum(inertial + t * step, GRADIENT_FLOOR)
 
 
 def _iterate(inertial, terms, residual, *, free, pseudo_time, tol, max_steps):
@@ -337,7 +340,7 @@ def solve_inertial_number(
         mu, r, mu_s=mu_s, A=A, b=b, d=d, inner=inner, outer=outer,
         u_i=np.log(I_i) if I_i > 0 else 0.0, u_o=np.log(I_o) if I_o > 0 else 0.0,
     )  # fmt: skip
-    start = np.maximum(np.exp(u), TINY)  # a deep creep's start would underflow to 0
+    start = np.maximum(np.exp(u), GRADIENT_FLOOR)  # a deep creep's start would underflow to 0
 
     def residual(x):
         return _residual(x, mu, **terms, I_i=I_i, I_o=I_o)

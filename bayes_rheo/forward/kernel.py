@@ -97,9 +97,12 @@ _LOG_TINY = math.log(_TINY)
 GRADIENT_TOL = 1e-12
 #: and fails (the dataset's rings NaN) after this many steps.
 GRADIENT_STEPS = 200
-#: Below this relative change of a step the gradient solve takes the increment, not the
-#: next I (``forward.gradient.POLISH``).
+#: Below this relative change of a step it solves for the increment, not the next I
+#: (``forward.gradient.next_iterate``): the next I's own rounding (~1e-14) would stall a
+#: tight tolerance;
 POLISH = 1e-6
+#: and a node's I is held at least this (far below anything that moves a speed).
+GRADIENT_FLOOR = 1e-300
 
 # Rows of the kernel's workspaces, one per array a stage fills: W1 holds vectors over
 # the grid's nodes (or the ten parameters), W2 their derivatives (node x parameter).
@@ -861,9 +864,10 @@ def _gradient_iterate(n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, pseudo_
     As ``forward.gradient._iterate``: ``(J - D / dt) I' = J I - F - D I / dt`` solved for
     the next I itself while the steps exceed ``POLISH``, then for the increment; a step
     that would leave a node negative is cut so that none loses more than nine tenths of
-    its I, and an underflowing node is held at ``_TINY`` (``forward.gradient.next_iterate``);
-    ``dt`` from 1 growing as the residual falls. Starts from and leaves the solution in
-    ``W1[W1_U]``, its Newton system in ``W1_PSI`` (F), ``W1_LO``, ``W1_DI``, ``W1_UPR``.
+    its I, and an underflowing node is held at ``GRADIENT_FLOOR``
+    (``forward.gradient.next_iterate``); ``dt`` from 1 growing as the residual falls.
+    Starts from and leaves the solution in ``W1[W1_U]``, its Newton system in ``W1_PSI``
+    (F), ``W1_LO``, ``W1_DI``, ``W1_UPR``.
     """
     N1 = n + 1
     x, trial, dx = W1[W1_U, :N1], W1[W1_Z, :N1], W1[W1_RHS, :N1]
@@ -904,7 +908,7 @@ def _gradient_iterate(n, hp, a2, mu_s, b, inner, outer, I_i, I_o, r, mu, pseudo_
                     t = min(t, 0.9 * x[k] / (x[k] - dx[k]))
         ok = True
         for k in range(N1):
-            trial[k] = max(x[k] + t * (dx[k] - x[k]) if negative else dx[k], _TINY)
+            trial[k] = max(x[k] + t * (dx[k] - x[k]) if negative else dx[k], GRADIENT_FLOOR)
             ok = ok and math.isfinite(trial[k])
         nt = (
             _gradient_rows(
