@@ -808,6 +808,13 @@ def _gradient_walls(n, inner, outer, x, x_i, x_o, F, lo, di, upr):
         lo[n] += upr[n]
 
 
+@_inline
+def _creep_step(k, Ad, mu_s, r, mu):
+    """Return the creep's decay in log I from node ``k - 1`` to ``k`` (length below yield)."""
+    m = min(mu[k], mu_s * (1.0 - 1e-6))
+    return (r[k] - r[k - 1]) / (Ad * math.sqrt(mu_s / (mu_s - m)))
+
+
 @_jit
 def _gradient_start(n, Ad, mu_s, b, inner, outer, I_i, I_o, r, mu, x):
     """Newton's start ``x`` (I): see ``forward.gradient._first_guess``.
@@ -827,8 +834,7 @@ def _gradient_start(n, Ad, mu_s, b, inner, outer, I_i, I_o, r, mu, x):
     creep = creep_edge = u_edge = 0.0
     for k in range(n + 1):
         if k > 0:
-            m = min(mu[k], mu_s * (1.0 - 1e-6))
-            creep += (r[k] - r[k - 1]) / (Ad * math.sqrt(mu_s / (mu_s - m)))
+            creep += _creep_step(k, Ad, mu_s, r, mu)
         if mu[0] <= mu_s:
             x[k] = math.log(wall) - creep
             continue
@@ -844,8 +850,7 @@ def _gradient_start(n, Ad, mu_s, b, inner, outer, I_i, I_o, r, mu, x):
     total, creep = creep, 0.0
     for k in range(n + 1):
         if k > 0:
-            m = min(mu[k], mu_s * (1.0 - 1e-6))
-            creep += (r[k] - r[k - 1]) / (Ad * math.sqrt(mu_s / (mu_s - m)))
+            creep += _creep_step(k, Ad, mu_s, r, mu)
         u = x[k] + shift * (r[k] - r[0]) / (r[n] - r[0])
         if outer == DIRICHLET and not tilt:  # plus the outer wall's own creep inward
             w = u_o - (total - creep)
