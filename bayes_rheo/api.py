@@ -196,6 +196,7 @@ class FitResult(_results.StoredResult):
         | None = None,
         force: bool = False,
         lodo: Mapping[str, Mapping[str, Mapping]] | None = None,
+        moment_match: bool = True,
     ) -> CompareReport:
         """Shape versus material: the verdict, contrasts, group scales (``bayes-rheo compare``).
 
@@ -210,7 +211,13 @@ class FitResult(_results.StoredResult):
             Exact leave-one-dataset-out terms of this fit and ``against`` by name
             (:func:`bayes_rheo.batch.lodo.exact_lodo`, ``compare --refit --exact-lodo``):
             they replace PSIS-LOO at the dataset level.
+        moment_match : bool
+            Over rings, moment-match the PSIS-LOO of every ring with Pareto k > 0.7
+            (:func:`bayes_rheo.inference.moment_match.ring_loo`: the model is compiled
+            again from the compile cache, no refit; seconds a fit) before the
+            comparison is read.
         """
+        from bayes_rheo.analysis.loo import PARETO_K_MAX
         from bayes_rheo.analysis.reports import report
 
         if against is None:
@@ -219,7 +226,15 @@ class FitResult(_results.StoredResult):
             others = {k: _results.StoredResult.of(v).tree for k, v in against.items()}
         else:
             others = _results.load_rivals(against, self)
-        return report(self, others or None, datasets=self.datasets, force=force, lodo=lodo)
+        rings = None
+        if others and moment_match:
+            from bayes_rheo.inference.moment_match import ring_loos
+
+            name = self.tree.attrs.get("model_name", "result")
+            rings = ring_loos({name: self.tree, **others}, PARETO_K_MAX)
+        return report(
+            self, others or None, datasets=self.datasets, force=force, lodo=lodo, rings=rings
+        )
 
     def design(
         self,

@@ -6,10 +6,11 @@ gradient model, the local law), design (``data/flowing.toml``: walls that yield;
 are switched to that rheology, the data simulated, and four specs fitted to them:
 ``cooperative`` (nu = 1/2), ``free_exponent``, ``gradient`` and ``local``. What the
 comparison prefers is :func:`bayes_rheo.analysis.loo.rheology_preference`'s reading of
-PSIS-LOO over whole datasets (else over rings where that level is unreliable), the best
-rheology when it leads the next by more than 2 se of the difference, else "undecided"
-(:func:`outcome`); a replicate where a fit that did not converge is the best or the next
-at the level read is "unconverged", counted apart. The cooperative
+PSIS-LOO over whole datasets (else over rings, moment matched where Pareto k > 0.7,
+where that level is unreliable): the rheologies within 2 se of the best, one of them or
+the cooperative model at nu = 1/2 and free together, else "undecided" (:func:`outcome`);
+a replicate where a fit that did not converge is among those the answer rests on is
+"unconverged", counted apart. The cooperative
 model with a free exponent nests nu = 1/2: data with nu = 1/2 that prefer it are
 counted as the cooperative model's, data with nu away from 1/2 need it.
 
@@ -41,8 +42,9 @@ import time
 from pathlib import Path
 
 from bayes_rheo import api
-from bayes_rheo.analysis.loo import PREFERENCE_SE, rheology_preference
+from bayes_rheo.analysis.loo import PARETO_K_MAX, not_told_apart, readable, rheology_preference
 from bayes_rheo.analysis.summary import enough_draws
+from bayes_rheo.inference.moment_match import ring_loos
 from bayes_rheo.io._atomic import atomic_path
 from bayes_rheo.simulate import load_scenario, simulate_all
 
@@ -51,6 +53,9 @@ DESIGNS = {"flowing": ROOT / "data" / "flowing.toml", "creeping": ROOT / "data" 
 #: The particle types each design keeps by default: one type at two pressures, so that a
 #: replicate's four fits take minutes, not an hour (``--all-types``: the scenario's four).
 TYPES = {"flowing": ["nylon-circle"], "creeping": ["nylon-pentagon"]}
+#: Most draws per chain of a fit: one that has not converged by then is recorded as such
+#: (the gradient model on local-law data: R-hat 1.5 after 3000, 34 min of the two cores).
+DRAWS = 1000
 #: Generating rheology: the particle keys it sets (None: the scenario's own A).
 GENERATORS = {
     "cooperative": {"rheology": "cooperative", "nu": None},
@@ -106,46 +111,63 @@ def scenario(design: str, generator: str, seed: int, types=None) -> dict:
 
 
 def leads(fits: dict) -> tuple[dict, str]:
-    """Per level, the leading rheology, the next, the lead and its se, and the Pareto k.
+    """Per level, every rheology's lead behind the best, its se and Pareto k, best first.
 
-    Read whether or not the level is reliable (:func:`outcome` decides what counts);
-    with the comparison's sentence.
+    Ring-level LOO moment matched where Pareto k > 0.7
+    (:func:`bayes_rheo.inference.moment_match.ring_loos`); read whether or not the level
+    is reliable (:func:`outcome` decides what counts); with the comparison's sentence.
     """
-    pref = rheology_preference(fits)
+    pref = rheology_preference(fits, rings=ring_loos(fits, PARETO_K_MAX))
     lead = {}
     for level in ("datasets", "rings"):
         rows = pref["loo"][level]
-        best, second = rows[0], rows[1]
         lead[level] = {
-            "best": LABELS[best["model"]], "next": LABELS[second["model"]],
-            "diff": round(second["elpd_diff"], 2), "dse": round(second["dse"], 2),
-            "n_bad_k": sum(r["n_bad_k"] for r in rows), "n": sum(r["n"] for r in rows),
-            "reliable": bool(rows[0]["reliable"]),
-            "decided": bool(second["elpd_diff"] > PREFERENCE_SE * second["dse"]),
+            "rows": [
+                {"model": LABELS[r["model"]], "diff": round(r["elpd_diff"], 2),
+                 "dse": round(r["dse"], 2), "n_bad_k": r["n_bad_k"], "n": r["n"],
+                 "matched": r.get("matched", 0)}
+                for r in rows
+            ],
+            "reliable": readable(rows),
+            "not_told_apart": [LABELS[m] for m in not_told_apart(rows)],
         }  # fmt: skip
     return lead, pref["sentence"]
 
 
-def outcome(record: dict) -> str:
-    """What the comparison prefers in a replicate: a rheology, "undecided" or "unconverged".
+#: The columns of the confusion table: one rheology preferred, the cooperative family
+#: (nu = 1/2 and nu free not told apart, both preferred over the rest), or neither.
+NESTED = "cooperative or nu free"
 
-    The datasets level where PSIS-LOO is reliable there, else the rings level; the best
-    rheology where it leads the next by more than 2 se, else "undecided" (also where
-    neither level is reliable). "unconverged" where a fit that did not converge is the
-    best or the next at the level read: a fit far behind does not move the answer.
+
+def outcome(record: dict) -> str:
+    """What the comparison prefers in a replicate: a rheology, NESTED, "undecided", "unconverged".
+
+    The datasets level where PSIS-LOO is reliable there, else the rings level
+    (:func:`bayes_rheo.analysis.loo.readable`). The rheologies the data do not set apart
+    from the best (within 2 se) are what it prefers: one of them, or the cooperative
+    model at nu = 1/2 and free together (NESTED: LOO does not weigh a nested exponent;
+    the exponent verdict does); any other set, or no reliable level, is "undecided".
+    "unconverged" where a fit that did not converge is among those the answer rests on
+    (the preferred and the nearest other): a fit far behind does not move it.
     """
     level = next((lv for lv in ("datasets", "rings") if record["lead"][lv]["reliable"]), None)
     if level is None:
         return "undecided"
     lead = record["lead"][level]
+    group = set(lead["not_told_apart"])
+    rests_on = [r["model"] for r in lead["rows"][: len(group) + 1]]
     label = {spec: LABELS[name] for name, spec in SPEC_OF.items()}
     unconverged = {label[spec] for spec, ok in record["converged"].items() if not ok}
-    if unconverged & {lead["best"], lead["next"]}:
+    if unconverged & set(rests_on):
         return "unconverged"
-    return lead["best"] if lead["decided"] else "undecided"
+    if len(group) == 1:
+        return group.pop()
+    return NESTED if group == {"cooperative", "nu free"} else "undecided"
 
 
-def replicate(design: str, generator: str, seed: int, *, tune: int, types=None) -> dict:
+def replicate(
+    design: str, generator: str, seed: int, *, tune: int, draws: int = DRAWS, types=None
+) -> dict:
     """Simulate one replicate and fit the four specs; return its outcome."""
     start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -157,8 +179,8 @@ def replicate(design: str, generator: str, seed: int, *, tune: int, types=None) 
         fits, converged, why, seconds = {}, {}, {}, {}
         for spec in SPECS:
             t0 = time.perf_counter()
-            result = api.fit(datasets, spec, seed=seed, tune=tune, progress="quiet",
-                             posterior_predictive=False)  # fmt: skip
+            result = api.fit(datasets, spec, seed=seed, tune=tune, draws=draws,
+                             progress="quiet", posterior_predictive=False)  # fmt: skip
             fits[spec] = result.tree
             converged[spec], why[spec] = enough_draws(result.tree)
             seconds[spec] = round(time.perf_counter() - t0, 1)
@@ -174,43 +196,42 @@ def replicate(design: str, generator: str, seed: int, *, tune: int, types=None) 
 
 
 RHEOLOGIES = ["cooperative", "nu free", "gradient", "local"]
+#: What each preference means: the rheologies it keeps.
+KEEPS = {**{r: {r} for r in RHEOLOGIES}, NESTED: {"cooperative", "nu free"}}
 
 
 def table(records: list[dict], generators, designs) -> str:
-    """The confusion tables, rows the generator.
+    """The confusion table, rows the generator, and where the undecided come from.
 
-    First what the comparison preferred (the project's reading: "undecided" where the
-    lead is within 2 se or PSIS-LOO unreliable at both levels). Then, not a preference,
-    the rheology that leads over rings whatever its Pareto k, and how many of those
-    leads are beyond 2 se: where the undecided cells come from.
+    A preference is right where every rheology it keeps is the generator's (TRUTH),
+    wrong where it keeps none of them ("undecided": the lead within 2 se, or PSIS-LOO
+    unreliable at both levels, counted apart as is "unconverged"). Then, not a
+    preference, the ring level's leader whatever its Pareto k.
     """
-    columns = [*RHEOLOGIES, "undecided", "unconverged"]
+    columns = [*RHEOLOGIES, NESTED, "undecided", "unconverged"]
     lines = []
     for design in designs:
         lines.append(f"{design}: generator \\ preferred " + " ".join(f"{c:>11}" for c in columns))
+        widths = [max(11, len(c)) for c in columns]
         for gen in generators:
             mine = [r for r in records if r["design"] == design and r["generator"] == gen]
             got = [outcome(r) for r in mine]
             counts = [sum(g == c for g in got) for c in columns]
-            right = sum(g in TRUTH[gen] for g in got)
-            wrong = sum(g in RHEOLOGIES and g not in TRUTH[gen] for g in got)
+            right = sum(g in KEEPS and KEEPS[g] <= TRUTH[gen] for g in got)
+            wrong = sum(g in KEEPS and not KEEPS[g] & TRUTH[gen] for g in got)
             lines.append(
-                f"  {gen:<28}" + " ".join(f"{n:>11}" for n in counts)
+                f"  {gen:<28}" + " ".join(f"{n:>{w}}" for n, w in zip(counts, widths, strict=True))
                 + f"   right {right}, wrong {wrong} of {len(mine)}"
             )  # fmt: skip
     lines.append("")
-    lines.append("Not a preference: the ring level's leader, read whatever its Pareto k "
-                 "(beyond 2 se / all), and the replicates whose rings were reliable")  # fmt: skip
+    lines.append("Not a preference: the ring level's leader whatever its Pareto k, and the "
+                 "replicates whose rings were reliable (after moment matching)")  # fmt: skip
     for design in designs:
         lines.append(f"{design}: generator \\ leads   " + " ".join(f"{c:>11}" for c in RHEOLOGIES))
         for gen in generators:
-            mine = [r for r in records if r["design"] == design and r["generator"] == gen
-                    and outcome(r) != "unconverged"]  # fmt: skip
-            cells = []
-            for c in RHEOLOGIES:
-                led = [r for r in mine if r["lead"]["rings"]["best"] == c]
-                beyond = sum(r["lead"]["rings"]["decided"] for r in led)
-                cells.append(f"{beyond}/{len(led)}")
+            mine = [r for r in records if r["design"] == design and r["generator"] == gen]
+            cells = [sum(r["lead"]["rings"]["rows"][0]["model"] == c for r in mine)
+                     for c in RHEOLOGIES]  # fmt: skip
             reliable = sum(r["lead"]["rings"]["reliable"] for r in mine)
             lines.append(
                 f"  {gen:<28}" + " ".join(f"{c:>11}" for c in cells)
@@ -228,6 +249,9 @@ def main(argv=None):
     )
     parser.add_argument("--tune", type=int, default=api.TUNE)
     parser.add_argument(
+        "--draws", type=int, default=DRAWS, help="most draws per chain of a fit (until converged)"
+    )
+    parser.add_argument(
         "--all-types", action="store_true", help="keep every particle type of the design"
     )
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/model_recovery")
@@ -243,7 +267,9 @@ def main(argv=None):
                 path = args.out / f"{design}-{gen}-{seed}.json"
                 if not path.exists():
                     types = None if args.all_types else TYPES[design]
-                    record = replicate(design, gen, seed, tune=args.tune, types=types)
+                    record = replicate(
+                        design, gen, seed, tune=args.tune, draws=args.draws, types=types
+                    )
                     with atomic_path(path) as tmp:
                         Path(tmp).write_text(json.dumps(record, indent=1))
                     print(f"{design} {gen} seed {seed}: {record['preferred']} "

@@ -19,7 +19,12 @@ from bayes_rheo.analysis.compare import (
     verdict,
 )
 from bayes_rheo.analysis.derived import posterior_fields
-from bayes_rheo.analysis.loo import dataset_log_likelihood, rheology_preference
+from bayes_rheo.analysis.loo import (
+    dataset_log_likelihood,
+    not_told_apart,
+    readable,
+    rheology_preference,
+)
 from bayes_rheo.analysis.new_types import predict_new_type, predict_new_type_speed, unseen_types
 from bayes_rheo.analysis.reports import CompareReport, report
 from bayes_rheo.analysis.undetermined import what_would_settle, yielded_width
@@ -250,6 +255,35 @@ def test_the_rheology_sentence_prefers_the_better_fit_and_says_when_it_cannot_te
     assert all(r["reliable"] for r in pref["loo"]["rings"]) and sum(weights) == pytest.approx(1)
     text = str(CompareReport({**_EMPTY_REPORT, "loo": loo}))
     assert "no stacking weights" in text and "unreliable here" in text
+
+
+def test_a_preference_rests_on_the_fits_it_compares_not_on_one_far_behind():
+    rng = np.random.default_rng(7)
+    good = -1.0 + 0.05 * rng.standard_normal((400, 60))
+    spiky = good - 3.0 - 30.0 * (rng.random(good.shape) < 0.02)  # bad k, far behind
+    fits = {
+        "cooperative": _fit_with_loglik("cooperative", good),
+        "free_exponent": _fit_with_loglik("free_exponent", good + 0.002 * rng.normal(size=60)),
+        "gradient": _fit_with_loglik("gradient", good - 0.5 + 0.1 * rng.normal(size=60)),
+        "local": _fit_with_loglik("local", spiky),
+    }
+    pref = rheology_preference(fits)
+    rings = pref["loo"]["rings"]
+    assert [r["model"] for r in rings][-1] == "local" and rings[-1]["n_bad_k"] > 6
+    assert not rings[0]["reliable"]  # no stacking weights with local's points in them
+    assert not_told_apart(rings) == ["cooperative (nu = 1/2)", "cooperative, nu free"] or (
+        not_told_apart(rings) == ["cooperative, nu free", "cooperative (nu = 1/2)"]
+    )
+    assert readable(rings)  # local's bad points are not among those the answer rests on
+    assert "apart" in pref["sentence"] and "and prefer them over gradient" in pref["sentence"]
+    # bad points in a fit the answer rests on: no longer readable
+    def row(model, diff, dse, bad):
+        return {"model": model, "elpd_diff": diff, "dse": dse, "n_bad_k": bad, "n": 100}
+
+    rows = [row("a", 0.0, 0.0, 0), row("b", 1.0, 1.0, 0), row("c", 9.0, 2.0, 0)]
+    assert not_told_apart(rows) == ["a", "b"] and readable([*rows, row("d", 50.0, 5.0, 90)])
+    assert not readable([rows[0], rows[1], row("c", 9.0, 2.0, 4)])  # 4 of 300 > 1%
+    assert not readable([row("a", 0.0, 0.0, 3), row("b", 9.0, 2.0, 0)])  # 3 of 200 > 1%
 
 
 def test_dataset_log_likelihood_sums_every_measurement_of_a_dataset():

@@ -57,7 +57,7 @@ def dataset_log_likelihood(dt: xr.DataTree) -> xr.DataArray:
     return total.rename("dataset_log_lik")
 
 
-def loo_comparison(results: dict[str, xr.DataTree]) -> dict:
+def loo_comparison(results: dict[str, xr.DataTree], rings: Mapping | None = None) -> dict:
     """PSIS-LOO across fits of the same data: rings pointwise and whole datasets.
 
     ArviZ computes each fit's PSIS-LOO; the differences, their standard errors and the
@@ -68,13 +68,18 @@ def loo_comparison(results: dict[str, xr.DataTree]) -> dict:
     ----------
     results : dict of str to DataTree
         Fits by model name (each with a ``log_likelihood`` group).
+    rings : mapping of str to ELPDData, optional
+        Ring-level LOO of some of the fits by name, in place of plain PSIS-LOO (the
+        moment-matched one of :func:`bayes_rheo.inference.moment_match.ring_loo`); a
+        row then counts the rings matched (``matched``) and its Pareto k are those
+        after matching.
 
     Returns
     -------
     dict
         ``{"rings": [...], "datasets": [...]}``, rows sorted best first with
         ``model, elpd, se, elpd_diff, dse, weight, p_loo, pareto_k_max, n_bad_k, n,
-        reliable``; at a level where more than ``UNRELIABLE_SHARE`` of the points have
+        matched, reliable``; at a level where more than ``UNRELIABLE_SHARE`` of the points have
         Pareto k > ``PARETO_K_MAX``, ``reliable`` is false and ``weight`` is None (no
         stacking weights from a PSIS that cannot leave those points out).
     """
@@ -100,7 +105,8 @@ def loo_comparison(results: dict[str, xr.DataTree]) -> dict:
             # the Pareto k of every point is reported (pareto_k_max, n_bad_k)
             warnings.filterwarnings("ignore", "Estimated shape parameter of Pareto")
             for name, d in data.items():
-                loos[name] = az.loo(d, var_name=var, pointwise=True)
+                given = (rings or {}).get(name) if level == "rings" else None
+                loos[name] = az.loo(d, var_name=var, pointwise=True) if given is None else given
         rows = []
         names = list(loos)
         points = np.array([np.ravel(loos[n].elpd_i) for n in names])
@@ -109,6 +115,8 @@ def loo_comparison(results: dict[str, xr.DataTree]) -> dict:
         for i, name in enumerate(names):
             res = loos[name]
             k = np.asarray(res.pareto_k)
+            before = getattr(res, "influence_pareto_k", None)
+            matched = 0 if before is None else int(np.sum(np.asarray(before) > PARETO_K_MAX))
             diff = points[best] - points[i]
             rows.append(
                 {
@@ -122,6 +130,7 @@ def loo_comparison(results: dict[str, xr.DataTree]) -> dict:
                     "pareto_k_max": float(np.nanmax(k)),
                     "n_bad_k": int(np.sum(k > PARETO_K_MAX)),
                     "n": int(k.size),
+                    "matched": matched,
                 }
             )
         # where PSIS cannot leave the points out, its weights are not printed as if usable
@@ -198,8 +207,32 @@ def rheology_label(spec) -> str:
     return "cooperative, nu free" if spec.exponent == "free" else "cooperative (nu = 1/2)"
 
 
+def not_told_apart(rows: list[dict]) -> list[str]:
+    """Return the fits of a level the data do not set apart from the best, best first.
+
+    The best and every fit whose elpd is within ``PREFERENCE_SE`` standard errors of
+    the difference behind it (rows as :func:`loo_comparison` gives them, best first).
+    """
+    return [r["model"] for r in rows if r["elpd_diff"] <= PREFERENCE_SE * r["dse"]]
+
+
+def readable(rows: list[dict]) -> bool:
+    """Whether a level's comparison may be read as a preference.
+
+    At most ``UNRELIABLE_SHARE`` of the points of the fits it rests on have Pareto k >
+    ``PARETO_K_MAX`` (after moment matching where it was done): those the data do not
+    set apart from the best (:func:`not_told_apart`) and the nearest one they do. A fit
+    further behind does not move the answer: PSIS is, if anything, optimistic where k
+    is high, so its own bad points would not bring it forward.
+    """
+    lead = rows[: len(not_told_apart(rows)) + 1]
+    return sum(r["n_bad_k"] for r in lead) <= UNRELIABLE_SHARE * sum(r["n"] for r in lead)
+
+
 def rheology_preference(
-    fits: dict[str, xr.DataTree], exact: Mapping[str, Mapping[str, Mapping]] | None = None
+    fits: dict[str, xr.DataTree],
+    exact: Mapping[str, Mapping[str, Mapping]] | None = None,
+    rings: Mapping | None = None,
 ) -> dict | None:
     """Which rheology the data prefer by PSIS-LOO, and how sure, in a plain sentence.
 
@@ -207,10 +240,12 @@ def rheology_preference(
     fitted result comes first), compared by :func:`loo_comparison` among themselves. The
     best is preferred over the next when their elpd differs by more than
     ``PREFERENCE_SE`` standard errors of the difference; else the data cannot tell them
-    apart; a level where more than ``UNRELIABLE_SHARE`` of the points have Pareto k >
-    ``PARETO_K_MAX`` is not read as a preference (the eight bundled datasets, each
-    left out whole, are such a level). Leaving out whole datasets comes first (the rings
-    of a profile share its nuisance parameters); the ring level is reported beside it.
+    apart; a level where more than ``UNRELIABLE_SHARE`` of the two leading fits' points
+    have Pareto k > ``PARETO_K_MAX`` is not read as a preference (:func:`readable`; the
+    eight bundled datasets, each left out whole, are such a level). ``rings``: the
+    ring-level LOO of the fits by name, moment matched (:func:`loo_comparison`).
+    Leaving out whole datasets comes first (the rings of a profile share its nuisance
+    parameters); the ring level is reported beside it.
     None when fewer than two rheologies are among ``fits``. With ``exact``, the exact
     leave-one-dataset-out terms by fit name (:func:`exact_rows`),
     the dataset level is read from them instead, and the sentence says so.
@@ -227,27 +262,42 @@ def rheology_preference(
     if len(chosen) < 2:
         return None
     label_of = {name: label for label, name in chosen.items()}
-    loo = loo_comparison({label_of[name]: fits[name] for name in chosen.values()})
+    by_label = {label_of[name]: rings[name] for name in chosen.values() if name in (rings or {})}
+    loo = loo_comparison({label_of[name]: fits[name] for name in chosen.values()}, by_label)
 
     def clause(rows: list[dict]) -> str:
+        group = not_told_apart(rows)
+        lead = rows[: len(group) + 1]
+        matched = sum(r.get("matched", 0) for r in lead)
+        how = f"; {matched} moment matched" if matched else ""
         best, second = rows[0], rows[1]
-        diff, se = second["elpd_diff"], second["dse"]
-        bad = sum(r["n_bad_k"] for r in rows)
-        total = sum(r["n"] for r in rows)
-        if bad > UNRELIABLE_SHARE * total:
+        if not readable(rows):
+            bad = sum(r["n_bad_k"] for r in lead)
+            total = sum(r["n"] for r in lead)
             return (
                 f"cannot be compared: PSIS-LOO is unreliable there (Pareto k > {PARETO_K_MAX} "
-                f"for {bad} of {total} points; {best['model']} leads {second['model']} by "
-                f"{diff:.1f} +/- {se:.1f} in elpd, not to be read as a preference)"
+                f"for {bad} of the leading fits' {total} points{how}; {best['model']} "
+                f"leads {second['model']} by {second['elpd_diff']:.1f} +/- {second['dse']:.1f} "
+                "in elpd, not to be read as a preference)"
             )
-        if diff > PREFERENCE_SE * se:
+        if len(group) == 1:
             return (
-                f"prefer {best['model']} over {second['model']} by {diff:.1f} +/- {se:.1f} "
-                f"in elpd ({diff / se:.1f} se)"
+                f"prefer {best['model']} over {second['model']} by "
+                f"{second['elpd_diff']:.1f} +/- {second['dse']:.1f} in elpd "
+                f"({second['elpd_diff'] / second['dse']:.1f} se{how})"
             )
+        last = rows[len(group) - 1]
+        tied = (
+            f"cannot tell {', '.join(group[:-1])} from {group[-1]} apart ({last['model']} "
+            f"{last['elpd_diff']:.1f} +/- {last['dse']:.1f} behind, within {PREFERENCE_SE:g} "
+            f"se{how})"
+        )
+        if len(group) == len(rows):
+            return tied
+        out = rows[len(group)]
         return (
-            f"cannot tell {best['model']} from {second['model']} apart ({diff:.1f} +/- "
-            f"{se:.1f} in elpd, within {PREFERENCE_SE:g} se)"
+            f"{tied}, and prefer them over {out['model']} ({out['elpd_diff']:.1f} +/- "
+            f"{out['dse']:.1f} behind, {out['elpd_diff'] / out['dse']:.1f} se)"
         )
 
     rows = loo["datasets"]

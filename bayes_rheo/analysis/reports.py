@@ -34,6 +34,7 @@ from bayes_rheo.analysis.loo import (
     PARETO_K_MAX,
     exact_rows,
     loo_comparison,
+    readable,
     rheology_preference,
 )
 from bayes_rheo.analysis.new_types import predict_new_type, speed_summary, unseen_types
@@ -122,6 +123,7 @@ def report(
     datasets=None,
     force: bool = False,
     lodo: Mapping[str, Mapping[str, Mapping]] | None = None,
+    rings: Mapping | None = None,
 ) -> CompareReport:
     """Everything ``bayes-rheo compare`` prints: the verdict, contrasts, LOO and notes.
 
@@ -146,6 +148,10 @@ def report(
         (:func:`bayes_rheo.batch.lodo.exact_lodo`) of the result (by its model name)
         and ``others``: the report's ``lodo`` rows (:func:`bayes_rheo.analysis.loo.exact_rows`)
         replace PSIS at the dataset level, in the table and in the rheology sentence.
+    rings : mapping, optional
+        Ring-level LOO by fit name (the result's model name and ``others``), moment
+        matched where Pareto k is high (:func:`bayes_rheo.inference.moment_match.ring_loo`),
+        in place of plain PSIS-LOO over rings.
     """
     result = StoredResult.of(result)
     dt = result.tree
@@ -187,10 +193,10 @@ def report(
         out["exponent"] = exponent
     if others:
         name = dt.attrs.get("model_name", "result")
-        out["loo"] = loo_comparison({name: dt, **others})
+        out["loo"] = loo_comparison({name: dt, **others}, rings)
         if lodo:
             out["lodo"] = exact_rows({model: lodo[model] for model in (name, *others)})
-        rheology = rheology_preference({name: dt, **others}, exact=lodo or None)
+        rheology = rheology_preference({name: dt, **others}, exact=lodo or None, rings=rings)
         if rheology is not None:
             out["rheology"] = rheology
     return CompareReport(out, notes=tuple(pooling_notes(result, result.source)))
@@ -340,16 +346,24 @@ def _text(rep: Mapping) -> str:
                     f"{r.get('elpd_diff', 0.0):>8.1f} {r.get('dse', 0.0):>7.1f} "
                     f"{'-' if weight is None else f'{weight:.2f}':>7} {r['n_bad_k']:>3}/{r['n']}"
                 )
+            matched = sum(r.get("matched", 0) for r in rows)
+            if matched:
+                lines.append(
+                    f"  {matched} points with Pareto k > {PARETO_K_MAX} moment matched "
+                    "(Paananen et al. 2021); k>0.7 counts those still above it"
+                )
             if not rows[0].get("reliable", True):
                 bad, total = sum(r["n_bad_k"] for r in rows), sum(r["n"] for r in rows)
                 lines.append(
                     f"  PSIS-LOO is unreliable here (Pareto k > {PARETO_K_MAX} for {bad} of "
-                    f"{total} points): no stacking weights, and the elpd differences are not "
-                    "a preference"
+                    f"{total} points): no stacking weights"
                     + (
                         "; the exact leave-one-dataset-out below replaces it"
                         if level == "datasets" and rep.get("lodo")
-                        else ""
+                        else "; the two leading fits' points are reliable, their difference "
+                        "is read below"
+                        if readable(rows)
+                        else ", and the elpd differences are not a preference"
                     )
                 )
         if rep.get("lodo"):

@@ -425,12 +425,28 @@ def add_observation_groups(
     """Add the ``log_likelihood`` (and ``posterior_predictive``) groups from the draws.
 
     Every measurement of :func:`bayes_rheo.problem.observation.measurements` is evaluated on the
-    posterior with numpy and the fused kernel: the same expressions the model was built
-    from, so nothing is compiled after sampling. Equal to
+    posterior with numpy and the fused kernel (:func:`observation_groups`): the same
+    expressions the model was built from, so nothing is compiled after sampling. Equal to
     ``pm.compute_log_likelihood`` and to the model's observation distributions
     (``tests/test_fit.py``).
     """
-    post = dt["posterior"].to_dataset()
+    loglik, predictive = observation_groups(
+        dt["posterior"].to_dataset(), problem, seed=seed, predictive=posterior_predictive
+    )
+    dt["log_likelihood"] = xr.DataTree(loglik)
+    if predictive is not None:
+        dt["posterior_predictive"] = xr.DataTree(predictive)
+
+
+def observation_groups(
+    post: xr.Dataset, problem: FitProblem, *, seed: int = 0, predictive: bool = False
+) -> tuple[xr.Dataset, xr.Dataset | None]:
+    """Return the pointwise log-likelihood of every measurement at these draws.
+
+    ``post`` holds draws (dims ``chain, draw``) of the model's variables; returns the
+    log-likelihood group and, with ``predictive``, one posterior-predictive draw per
+    draw (``None`` without).
+    """
     latent = {
         name: post[name].transpose("chain", "draw", ...).to_numpy()
         for name in ("v_floor", "log_v_extra_sd", "P", "S0", "tau0", "r0", "phi0", "phi_i")
@@ -438,19 +454,18 @@ def add_observation_groups(
     latent["mu_s"] = post["mu_s"].transpose("chain", "draw", "particle").to_numpy()
     latent["log_v_at"] = problem.posterior_log_speed(post)
     coords = {"chain": post["chain"].to_numpy(), "draw": post["draw"].to_numpy()}
-    loglik, predictive = {}, {}
+    loglik, draws = {}, {}
     rng = np.random.default_rng(seed)
     for obs in measurements(problem.datasets, latent, xp=np):
         dims = ("chain", "draw", obs.dim)
         z = (obs.observed - obs.mu) / obs.sigma
         loglik[obs.name] = (dims, -0.5 * z * z - np.log(obs.sigma) - 0.5 * np.log(2 * np.pi))
-        if posterior_predictive:
+        if predictive:
             noise = rng.standard_normal(np.broadcast_shapes(np.shape(obs.mu), np.shape(obs.sigma)))
-            predictive[obs.name] = (dims, obs.mu + obs.sigma * noise)
+            draws[obs.name] = (dims, obs.mu + obs.sigma * noise)
         coords[obs.dim] = obs.labels
     attrs = {"created_by": f"bayes_rheo {__version__} (numpy, fused kernel)"}
-    dt["log_likelihood"] = xr.DataTree(xr.Dataset(loglik, coords=coords, attrs=attrs))
-    if posterior_predictive:
-        dt["posterior_predictive"] = xr.DataTree(
-            xr.Dataset(predictive, coords=coords, attrs=attrs)
-        )
+    return (
+        xr.Dataset(loglik, coords=coords, attrs=attrs),
+        xr.Dataset(draws, coords=coords, attrs=attrs) if predictive else None,
+    )

@@ -1,0 +1,170 @@
+"""Leave-one-ring-out PSIS-LOO with moment matching where Pareto k is high.
+
+A ring whose removal moves the posterior more than importance sampling can follow has
+Pareto k > 0.7 and an elpd PSIS cannot be trusted with. Moment matching (Paananen,
+Piironen, Buerkner & Vehtari 2021, ``arviz_stats.loo_moment_match``) moves the draws
+themselves, in the model's unconstrained coordinates, by affine maps that match the
+importance-weighted mean and covariance of the leave-one-out posterior, and reweights
+them by the exact density ratio; no refit. What it needs of the fit is here:
+
+- the draws in unconstrained coordinates, from the stored (constrained) posterior by the
+  model's own transforms, checked by mapping them back through the compiled model
+  (:func:`unconstrained_draws`);
+- the log posterior density at any unconstrained draw: the compiled C function the
+  sampler used;
+- a ring's log-likelihood at any unconstrained draw: the draws expanded by the compiled
+  model, then the same numpy expressions as the fit's ``log_likelihood`` group
+  (:func:`bayes_rheo.inference.fit.observation_groups`).
+
+A ring still above 0.7 after matching stays counted as unreliable
+(:mod:`bayes_rheo.analysis.loo`).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import warnings
+from collections.abc import Mapping
+
+import numpy as np
+import pytensor
+import xarray as xr
+
+from bayes_rheo.inference.fit import compile_model, observation_groups
+from bayes_rheo.inference.start import _native_logp
+from bayes_rheo.io.results import StoredResult
+from bayes_rheo.problem import FitProblem, resolve
+
+#: The pointwise level moment matching serves: the speeds' rings.
+RING_VARIABLE = "log_v"
+#: Largest difference between a stored draw and its unconstrained image mapped back.
+ROUND_TRIP_TOL = 1e-8
+
+
+class _Draws:
+    """A fit's model compiled again, and its draws in the sampler's coordinates."""
+
+    def __init__(self, dt: xr.DataTree, problem: FitProblem | None = None):
+        stored = StoredResult.of(dt)
+        self.problem = problem or resolve(stored.datasets, stored.spec)
+        self.model, self.compiled = compile_model(self.problem)
+        self.post = dt["posterior"].to_dataset().transpose("chain", "draw", ...)
+        self.logp = _native_logp(self.compiled)
+        self.names, self.slices, self.shapes = self.compiled.shape_info
+        self.upars = unconstrained_draws(self)
+
+    def expand(self, x: np.ndarray) -> np.ndarray:
+        """Map one unconstrained draw to the stored variables (flat, compiled order)."""
+        double_p = ctypes.POINTER(ctypes.c_double)
+        x = np.ascontiguousarray(x, dtype=float)
+        out = np.empty(self.compiled.n_expanded)
+        code = self.compiled.compiled_expand_func.ctypes(
+            x.size, out.size, x.ctypes.data_as(double_p), out.ctypes.data_as(double_p),
+            self.compiled.user_data.ctypes.data,
+        )  # fmt: skip
+        if code != 0:
+            raise RuntimeError(f"expanding a draw failed (nutpie error code {code})")
+        return out
+
+    def posterior(self, upars: xr.DataArray) -> xr.Dataset:
+        """Return the model's stored variables at unconstrained draws ``(chain, draw, upar)``."""
+        chains, draws = upars.sizes["chain"], upars.sizes["draw"]
+        flat = upars.transpose("chain", "draw", "upar").to_numpy().reshape(chains * draws, -1)
+        out = np.array([self.expand(x) for x in flat])
+        data = {}
+        for name, where, shape in zip(self.names, self.slices, self.shapes, strict=True):
+            if name in self.post:
+                values = out[:, where].reshape(chains, draws, *shape)
+                data[name] = (self.post[name].dims, values)
+        coords = {k: v for k, v in self.post.coords.items() if k not in ("chain", "draw")}
+        return xr.Dataset(data, coords={**coords, "chain": upars["chain"], "draw": upars["draw"]})
+
+    def log_prob(self, upars: xr.DataArray) -> xr.DataArray:
+        """Log posterior density (Jacobians included) at unconstrained draws."""
+        flat = upars.transpose("chain", "draw", "upar").to_numpy()
+        values = np.array([[self.logp(x)[0] for x in chain] for chain in flat])
+        return xr.DataArray(values, dims=("chain", "draw"), coords=_sample_coords(upars))
+
+    def log_lik_ring(self, upars: xr.DataArray, i: int) -> xr.DataArray:
+        """Log-likelihood of ring ``i`` (flat index of ``log_v``) at unconstrained draws."""
+        loglik, _ = observation_groups(self.posterior(upars), self.problem)
+        values = loglik[RING_VARIABLE].transpose("chain", "draw", "ring").to_numpy()[..., i]
+        return xr.DataArray(values, dims=("chain", "draw"), coords=_sample_coords(upars))
+
+
+def _sample_coords(upars: xr.DataArray) -> dict:
+    return {"chain": upars["chain"], "draw": upars["draw"]}
+
+
+def unconstrained_draws(draws: _Draws) -> xr.DataArray:
+    """Return the stored draws in the sampler's unconstrained coordinates.
+
+    Dims ``(chain, draw, upar)``: each free variable through its model transform, in
+    the order the compiled log density takes them (the model's free variables); every
+    draw is mapped back through the compiled model and must give the stored draw
+    (``ROUND_TRIP_TOL``).
+    """
+    model, post = draws.model, draws.post
+    inputs, outputs = [], []
+    for rv in model.free_RVs:
+        transform = model.rvs_to_transforms.get(rv)
+        value = rv.type()
+        inputs.append(value)
+        outputs.append(value if transform is None else transform.forward(value, *rv.owner.inputs))
+    forward = pytensor.function(inputs, outputs, on_unused_input="ignore")
+    chains, n = post.sizes["chain"], post.sizes["draw"]
+    values = [post[rv.name].to_numpy().reshape(chains * n, *post[rv.name].shape[2:])
+              for rv in model.free_RVs]  # fmt: skip
+    flat = np.array(
+        [np.concatenate([np.ravel(x) for x in forward(*[v[j] for v in values])])
+         for j in range(chains * n)]
+    )  # fmt: skip
+    if flat.shape[1] != draws.compiled.n_dim:
+        raise RuntimeError(
+            f"unconstrained draws have {flat.shape[1]} coordinates, the compiled model "
+            f"{draws.compiled.n_dim}"
+        )
+    kept = [(name, w) for name, w in zip(draws.names, draws.slices, strict=True) if name in post]
+    stored = np.concatenate([post[name].to_numpy().reshape(chains * n, -1) for name, _ in kept], 1)
+    keep = np.concatenate([np.arange(w.start, w.stop) for _, w in kept])
+    back = np.array([draws.expand(x)[keep] for x in flat])
+    worst = float(np.max(np.abs(back - stored) / np.maximum(1.0, np.abs(stored))))
+    if not worst <= ROUND_TRIP_TOL:
+        raise RuntimeError(
+            f"the unconstrained draws do not map back to the stored ones (worst relative "
+            f"difference {worst:.1e}): the fit's model cannot be rebuilt from its spec and data"
+        )
+    return xr.DataArray(
+        flat.reshape(chains, n, -1),
+        dims=("chain", "draw", "upar"),
+        coords={"chain": post["chain"], "draw": post["draw"]},
+    )
+
+
+def ring_loo(dt: xr.DataTree, k_max: float, *, problem: FitProblem | None = None):
+    """PSIS-LOO over rings, moment matched where Pareto k exceeds ``k_max``.
+
+    Returns ArviZ's ``ELPDData`` (pointwise): the plain PSIS-LOO where no ring has a
+    k above ``k_max``, else the moment-matched one, with ``influence_pareto_k`` the k
+    before matching and ``pareto_k`` after. ``problem``: the fit's, if at hand (else
+    resolved again from the spec and data the fit stores).
+    """
+    import arviz as az
+    from arviz_stats import loo_moment_match
+
+    with warnings.catch_warnings():
+        # the Pareto k of every ring is reported (before and after matching)
+        warnings.filterwarnings("ignore", "Estimated shape parameter of Pareto")
+        loo = az.loo(dt, var_name=RING_VARIABLE, pointwise=True)
+        if not np.any(np.asarray(loo.pareto_k) > k_max):
+            return loo
+        draws = _Draws(dt, problem)
+        return loo_moment_match(
+            dt, loo, log_prob_upars_fn=draws.log_prob, log_lik_i_upars_fn=draws.log_lik_ring,
+            upars=draws.upars, var_name=RING_VARIABLE, k_threshold=k_max, pointwise=True,
+        )  # fmt: skip
+
+
+def ring_loos(fits: Mapping[str, xr.DataTree], k_max: float) -> dict:
+    """Return :func:`ring_loo` of every fit, by name."""
+    return {name: ring_loo(dt, k_max) for name, dt in fits.items()}
