@@ -43,7 +43,8 @@ from pathlib import Path
 
 from bayes_rheo import api
 from bayes_rheo.analysis.loo import PARETO_K_MAX, not_told_apart, readable, rheology_preference
-from bayes_rheo.analysis.summary import enough_draws
+from bayes_rheo.analysis.summary import CHECK_EVERY, diagnostics, enough_draws
+from bayes_rheo.inference.fit import fit as sample
 from bayes_rheo.inference.moment_match import ring_loos
 from bayes_rheo.io._atomic import atomic_path
 from bayes_rheo.simulate import load_scenario, simulate_all
@@ -53,9 +54,14 @@ DESIGNS = {"flowing": ROOT / "data" / "flowing.toml", "creeping": ROOT / "data" 
 #: The particle types each design keeps by default: one type at two pressures, so that a
 #: replicate's four fits take minutes, not an hour (``--all-types``: the scenario's four).
 TYPES = {"flowing": ["nylon-circle"], "creeping": ["nylon-pentagon"]}
-#: Most draws per chain of a fit: one that has not converged by then is recorded as such
-#: (the gradient model on local-law data: R-hat 1.5 after 3000, 34 min of the two cores).
-DRAWS = 1000
+#: Most draws per chain of a fit (``bayes-rheo fit``'s): one that has not converged by then
+#: is recorded as such.
+DRAWS = api.MAX_DRAWS
+#: A fit whose worst R-hat is still above HOPELESS_R_HAT after HOPELESS_AFTER draws per
+#: chain is stopped there, unconverged (the gradient model on local-law data: R-hat 1.5
+#: after 3000 draws, 34 min of the two cores, A in the prior's tail).
+HOPELESS_R_HAT = 1.1
+HOPELESS_AFTER = 500
 #: Generating rheology: the particle keys it sets (None: the scenario's own A).
 GENERATORS = {
     "cooperative": {"rheology": "cooperative", "nu": None},
@@ -165,6 +171,18 @@ def outcome(record: dict) -> str:
     return NESTED if group == {"cooperative", "nu free"} else "undecided"
 
 
+def until_converged_or_hopeless(trace) -> tuple[bool, str]:
+    """``bayes-rheo fit``'s rule (:func:`enough_draws`), or stop a fit that is hopeless."""
+    done, line = enough_draws(trace)
+    n = trace["posterior"].sizes["draw"]
+    if done or n < HOPELESS_AFTER:
+        return done, line
+    r_hat = float(diagnostics(trace, group_scales=True)["r_hat"].max())
+    if r_hat > HOPELESS_R_HAT:
+        return True, f"stopped at {n} draws, R-hat > {HOPELESS_R_HAT}: {line}"
+    return False, line
+
+
 def replicate(
     design: str, generator: str, seed: int, *, tune: int, draws: int = DRAWS, types=None
 ) -> dict:
@@ -179,10 +197,13 @@ def replicate(
         fits, converged, why, seconds = {}, {}, {}, {}
         for spec in SPECS:
             t0 = time.perf_counter()
-            result = api.fit(datasets, spec, seed=seed, tune=tune, draws=draws,
-                             progress="quiet", posterior_predictive=False)  # fmt: skip
-            fits[spec] = result.tree
-            converged[spec], why[spec] = enough_draws(result.tree)
+            tree = sample(
+                datasets, api.load_spec(spec), draws=draws, tune=tune, chains=api.CHAINS,
+                seed=seed, progress="quiet", until=until_converged_or_hopeless,
+                check_every=CHECK_EVERY, posterior_predictive=False,
+            )  # fmt: skip
+            fits[spec] = tree
+            converged[spec], why[spec] = enough_draws(tree)
             seconds[spec] = round(time.perf_counter() - t0, 1)
     lead, sentence = leads(fits)
     record = {

@@ -23,6 +23,7 @@ A ring still above 0.7 after matching stays counted as unreliable
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import warnings
 from collections.abc import Mapping
 
@@ -33,7 +34,7 @@ import xarray as xr
 from bayes_rheo.inference.fit import compile_model, observation_groups
 from bayes_rheo.inference.start import _native_logp
 from bayes_rheo.io.results import StoredResult
-from bayes_rheo.problem import FitProblem, resolve
+from bayes_rheo.problem import FitProblem, GroupDesign, resolve
 
 #: The pointwise level moment matching serves: the speeds' rings.
 RING_VARIABLE = "log_v"
@@ -86,10 +87,30 @@ class _Draws:
         return xr.DataArray(values, dims=("chain", "draw"), coords=_sample_coords(upars))
 
     def log_lik_ring(self, upars: xr.DataArray, i: int) -> xr.DataArray:
-        """Log-likelihood of ring ``i`` (flat index of ``log_v``) at unconstrained draws."""
-        loglik, _ = observation_groups(self.posterior(upars), self.problem)
-        values = loglik[RING_VARIABLE].transpose("chain", "draw", "ring").to_numpy()[..., i]
+        """Log-likelihood of ring ``i`` (flat index of ``log_v``) at unconstrained draws.
+
+        Only the ring's own dataset is solved (:func:`_one_dataset`).
+        """
+        label = self.problem.ring_labels[i]
+        name = label.split("/")[0]
+        j = self.problem.names.index(name)
+        ds = self.problem.datasets[j]
+        post = self.posterior(upars).sel(dataset=[name], particle=[ds.particle])
+        loglik, _ = observation_groups(post, _one_dataset(self.problem, j))
+        values = loglik[RING_VARIABLE].sel(ring=label).transpose("chain", "draw").to_numpy()
         return xr.DataArray(values, dims=("chain", "draw"), coords=_sample_coords(upars))
+
+
+def _one_dataset(problem: FitProblem, j: int) -> FitProblem:
+    """Return the problem of dataset ``j`` alone, its wall regimes as resolved among all."""
+    ds = problem.datasets[j]
+    keep = slice(j, j + 1)
+    return dataclasses.replace(
+        problem, datasets=(ds,), regimes=problem.regimes[keep], local=problem.local[keep],
+        either=problem.either[keep], particles=[ds.particle], particle_index=np.zeros(1, int),
+        design=GroupDesign.of((ds,), [ds.particle]), rings=problem.rings[keep],
+        layout=problem.layout[keep],
+    )  # fmt: skip
 
 
 def _sample_coords(upars: xr.DataArray) -> dict:
@@ -155,6 +176,7 @@ def ring_loo(dt: xr.DataTree, k_max: float, *, problem: FitProblem | None = None
     with warnings.catch_warnings():
         # the Pareto k of every ring is reported (before and after matching)
         warnings.filterwarnings("ignore", "Estimated shape parameter of Pareto")
+        warnings.filterwarnings("ignore", "After Moment Matching")
         loo = az.loo(dt, var_name=RING_VARIABLE, pointwise=True)
         if not np.any(np.asarray(loo.pareto_k) > k_max):
             return loo
