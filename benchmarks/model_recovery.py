@@ -19,12 +19,15 @@ yield as the scenario's cooperative A, RHEOLOGIES.md section 1); the local one h
 nonlocal term (``rheology = "local"`` in the simulator).
 
 Each design keeps one particle type at its two pressures (``TYPES``; ``--all-types`` the
-scenario's four): 160-215 s a replicate on 2 cores, but ~40 min for the local
-generator's, whose gradient fit drives A into the prior's tail and does not converge
-(BENCHMARKS.md, "Model recovery"). Each replicate's outcome is written to ``--out/{design}-{generator}-{seed}.json``
-as it finishes (with, per level, the leading rheology, its lead and se and the Pareto-k
-count, reliable or not), and a rerun skips the replicates already there; seeds run
-outermost, so a run stopped early has every generator at the same seeds.
+scenario's four): 110-230 s a replicate on 2 cores, ~15 min for the local generator's on
+the flowing design, whose gradient and cooperative fits drive A into the prior's tail
+and are stopped as hopeless (``HOPELESS_R_HAT``; BENCHMARKS.md, "Model recovery"). Each
+replicate's outcome is written to ``--out/{design}-{generator}-{seed}.json`` as it
+finishes (per level, every rheology's lead behind the best, its se, Pareto-k counts
+after moment matching and how many were matched), and a rerun skips the replicates
+already there; seeds run outermost, so a run stopped early has every generator at the
+same seeds. Two processes, one per design (``--designs``), keep both cores busy through
+each fit's single-threaded phases.
 
 Run: python3 -m uv run python benchmarks/model_recovery.py [--seeds 10] [--designs flowing
 creeping] [--generators ...] [--out benchmarks/results/model_recovery]

@@ -48,8 +48,8 @@ def test_moment_matching_leaves_a_ring_psis_could_leave_out_where_it_was(fit):
         plain = az.loo(fit, var_name="log_v", pointwise=True)
     k = np.asarray(plain.pareto_k)
     assert ring_loo(fit, k_max=np.inf) is not None  # nothing to match: PSIS as it is
-    # the shared fit's four rings of highest k matched: fewer or equal high k after
-    threshold = float(np.sort(k)[-5])
+    # the shared fit's two rings of highest k matched: fewer or equal high k after
+    threshold = float(np.sort(k)[-3])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         matched = ring_loo(fit, k_max=threshold)

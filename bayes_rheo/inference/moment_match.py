@@ -177,6 +177,7 @@ def ring_loo(dt: xr.DataTree, k_max: float, *, problem: FitProblem | None = None
         # the Pareto k of every ring is reported (before and after matching)
         warnings.filterwarnings("ignore", "Estimated shape parameter of Pareto")
         warnings.filterwarnings("ignore", "After Moment Matching")
+        warnings.filterwarnings("ignore", "Observation .*: Moment matching did not improve")
         loo = az.loo(dt, var_name=RING_VARIABLE, pointwise=True)
         if not np.any(np.asarray(loo.pareto_k) > k_max):
             return loo
