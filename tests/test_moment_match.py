@@ -59,3 +59,25 @@ def test_moment_matching_leaves_a_ring_psis_could_leave_out_where_it_was(fit):
     assert np.all(after[k <= threshold] == k[k <= threshold])
     assert np.sum(after > PARETO_K_MAX) <= np.sum(k > PARETO_K_MAX)
     assert np.isfinite(np.asarray(matched.elpd_i)).all()
+
+
+def test_a_ring_whose_matching_fails_keeps_its_psis_values_and_the_totals_follow(fit):
+    import copy
+
+    import arviz as az
+
+    from bayes_rheo.inference.moment_match import _psis_where_matching_failed
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plain = az.loo(fit, var_name="log_v", pointwise=True)
+    broken = copy.deepcopy(plain)
+    elpd = np.asarray(broken.elpd_i).copy()
+    elpd[0], elpd[1] = np.nan, elpd[1] + 0.5  # ring 0 failed, ring 1 matched
+    broken.elpd_i = broken.elpd_i.copy(data=elpd)
+    mended = _psis_where_matching_failed(fit, plain, broken)
+    got = np.asarray(mended.elpd_i)
+    assert got[0] == np.asarray(plain.elpd_i)[0] and got[1] == elpd[1]
+    assert mended.elpd == pytest.approx(plain.elpd + 0.5)
+    assert mended.p == pytest.approx(plain.p - 0.5)
+    assert mended.se == pytest.approx(np.sqrt(got.size * np.var(got)))

@@ -213,7 +213,10 @@ def not_told_apart(rows: list[dict]) -> list[str]:
     The best and every fit whose elpd is within ``PREFERENCE_SE`` standard errors of
     the difference behind it (rows as :func:`loo_comparison` gives them, best first).
     """
-    return [r["model"] for r in rows if r["elpd_diff"] <= PREFERENCE_SE * r["dse"]]
+    best, *others = rows
+    return [best["model"]] + [
+        r["model"] for r in others if not r["elpd_diff"] > PREFERENCE_SE * r["dse"]
+    ]
 
 
 def readable(rows: list[dict]) -> bool:

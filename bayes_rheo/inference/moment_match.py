@@ -30,6 +30,7 @@ from collections.abc import Mapping
 import numpy as np
 import pytensor
 import xarray as xr
+from scipy.special import logsumexp
 
 from bayes_rheo.inference.fit import compile_model, observation_groups
 from bayes_rheo.inference.start import _native_logp
@@ -84,6 +85,7 @@ class _Draws:
         """Log posterior density (Jacobians included) at unconstrained draws."""
         flat = upars.transpose("chain", "draw", "upar").to_numpy()
         values = np.array([[self.logp(x)[0] for x in chain] for chain in flat])
+        values[np.isnan(values)] = -np.inf  # a draw where the forward model fails
         return xr.DataArray(values, dims=("chain", "draw"), coords=_sample_coords(upars))
 
     def log_lik_ring(self, upars: xr.DataArray, i: int) -> xr.DataArray:
@@ -182,10 +184,36 @@ def ring_loo(dt: xr.DataTree, k_max: float, *, problem: FitProblem | None = None
         if not np.any(np.asarray(loo.pareto_k) > k_max):
             return loo
         draws = _Draws(dt, problem)
-        return loo_moment_match(
+        matched = loo_moment_match(
             dt, loo, log_prob_upars_fn=draws.log_prob, log_lik_i_upars_fn=draws.log_lik_ring,
             upars=draws.upars, var_name=RING_VARIABLE, k_threshold=k_max, pointwise=True,
         )  # fmt: skip
+    return _psis_where_matching_failed(dt, loo, matched)
+
+
+def _psis_where_matching_failed(dt: xr.DataTree, loo, matched):
+    """Keep PSIS's elpd and k at a ring whose matching gave no finite answer.
+
+    A moved draw can leave the region where the forward model solves (its density
+    -inf); where that leaves a ring's matched elpd or k undefined, the ring keeps its
+    PSIS values, k above the threshold and so counted as unreliable. The totals are
+    made again from the rings.
+    """
+    elpd, k = np.asarray(matched.elpd_i).copy(), np.asarray(matched.pareto_k).copy()
+    failed = ~(np.isfinite(elpd) & np.isfinite(k))
+    if not failed.any():
+        return matched
+    elpd[failed] = np.asarray(loo.elpd_i)[failed]
+    k[failed] = np.asarray(loo.pareto_k)[failed]
+    matched.elpd_i = matched.elpd_i.copy(data=elpd)
+    matched.pareto_k = matched.pareto_k.copy(data=k)
+    ll = dt["log_likelihood"][RING_VARIABLE].transpose("chain", "draw", ...).to_numpy()
+    ll = ll.reshape(-1, ll.shape[-1])
+    lpd = float(np.sum(logsumexp(ll, axis=0) - np.log(ll.shape[0])))
+    matched.elpd = float(elpd.sum())
+    matched.se = float(np.sqrt(elpd.size * np.var(elpd)))
+    matched.p = lpd - matched.elpd
+    return matched
 
 
 def ring_loos(fits: Mapping[str, xr.DataTree], k_max: float) -> dict:
