@@ -79,8 +79,8 @@ def loo_comparison(results: dict[str, xr.DataTree], rings: Mapping | None = None
     dict
         ``{"rings": [...], "datasets": [...]}``, rows sorted best first with
         ``model, elpd, se, elpd_diff, dse, weight, p_loo, pareto_k_max, n_bad_k, n,
-        matched, reliable``; at a level where more than ``UNRELIABLE_SHARE`` of the points have
-        Pareto k > ``PARETO_K_MAX``, ``reliable`` is false and ``weight`` is None (no
+        matched, reliable``; at a level where more than ``UNRELIABLE_SHARE`` of all the
+        points have Pareto k > ``PARETO_K_MAX``, ``reliable`` is false and ``weight`` is None (no
         stacking weights from a PSIS that cannot leave those points out).
     """
     import arviz as az
@@ -241,10 +241,11 @@ def rheology_preference(
 
     One fit per rheology (:func:`rheology_label`), the first of ``fits`` that has it (the
     fitted result comes first), compared by :func:`loo_comparison` among themselves. The
-    best is preferred over the next when their elpd differs by more than
-    ``PREFERENCE_SE`` standard errors of the difference; else the data cannot tell them
-    apart; a level where more than ``UNRELIABLE_SHARE`` of the two leading fits' points
-    have Pareto k > ``PARETO_K_MAX`` is not read as a preference (:func:`readable`; the
+    best is preferred over the rest when each trails it by more than ``PREFERENCE_SE``
+    standard errors of the difference; else the sentence names those it cannot tell
+    apart (:func:`not_told_apart`) and the nearest it prefers them over; a level where
+    more than ``UNRELIABLE_SHARE`` of the points of the fits that answer rests on have
+    Pareto k > ``PARETO_K_MAX`` is not read as a preference (:func:`readable`; the
     eight bundled datasets, each left out whole, are such a level). ``rings``: the
     ring-level LOO of the fits by name, moment matched (:func:`loo_comparison`).
     Leaving out whole datasets comes first (the rings of a profile share its nuisance
