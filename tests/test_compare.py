@@ -276,6 +276,7 @@ def test_a_preference_rests_on_the_fits_it_compares_not_on_one_far_behind():
     )
     assert readable(rings)  # local's bad points are not among those the answer rests on
     assert "apart" in pref["sentence"] and "and prefer them over gradient" in pref["sentence"]
+
     # bad points in a fit the answer rests on: no longer readable
     def row(model, diff, dse, bad):
         return {"model": model, "elpd_diff": diff, "dse": dse, "n_bad_k": bad, "n": 100}

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import hashlib
 import warnings
 from collections.abc import Mapping
 
@@ -39,6 +40,9 @@ from bayes_rheo.problem import FitProblem, GroupDesign, resolve
 
 #: The pointwise level moment matching serves: the speeds' rings.
 RING_VARIABLE = "log_v"
+#: Fewest draws a fit must have to be matched: the affine maps match a covariance of all
+#: the unconstrained parameters, which a short run cannot estimate (nor has it converged).
+MIN_DRAWS = 400
 #: Largest difference between a stored draw and its unconstrained image mapped back.
 ROUND_TRIP_TOL = 1e-8
 
@@ -164,13 +168,20 @@ def unconstrained_draws(draws: _Draws) -> xr.DataArray:
     )
 
 
-def ring_loo(dt: xr.DataTree, k_max: float, *, problem: FitProblem | None = None):
+def ring_loo(
+    dt: xr.DataTree,
+    k_max: float,
+    *,
+    problem: FitProblem | None = None,
+    min_draws: int = MIN_DRAWS,
+):
     """PSIS-LOO over rings, moment matched where Pareto k exceeds ``k_max``.
 
     Returns ArviZ's ``ELPDData`` (pointwise): the plain PSIS-LOO where no ring has a
-    k above ``k_max``, else the moment-matched one, with ``influence_pareto_k`` the k
-    before matching and ``pareto_k`` after. ``problem``: the fit's, if at hand (else
-    resolved again from the spec and data the fit stores).
+    k above ``k_max`` or the fit has fewer than ``min_draws`` draws, else the
+    moment-matched one, with ``influence_pareto_k`` the k before matching and
+    ``pareto_k`` after. ``problem``: the fit's, if at hand (else resolved again from
+    the spec and data the fit stores).
     """
     import arviz as az
     from arviz_stats import loo_moment_match
@@ -181,7 +192,8 @@ def ring_loo(dt: xr.DataTree, k_max: float, *, problem: FitProblem | None = None
         warnings.filterwarnings("ignore", "After Moment Matching")
         warnings.filterwarnings("ignore", "Observation .*: Moment matching did not improve")
         loo = az.loo(dt, var_name=RING_VARIABLE, pointwise=True)
-        if not np.any(np.asarray(loo.pareto_k) > k_max):
+        n = dt["posterior"].sizes["chain"] * dt["posterior"].sizes["draw"]
+        if n < min_draws or not np.any(np.asarray(loo.pareto_k) > k_max):
             return loo
         draws = _Draws(dt, problem)
         matched = loo_moment_match(
@@ -217,5 +229,17 @@ def _psis_where_matching_failed(dt: xr.DataTree, loo, matched):
 
 
 def ring_loos(fits: Mapping[str, xr.DataTree], k_max: float) -> dict:
-    """Return :func:`ring_loo` of every fit, by name."""
-    return {name: ring_loo(dt, k_max) for name, dt in fits.items()}
+    """Return :func:`ring_loo` of every fit, by name (once for a fit given twice).
+
+    A fit given twice (the same draws: its rings' log-likelihood identical) is
+    matched once.
+    """
+    done: dict[str, object] = {}
+    out = {}
+    for name, dt in fits.items():
+        ll = np.ascontiguousarray(dt["log_likelihood"][RING_VARIABLE].to_numpy())
+        key = hashlib.sha256(ll.tobytes()).hexdigest()
+        if key not in done:
+            done[key] = ring_loo(dt, k_max)
+        out[name] = done[key]
+    return out
