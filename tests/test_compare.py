@@ -277,6 +277,14 @@ def test_a_preference_rests_on_the_fits_it_compares_not_on_one_far_behind():
     assert readable(rings)  # local's bad points are not among those the answer rests on
     assert "apart" in pref["sentence"] and "and prefer them over gradient" in pref["sentence"]
 
+    # a fit without a finite elpd is never the best, and is not told apart (undecided)
+    broken = good.copy()
+    broken[0, 0] = np.nan
+    rows = rheology_preference({**fits, "gradient": _fit_with_loglik("gradient", broken)})
+    rows = rows["loo"]["rings"]
+    assert rows[-1]["model"] == "gradient" and rows[0]["model"].startswith("cooperative")
+    assert "gradient" in not_told_apart(rows)
+
     # bad points in a fit the answer rests on: no longer readable
     def row(model, diff, dse, bad):
         return {"model": model, "elpd_diff": diff, "dse": dse, "n_bad_k": bad, "n": 100}

@@ -110,7 +110,9 @@ def loo_comparison(results: dict[str, xr.DataTree], rings: Mapping | None = None
         rows = []
         names = list(loos)
         points = np.array([np.ravel(loos[n].elpd_i) for n in names])
-        best = int(np.argmax(points.sum(axis=1)))
+        totals = points.sum(axis=1)
+        # a fit whose log-likelihood is not finite everywhere has no elpd: never the best
+        best = int(np.argmax(np.where(np.isfinite(totals), totals, -np.inf)))
         weights = _stacking_weights(points)
         for i, name in enumerate(names):
             res = loos[name]
@@ -139,7 +141,7 @@ def loo_comparison(results: dict[str, xr.DataTree], rings: Mapping | None = None
             row["reliable"] = reliable
             if not reliable:
                 row["weight"] = None
-        out[level] = sorted(rows, key=lambda r: -r["elpd"])
+        out[level] = sorted(rows, key=lambda r: -r["elpd"] if np.isfinite(r["elpd"]) else np.inf)
     return out
 
 
