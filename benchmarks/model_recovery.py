@@ -156,8 +156,8 @@ def outcome(record: dict) -> str:
     from the best (within 2 se) are what it prefers: one of them, or the cooperative
     model at nu = 1/2 and free together (NESTED: LOO does not weigh a nested exponent;
     the exponent verdict does); any other set, or no reliable level, is "undecided".
-    "unconverged" where a fit that did not converge is among those the answer rests on
-    (the preferred and the nearest other): a fit far behind does not move it.
+    "unconverged" where a fit that did not converge is among those not told apart, or
+    is the nearest other behind a preference: a fit far behind does not move it.
     """
     level = next((lv for lv in ("datasets", "rings") if record["lead"][lv]["reliable"]), None)
     if level is None:
@@ -167,11 +167,14 @@ def outcome(record: dict) -> str:
     rests_on = [r["model"] for r in lead["rows"][: len(group) + 1]]
     label = {spec: LABELS[name] for name, spec in SPEC_OF.items()}
     unconverged = {label[spec] for spec, ok in record["converged"].items() if not ok}
-    if unconverged & set(rests_on):
+    answer = next(iter(group)) if len(group) == 1 else None
+    if group == {"cooperative", "nu free"}:
+        answer = NESTED
+    # an unconverged fit among those not told apart voids the answer; one just behind
+    # voids a preference (it might join them), not an "undecided" (it cannot decide it)
+    if unconverged & group or (answer and unconverged & set(rests_on)):
         return "unconverged"
-    if len(group) == 1:
-        return group.pop()
-    return NESTED if group == {"cooperative", "nu free"} else "undecided"
+    return answer or "undecided"
 
 
 def until_converged_or_hopeless(trace) -> tuple[bool, str]:
