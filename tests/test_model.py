@@ -447,6 +447,21 @@ def test_auto_inner_wall_tells_creeping_from_flowing_walls(tmp_path, bundled):
         assert g_i[j] == pytest.approx(float(g_loc), rel=1e-10)
 
 
+def test_a_dataset_alone_is_its_part_of_the_whole_problem(tmp_path):
+    _, mixed = _simulated(tmp_path / "mixed", "mixed")
+    problem = resolve(mixed, load_spec("wall_mixture"))
+    assert problem.either.any() and not problem.either.all()  # both regimes present
+    for j, ds in enumerate(mixed):
+        alone = problem.only(j)
+        assert alone.names == [ds.name] and alone.particles == [ds.particle]
+        assert alone.regimes == (problem.regimes[j],)
+        assert alone.either.tolist() == [problem.either[j]]
+        assert alone.wall_law == problem.wall_law and alone.spec is problem.spec
+        assert alone.ring_labels == [r for r in problem.ring_labels if r.startswith(f"{ds.name}/")]
+        for mine, whole in zip(alone.kernel_inputs(), problem.kernel_inputs([j]), strict=True):
+            np.testing.assert_array_equal(mine, whole)
+
+
 def test_a_boundary_spec_that_gives_every_wall_the_same_regime_is_the_same_model(
     tmp_path, bundled
 ):

@@ -23,7 +23,6 @@ A ring still above 0.7 after matching stays counted as unreliable
 from __future__ import annotations
 
 import ctypes
-import dataclasses
 import hashlib
 import warnings
 from collections.abc import Mapping
@@ -36,7 +35,7 @@ from scipy.special import logsumexp
 from bayes_rheo.inference.fit import compile_model, observation_groups
 from bayes_rheo.inference.start import _native_logp
 from bayes_rheo.io.results import StoredResult
-from bayes_rheo.problem import FitProblem, GroupDesign, resolve
+from bayes_rheo.problem import FitProblem, resolve
 
 #: The pointwise level moment matching serves: the speeds' rings.
 RING_VARIABLE = "log_v"
@@ -95,28 +94,16 @@ class _Draws:
     def log_lik_ring(self, upars: xr.DataArray, i: int) -> xr.DataArray:
         """Log-likelihood of ring ``i`` (flat index of ``log_v``) at unconstrained draws.
 
-        Only the ring's own dataset is solved (:func:`_one_dataset`).
+        Only the ring's own dataset is solved (:meth:`FitProblem.only`).
         """
         label = self.problem.ring_labels[i]
         name = label.split("/")[0]
         j = self.problem.names.index(name)
         ds = self.problem.datasets[j]
         post = self.posterior(upars).sel(dataset=[name], particle=[ds.particle])
-        loglik, _ = observation_groups(post, _one_dataset(self.problem, j))
+        loglik, _ = observation_groups(post, self.problem.only(j))
         values = loglik[RING_VARIABLE].sel(ring=label).transpose("chain", "draw").to_numpy()
         return xr.DataArray(values, dims=("chain", "draw"), coords=_sample_coords(upars))
-
-
-def _one_dataset(problem: FitProblem, j: int) -> FitProblem:
-    """Return the problem of dataset ``j`` alone, its wall regimes as resolved among all."""
-    ds = problem.datasets[j]
-    keep = slice(j, j + 1)
-    return dataclasses.replace(
-        problem, datasets=(ds,), regimes=problem.regimes[keep], local=problem.local[keep],
-        either=problem.either[keep], particles=[ds.particle], particle_index=np.zeros(1, int),
-        design=GroupDesign.of((ds,), [ds.particle]), rings=problem.rings[keep],
-        layout=problem.layout[keep],
-    )  # fmt: skip
 
 
 def _sample_coords(upars: xr.DataArray) -> dict:

@@ -118,6 +118,20 @@ class FitProblem:
         pairs = zip(self.datasets, self.rings, strict=True)
         return [f"{ds.name}/{i}" for ds, r in pairs for i in range(r.size)]
 
+    def only(self, j: int) -> FitProblem:
+        """Return the problem of dataset ``j`` alone, its wall regime as resolved among all.
+
+        The spec and the wall law stay those of the whole fit, so a quantity of dataset
+        ``j`` computed on this problem is the one the whole fit computes.
+        """
+        ds, keep = self.datasets[j], slice(j, j + 1)
+        return dataclasses.replace(
+            self, datasets=(ds,), regimes=self.regimes[keep], local=self.local[keep],
+            either=self.either[keep], particles=[ds.particle], particle_index=np.zeros(1, int),
+            design=GroupDesign.of((ds,), [ds.particle]), rings=self.rings[keep],
+            layout=self.layout[keep],
+        )  # fmt: skip
+
     def kernel_inputs(self, rows: Sequence[int] | None = None):
         """Constant inputs of :func:`bayes_rheo.forward.kernel.log_speed_batch`.
 
