@@ -212,12 +212,17 @@ class FitResult(_results.StoredResult):
             (:func:`bayes_rheo.batch.lodo.exact_lodo`, ``compare --refit --exact-lodo``):
             they replace PSIS-LOO at the dataset level.
         moment_match : bool
-            Over rings, moment-match the PSIS-LOO of every ring with Pareto k > 0.7
-            (:func:`bayes_rheo.inference.moment_match.ring_loo`: the model is compiled
-            again from the compile cache, no refit; seconds a fit) before the
+            Over rings, moment-match the PSIS-LOO of every ring with Pareto k above
+            ArviZ's threshold (0.7 from 2150 draws on) in each fit of at least 400
+            draws (:func:`bayes_rheo.inference.moment_match.ring_loo`: the model is
+            compiled again from the compile cache, no refit; seconds a fit) before the
             comparison is read.
+
+        Raises
+        ------
+        ValueError
+            Where a fit of ``against`` is named as this result is, or is not of its data.
         """
-        from bayes_rheo.analysis.loo import PARETO_K_MAX
         from bayes_rheo.analysis.reports import report
 
         if against is None:
@@ -226,12 +231,14 @@ class FitResult(_results.StoredResult):
             others = {k: _results.StoredResult.of(v).tree for k, v in against.items()}
         else:
             others = _results.load_rivals(against, self)
+        name = self.tree.attrs.get("model_name", "result")
+        if name in others:
+            raise ValueError(f"compare: a fit of against is named {name!r}, as this result is")
         rings = None
         if others and moment_match:
             from bayes_rheo.inference.moment_match import ring_loos
 
-            name = self.tree.attrs.get("model_name", "result")
-            rings = ring_loos({name: self.tree, **others}, PARETO_K_MAX)
+            rings = ring_loos({name: self.tree, **others})
         return report(
             self, others or None, datasets=self.datasets, force=force, lodo=lodo, rings=rings
         )

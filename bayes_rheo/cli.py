@@ -160,19 +160,19 @@ def _compare(args: argparse.Namespace) -> int:
         )  # fmt: skip
     lodo = None
     if args.exact_lodo and others:
-        from bayes_rheo.analysis.loo import PARETO_K_MAX, loo_comparison
+        from bayes_rheo.analysis.loo import k_threshold_text, leading, loo_comparison, readable
         from bayes_rheo.batch.lodo import exact_lodo
 
         fits = {result.tree.attrs.get("model_name", "result"): result.tree, **others}
         level = loo_comparison(fits)["datasets"]
-        if level[0]["reliable"]:
+        if readable(level):
             _say("PSIS-LOO is reliable at the dataset level: no exact leave-one-dataset-out")
         else:
-            bad = sum(r["n_bad_k"] for r in level)
+            lead = leading(level)
             _say(
-                f"PSIS-LOO is unreliable at the dataset level ({bad} of "
-                f"{sum(r['n'] for r in level)} Pareto k > {PARETO_K_MAX}): "
-                "exact leave-one-dataset-out"
+                f"PSIS-LOO is unreliable at the dataset level ({sum(r['n_bad_k'] for r in lead)}"
+                f" of the leading fits' {sum(r['n'] for r in lead)} Pareto k > "
+                f"{k_threshold_text(lead)}): exact leave-one-dataset-out"
             )
             lodo = exact_lodo(
                 args.result, result, fits, draws=args.draws, tune=args.tune,

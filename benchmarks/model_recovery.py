@@ -6,8 +6,8 @@ gradient model, the local law), design (``data/flowing.toml``: walls that yield;
 are switched to that rheology, the data simulated, and four specs fitted to them:
 ``cooperative`` (nu = 1/2), ``free_exponent``, ``gradient`` and ``local``. What the
 comparison prefers is :func:`bayes_rheo.analysis.loo.rheology_preference`'s reading of
-PSIS-LOO over whole datasets (else over rings, moment matched where Pareto k > 0.7,
-where that level is unreliable): the rheologies within 2 se of the best, one of them or
+PSIS-LOO over whole datasets (else over rings, moment matched where Pareto k is above
+ArviZ's threshold, where that level is unreliable or has fewer than ``MIN_DATASETS``): the rheologies within 2 se of the best, one of them or
 the cooperative model at nu = 1/2 and free together, else "undecided" (:func:`outcome`);
 a replicate where a fit that did not converge is among those the answer rests on is
 "unconverged", counted apart. The cooperative
@@ -45,7 +45,7 @@ import time
 from pathlib import Path
 
 from bayes_rheo import api
-from bayes_rheo.analysis.loo import PARETO_K_MAX, not_told_apart, readable, rheology_preference
+from bayes_rheo.analysis.loo import leading, not_told_apart, readable, rheology_preference
 from bayes_rheo.analysis.summary import CHECK_EVERY, diagnostics, enough_draws
 from bayes_rheo.inference.fit import fit as sample
 from bayes_rheo.inference.moment_match import ring_loos
@@ -57,6 +57,8 @@ DESIGNS = {"flowing": ROOT / "data" / "flowing.toml", "creeping": ROOT / "data" 
 #: The particle types each design keeps by default: one type at two pressures, so that a
 #: replicate's four fits take minutes, not an hour (``--all-types``: the scenario's four).
 TYPES = {"flowing": ["nylon-circle"], "creeping": ["nylon-pentagon"]}
+#: Fewest datasets a level needs to be read: its se is a variance over them.
+MIN_DATASETS = 5
 #: Most draws per chain of a fit (``bayes-rheo fit``'s): one that has not converged by then
 #: is recorded as such.
 DRAWS = api.MAX_DRAWS
@@ -122,11 +124,11 @@ def scenario(design: str, generator: str, seed: int, types=None) -> dict:
 def leads(fits: dict) -> tuple[dict, str]:
     """Per level, every rheology's lead behind the best, its se and Pareto k, best first.
 
-    Ring-level LOO moment matched where Pareto k > 0.7
+    Ring-level LOO moment matched where Pareto k is above ArviZ's threshold
     (:func:`bayes_rheo.inference.moment_match.ring_loos`); read whether or not the level
     is reliable (:func:`outcome` decides what counts); with the comparison's sentence.
     """
-    pref = rheology_preference(fits, rings=ring_loos(fits, PARETO_K_MAX))
+    pref = rheology_preference(fits, rings=ring_loos(fits))
     lead = {}
     for level in ("datasets", "rings"):
         rows = pref["loo"][level]
@@ -151,20 +153,25 @@ NESTED = "cooperative or nu free"
 def outcome(record: dict) -> str:
     """What the comparison prefers in a replicate: a rheology, NESTED, "undecided", "unconverged".
 
-    The datasets level where PSIS-LOO is reliable there, else the rings level
-    (:func:`bayes_rheo.analysis.loo.readable`). The rheologies the data do not set apart
-    from the best (within 2 se) are what it prefers: one of them, or the cooperative
-    model at nu = 1/2 and free together (NESTED: LOO does not weigh a nested exponent;
-    the exponent verdict does); any other set, or no reliable level, is "undecided".
-    "unconverged" where a fit that did not converge is among those not told apart, or
-    is the nearest other behind a preference: a fit far behind does not move it.
+    The datasets level where it has ``MIN_DATASETS`` datasets and PSIS-LOO is reliable
+    there, else the rings level (:func:`bayes_rheo.analysis.loo.readable`, on the
+    stored rows). The rheologies the data do not set apart from the best (within 2 se,
+    :func:`bayes_rheo.analysis.loo.not_told_apart`) are what it prefers: one of them, or
+    the cooperative model at nu = 1/2 and free together (NESTED: LOO does not weigh a
+    nested exponent; the exponent verdict does); any other set, or no reliable level, is
+    "undecided". "unconverged" where a fit that did not converge is among those not told
+    apart, or is the nearest other behind a preference: a fit far behind does not move it.
+    The ring level's se treats the rings of a profile as independent, though they share
+    its nuisance parameters: how far that misleads is what the wrong answers count.
     """
-    level = next((lv for lv in ("datasets", "rings") if record["lead"][lv]["reliable"]), None)
+    levels = {lv: [_row(r) for r in record["lead"][lv]["rows"]] for lv in ("datasets", "rings")}
+    enough = {"datasets": levels["datasets"][0]["n"] >= MIN_DATASETS, "rings": True}
+    level = next((lv for lv in ("datasets", "rings") if enough[lv] and readable(levels[lv])), None)
     if level is None:
         return "undecided"
-    lead = record["lead"][level]
-    group = set(lead["not_told_apart"])
-    rests_on = [r["model"] for r in lead["rows"][: len(group) + 1]]
+    rows = levels[level]
+    group = set(not_told_apart(rows))
+    rests_on = {r["model"] for r in leading(rows)}
     label = {spec: LABELS[name] for name, spec in SPEC_OF.items()}
     unconverged = {label[spec] for spec, ok in record["converged"].items() if not ok}
     answer = next(iter(group)) if len(group) == 1 else None
@@ -172,9 +179,14 @@ def outcome(record: dict) -> str:
         answer = NESTED
     # an unconverged fit among those not told apart voids the answer; one just behind
     # voids a preference (it might join them), not an "undecided" (it cannot decide it)
-    if unconverged & group or (answer and unconverged & set(rests_on)):
+    if unconverged & group or (answer and unconverged & rests_on):
         return "unconverged"
     return answer or "undecided"
+
+
+def _row(stored: dict) -> dict:
+    """A stored row of a level as :mod:`bayes_rheo.analysis.loo` reads it."""
+    return {**stored, "elpd_diff": stored["diff"]}
 
 
 def until_converged_or_hopeless(trace) -> tuple[bool, str]:

@@ -14,6 +14,7 @@ import tomllib
 from pathlib import Path
 
 import pandas as pd
+import pytest
 
 import bayes_rheo as br
 from bayes_rheo.analysis.reports import CompareReport
@@ -68,6 +69,9 @@ def test_a_result_answers_as_the_command_line_prints(small_fit, capsys, tmp_path
     assert report._repr_html_().startswith("<pre>")
     withheld = result.compare()
     assert set(withheld.verdict.values()) == {"withheld"}
+    name = result.tree.attrs.get("model_name", "result")
+    with pytest.raises(ValueError, match=f"a fit of against is named '{name}'"):
+        result.compare({name: result.tree}, force=True)  # it would replace the result
 
     saved = br.load(result.save(tmp_path / "again.nc"))
     assert saved.tree["posterior"].equals(result.tree["posterior"])

@@ -21,6 +21,8 @@ from bayes_rheo.analysis.compare import (
 from bayes_rheo.analysis.derived import posterior_fields
 from bayes_rheo.analysis.loo import (
     dataset_log_likelihood,
+    leading,
+    loo_comparison,
     not_told_apart,
     readable,
     rheology_preference,
@@ -280,10 +282,16 @@ def test_a_preference_rests_on_the_fits_it_compares_not_on_one_far_behind():
     # a fit without a finite elpd is never the best, and is not told apart (undecided)
     broken = good.copy()
     broken[0, 0] = np.nan
-    rows = rheology_preference({**fits, "gradient": _fit_with_loglik("gradient", broken)})
-    rows = rows["loo"]["rings"]
-    assert rows[-1]["model"] == "gradient" and rows[0]["model"].startswith("cooperative")
-    assert "gradient" in not_told_apart(rows)
+    fits = {**fits, "gradient": _fit_with_loglik("gradient", broken)}
+    fits.pop("local")
+    pref = rheology_preference(fits)
+    for level in ("rings", "datasets"):  # a dataset's sum keeps its ring's NaN
+        rows = pref["loo"][level]
+        assert rows[-1]["model"] == "gradient" and rows[0]["model"].startswith("cooperative")
+        assert "gradient" in not_told_apart(rows)
+    assert readable(pref["loo"]["rings"])  # its one bad point of 180
+    assert pref["sentence"].count("gradient without a finite elpd, so not ruled out") == 2
+    assert "nan" not in pref["sentence"]
 
     # bad points in a fit the answer rests on: no longer readable
     def row(model, diff, dse, bad):
@@ -293,6 +301,22 @@ def test_a_preference_rests_on_the_fits_it_compares_not_on_one_far_behind():
     assert not_told_apart(rows) == ["a", "b"] and readable([*rows, row("d", 50.0, 5.0, 90)])
     assert not readable([rows[0], rows[1], row("c", 9.0, 2.0, 4)])  # 4 of 300 > 1%
     assert not readable([row("a", 0.0, 0.0, 3), row("b", 9.0, 2.0, 0)])  # 3 of 200 > 1%
+    # each fit is weighed against the best: one further behind, with a wider se, may
+    # stay among those not told apart while a nearer one is set apart
+    rows = [row("a", 0.0, 0.0, 0), row("b", 3.0, 1.0, 0), row("c", 5.0, 3.0, 0)]
+    assert not_told_apart(rows) == ["a", "c"]
+    assert [r["model"] for r in leading(rows)] == ["a", "c", "b"]
+    assert not readable([rows[0], row("b", 3.0, 1.0, 4), rows[2]])  # b is what it rests on
+
+
+def test_fits_of_other_data_are_not_compared():
+    rng = np.random.default_rng(3)
+    good = -1.0 + 0.05 * rng.standard_normal((400, 60))
+    fits = {name: _fit_with_loglik(name, good) for name in ("cooperative", "local")}
+    fits["cooperative"].attrs["data_hash"] = "0" * 64
+    fits["local"].attrs["data_hash"] = "1" * 64
+    with pytest.raises(ValueError, match="data_hash of local differs from that of cooperative"):
+        loo_comparison(fits)
 
 
 def test_dataset_log_likelihood_sums_every_measurement_of_a_dataset():

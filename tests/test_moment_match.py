@@ -23,7 +23,6 @@ import json, sys, warnings
 import numpy as np
 import arviz as az
 from bayes_rheo import api
-from bayes_rheo.analysis.loo import PARETO_K_MAX
 from bayes_rheo.inference.moment_match import _Draws, ring_loo
 
 fit = api.load(sys.argv[1]).tree
@@ -51,7 +50,7 @@ after = np.asarray(matched.pareto_k)
 out.update(
     k=k.tolist(), before=np.asarray(matched.influence_pareto_k).tolist(), after=after.tolist(),
     threshold=threshold, elpd_finite=bool(np.isfinite(np.asarray(matched.elpd_i)).all()),
-    k_max=PARETO_K_MAX,
+    k_max=float(plain.good_k),
 )
 print(json.dumps(out))
 """
@@ -113,4 +112,7 @@ def test_a_ring_whose_matching_fails_keeps_its_psis_values_and_the_totals_follow
     assert got[0] == np.asarray(plain.elpd_i)[0] and got[1] == elpd[1]
     assert mended.elpd == pytest.approx(plain.elpd + 0.5)
     assert mended.p == pytest.approx(plain.p - 0.5)
-    assert mended.se == pytest.approx(np.sqrt(got.size * np.var(got)))
+    # the se by ArviZ's own convention (ddof 1)
+    plain_i = np.asarray(plain.elpd_i)
+    assert plain.se == pytest.approx(np.sqrt(plain_i.size * np.var(plain_i, ddof=1)))
+    assert mended.se == pytest.approx(np.sqrt(got.size * np.var(got, ddof=1)))

@@ -18,9 +18,10 @@ import xarray as xr
 
 from bayes_rheo.io.results import StoredResult
 
-#: Pareto k above which a PSIS-LOO term is unreliable (Vehtari et al.).
+#: Pareto k above which a PSIS-LOO term is unreliable at any number of draws S (Vehtari
+#: et al. 2024); a fit of S draws is held to min(1 - 1/log10 S, 0.7), ArviZ's ``good_k``.
 PARETO_K_MAX = 0.7
-#: Share of a level's points with Pareto k > PARETO_K_MAX above which its LOO is not read.
+#: Share of a level's points with Pareto k above it above which its LOO is not read.
 UNRELIABLE_SHARE = 0.01
 #: An elpd difference beyond this many of its standard errors is a preference.
 PREFERENCE_SE = 2.0
@@ -52,7 +53,8 @@ def dataset_log_likelihood(dt: xr.DataTree) -> xr.DataArray:
         if var not in ll.data_vars:
             continue
         labels = [str(x).split("/")[0] for x in ll[var].coords[dim].values]
-        da = ll[var].assign_coords({dim: labels}).groupby(dim).sum()
+        # a draw where a measurement has no finite log-likelihood has none for its dataset
+        da = ll[var].assign_coords({dim: labels}).groupby(dim).sum(skipna=False)
         total = total + da.rename({dim: "dataset"}).reindex(dataset=names, fill_value=0.0)
     return total.rename("dataset_log_lik")
 
@@ -79,12 +81,20 @@ def loo_comparison(results: dict[str, xr.DataTree], rings: Mapping | None = None
     dict
         ``{"rings": [...], "datasets": [...]}``, rows sorted best first with
         ``model, elpd, se, elpd_diff, dse, weight, p_loo, pareto_k_max, n_bad_k, n,
-        matched, reliable``; at a level where more than ``UNRELIABLE_SHARE`` of all the
-        points have Pareto k > ``PARETO_K_MAX``, ``reliable`` is false and ``weight`` is None (no
-        stacking weights from a PSIS that cannot leave those points out).
+        matched, reliable, good_k``; ``n_bad_k`` counts the points with Pareto k above
+        the fit's ``good_k`` (ArviZ's: min(1 - 1/log10 S, ``PARETO_K_MAX``) for S
+        draws). At a level where more than ``UNRELIABLE_SHARE`` of all the points have
+        Pareto k above it, ``reliable`` is false and ``weight`` is None (no stacking
+        weights from a PSIS that cannot leave those points out).
+
+    Raises
+    ------
+    ValueError
+        Where the fits are not of the same data (their ``data_hash``).
     """
     import arviz as az
 
+    _same_data(results)
     out = {}
     for level in ("rings", "datasets"):
         data = {}
@@ -117,8 +127,12 @@ def loo_comparison(results: dict[str, xr.DataTree], rings: Mapping | None = None
         for i, name in enumerate(names):
             res = loos[name]
             k = np.asarray(res.pareto_k)
+            good_k = float(getattr(res, "good_k", None) or PARETO_K_MAX)
             before = getattr(res, "influence_pareto_k", None)
-            matched = 0 if before is None else int(np.sum(np.asarray(before) > PARETO_K_MAX))
+            # matched: the points above the threshold whose k matching brought down
+            matched = (
+                0 if before is None else int(np.sum((np.asarray(before) > good_k) & (k < before)))
+            )
             diff = points[best] - points[i]
             rows.append(
                 {
@@ -130,7 +144,8 @@ def loo_comparison(results: dict[str, xr.DataTree], rings: Mapping | None = None
                     "weight": float(weights[i]),
                     "p_loo": float(res.p),
                     "pareto_k_max": float(np.nanmax(k)),
-                    "n_bad_k": int(np.sum(k > PARETO_K_MAX)),
+                    "n_bad_k": int(np.sum(k > good_k)),
+                    "good_k": good_k,
                     "n": int(k.size),
                     "matched": matched,
                 }
@@ -141,7 +156,7 @@ def loo_comparison(results: dict[str, xr.DataTree], rings: Mapping | None = None
             row["reliable"] = reliable
             if not reliable:
                 row["weight"] = None
-        out[level] = sorted(rows, key=lambda r: -r["elpd"] if np.isfinite(r["elpd"]) else np.inf)
+        out[level] = sorted(rows, key=_best_first)
     return out
 
 
@@ -175,7 +190,7 @@ def exact_rows(terms: Mapping[str, Mapping[str, Mapping]]) -> list[dict]:
             )
     points = np.array([[terms[m][d]["elpd"] for d in datasets] for m in names])
     totals = points.sum(axis=1)
-    best = int(np.argmax(totals))
+    best = int(np.argmax(np.where(np.isfinite(totals), totals, -np.inf)))
     finite = np.isfinite(points).all()
     weights = _stacking_weights(points) if finite else np.full(len(names), np.nan)
     rows = []
@@ -186,7 +201,7 @@ def exact_rows(terms: Mapping[str, Mapping[str, Mapping]]) -> list[dict]:
             {
                 "model": name,
                 "elpd": float(totals[i]),
-                "se": float(np.sqrt(n * np.var(points[i]))),
+                "se": float(np.sqrt(n * np.var(points[i], ddof=1))),  # as ArviZ's
                 "elpd_diff": float(diff.sum()),
                 "dse": float(np.sqrt(n * np.var(diff))),
                 "weight": float(weights[i]) if finite else None,
@@ -199,7 +214,25 @@ def exact_rows(terms: Mapping[str, Mapping[str, Mapping]]) -> list[dict]:
                 "terms": {d: dict(terms[name][d]) for d in datasets},
             }
         )
-    return sorted(rows, key=lambda r: -r["elpd"])
+    return sorted(rows, key=_best_first)
+
+
+def _best_first(row: dict) -> float:
+    """Sort key of a row: higher elpd first, a non-finite elpd last."""
+    return -row["elpd"] if np.isfinite(row["elpd"]) else np.inf
+
+
+def _same_data(results: Mapping[str, xr.DataTree]) -> None:
+    """Raise unless every fit that records its data's hash records the same one."""
+    hashes = {name: dt.attrs.get("data_hash") for name, dt in results.items()}
+    known = {name: h for name, h in hashes.items() if h is not None}
+    if len(set(known.values())) > 1:
+        first, *_ = known
+        differ = [name for name, h in known.items() if h != known[first]]
+        raise ValueError(
+            f"LOO compares fits of the same data: the data_hash of {', '.join(differ)} "
+            f"differs from that of {first}; fit each spec to the same datasets"
+        )
 
 
 def rheology_label(spec) -> str:
@@ -213,25 +246,56 @@ def not_told_apart(rows: list[dict]) -> list[str]:
     """Return the fits of a level the data do not set apart from the best, best first.
 
     The best and every fit whose elpd is within ``PREFERENCE_SE`` standard errors of
-    the difference behind it (rows as :func:`loo_comparison` gives them, best first).
+    the difference behind it (rows as :func:`loo_comparison` gives them, best first),
+    each weighed against the best: one may be set apart and one further behind, with a
+    wider se, not. A fit without a finite elpd (ranked last) is among them: nothing
+    rules it out.
     """
     best, *others = rows
-    return [best["model"]] + [
-        r["model"] for r in others if not r["elpd_diff"] > PREFERENCE_SE * r["dse"]
-    ]
+    return [best["model"]] + [r["model"] for r in others if not _finite(r) or _within(r)]
+
+
+def set_apart(rows: list[dict]) -> list[dict]:
+    """Return the rows the data set apart from the best (finite elpd), best first."""
+    return [r for r in rows[1:] if _finite(r) and not _within(r)]
+
+
+def _finite(row: dict) -> bool:
+    return bool(np.isfinite(row["elpd_diff"]) and np.isfinite(row["dse"]))
+
+
+def _within(row: dict) -> bool:
+    return bool(row["elpd_diff"] <= PREFERENCE_SE * row["dse"])
+
+
+def leading(rows: list[dict]) -> list[dict]:
+    """Return the rows a level's answer rests on: those not told apart, the nearest set apart."""
+    group = set(not_told_apart(rows))
+    return [r for r in rows if r["model"] in group] + set_apart(rows)[:1]
 
 
 def readable(rows: list[dict]) -> bool:
     """Whether a level's comparison may be read as a preference.
 
-    At most ``UNRELIABLE_SHARE`` of the points of the fits it rests on have Pareto k >
-    ``PARETO_K_MAX`` (after moment matching where it was done): those the data do not
-    set apart from the best (:func:`not_told_apart`) and the nearest one they do. A fit
-    further behind does not move the answer: PSIS is, if anything, optimistic where k
-    is high, so its own bad points would not bring it forward.
+    At most ``UNRELIABLE_SHARE`` of the points of the fits it rests on (:func:`leading`)
+    have Pareto k above their threshold (after moment matching where it was done):
+    those the data do not set apart from the best (:func:`not_told_apart`) and the
+    nearest one they do. A fit further behind does not move the answer: PSIS is, if
+    anything, optimistic where k is high, so its own bad points would not bring it
+    forward.
     """
-    lead = rows[: len(not_told_apart(rows)) + 1]
+    lead = leading(rows)
     return sum(r["n_bad_k"] for r in lead) <= UNRELIABLE_SHARE * sum(r["n"] for r in lead)
+
+
+def k_threshold_text(rows: list[dict]) -> str:
+    """Return the Pareto k threshold of rows in words ("0.7", "0.62-0.7" where S differ)."""
+    ks = sorted({round(r.get("good_k", PARETO_K_MAX), 2) for r in rows})
+    return f"{ks[0]:g}" if len(ks) == 1 else f"{ks[0]:g}-{ks[-1]:g}"
+
+
+def _se_ratio(row: dict) -> str:
+    return f"{row['elpd_diff'] / row['dse']:.1f}" if row["dse"] > 0 else "inf"
 
 
 def rheology_preference(
@@ -247,7 +311,7 @@ def rheology_preference(
     standard errors of the difference; else the sentence names those it cannot tell
     apart (:func:`not_told_apart`) and the nearest it prefers them over; a level where
     more than ``UNRELIABLE_SHARE`` of the points of the fits that answer rests on have
-    Pareto k > ``PARETO_K_MAX`` is not read as a preference (:func:`readable`; the
+    Pareto k above their threshold is not read as a preference (:func:`readable`; the
     eight bundled datasets, each left out whole, are such a level). ``rings``: the
     ring-level LOO of the fits by name, moment matched (:func:`loo_comparison`).
     Leaving out whole datasets comes first (the rings of a profile share its nuisance
@@ -272,38 +336,46 @@ def rheology_preference(
     loo = loo_comparison({label_of[name]: fits[name] for name in chosen.values()}, by_label)
 
     def clause(rows: list[dict]) -> str:
-        group = not_told_apart(rows)
-        lead = rows[: len(group) + 1]
+        group, lead = not_told_apart(rows), leading(rows)
         matched = sum(r.get("matched", 0) for r in lead)
         how = f"; {matched} moment matched" if matched else ""
         best, second = rows[0], rows[1]
+        lost = [r["model"] for r in rows if not _finite(r)]
+        none = f"; {', '.join(lost)} without a finite elpd, so not ruled out" if lost else ""
         if not readable(rows):
             bad = sum(r["n_bad_k"] for r in lead)
             total = sum(r["n"] for r in lead)
             return (
-                f"cannot be compared: PSIS-LOO is unreliable there (Pareto k > {PARETO_K_MAX} "
-                f"for {bad} of the leading fits' {total} points{how}; {best['model']} "
-                f"leads {second['model']} by {second['elpd_diff']:.1f} +/- {second['dse']:.1f} "
-                "in elpd, not to be read as a preference)"
+                f"cannot be compared: PSIS-LOO is unreliable there (Pareto k > "
+                f"{k_threshold_text(lead)} for {bad} of the leading fits' {total} "
+                f"points{how}; {best['model']} leads {second['model']} by "
+                f"{second['elpd_diff']:.1f} +/- {second['dse']:.1f} in elpd, not to be read "
+                f"as a preference{none})"
             )
         if len(group) == 1:
             return (
                 f"prefer {best['model']} over {second['model']} by "
                 f"{second['elpd_diff']:.1f} +/- {second['dse']:.1f} in elpd "
-                f"({second['elpd_diff'] / second['dse']:.1f} se{how})"
+                f"({_se_ratio(second)} se{how})"
             )
-        last = rows[len(group) - 1]
-        tied = (
-            f"cannot tell {', '.join(group[:-1])} from {group[-1]} apart ({last['model']} "
-            f"{last['elpd_diff']:.1f} +/- {last['dse']:.1f} behind, within {PREFERENCE_SE:g} "
-            f"se{how})"
+        named = [m for m in group if m not in lost]
+        last = next(r for r in rows if r["model"] == named[-1])
+        within = (
+            f" ({last['model']} {last['elpd_diff']:.1f} +/- {last['dse']:.1f} behind, "
+            f"within {PREFERENCE_SE:g} se{how}{none})"
+            if len(named) > 1
+            else f" ({'; '.join(p.removeprefix('; ') for p in (none, how) if p)})"
         )
-        if len(group) == len(rows):
+        tied = f"cannot tell {', '.join(group[:-1])} from {group[-1]} apart{within}"
+        apart = set_apart(rows)
+        if not apart:
             return tied
-        out = rows[len(group)]
+        out = apart[0]
+        # "prefer them over" only where it trails every one of them
+        over = "prefer them over" if rows.index(out) > rows.index(last) else "set apart"
         return (
-            f"{tied}, and prefer them over {out['model']} ({out['elpd_diff']:.1f} +/- "
-            f"{out['dse']:.1f} behind, {out['elpd_diff'] / out['dse']:.1f} se)"
+            f"{tied}, and {over} {out['model']} ({out['elpd_diff']:.1f} +/- "
+            f"{out['dse']:.1f} behind {best['model']}, {_se_ratio(out)} se)"
         )
 
     rows = loo["datasets"]

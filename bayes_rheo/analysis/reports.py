@@ -31,8 +31,8 @@ from bayes_rheo.analysis.discriminate import SE_MULTIPLE, discriminate, format_d
 from bayes_rheo.analysis.discriminate import model_name as _model_name
 from bayes_rheo.analysis.lodo import MIN_ESS
 from bayes_rheo.analysis.loo import (
-    PARETO_K_MAX,
     exact_rows,
+    k_threshold_text,
     loo_comparison,
     readable,
     rheology_preference,
@@ -337,7 +337,7 @@ def _text(rep: Mapping) -> str:
             lines += ["", f"PSIS-LOO over {level} (best first):"]
             lines.append(
                 f"  {'model':<{w}} {'elpd':>10} {'se':>7} {'diff':>8} {'dse':>7} {'weight':>7} "
-                f"{f'k>{PARETO_K_MAX}':>6}"
+                f"{'bad k':>6}"
             )
             for r in rows:
                 weight = r.get("weight", 1.0)
@@ -349,19 +349,19 @@ def _text(rep: Mapping) -> str:
             matched = sum(r.get("matched", 0) for r in rows)
             if matched:
                 lines.append(
-                    f"  {matched} points with Pareto k > {PARETO_K_MAX} moment matched "
-                    "(Paananen et al. 2021); k>0.7 counts those still above it"
+                    f"  {matched} points with Pareto k > {k_threshold_text(rows)} moment matched "
+                    "(Paananen et al. 2021); bad k counts those still above it"
                 )
             if not rows[0].get("reliable", True):
                 bad, total = sum(r["n_bad_k"] for r in rows), sum(r["n"] for r in rows)
                 lines.append(
-                    f"  PSIS-LOO is unreliable here (Pareto k > {PARETO_K_MAX} for {bad} of "
-                    f"{total} points): no stacking weights"
+                    f"  PSIS-LOO is unreliable here (Pareto k > {k_threshold_text(rows)} for "
+                    f"{bad} of {total} points): no stacking weights"
                     + (
                         "; the exact leave-one-dataset-out below replaces it"
                         if level == "datasets" and rep.get("lodo")
-                        else "; the two leading fits' points are reliable, their difference "
-                        "is read below"
+                        else "; the leading fits' points are reliable, their differences "
+                        "are read below"
                         if readable(rows)
                         else ", and the elpd differences are not a preference"
                     )

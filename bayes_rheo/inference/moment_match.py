@@ -1,11 +1,12 @@
 """Leave-one-ring-out PSIS-LOO with moment matching where Pareto k is high.
 
 A ring whose removal moves the posterior more than importance sampling can follow has
-Pareto k > 0.7 and an elpd PSIS cannot be trusted with. Moment matching (Paananen,
-Piironen, Buerkner & Vehtari 2021, ``arviz_stats.loo_moment_match``) moves the draws
-themselves, in the model's unconstrained coordinates, by affine maps that match the
-importance-weighted mean and covariance of the leave-one-out posterior, and reweights
-them by the exact density ratio; no refit. What it needs of the fit is here:
+a Pareto k above ArviZ's threshold (``good_k``: 0.7 from 2150 draws on) and an elpd
+PSIS cannot be trusted with. Moment matching (Paananen, Piironen, Buerkner & Vehtari
+2021, ``arviz_stats.loo_moment_match``) moves the draws themselves, in the model's
+unconstrained coordinates, by affine maps that match the importance-weighted mean and
+covariance of the leave-one-out posterior, and reweights them by the exact density
+ratio; no refit. What it needs of the fit is here:
 
 - the draws in unconstrained coordinates, from the stored (constrained) posterior by the
   model's own transforms, checked by mapping them back through the compiled model
@@ -16,7 +17,7 @@ them by the exact density ratio; no refit. What it needs of the fit is here:
   model, then the same numpy expressions as the fit's ``log_likelihood`` group
   (:func:`bayes_rheo.inference.fit.observation_groups`).
 
-A ring still above 0.7 after matching stays counted as unreliable
+A ring still above the threshold after matching stays counted as unreliable
 (:mod:`bayes_rheo.analysis.loo`).
 """
 
@@ -71,11 +72,26 @@ class _Draws:
             raise RuntimeError(f"expanding a draw failed (nutpie error code {code})")
         return out
 
+    def _expanded_or_nan(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`expand`, or NaN where a moved draw cannot be expanded (no likelihood)."""
+        try:
+            return self.expand(x)
+        except RuntimeError:
+            return np.full(self.compiled.n_expanded, np.nan)
+
+    def _logp_or_minus_inf(self, x: np.ndarray) -> float:
+        """Return the log density; -inf where the forward model or the C function fails."""
+        try:
+            value = self.logp(x)[0]
+        except RuntimeError:
+            return -np.inf
+        return value if not np.isnan(value) else -np.inf
+
     def posterior(self, upars: xr.DataArray) -> xr.Dataset:
         """Return the model's stored variables at unconstrained draws ``(chain, draw, upar)``."""
         chains, draws = upars.sizes["chain"], upars.sizes["draw"]
         flat = upars.transpose("chain", "draw", "upar").to_numpy().reshape(chains * draws, -1)
-        out = np.array([self.expand(x) for x in flat])
+        out = np.array([self._expanded_or_nan(x) for x in flat])
         data = {}
         for name, where, shape in zip(self.names, self.slices, self.shapes, strict=True):
             if name in self.post:
@@ -87,8 +103,7 @@ class _Draws:
     def log_prob(self, upars: xr.DataArray) -> xr.DataArray:
         """Log posterior density (Jacobians included) at unconstrained draws."""
         flat = upars.transpose("chain", "draw", "upar").to_numpy()
-        values = np.array([[self.logp(x)[0] for x in chain] for chain in flat])
-        values[np.isnan(values)] = -np.inf  # a draw where the forward model fails
+        values = np.array([[self._logp_or_minus_inf(x) for x in chain] for chain in flat])
         return xr.DataArray(values, dims=("chain", "draw"), coords=_sample_coords(upars))
 
     def log_lik_ring(self, upars: xr.DataArray, i: int) -> xr.DataArray:
@@ -157,7 +172,7 @@ def unconstrained_draws(draws: _Draws) -> xr.DataArray:
 
 def ring_loo(
     dt: xr.DataTree,
-    k_max: float,
+    k_max: float | None = None,
     *,
     problem: FitProblem | None = None,
     min_draws: int = MIN_DRAWS,
@@ -165,7 +180,8 @@ def ring_loo(
     """PSIS-LOO over rings, moment matched where Pareto k exceeds ``k_max``.
 
     Returns ArviZ's ``ELPDData`` (pointwise): the plain PSIS-LOO where no ring has a
-    k above ``k_max`` or the fit has fewer than ``min_draws`` draws, else the
+    k above ``k_max`` (by default ArviZ's ``good_k`` of the fit's number of draws S,
+    min(1 - 1/log10 S, 0.7)) or the fit has fewer than ``min_draws`` draws, else the
     moment-matched one, with ``influence_pareto_k`` the k before matching and
     ``pareto_k`` after. ``problem``: the fit's, if at hand (else resolved again from
     the spec and data the fit stores).
@@ -180,6 +196,7 @@ def ring_loo(
         warnings.filterwarnings("ignore", "Observation .*: Moment matching did not improve")
         loo = az.loo(dt, var_name=RING_VARIABLE, pointwise=True)
         n = dt["posterior"].sizes["chain"] * dt["posterior"].sizes["draw"]
+        k_max = loo.good_k if k_max is None else k_max
         if n < min_draws or not np.any(np.asarray(loo.pareto_k) > k_max):
             return loo
         draws = _Draws(dt, problem)
@@ -196,7 +213,7 @@ def _psis_where_matching_failed(dt: xr.DataTree, loo, matched):
     A moved draw can leave the region where the forward model solves (its density
     -inf); where that leaves a ring's matched elpd or k undefined, the ring keeps its
     PSIS values, k above the threshold and so counted as unreliable. The totals are
-    made again from the rings.
+    made again from the rings (the se as ArviZ's: ddof 1).
     """
     elpd, k = np.asarray(matched.elpd_i).copy(), np.asarray(matched.pareto_k).copy()
     failed = ~(np.isfinite(elpd) & np.isfinite(k))
@@ -206,16 +223,22 @@ def _psis_where_matching_failed(dt: xr.DataTree, loo, matched):
     k[failed] = np.asarray(loo.pareto_k)[failed]
     matched.elpd_i = matched.elpd_i.copy(data=elpd)
     matched.pareto_k = matched.pareto_k.copy(data=k)
+    for name in ("p_loo_i", "n_eff_i"):  # the ring's other PSIS values, where kept
+        if isinstance(getattr(matched, name, None), xr.DataArray):
+            values = np.asarray(getattr(matched, name)).copy()
+            values[failed] = np.asarray(getattr(loo, name))[failed]
+            setattr(matched, name, getattr(matched, name).copy(data=values))
+    matched.warning = bool(np.any(k > matched.good_k))
     ll = dt["log_likelihood"][RING_VARIABLE].transpose("chain", "draw", ...).to_numpy()
     ll = ll.reshape(-1, ll.shape[-1])
     lpd = float(np.sum(logsumexp(ll, axis=0) - np.log(ll.shape[0])))
     matched.elpd = float(elpd.sum())
-    matched.se = float(np.sqrt(elpd.size * np.var(elpd)))
+    matched.se = float(np.sqrt(elpd.size * np.var(elpd, ddof=1)))
     matched.p = lpd - matched.elpd
     return matched
 
 
-def ring_loos(fits: Mapping[str, xr.DataTree], k_max: float) -> dict:
+def ring_loos(fits: Mapping[str, xr.DataTree], k_max: float | None = None) -> dict:
     """Return :func:`ring_loo` of every fit, by name (once for a fit given twice).
 
     A fit given twice (the same draws: its rings' log-likelihood identical) is
