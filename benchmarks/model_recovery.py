@@ -271,7 +271,7 @@ def table(records: list[dict], generators, designs) -> str:
             mine = [r for r in records if r["design"] == design and r["generator"] == gen]
             cells = [sum(r["lead"]["rings"]["rows"][0]["model"] == c for r in mine)
                      for c in RHEOLOGIES]  # fmt: skip
-            reliable = sum(r["lead"]["rings"]["reliable"] for r in mine)
+            reliable = sum(readable([_row(x) for x in r["lead"]["rings"]["rows"]]) for r in mine)
             lines.append(
                 f"  {gen:<28}" + " ".join(f"{c:>11}" for c in cells)
                 + f"   rings reliable in {reliable} of {len(mine)}"
