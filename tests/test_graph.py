@@ -25,16 +25,6 @@ def test_compiled_graph_equals_numpy_physics(mode, inner):
     np.testing.assert_allclose(v, v_np, rtol=1e-11)
 
 
-def test_local_rheology_has_no_flow_below_yield():
-    grid = Grid.default(0.1, 0.27, 0.0085)
-    fg = graph.flow_graph(RINGS, grid=grid, d=0.0085, rho=1140.0, **CASE, rheology="local")
-    v = fg.v_at.eval()
-    mu = fg.mu.eval()
-    assert np.all(v >= 0)
-    beyond = RINGS > grid.r[np.argmax(mu < CASE["mu_s"])] + 0.01
-    assert np.all(v[beyond] == v[beyond][0] * RINGS[beyond] / RINGS[beyond][0])  # rigid rotation
-
-
 def test_gradient_of_log_speed_matches_finite_differences():
     grid = Grid.default(0.1, 0.27, 0.0085)
     names = list(CASE)

@@ -6,11 +6,11 @@ import pytensor.tensor as pt
 import pytest
 from reference import AS_WRITTEN
 from reference.graph import flow_graph
+from scipy.optimize import brentq
 
 from bayes_rheo.forward import kernel as K
 from bayes_rheo.forward import physics as ph
 from bayes_rheo.forward.grid import Grid
-from bayes_rheo.forward.speed import HermiteInterpolator, angular_velocity
 from bayes_rheo.inference.ops import log_speed_batch_op
 
 CELL = dict(R_i=0.10, R_o=0.27, d=0.0085, rho=1140.0)
@@ -85,10 +85,11 @@ def _reference_jacobian(n, inner, outer, rheology, cell=CELL, rings=RINGS):
 
 
 # the free exponent's wall modes are checked against the numpy model and finite
-# differences below; one compiled reference Jacobian of it is enough here
+# differences below; one compiled reference Jacobian of it is enough here. The local
+# rheology has no field equation: its reference is the exact quadrature (below).
 @pytest.mark.parametrize(
     ("inner", "outer", "rheology"),
-    [m for m in MODES if m[2] != "free" or m[:2] == ("dirichlet", "dirichlet")],
+    [m for m in MODES if m[2] == "cooperative" or m == ("dirichlet", "dirichlet", "free")],
 )
 def test_values_and_jacobian_equal_the_reference_graph(inner, outer, rheology):
     n = 160
@@ -111,18 +112,9 @@ def test_values_equal_the_numpy_forward_model(inner, outer, rheology):
     grid = Grid.make(CELL["R_i"], CELL["R_o"], 200)
     for theta in _sweep(2, 2):
         kw = dict(zip(K.PARAMS, theta, strict=True))
-        if rheology == "local":
-            mu = ph.shear_stress(
-                grid.r, R_i=CELL["R_i"], S0=kw["S0"], tau0=kw["tau0"], r0=kw["r0"]
-            )
-            mu = mu / kw["P"]
-            T = ph.microscopic_time(CELL["d"], CELL["rho"], kw["P"])
-            gd = mu * ph.local_fluidity(mu, mu_s=kw["mu_s"], b=kw["b"], T=T)
-            v = grid.r * angular_velocity(gd, grid=grid)
-            ref = HermiteInterpolator(grid, RINGS)(v, gd, grid=grid)
-            # the numpy forward model's local mode is the same model
-            sol = ph.solve_flow(**CELL, **kw, grid=grid, rheology="local")
-            np.testing.assert_allclose(sol.speed_at(RINGS), ref, rtol=1e-14, atol=1e-300)
+        if rheology == "local":  # the exact quadrature, whatever the grid
+            kw.pop("nu")
+            ref = ph.solve_flow(**CELL, **kw, grid=grid, rheology="local").speed_at(RINGS)
         else:
             if rheology != "free":
                 kw["nu"] = 0.5  # the fixed exponent
@@ -316,3 +308,46 @@ def test_the_kernels_compiled_code_is_cached_by_content_outside_the_source_tree(
     )
     # functions of other modules keep numba's own locators
     assert _cache.KernelCacheLocator.from_function(ph.microscopic_time, ph.__file__) is None
+
+
+def test_local_speeds_are_exact_at_a_ring_just_short_of_the_flow_front():
+    # the front a fraction of a default cell beyond a ring, where v goes to zero as the
+    # square of the distance: nodes and interpolation missed it (a ring 0.3 of a cell
+    # short of the front came out 2.6 times too fast at the default 16 cells a grain)
+    cell = dict(R_i=0.08, R_o=0.20, d=0.006, rho=1150.0)
+    n = Grid.default(cell["R_i"], cell["R_o"], cell["d"]).n
+    h = (cell["R_o"] - cell["R_i"]) / n
+    run = dict(n=n, inner="dirichlet", outer="dirichlet", rheology="local", cell=cell)
+    for tau0 in (0.0, 300.0):
+        kw = dict(P=5000.0, S0=1620.0, tau0=tau0, r0=0.02, mu_s=0.24, A=0.0, b=1.6)
+        kw |= dict(g_i=0.0, g_o=0.0)
+        stress = dict(R_i=cell["R_i"], S0=kw["S0"], tau0=tau0, r0=kw["r0"])
+        front = brentq(
+            lambda x: ph.shear_stress(x, **stress) / kw["P"] - kw["mu_s"],  # noqa: B023
+            cell["R_i"], cell["R_o"], xtol=1e-16,
+        )  # fmt: skip
+        short = front - h * np.array([0.3, 1e-3, 1e-6])
+        rings = np.sort(np.r_[cell["R_i"] + cell["d"] * (0.25 + 0.5 * np.arange(6)), short])
+        rings = np.append(rings, front + 0.1 * h)
+        theta = _params(dict(kw, nu=0.5))
+        logv, jac = _run(theta, rings=rings, **run)
+        ref = ph.solve_flow(**cell, **kw, rheology="local").speed_at(rings)
+        moving = ref > 0.0
+        assert np.array_equal(moving, rings < front)
+        # to rounding: near the front mu - mu_s ~ 2 mu_s (front - r) / front, rounded at
+        # 1e-16 of mu
+        rounding = 1e-16 * front / (front - rings[moving])
+        assert np.all(np.abs(logv[moving] - np.log(ref[moving])) < 1e-11 + 1e3 * rounding)
+        assert np.all(logv[~moving] == np.log(K._TINY))
+        # the Jacobian at the ring 0.3 of a cell short of the front
+        ring = short[:1]
+        for j in np.nonzero(theta)[0]:
+            step = 1e-7 * theta[j]
+            up, down = theta.copy(), theta.copy()
+            up[j] += step
+            down[j] -= step
+            fd = (_run(up, rings=ring, **run)[0][0] - _run(down, rings=ring, **run)[0][0]) / (
+                2 * step
+            )
+            i = int(np.searchsorted(rings, ring[0]))
+            assert jac[i, j] * theta[j] == pytest.approx(fd * theta[j], rel=1e-5, abs=1e-6)

@@ -2,7 +2,8 @@
 
 import numpy as np
 import pytest
-from scipy.integrate import solve_bvp
+from scipy.integrate import quad, solve_bvp
+from scipy.optimize import brentq
 from scipy.special import i0e, i1e, k0e, k1e
 
 from bayes_rheo.forward import physics as ph
@@ -291,3 +292,52 @@ def test_basal_friction_only_has_zero_stress_at_the_inner_wall():
     v_ref = independent_bvp(params, r)
     keep = v_ref >= 1e-6 * v_ref.max()
     assert np.max(np.abs(np.log(v[keep] / v_ref[keep]))) < 1e-3
+
+
+def _local_omega_without_basal_friction(x, *, R_i, P, S0, mu_s, b, T):
+    """The local rheology's angular velocity at ``tau0 = 0``, in closed form.
+
+    ``omega = 2 mu_s / (b T) f(x / r_f)`` short of the front ``r_f = R_i sqrt(S0 / (P
+    mu_s))``, ``f(u) = (1 - u^2) / (2 u^2) + log u``; near the front, where the two terms
+    cancel, its series ``sum_m ((m + 1) / 2 - 1 / m) eps^m`` in ``eps = 1 - u``.
+    """
+    rf = R_i * np.sqrt(S0 / (P * mu_s))
+    u = x / rf
+    eps = 1.0 - u
+    m = np.arange(2, 80)[:, None]
+    series = np.sum(((m + 1) / 2 - 1 / m) * np.abs(eps) ** m, axis=0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        direct = (1 - u**2) / (2 * u**2) + np.log(u)
+    f = np.where(eps < 0.2, series, direct)
+    return np.where(x < rf, 2 * mu_s / (b * T) * f, 0.0)
+
+
+def test_local_rheology_speeds_are_the_closed_form_up_to_the_front():
+    cell = dict(R_i=0.08, R_o=0.20, d=0.006, rho=1150.0)
+    kw = dict(P=5000.0, S0=1620.0, tau0=0.0, r0=0.02, mu_s=0.24, A=0.0, b=1.6, g_i=0, g_o=0)
+    T = ph.microscopic_time(cell["d"], cell["rho"], kw["P"])
+    rf = cell["R_i"] * np.sqrt(kw["S0"] / (kw["P"] * kw["mu_s"]))
+    x = np.r_[cell["R_i"] + cell["d"] * (0.25 + 0.5 * np.arange(5)),
+              rf - cell["d"] * np.array([1e-2, 1e-4, 1e-6]), rf * (1 + 1e-9), 0.15]  # fmt: skip
+    exact = _local_omega_without_basal_friction(
+        x, R_i=cell["R_i"], P=kw["P"], S0=kw["S0"], mu_s=kw["mu_s"], b=kw["b"], T=T
+    )
+    v = ph.solve_flow(**cell, **kw, rheology="local").speed_at(x)
+    # to rounding: near the front mu - mu_s ~ 2 mu_s (r_f - x) / r_f, rounded at 1e-16 of mu
+    short = x < rf
+    rounding = 1e-16 * rf / (rf - x[short])
+    assert np.all(np.abs(v[short] / (x * exact)[short] - 1) < 1e-12 + 1e3 * rounding)
+    assert np.all(v[x > rf] == 0.0)
+    # with basal friction, against scipy's adaptive quadrature of the same integrand
+    kw["tau0"] = 400.0
+    sol = ph.solve_flow(**cell, **kw, rheology="local")
+    stress = dict(R_i=cell["R_i"], S0=kw["S0"], tau0=kw["tau0"], r0=kw["r0"])
+
+    def integrand(s):
+        return 2 * max(ph.shear_stress(s, **stress) / kw["P"] - kw["mu_s"], 0) / (kw["b"] * T * s)
+
+    front = brentq(lambda s: ph.shear_stress(s, **stress) / kw["P"] - kw["mu_s"], rf, 0.15)
+    for xi in x[:4]:
+        ref = xi * quad(integrand, xi, front, epsabs=0, epsrel=1e-13)[0]
+        assert sol.speed_at(np.array([xi]))[0] == pytest.approx(ref, rel=1e-9)
+    assert sol.speed_at(np.array([front * (1 + 1e-9)]))[0] == 0.0

@@ -14,8 +14,8 @@ written out by hand:
    of the source integral, with its partial derivatives (and its radial slope, because
    the yielded part of a cell ends where ``mu`` crosses ``mu_s``, which moves with the
    parameters);
-2. the fluidity: the local one (:func:`_local_fluidity`) or the cooperative one
-   (:func:`_cooperative`): the exponentially fitted Numerov coefficients
+2. the fluidity: the cooperative one (:func:`_cooperative`): the exponentially fitted
+   Numerov coefficients
    (:func:`_fitted_weights`), the source loads (:func:`_source_loads`), the interior
    and wall rows (:func:`_interior_rows`, :func:`_wall_row`), then one Thomas
    factorisation of the tridiagonal matrix (:func:`_thomas_solve`), reused for the
@@ -26,6 +26,12 @@ written out by hand:
    (:func:`_angular_velocity`) and the node speeds and slopes (:func:`_node_speeds`);
 4. the cubic Hermite interpolation of ``log(v / (R_o - r))`` (of ``v`` in the cells
    next to the outer wall) to the rings (:func:`_interpolate_rings`).
+
+The local rheology has no fluidity equation and leaves after stage 1: its angular
+velocity is a quadrature of the exact shear rate, cell by cell and from each ring to its
+cell's node, cut at the flow front (:func:`_local_speeds`), with no interpolation, since
+the speed goes to zero as the square of the distance to the front. The gradient rheology
+(:func:`_gradient`) replaces stage 2.
 
 Forward-mode sensitivities fit here: ten parameters against tens of rings, every
 derivative comes from the one factorisation, and the Jacobian is what the PyTensor Op
@@ -278,32 +284,113 @@ def _node_stress_ratio(p, R_i, R_o, L, n, r, mu, dmu):
         )
 
 
-# ---- stage 2a: the local rheology -------------------------------------------------------
+# ---- the local rheology: speeds by quadrature of the exact shear rate -------------------
+
+#: Four-point Gauss-Legendre nodes and weights on [0, 1] (the local rheology's speeds).
+_GL4_T = (
+    0.5 - 0.5 * 0.8611363115940526, 0.5 - 0.5 * 0.3399810435848563,
+    0.5 + 0.5 * 0.3399810435848563, 0.5 + 0.5 * 0.8611363115940526,
+)  # fmt: skip
+_GL4_W = (0.5 * 0.3478548451374538, 0.5 * 0.6521451548625461,
+          0.5 * 0.6521451548625461, 0.5 * 0.3478548451374538)  # fmt: skip
+#: Newton steps that place the flow front inside its cell (quadratic from the chord).
+_FRONT_STEPS = 4
+
+
+@_inline
+def _front(x0, x1, e0, e1, R_i, S0, tau0, r0, iP, mu_s):
+    """Radius in ``[x0, x1]`` where ``mu`` crosses ``mu_s``, given the excesses at the ends.
+
+    From the chord's root, Newton on the exact ``mu(x)`` (Eq. 9), kept in the bracket.
+    """
+    x = x0 + (x1 - x0) * e0 / (e0 - e1)
+    for _ in range(_FRONT_STEPS):
+        mq, mq_x, _, _, _, _ = _stress_ratio(x, math.exp(-(x - R_i) / r0), R_i, S0, tau0, r0, iP)
+        if mq_x == 0.0:
+            break
+        x = min(max(x - (mq - mu_s) / mq_x, x0), x1)
+    return x
+
+
+@_inline
+def _local_omega(x0, x1, e0, e1, p, R_i, T, dI):
+    """``int_x0^x1 2 gammadot / s ds`` of the local rheology, and its gradient in ``dI``.
+
+    ``gammadot = (mu - mu_s)^+ / (b T)`` on the exact ``mu(s)`` (Eq. 9). The yielded part
+    of ``[x0, x1]`` ends at the flow front (:func:`_front`, where the excesses ``e0``,
+    ``e1`` at the ends change sign), and four-point Gauss-Legendre integrates the smooth
+    integrand over it. The front needs no tangent: the integrand vanishes there. A stretch
+    yielded between two unyielded ends (``mu`` rising and falling inside it) is not seen.
+    """
+    S0, tau0, r0, mu_s, b = p[_S0], p[_TAU0], p[_R0], p[_MUS], p[_B]
+    for j in range(NPAR):
+        dI[j] = 0.0
+    if e0 <= 0.0 and e1 <= 0.0:
+        return 0.0
+    iP = 1.0 / p[_P]
+    lo, hi = x0, x1
+    if e0 > 0.0 and e1 <= 0.0:
+        hi = _front(x0, x1, e0, e1, R_i, S0, tau0, r0, iP, mu_s)
+    elif e0 <= 0.0:
+        lo = _front(x0, x1, e0, e1, R_i, S0, tau0, r0, iP, mu_s)
+    width = hi - lo
+    total = 0.0
+    for q in range(4):
+        s = lo + width * _GL4_T[q]
+        mq, _, d_P, d_S0, d_tau0, d_r0 = _stress_ratio(
+            s, math.exp(-(s - R_i) / r0), R_i, S0, tau0, r0, iP
+        )
+        c = 2.0 * width * _GL4_W[q] / (b * T * s)
+        f = c * (mq - mu_s)
+        total += f
+        dI[_P] += c * d_P + 0.5 * f * iP  # 1 / T grows as sqrt(P)
+        dI[_S0] += c * d_S0
+        dI[_TAU0] += c * d_tau0
+        dI[_R0] += c * d_r0
+        dI[_MUS] -= c
+        dI[_B] -= f / b
+    return total
 
 
 @_jit
-def _local_fluidity(p, T, mu, dmu, g, dg):
-    """Fluidity of the local rheology, ``g = g_loc = (mu - mu_s)^+ / (b mu T)`` (Eq. 5).
+def _local_speeds(p, R_i, R_o, L, n, T, r, mu, r_eval, logv, jac, omega, domega, dI):
+    """``log v`` and its Jacobian at the rings under the local rheology (Eq. 4-5).
 
-    ``T = d / sqrt(P / rho)`` (Eq. 1), so besides ``mu`` the fluidity depends on
-    ``mu_s``, ``b`` and ``P`` directly; ``g`` and ``dg`` are zero where ``mu <= mu_s``.
+    No fluidity equation: ``omega(x) = int_x^R_o 2 gammadot / s ds`` (``omega(R_o) = 0``)
+    is a quadrature of the exact shear rate, accumulated cell by cell from the outer wall
+    at the nodes and completed from a ring to its cell's right node
+    (:func:`_local_omega`). Where the flow stops inside a cell, the speed of a ring
+    there goes to zero as the square of its distance to the front, which no interpolation
+    of node values follows (at the default 16 cells a grain, a ring 0.3 of a cell short of
+    the front came out 2.6 times too fast). ``v = r omega``, floored at ``_TINY`` as
+    elsewhere.
     """
-    mu_s, b = p[_MUS], p[_B]
-    dlogT_P = -0.5 / p[_P]  # d log T / dP
-    dg[:] = 0.0
-    for k in range(mu.shape[0]):
-        excess = mu[k] - mu_s
-        if excess > 0.0:
-            iden = 1.0 / (b * mu[k] * T)
-            g[k] = excess * iden
-            c = iden - g[k] / mu[k]
+    mu_s = p[_MUS]
+    omega[n] = 0.0
+    for j in range(NPAR):
+        domega[n, j] = 0.0
+    for k in range(n - 1, -1, -1):
+        cell = _local_omega(r[k], r[k + 1], mu[k] - mu_s, mu[k + 1] - mu_s, p, R_i, T, dI)
+        omega[k] = omega[k + 1] + cell
+        for j in range(NPAR):
+            domega[k, j] = domega[k + 1, j] + dI[j]
+    S0, tau0, r0 = p[_S0], p[_TAU0], p[_R0]
+    iP = 1.0 / p[_P]
+    for i in range(r_eval.shape[0]):
+        x = r_eval[i]
+        k = min(max(int(math.floor((x - R_i) / L * n)), 0), n - 1)
+        mx = _stress_ratio(x, math.exp(-(x - R_i) / r0), R_i, S0, tau0, r0, iP)[0]
+        part = _local_omega(x, r[k + 1], mx - mu_s, mu[k + 1] - mu_s, p, R_i, T, dI)
+        om = omega[k + 1] + part
+        if x * om > _TINY:
+            logv[i] = math.log(x * om)
+            iom = 1.0 / om
             for j in range(NPAR):
-                dg[k, j] = c * dmu[k, j]
-            dg[k, _MUS] -= iden
-            dg[k, _B] -= g[k] / b
-            dg[k, _P] -= g[k] * dlogT_P
+                jac[i, j] = (domega[k + 1, j] + dI[j]) * iom
         else:
-            g[k] = 0.0
+            logv[i] = _LOG_TINY  # below the floor
+            for j in range(NPAR):
+                jac[i, j] = 0.0
 
 
 # ---- stage 2b: the cooperative rheology (Eq. 6) -----------------------------------------
@@ -1192,10 +1279,14 @@ def _dataset(p, R_i, R_o, d, rho, n, inner, outer, local, r_eval, logv, jac, W1,
     r, mu, dmu = W1[W1_R, :N1], W1[W1_MU, :N1], W2[W2_DMU, :N1]
     _node_stress_ratio(p, R_i, R_o, L, n, r, mu, dmu)
 
-    g, dg = W1[W1_G, :N1], W2[W2_DG, :N1]
     if local == LOCAL:
-        _local_fluidity(p, T, mu, dmu, g, dg)
-    elif local == GRADIENT:
+        _local_speeds(
+            p, R_i, R_o, L, n, T, r, mu, r_eval, logv, jac, W1[W1_OMEGA, :N1],
+            W2[W2_DOMEGA, :N1], W2[W2_DV, 0],
+        )  # fmt: skip
+        return
+    g, dg = W1[W1_G, :N1], W2[W2_DG, :N1]
+    if local == GRADIENT:
         if not _gradient(p, L, d, T, n, inner, outer, r, mu, dmu, g, dg, W1, W2):
             _fail(logv, jac)
             return

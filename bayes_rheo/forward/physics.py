@@ -281,6 +281,63 @@ class FlowSolution:
         return speed_at(r, self.v, self.gammadot, grid=self.grid)
 
 
+@dataclass(frozen=True)
+class LocalFlowSolution(FlowSolution):
+    """A flow of the local rheology; ``speed_at`` is exact, not interpolated from the nodes.
+
+    Attributes
+    ----------
+    stress : dict
+        The keywords of :func:`local_angular_velocity` but ``x``.
+    """
+
+    stress: dict
+
+    def speed_at(self, r) -> np.ndarray:
+        """Return the speed at radii ``r`` in [R_i, R_o] [m/s]."""
+        r = np.asarray(r, dtype=float)
+        return r * local_angular_velocity(r, **self.stress)
+
+
+#: Subdivisions of the cell and Gauss-Legendre points per piece of the local rheology's
+#: quadrature (:func:`local_angular_velocity`): exact to rounding for Eq. 9's profile.
+LOCAL_PIECES, LOCAL_POINTS = 4096, 16
+
+
+def local_angular_velocity(x, *, R_i, R_o, P, S0, tau0, r0, mu_s, b, T) -> np.ndarray:
+    """Angular velocity of the local rheology, ``omega(x) = int_x^R_o 2 gammadot / s ds`` [1/s].
+
+    ``gammadot = (mu - mu_s)^+ / (b T)`` (Eq. 4-5) on Eq. 9's stress ratio, ``omega(R_o)
+    = 0``. The cell is cut at ``x``, at every flow front (each sign change of ``mu - mu_s``
+    on ``LOCAL_PIECES`` pieces, placed by :func:`scipy.optimize.brentq`) and into
+    ``LOCAL_PIECES`` pieces; Gauss-Legendre of ``LOCAL_POINTS`` points integrates each
+    yielded piece, where the integrand is smooth. The reference of the likelihood kernel's
+    local mode: no interpolation, so right at a ring just short of a front, where the
+    speed goes to zero as the square of the distance.
+    """
+    from scipy.optimize import brentq
+
+    x = np.asarray(x, dtype=float)
+    stress = dict(R_i=R_i, S0=S0, tau0=tau0, r0=r0)
+
+    def excess(s):
+        return shear_stress(s, **stress) / P - mu_s
+
+    s = np.linspace(R_i, R_o, LOCAL_PIECES + 1)
+    e = excess(s)
+    cross = np.nonzero((e[:-1] > 0) != (e[1:] > 0))[0]
+    fronts = [brentq(excess, s[i], s[i + 1], xtol=1e-15 * R_o, rtol=1e-15) for i in cross]
+    edges = np.unique(np.concatenate([s, fronts, np.clip(x.ravel(), R_i, R_o)]))
+    t, w = np.polynomial.legendre.leggauss(LOCAL_POINTS)
+    lo, width = edges[:-1], np.diff(edges)
+    q = lo[:, None] + 0.5 * width[:, None] * (t + 1.0)
+    f = 2.0 * np.maximum(excess(q), 0.0) / (b * T * q)
+    yielded = excess(lo + 0.5 * width) > 0.0
+    piece = np.where(yielded, 0.5 * width * (f @ w), 0.0)
+    omega = np.append(np.cumsum(piece[::-1])[::-1], 0.0)  # at every edge, 0 at R_o
+    return omega[np.searchsorted(edges, np.clip(x, R_i, R_o))]
+
+
 def fluidity_field(
     *,
     grid: Grid,
@@ -375,7 +432,8 @@ def solve_flow(
 
     With the local rheology ``g = g_loc`` (no fluidity equation: ``A``, ``g_i``, ``g_o``
     and the boundary modes are not used), the same model as the likelihood kernel's
-    local mode.
+    local mode, and a :class:`LocalFlowSolution`: its speeds are the exact quadrature
+    (:func:`local_angular_velocity`), not the grid's.
 
     Parameters
     ----------
@@ -434,8 +492,9 @@ def solve_flow(
         mu = shear_stress(r, R_i=R_i, S0=S0, tau0=tau0, r0=r0) / P
         g = local_fluidity(mu, mu_s=mu_s, b=b, T=T)
         gammadot = mu * g
-        v = r * angular_velocity(gammadot, grid=grid)
-        return FlowSolution(r, mu * P, mu, g, g, gammadot, v, gammadot * T, grid)
+        stress = dict(R_i=R_i, R_o=R_o, P=P, S0=S0, tau0=tau0, r0=r0, mu_s=mu_s, b=b, T=T)
+        v = r * local_angular_velocity(r, **stress)
+        return LocalFlowSolution(r, mu * P, mu, g, g, gammadot, v, gammadot * T, grid, stress)
     mu, T, g = fluidity_field(
         grid=grid,
         d=d,

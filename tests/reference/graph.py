@@ -79,9 +79,8 @@ def flow_graph(
         As in :func:`bayes_rheo.forward.physics.solve_flow`.
     inner, outer : {"dirichlet", "zero_flux"}
         Boundary modes.
-    rheology : {"cooperative", "local"}
-        ``"local"`` drops the nonlocal term (``g = g_loc``, the limit ``A -> 0``);
-        ``A``, ``g_i`` and ``g_o`` are then unused.
+    rheology : {"cooperative"}
+        The only one with a field equation to build.
     exponent : {"fixed", "free"}
         ``"fixed"``: the cooperative length's exponent is 1/2 and ``nu`` is unused.
 
@@ -89,12 +88,11 @@ def flow_graph(
     -------
     FlowGraph
     """
-    if rheology == "local":
-        T = ph.microscopic_time(d, rho, P)
-        mu = ph.shear_stress(grid.r, R_i=grid.R_i, S0=S0, tau0=tau0, r0=r0, xp=pt) / P
-        return _finish(r_eval, grid, mu, ph.local_fluidity(mu, mu_s=mu_s, b=b, T=T, xp=pt))
     if rheology != "cooperative":
-        raise ValueError(f"unknown rheology {rheology!r}; expected 'cooperative' or 'local'")
+        raise ValueError(
+            f"unknown rheology {rheology!r}; expected 'cooperative' (the local one's "
+            "reference is the exact quadrature of bayes_rheo.forward.physics)"
+        )
     mu, _, g = ph.fluidity_field(
         grid=grid,
         d=d,
