@@ -1,5 +1,8 @@
 """Forward model: grid convergence, accuracy sweep, and solve time against scipy solve_bvp.
 
+Then the local rheology at its flow front: the node speeds' interpolation against the
+exact quadrature the kernel and the simulator use.
+
 Run: python3 -m uv run python benchmarks/forward.py
 """
 
@@ -106,5 +109,46 @@ def main():
     )
 
 
+def local_front():
+    """The local law's speed at rings just short of its flow front: nodes against exact.
+
+    The flowing design's cell and grain (``data/flowing.toml``), nylon circles at 5 kPa and
+    wall ratio 1.35, with basal friction. ``v`` at a ring a fraction of a default cell
+    short of the front, from the node speeds and their Hermite interpolation (the scheme
+    the cooperative model uses) at 16 and 64 cells a grain, and from the fused kernel's
+    local mode, against :func:`bayes_rheo.forward.physics.local_angular_velocity`.
+    """
+    from scipy.optimize import brentq
+
+    from bayes_rheo.forward import kernel as K
+    from bayes_rheo.forward.speed import HermiteInterpolator, angular_velocity
+
+    cell = dict(R_i=0.08, R_o=0.20, d=0.006, rho=1150.0)
+    flow = dict(P=5000.0, S0=1620.0, tau0=100.0, r0=0.018, mu_s=0.24, b=1.6)
+    stress = dict(R_i=cell["R_i"], S0=flow["S0"], tau0=flow["tau0"], r0=flow["r0"])
+    T = ph.microscopic_time(cell["d"], cell["rho"], flow["P"])
+    front = brentq(lambda x: ph.shear_stress(x, **stress) / flow["P"] - flow["mu_s"], 0.08, 0.2)
+    n16 = Grid.default(cell["R_i"], cell["R_o"], cell["d"]).n
+    short = np.array([3.0, 1.0, 0.3, 0.1, 0.01])  # default cells short of the front
+    x = front - short * (cell["R_o"] - cell["R_i"]) / n16
+    exact = x * ph.local_angular_velocity(
+        x, R_o=cell["R_o"], P=flow["P"], mu_s=flow["mu_s"], b=flow["b"], T=T, **stress
+    )
+    print(f"\nLocal law at its flow front ({(front - cell['R_i']) / cell['d']:.3f} d from the "
+          f"inner wall): v / exact at rings short of it")  # fmt: skip
+    print(f"{'cells short':>12} " + " ".join(f"{c:>9g}" for c in short))
+    for per_grain in (16, 64):
+        grid = Grid.default(cell["R_i"], cell["R_o"], cell["d"], per_grain)
+        mu = ph.shear_stress(grid.r, **stress) / flow["P"]
+        gd = mu * ph.local_fluidity(mu, mu_s=flow["mu_s"], b=flow["b"], T=T)
+        v = HermiteInterpolator(grid, x)(grid.r * angular_velocity(gd, grid=grid), gd, grid=grid)
+        print(f"{f'nodes, {per_grain}/d':>12} " + " ".join(f"{q:>9.4f}" for q in v / exact))
+    theta = np.array([{**flow, "A": 0.0, "g_i": 0.0, "g_o": 0.0, "nu": 0.5}[k] for k in K.PARAMS])
+    layout = K.layout(**cell, n=n16, inner="dirichlet", outer="dirichlet", rheology="local")
+    logv, _ = K.log_speed_batch(theta[None], layout[None], np.array([0, x.size]), x)
+    print(f"{'kernel, 16/d':>12} " + " ".join(f"{q:>9.6f}" for q in np.exp(logv) / exact))
+
+
 if __name__ == "__main__":
     main()
+    local_front()

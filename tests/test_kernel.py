@@ -313,7 +313,7 @@ def test_the_kernels_compiled_code_is_cached_by_content_outside_the_source_tree(
 def test_local_speeds_are_exact_at_a_ring_just_short_of_the_flow_front():
     # the front a fraction of a default cell beyond a ring, where v goes to zero as the
     # square of the distance: nodes and interpolation missed it (a ring 0.3 of a cell
-    # short of the front came out 2.6 times too fast at the default 16 cells a grain)
+    # short of the front came out 2.4 times too fast at the default 16 cells a grain)
     cell = dict(R_i=0.08, R_o=0.20, d=0.006, rho=1150.0)
     n = Grid.default(cell["R_i"], cell["R_o"], cell["d"]).n
     h = (cell["R_o"] - cell["R_i"]) / n

@@ -362,8 +362,8 @@ def _local_speeds(p, R_i, R_o, L, n, T, r, mu, r_eval, logv, jac, omega, domega,
     (:func:`_local_omega`). Where the flow stops inside a cell, the speed of a ring
     there goes to zero as the square of its distance to the front, which no interpolation
     of node values follows (at the default 16 cells a grain, a ring 0.3 of a cell short of
-    the front came out 2.6 times too fast). ``v = r omega``, floored at ``_TINY`` as
-    elsewhere.
+    the front came out 2.4 times too fast, 0.1 of a cell short 9 times:
+    ``benchmarks/forward.py``). ``v = r omega``, floored at ``_TINY`` as elsewhere.
     """
     mu_s = p[_MUS]
     omega[n] = 0.0
