@@ -86,15 +86,17 @@ def optimise_start(compiled, maxiter: int = 5000) -> tuple[np.ndarray, dict]:
 def hessian(logp_and_grad, x: np.ndarray, step: float = 1e-5) -> np.ndarray:
     """Symmetrised central-difference Hessian of the log density from its gradient.
 
-    ``2 n`` gradient calls (0.05 s for the eight bundled datasets, n = 101).
+    ``2 n`` gradient calls (0.05 s for the eight bundled datasets, n = 101). An entry a
+    step reaches a rejected point in (a non-finite gradient) is set to 0, silently.
     """
     n = x.size
     H = np.empty((n, n))
-    for i in range(n):
-        e = np.zeros(n)
-        e[i] = step
-        H[:, i] = (logp_and_grad(x + e)[1] - logp_and_grad(x - e)[1]) / (2 * step)
-    H = 0.5 * (H + H.T)
+    with np.errstate(invalid="ignore", over="ignore"):
+        for i in range(n):
+            e = np.zeros(n)
+            e[i] = step
+            H[:, i] = (logp_and_grad(x + e)[1] - logp_and_grad(x - e)[1]) / (2 * step)
+        H = 0.5 * (H + H.T)
     return np.where(np.isfinite(H), H, 0.0)
 
 
