@@ -103,13 +103,20 @@ def test_a_ring_whose_matching_fails_keeps_its_psis_values_and_the_totals_follow
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         plain = az.loo(fit, var_name="log_v", pointwise=True)
+    assert plain.p_loo_i is None  # ArviZ's pointwise LOO has none; matching's has
     broken = copy.deepcopy(plain)
     elpd = np.asarray(broken.elpd_i).copy()
     elpd[0], elpd[1] = np.nan, elpd[1] + 0.5  # ring 0 failed, ring 1 matched
     broken.elpd_i = broken.elpd_i.copy(data=elpd)
+    broken.p_loo_i = broken.elpd_i.copy(data=np.full(elpd.size, np.nan))
+    broken.n_eff_i = broken.elpd_i.copy(data=np.full(elpd.size, 3000.0))
     mended = _psis_where_matching_failed(fit, plain, broken)
     got = np.asarray(mended.elpd_i)
     assert got[0] == np.asarray(plain.elpd_i)[0] and got[1] == elpd[1]
+    ll = fit["log_likelihood"]["log_v"].stack(sample=("chain", "draw")).to_numpy()[0]
+    lpd_0 = np.log(np.mean(np.exp(ll - ll.max()))) + ll.max()
+    assert float(mended.p_loo_i[0]) == pytest.approx(lpd_0 - got[0])
+    assert np.isnan(float(mended.n_eff_i[0])) and float(mended.n_eff_i[1]) == 3000.0
     assert mended.elpd == pytest.approx(plain.elpd + 0.5)
     assert mended.p == pytest.approx(plain.p - 0.5)
     # the se by ArviZ's own convention (ddof 1)

@@ -189,7 +189,9 @@ def ring_loo(
     import arviz as az
     from arviz_stats import loo_moment_match
 
-    with warnings.catch_warnings():
+    # a moved draw where the forward model fails makes NaN and inf in numpy's arithmetic,
+    # handled by _psis_where_matching_failed
+    with warnings.catch_warnings(), np.errstate(invalid="ignore", over="ignore"):
         # the Pareto k of every ring is reported (before and after matching)
         warnings.filterwarnings("ignore", "Estimated shape parameter of Pareto")
         warnings.filterwarnings("ignore", "After Moment Matching")
@@ -223,15 +225,22 @@ def _psis_where_matching_failed(dt: xr.DataTree, loo, matched):
     k[failed] = np.asarray(loo.pareto_k)[failed]
     matched.elpd_i = matched.elpd_i.copy(data=elpd)
     matched.pareto_k = matched.pareto_k.copy(data=k)
-    for name in ("p_loo_i", "n_eff_i"):  # the ring's other PSIS values, where kept
-        if isinstance(getattr(matched, name, None), xr.DataArray):
-            values = np.asarray(getattr(matched, name)).copy()
-            values[failed] = np.asarray(getattr(loo, name))[failed]
-            setattr(matched, name, getattr(matched, name).copy(data=values))
     matched.warning = bool(np.any(k > matched.good_k))
     ll = dt["log_likelihood"][RING_VARIABLE].transpose("chain", "draw", ...).to_numpy()
     ll = ll.reshape(-1, ll.shape[-1])
-    lpd = float(np.sum(logsumexp(ll, axis=0) - np.log(ll.shape[0])))
+    lpd_i = logsumexp(ll, axis=0) - np.log(ll.shape[0])
+    lpd = float(np.sum(lpd_i))
+    # the ring's other values where it keeps PSIS's: its p_loo from them; its effective
+    # sample size PSIS's where the plain LOO has one (ArviZ's pointwise LOO does not), else NaN
+    if isinstance(getattr(matched, "p_loo_i", None), xr.DataArray):
+        values = np.asarray(matched.p_loo_i, dtype=float).copy()
+        values[failed] = lpd_i[failed] - elpd[failed]
+        matched.p_loo_i = matched.p_loo_i.copy(data=values)
+    if isinstance(getattr(matched, "n_eff_i", None), xr.DataArray):
+        values = np.asarray(matched.n_eff_i, dtype=float).copy()
+        plain = getattr(loo, "n_eff_i", None)
+        values[failed] = np.asarray(plain)[failed] if isinstance(plain, xr.DataArray) else np.nan
+        matched.n_eff_i = matched.n_eff_i.copy(data=values)
     matched.elpd = float(elpd.sum())
     matched.se = float(np.sqrt(elpd.size * np.var(elpd, ddof=1)))
     matched.p = lpd - matched.elpd
