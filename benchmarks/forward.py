@@ -115,8 +115,9 @@ def local_front():
     The flowing design's cell and grain (``data/flowing.toml``), nylon circles at 5 kPa and
     wall ratio 1.35, with basal friction. ``v`` at a ring a fraction of a default cell
     short of the front, from the node speeds and their Hermite interpolation (the scheme
-    the cooperative model uses) at 16 and 64 cells a grain, and from the fused kernel's
-    local mode, against :func:`bayes_rheo.forward.physics.local_angular_velocity`.
+    the cooperative model uses) at 8 (the specs' ``solver.cells_per_grain``), 16 and 64
+    (the simulator's) cells a grain, and from the fused kernel's local mode at 8 and 16,
+    against :func:`bayes_rheo.forward.physics.local_angular_velocity`.
     """
     from scipy.optimize import brentq
 
@@ -135,18 +136,21 @@ def local_front():
         x, R_o=cell["R_o"], P=flow["P"], mu_s=flow["mu_s"], b=flow["b"], T=T, **stress
     )
     print(f"\nLocal law at its flow front ({(front - cell['R_i']) / cell['d']:.3f} d from the "
-          f"inner wall): v / exact at rings short of it")  # fmt: skip
+          f"inner wall): v / exact at rings short of it, in cells of 16 a grain")  # fmt: skip
     print(f"{'cells short':>12} " + " ".join(f"{c:>9g}" for c in short))
-    for per_grain in (16, 64):
+    for per_grain in (8, 16, 64):
         grid = Grid.default(cell["R_i"], cell["R_o"], cell["d"], per_grain)
         mu = ph.shear_stress(grid.r, **stress) / flow["P"]
         gd = mu * ph.local_fluidity(mu, mu_s=flow["mu_s"], b=flow["b"], T=T)
         v = HermiteInterpolator(grid, x)(grid.r * angular_velocity(gd, grid=grid), gd, grid=grid)
         print(f"{f'nodes, {per_grain}/d':>12} " + " ".join(f"{q:>9.4f}" for q in v / exact))
     theta = np.array([{**flow, "A": 0.0, "g_i": 0.0, "g_o": 0.0, "nu": 0.5}[k] for k in K.PARAMS])
-    layout = K.layout(**cell, n=n16, inner="dirichlet", outer="dirichlet", rheology="local")
-    logv, _ = K.log_speed_batch(theta[None], layout[None], np.array([0, x.size]), x)
-    print(f"{'kernel, 16/d':>12} " + " ".join(f"{q:>9.6f}" for q in np.exp(logv) / exact))
+    for per_grain in (8, 16):
+        n = Grid.default(cell["R_i"], cell["R_o"], cell["d"], per_grain).n
+        layout = K.layout(**cell, n=n, inner="dirichlet", outer="dirichlet", rheology="local")
+        logv, _ = K.log_speed_batch(theta[None], layout[None], np.array([0, x.size]), x)
+        ratio = np.exp(logv) / exact
+        print(f"{f'kernel, {per_grain}/d':>12} " + " ".join(f"{q:>9.6f}" for q in ratio))
 
 
 if __name__ == "__main__":

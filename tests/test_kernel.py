@@ -6,7 +6,7 @@ import pytensor.tensor as pt
 import pytest
 from reference import AS_WRITTEN
 from reference.graph import flow_graph
-from scipy.optimize import brentq
+from scipy.optimize import brentq, minimize_scalar
 
 from bayes_rheo.forward import kernel as K
 from bayes_rheo.forward import physics as ph
@@ -310,12 +310,17 @@ def test_the_kernels_compiled_code_is_cached_by_content_outside_the_source_tree(
     assert _cache.KernelCacheLocator.from_function(ph.microscopic_time, ph.__file__) is None
 
 
-def test_local_speeds_are_exact_at_a_ring_just_short_of_the_flow_front():
-    # the front a fraction of a default cell beyond a ring, where v goes to zero as the
-    # square of the distance: nodes and interpolation missed it (a ring 0.3 of a cell
-    # short of the front came out 2.4 times too fast at the default 16 cells a grain)
-    cell = dict(R_i=0.08, R_o=0.20, d=0.006, rho=1150.0)
-    n = Grid.default(cell["R_i"], cell["R_o"], cell["d"]).n
+LOCAL_CELL = dict(R_i=0.08, R_o=0.20, d=0.006, rho=1150.0)
+
+
+@pytest.mark.parametrize("per_grain", [8, 16])
+def test_local_speeds_are_exact_at_a_ring_just_short_of_the_flow_front(per_grain):
+    # the front a fraction of a cell beyond a ring, where v goes to zero as the square of
+    # the distance: nodes and interpolation missed it (a ring 0.3 of a 16-a-grain cell
+    # short of the front came out 2.4 times too fast at 16 a grain, 6.4 times at the
+    # spec's 8)
+    cell = LOCAL_CELL
+    n = Grid.default(cell["R_i"], cell["R_o"], cell["d"], per_grain).n
     h = (cell["R_o"] - cell["R_i"]) / n
     run = dict(n=n, inner="dirichlet", outer="dirichlet", rheology="local", cell=cell)
     for tau0 in (0.0, 300.0):
@@ -351,3 +356,36 @@ def test_local_speeds_are_exact_at_a_ring_just_short_of_the_flow_front():
             )
             i = int(np.searchsorted(rings, ring[0]))
             assert jac[i, j] * theta[j] == pytest.approx(fd * theta[j], rel=1e-5, abs=1e-6)
+
+
+@pytest.mark.parametrize(("band", "per_grain"), [("three cells", 8), ("one node", 16)])
+def test_local_speeds_where_the_stress_ratio_peaks_inside_the_cell(band, per_grain):
+    # basal friction lifting mu past the geometric decay (tau0 / r0 > 2 S0 / R_i): mu
+    # peaks away from the walls, yielded over a band about the peak, three cells wide or
+    # just holding the node nearest the peak (there Newton from the chord left the sign
+    # bracket, and the rings inward came out 6-17 times too slow)
+    cell = LOCAL_CELL
+    kw = dict(P=5000.0, S0=1000.0, tau0=2000.0, r0=0.005, A=0.0, b=1.6, g_i=0.0, g_o=0.0)
+    stress = dict(R_i=cell["R_i"], S0=kw["S0"], tau0=kw["tau0"], r0=kw["r0"])
+
+    def mu(x):
+        return ph.shear_stress(x, **stress) / kw["P"]
+
+    peak = minimize_scalar(lambda x: -mu(x), bounds=(cell["R_i"], cell["R_o"]), method="bounded",
+                           options={"xatol": 1e-12}).x  # fmt: skip
+    n = Grid.default(cell["R_i"], cell["R_o"], cell["d"], per_grain).n
+    h = (cell["R_o"] - cell["R_i"]) / n
+    if band == "three cells":
+        curvature = -(mu(peak + 1e-5) + mu(peak - 1e-5) - 2 * mu(peak)) / 1e-10  # -mu''
+        kw["mu_s"] = mu(peak) - 0.5 * curvature * (1.5 * h) ** 2
+    else:
+        node = cell["R_i"] + h * round((peak - cell["R_i"]) / h)
+        kw["mu_s"] = mu(node) - 1e-9
+        assert mu(node - h) < kw["mu_s"] and mu(node + h) < kw["mu_s"]
+    rings = np.r_[cell["R_i"] + cell["d"] * (0.25 + 0.5 * np.arange(4)), peak]
+    theta = _params(dict(kw, nu=0.5))
+    logv, _ = _run(theta, n=n, inner="dirichlet", outer="dirichlet", rheology="local",
+                   rings=rings, cell=cell)  # fmt: skip
+    ref = ph.solve_flow(**cell, **kw, rheology="local").speed_at(rings)
+    assert np.all(ref > 0)  # the inner rings turn with the band
+    np.testing.assert_allclose(logv, np.log(ref), atol=1e-9)

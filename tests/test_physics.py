@@ -337,7 +337,9 @@ def test_local_rheology_speeds_are_the_closed_form_up_to_the_front():
         return 2 * max(ph.shear_stress(s, **stress) / kw["P"] - kw["mu_s"], 0) / (kw["b"] * T * s)
 
     front = brentq(lambda s: ph.shear_stress(s, **stress) / kw["P"] - kw["mu_s"], rf, 0.15)
-    for xi in x[:4]:
+    for xi in [*x[:4], front - 1e-2 * cell["d"], front - 1e-4 * cell["d"]]:
         ref = xi * quad(integrand, xi, front, epsabs=0, epsrel=1e-13)[0]
         assert sol.speed_at(np.array([xi]))[0] == pytest.approx(ref, rel=1e-9)
     assert sol.speed_at(np.array([front * (1 + 1e-9)]))[0] == 0.0
+    with pytest.raises(ValueError, match="target radii"):
+        sol.speed_at(np.array([cell["R_i"] - 1e-3]))

@@ -4,8 +4,9 @@ For every dataset of a fit, :func:`log_speed_batch` returns ``log v`` at the mea
 rings and its derivatives with respect to the ten flow parameters
 ``(P, S0, tau0, r0, mu_s, A, b, g_i, g_o, nu)`` (:data:`PARAMS`; ``nu``, the exponent
 of the cooperative length, is used only by the layout's ``FREE_EXPONENT`` rheology,
-else it is 1/2 and its column is zero). It is the same discretisation as the
-reference solve (:mod:`bayes_rheo.forward.numerov`) on the uniform grid the model uses
+else it is 1/2 and its column is zero). For the field equations it is the same
+discretisation as the reference solve (:mod:`bayes_rheo.forward.numerov`,
+:mod:`bayes_rheo.forward.gradient`) on the uniform grid the model uses
 (:meth:`bayes_rheo.forward.grid.Grid.default`), computed in one pass per dataset
 (:func:`_dataset`), stage by stage, each stage with its derivatives by the chain rule
 written out by hand:
@@ -39,7 +40,9 @@ derivative comes from the one factorisation, and the Jacobian is what the PyTens
 kernel call instead of a copy of the forward graph per dataset.
 
 The numpy/PyTensor forward model stays the reference: ``tests/test_kernel.py``
-checks this kernel's values and Jacobian against it and against finite differences.
+checks this kernel's values and Jacobian against it and against finite differences (the
+local mode: its values against the numpy quadrature, its Jacobian against finite
+differences).
 
 A failed solve (a vanishing or non-finite pivot, a non-finite parameter) gives NaN for
 every ring of that dataset, which the model turns into a rejected point.
@@ -293,22 +296,36 @@ _GL4_T = (
 )  # fmt: skip
 _GL4_W = (0.5 * 0.3478548451374538, 0.5 * 0.6521451548625461,
           0.5 * 0.6521451548625461, 0.5 * 0.3478548451374538)  # fmt: skip
-#: Newton steps that place the flow front inside its cell (quadratic from the chord).
-_FRONT_STEPS = 4
+#: Most Newton (or bisection) steps that place the flow front inside its cell.
+_FRONT_STEPS = 60
 
 
 @_inline
 def _front(x0, x1, e0, e1, R_i, S0, tau0, r0, iP, mu_s):
-    """Radius in ``[x0, x1]`` where ``mu`` crosses ``mu_s``, given the excesses at the ends.
+    """Radius in ``[x0, x1]`` where ``mu`` crosses ``mu_s`` (excesses ``e0``, ``e1`` at the ends).
 
-    From the chord's root, Newton on the exact ``mu(x)`` (Eq. 9), kept in the bracket.
+    Newton on the exact ``mu(x)`` (Eq. 9) from the chord's root, inside a bracket of the
+    sign change that every iterate narrows; a step that would leave it bisects instead
+    (``mu`` may peak inside the cell). Where the cell holds three crossings, one is found.
     """
+    lo, hi = x0, x1  # the excess has e0's sign at lo, e1's at hi
+    above_lo = e0 > 0.0
     x = x0 + (x1 - x0) * e0 / (e0 - e1)
     for _ in range(_FRONT_STEPS):
         mq, mq_x, _, _, _, _ = _stress_ratio(x, math.exp(-(x - R_i) / r0), R_i, S0, tau0, r0, iP)
-        if mq_x == 0.0:
-            break
-        x = min(max(x - (mq - mu_s) / mq_x, x0), x1)
+        excess = mq - mu_s
+        if excess == 0.0:
+            return x
+        if (excess > 0.0) == above_lo:
+            lo = x
+        else:
+            hi = x
+        nxt = x - excess / mq_x if mq_x != 0.0 else lo - 1.0
+        if not lo < nxt < hi:
+            nxt = 0.5 * (lo + hi)
+        if abs(nxt - x) <= 4e-16 * x:
+            return nxt
+        x = nxt
     return x
 
 
@@ -319,8 +336,9 @@ def _local_omega(x0, x1, e0, e1, p, R_i, T, dI):
     ``gammadot = (mu - mu_s)^+ / (b T)`` on the exact ``mu(s)`` (Eq. 9). The yielded part
     of ``[x0, x1]`` ends at the flow front (:func:`_front`, where the excesses ``e0``,
     ``e1`` at the ends change sign), and four-point Gauss-Legendre integrates the smooth
-    integrand over it. The front needs no tangent: the integrand vanishes there. A stretch
-    yielded between two unyielded ends (``mu`` rising and falling inside it) is not seen.
+    integrand over it (a point below yield, in a dip inside a yielded cell, counts zero).
+    The front needs no tangent: the integrand vanishes there. A stretch yielded between
+    two unyielded ends (``mu`` rising and falling inside one cell) is not seen.
     """
     S0, tau0, r0, mu_s, b = p[_S0], p[_TAU0], p[_R0], p[_MUS], p[_B]
     for j in range(NPAR):
@@ -340,6 +358,8 @@ def _local_omega(x0, x1, e0, e1, p, R_i, T, dI):
         mq, _, d_P, d_S0, d_tau0, d_r0 = _stress_ratio(
             s, math.exp(-(s - R_i) / r0), R_i, S0, tau0, r0, iP
         )
+        if mq <= mu_s:  # a dip below yield inside a yielded cell
+            continue
         c = 2.0 * width * _GL4_W[q] / (b * T * s)
         f = c * (mq - mu_s)
         total += f

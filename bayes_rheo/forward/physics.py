@@ -296,6 +296,10 @@ class LocalFlowSolution(FlowSolution):
     def speed_at(self, r) -> np.ndarray:
         """Return the speed at radii ``r`` in [R_i, R_o] [m/s]."""
         r = np.asarray(r, dtype=float)
+        if np.any(r < self.grid.R_i) or np.any(r > self.grid.R_o):
+            raise ValueError(
+                f"target radii must lie in [R_i, R_o] = [{self.grid.R_i}, {self.grid.R_o}]"
+            )
         return r * local_angular_velocity(r, **self.stress)
 
 
@@ -311,9 +315,9 @@ def local_angular_velocity(x, *, R_i, R_o, P, S0, tau0, r0, mu_s, b, T) -> np.nd
     = 0``. The cell is cut at ``x``, at every flow front (each sign change of ``mu - mu_s``
     on ``LOCAL_PIECES`` pieces, placed by :func:`scipy.optimize.brentq`) and into
     ``LOCAL_PIECES`` pieces; Gauss-Legendre of ``LOCAL_POINTS`` points integrates each
-    yielded piece, where the integrand is smooth. The reference of the likelihood kernel's
-    local mode: no interpolation, so right at a ring just short of a front, where the
-    speed goes to zero as the square of the distance.
+    piece, on each of which the integrand is smooth (zero where unyielded). The reference
+    of the likelihood kernel's local mode: no interpolation, so right at a ring just short
+    of a front, where the speed goes to zero as the square of the distance.
     """
     from scipy.optimize import brentq
 
@@ -332,8 +336,7 @@ def local_angular_velocity(x, *, R_i, R_o, P, S0, tau0, r0, mu_s, b, T) -> np.nd
     lo, width = edges[:-1], np.diff(edges)
     q = lo[:, None] + 0.5 * width[:, None] * (t + 1.0)
     f = 2.0 * np.maximum(excess(q), 0.0) / (b * T * q)
-    yielded = excess(lo + 0.5 * width) > 0.0
-    piece = np.where(yielded, 0.5 * width * (f @ w), 0.0)
+    piece = 0.5 * width * (f @ w)
     omega = np.append(np.cumsum(piece[::-1])[::-1], 0.0)  # at every edge, 0 at R_o
     return omega[np.searchsorted(edges, np.clip(x, R_i, R_o))]
 
